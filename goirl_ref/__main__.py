@@ -1,0 +1,84 @@
+"""Command line of goirl-ref: ``python -m goirl_ref {demo,generate,train,evaluate,benchmark} --help``."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _add_data_args(p, default_data="data/synthetic"):
+    p.add_argument("--data", default=default_data,
+                   help="folder of a generated dataset (train/ val/ test/ splits of .npz scenes)")
+    p.add_argument("--av2-dir", default=None,
+                   help="folder of real Argoverse 2 scenarios (train/ val/ test/ with one folder per "
+                        "scenario) to use instead of --data")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m goirl_ref", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("demo", help="generate a small set, train both stages briefly, evaluate, write "
+                                    "figures and a results table (a few minutes on 2 cores)")
+    p.add_argument("--out", default="runs/demo", help="output folder")
+    p.add_argument("--seed", type=int, default=0)
+
+    p = sub.add_parser("generate", help="write synthetic train/val/test splits and a realism report")
+    p.add_argument("--out", default="data/synthetic")
+    p.add_argument("--n-train", type=int, default=2000)
+    p.add_argument("--n-val", type=int, default=300)
+    p.add_argument("--n-test", type=int, default=300)
+    p.add_argument("--seed", type=int, default=0)
+
+    p = sub.add_parser("train", help="train stage 1 (encoders + reward, MaxEnt) or stage 2 (decoder)")
+    _add_data_args(p)
+    p.add_argument("--stage", type=int, choices=(1, 2), required=True)
+    p.add_argument("--run", default="runs/default", help="run folder (checkpoints, logs); resumes if present")
+    p.add_argument("--config", default="small", choices=("small", "paper"))
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ablation", default="full",
+                   choices=("full", "no_refine", "no_bezier", "no_recurrent", "no_p_mcmc"),
+                   help="stage 2 only: the switches of the paper's Table 4")
+
+    p = sub.add_parser("evaluate", help="metrics of GoIRL and the baselines: JSON + markdown + figures")
+    _add_data_args(p)
+    p.add_argument("--run", default="runs/default")
+    p.add_argument("--split", default="test", choices=("val", "test"))
+    p.add_argument("--out", default=None, help="results folder (default: <run>/results)")
+    p.add_argument("--seed", type=int, default=0)
+
+    p = sub.add_parser("benchmark", help="run the NumPy-vs-torch benchmarks in benchmarks/")
+    p.add_argument("names", nargs="*", default=[], help="irl, stage1, stage2 (default: all)")
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "generate":
+        from goirl_ref.scene.dataset import generate_main
+        return generate_main(args) or 0
+    if args.command == "train":
+        from goirl_ref.experiments import train_main
+        return train_main(args) or 0
+    if args.command == "evaluate":
+        from goirl_ref.experiments import evaluate_main
+        return evaluate_main(args) or 0
+    if args.command == "demo":
+        from goirl_ref.experiments import demo_main
+        return demo_main(args) or 0
+    if args.command == "benchmark":
+        import runpy
+        from pathlib import Path
+        bench = Path(__file__).resolve().parents[1] / "benchmarks"
+        for name in args.names or ["irl", "stage1", "stage2"]:
+            path = bench / f"bench_{name}.py"
+            if not path.exists():
+                raise SystemExit(f"no benchmark {path} (benchmarks live in the source checkout)")
+            runpy.run_path(str(path), run_name="__main__")
+        return 0
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
