@@ -1,0 +1,114 @@
+"""Activations: forward == torch, backward == torch autograd and centred differences, read-only safe."""
+import numpy as np
+import pytest
+
+from gradcheck import assert_close, numerical_grad, readonly, rel_error, torch_grads
+from goirl_ref.nn.activations import (
+    leaky_relu_backward, leaky_relu_forward, logsigmoid_backward, logsigmoid_forward,
+    relu_backward, relu_forward, sigmoid_backward, sigmoid_forward, tanh_backward, tanh_forward,
+)
+
+# name -> (forward, backward, torch twin)
+OPS = {
+    "relu": (relu_forward, relu_backward, lambda t, x: t.relu(x)),
+    "leaky_relu": (leaky_relu_forward, leaky_relu_backward,
+                   lambda t, x: t.nn.functional.leaky_relu(x, 0.01)),
+    "leaky_relu_0.2": (lambda x: leaky_relu_forward(x, negative_slope=0.2), leaky_relu_backward,
+                       lambda t, x: t.nn.functional.leaky_relu(x, 0.2)),
+    "tanh": (tanh_forward, tanh_backward, lambda t, x: t.tanh(x)),
+    "sigmoid": (sigmoid_forward, sigmoid_backward, lambda t, x: t.sigmoid(x)),
+    "logsigmoid": (logsigmoid_forward, logsigmoid_backward,
+                   lambda t, x: t.nn.functional.logsigmoid(x)),
+}
+
+
+def _away_from_zero(rng, shape, scale=2.0):
+    """Normal samples pushed at least 0.1 away from the ReLU kink at 0."""
+    x = rng.normal(scale=scale, size=shape)
+    return np.sign(x) * (0.1 + np.abs(x))
+
+
+def _freeze(cache):
+    for field in cache:
+        if isinstance(field, np.ndarray):
+            field.setflags(write=False)
+    return cache
+
+
+@pytest.mark.parametrize("name", list(OPS))
+def test_matches_torch(name, torch, rng):
+    forward, backward, torch_fn = OPS[name]
+    x = _away_from_zero(rng, (3, 4, 5))
+    dout = rng.normal(size=x.shape)
+    out, cache = forward(x)
+    dx = backward(dout, cache)
+    out_t, grads_t = torch_grads(lambda x: torch_fn(torch, x), {"x": x}, dout, torch=torch)
+    assert_close(out, out_t, name=f"{name} forward")
+    assert_close(dx, grads_t["x"], name=f"{name} dx")
+
+
+@pytest.mark.parametrize("name", list(OPS))
+def test_finite_differences(name, rng):
+    forward, backward, _ = OPS[name]
+    x = _away_from_zero(rng, (2, 3))
+    dout = rng.normal(size=x.shape)
+    dx = backward(dout, forward(x)[1])
+    dx_num = numerical_grad(lambda v: forward(v)[0], x, dout)
+    assert rel_error(dx, dx_num) < 1e-7
+
+
+@pytest.mark.parametrize("name", list(OPS))
+def test_backward_readonly_inputs_and_cache(name, rng):
+    forward, backward, _ = OPS[name]
+    x = _away_from_zero(rng, (4, 3))
+    dout = rng.normal(size=x.shape)
+    expected = backward(dout.copy(), forward(x.copy())[1])
+    x_ro, dout_ro = readonly(x, dout)
+    dx = backward(dout_ro, _freeze(forward(x_ro)[1]))
+    np.testing.assert_array_equal(dx, expected)
+    np.testing.assert_array_equal(x_ro, x)
+    np.testing.assert_array_equal(dout_ro, dout)
+
+
+@pytest.mark.parametrize("name", list(OPS))
+def test_nan_propagates_elementwise(name, torch, rng):
+    forward, backward, torch_fn = OPS[name]
+    x = _away_from_zero(rng, (3, 4))
+    x[1, 2] = np.nan
+    dout = rng.normal(size=x.shape)
+    out, cache = forward(x)
+    dx = backward(dout, cache)
+    finite = np.ones(x.shape, dtype=bool)
+    finite[1, 2] = False
+    assert np.isnan(out[1, 2]) and np.all(np.isfinite(out[finite]))
+    assert np.all(np.isfinite(dx[finite]))
+    # at the NaN entry: ReLU 0, LeakyReLU the slope (NaN > 0 is False), the others NaN -- as torch
+    out_t, grads_t = torch_grads(lambda x: torch_fn(torch, x), {"x": x}, dout, torch=torch)
+    for ours, theirs in ((out, out_t), (dx, grads_t["x"])):
+        np.testing.assert_array_equal(np.isnan(ours), np.isnan(theirs))
+        assert_close(ours[finite], theirs[finite], name=f"{name} with a NaN input")
+    assert np.isnan(dx[1, 2]) == (name in ("tanh", "sigmoid", "logsigmoid"))
+
+
+def test_sigmoid_and_logsigmoid_extremes(torch):
+    x = np.array([-800.0, -40.0, -1e-3, 0.0, 1e-3, 40.0, 800.0])
+    with np.errstate(over="raise", invalid="raise", divide="raise"):
+        s, s_cache = sigmoid_forward(x)
+        ls, ls_cache = logsigmoid_forward(x)
+        ds = sigmoid_backward(np.ones_like(x), s_cache)
+        dls = logsigmoid_backward(np.ones_like(x), ls_cache)
+    xt = torch.tensor(x, requires_grad=True)
+    torch.nn.functional.logsigmoid(xt).sum().backward()
+    assert_close(ls, torch.nn.functional.logsigmoid(torch.tensor(x)).numpy(), name="logsigmoid")
+    assert_close(dls, xt.grad.numpy(), name="dlogsigmoid")
+    assert_close(s, torch.sigmoid(torch.tensor(x)).numpy(), name="sigmoid")
+    assert ls[0] == -800.0 and ls[-1] == pytest.approx(-np.exp(-800.0), abs=0) and ls[-2] < 0
+    assert ls[3] == pytest.approx(-np.log(2.0), rel=1e-15)
+    assert s[0] == 0.0 and s[-1] == 1.0 and ds[0] == 0.0
+    assert np.all(ls <= 0.0)
+
+
+def test_integer_input_is_promoted_to_float64():
+    out, _ = relu_forward(np.array([-2, 3]))
+    assert out.dtype == np.float64
+    np.testing.assert_array_equal(out, [0.0, 3.0])
