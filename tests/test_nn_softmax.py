@@ -174,11 +174,17 @@ def test_logsumexp_finite_differences_and_plus_inf(torch, rng):
     dx = logsumexp_backward(dout, logsumexp_forward(x, mask=mask)[1])
     assert rel_error(dx, numerical_grad(lambda v: logsumexp_forward(v, mask=mask)[0], x, dout)) < 1e-7
     x[0, 1] = np.inf
-    with np.errstate(invalid="ignore"):                   # inf / inf: the gradient of that row is NaN
+    with np.errstate(invalid="ignore"):                   # inf / inf: NaN gradient at the +inf entry
         out, cache = logsumexp_forward(x)
-    assert np.all(np.isnan(cache.p[0])) and np.all(np.isfinite(cache.p[1:]))
+    dx = logsumexp_backward(dout, cache)
+    np.testing.assert_array_equal(np.isnan(dx), np.arange(12).reshape(3, 4) == 1)
+    assert np.all(dx[0, [0, 2, 3]] == 0.0)                # torch: exp(x - inf) = 0 there, NaN at the inf
     assert out[0] == np.inf and np.all(np.isfinite(out[1:]))
-    assert out[0] == torch.logsumexp(torch.tensor(x), dim=-1)[0].item()
+    xt = torch.tensor(x, requires_grad=True)
+    lse = torch.logsumexp(xt, dim=-1)
+    (lse * torch.tensor(dout)).sum().backward()
+    assert out[0] == lse[0].item()
+    np.testing.assert_array_equal(np.isnan(dx), np.isnan(xt.grad.numpy()))
 
 
 # ---------------------------------------------------------------- shared behaviour
