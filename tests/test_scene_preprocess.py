@@ -224,7 +224,7 @@ def test_focal_off_grid_and_bad_inputs():
         preprocess(road_scene(), PreprocessConfig(grid_center=(200.0, 0.0)))
     scenario = road_scene()
     scenario.valid[1, 19] = False
-    with pytest.raises(ValueError, match="not observed at the present"):
+    with pytest.raises(ValueError, match="not valid at the present"):
         preprocess(scenario)
     scenario = road_scene()
     scenario.positions[0, 4, 0] = np.nan
@@ -232,7 +232,7 @@ def test_focal_off_grid_and_bad_inputs():
         preprocess(scenario)
     scenario = road_scene()
     scenario.map.lanes[1].centerline = np.zeros((1, 2))
-    with pytest.raises(ValueError, match="lane 1 centerline"):
+    with pytest.raises(ValueError, match=r"lanes\[1\].*centerline"):
         preprocess(scenario)
     with pytest.raises(ValueError, match="coarse_factor"):
         PreprocessConfig(grid_size=100, coarse_factor=3)

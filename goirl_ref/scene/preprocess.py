@@ -29,7 +29,8 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from goirl_ref.irl.grid import Grid
-from goirl_ref.scene.scenario import Scenario
+from goirl_ref.irl.quantize import pad_plans, quantize_trajectory
+from goirl_ref.scene.scenario import Scenario, validate_scenario
 
 # (d_row, d_col) of the 8 lattice neighbours; each offset and its negation are both present, so the
 # DA edge list holds every edge in both directions.
@@ -158,16 +159,13 @@ class SceneInputs:
 # ---------------------------------------------------------------------------------------- frame + agents
 
 def agent_frame(scenario: Scenario, config: PreprocessConfig):
-    """Origin, rotation (2, 2) and heading of the agent-centric frame of ``scenario``'s focal agent."""
+    """Origin, rotation (2, 2) and heading of the agent-centric frame of ``scenario``'s focal agent.
+
+    Heading: direction of the displacement from the last observed position at least
+    ``heading_lookback`` steps before the present to the present; the recorded heading when that
+    displacement is shorter than ``min_heading_displacement`` (slow or parked) or does not exist.
+    """
     f, present = scenario.focal_index, scenario.n_observed - 1
-    if not 0 <= f < scenario.n_agents:
-        raise ValueError(f"Scenario {scenario.scenario_id}: focal_index {f} not in [0, {scenario.n_agents})")
-    if not 1 <= scenario.n_observed <= scenario.n_steps:
-        raise ValueError(f"Scenario {scenario.scenario_id}: n_observed {scenario.n_observed} not in "
-                         f"[1, {scenario.n_steps}]")
-    if not scenario.valid[f, present]:
-        raise ValueError(f"Scenario {scenario.scenario_id}: the focal agent is not observed at the "
-                         f"present step {present}")
     origin = scenario.positions[f, present].astype(np.float64)
     earlier = np.flatnonzero(scenario.valid[f, :max(present - config.heading_lookback + 1, 0)])
     heading = float(scenario.headings[f, present])
@@ -183,10 +181,7 @@ def agent_frame(scenario: Scenario, config: PreprocessConfig):
 def _agents(scenario, config, origin, rotation):
     present, f = scenario.n_observed - 1, scenario.focal_index
     valid = np.asarray(scenario.valid, dtype=bool)
-    local = (scenario.positions - origin) @ rotation.T                          # N,T,2
-    if not np.all(np.isfinite(local[valid])):
-        raise ValueError(f"Scenario {scenario.scenario_id}: positions hold NaN or inf at valid steps")
-    local = np.where(valid[..., None], local, 0.0)
+    local = np.where(valid[..., None], (scenario.positions - origin) @ rotation.T, 0.0)   # N,T,2
     near = valid[:, present] & (np.hypot(local[:, present, 0], local[:, present, 1]) <= config.agent_radius)
     others = np.flatnonzero(near & (np.arange(scenario.n_agents) != f))
     rows = np.concatenate([[f], others]).astype(np.int64)
@@ -265,11 +260,6 @@ def _lanes(scenario, config, origin, rotation):
                lane_left=empty, lane_right=empty)
     if not lanes:
         return out
-    for lane in lanes:
-        c = np.asarray(lane.centerline, dtype=np.float64)
-        if c.ndim != 2 or c.shape[1] != 2 or len(c) < 2 or not np.all(np.isfinite(c)):
-            raise ValueError(f"Scenario {scenario.scenario_id}: lane {lane.id} centerline must be a finite "
-                             f"(P >= 2, 2) array, got shape {c.shape}")
     points, n_steps = resample_polylines([(np.asarray(l.centerline) - origin) @ rotation.T for l in lanes],
                                          config.lane_spacing)
     node_lane = np.repeat(np.arange(len(lanes)), n_steps)
@@ -335,19 +325,8 @@ def _drivable_lattice(scenario, config, origin, rotation, fine):
     da_grid = Grid(int(round(side[0] / config.da_resolution)), int(round(side[1] / config.da_resolution)),
                    config.da_resolution, fine.origin)
     centres = da_grid.cell_centers().reshape(-1, 2)
-
-    def to_local(polygons, field):
-        out = []
-        for p in polygons:
-            p = np.asarray(p, dtype=np.float64)
-            if p.ndim != 2 or p.shape[1] != 2 or len(p) < 3 or not np.all(np.isfinite(p)):
-                raise ValueError(f"Scenario {scenario.scenario_id}: {field} polygons must be finite "
-                                 f"(P >= 3, 2) arrays, got shape {p.shape}")
-            out.append((p - origin) @ rotation.T)
-        return out
-
-    drivable = _inside_any(centres, to_local(scenario.map.drivable_areas, "map.drivable_areas"))
-    drivable &= ~_inside_any(centres, to_local(scenario.blocked_regions, "blocked_regions"))
+    drivable = _inside_any(centres, [(p - origin) @ rotation.T for p in scenario.map.drivable_areas])
+    drivable &= ~_inside_any(centres, [(p - origin) @ rotation.T for p in scenario.blocked_regions])
     index_image = np.where(drivable, np.cumsum(drivable) - 1, -1).reshape(da_grid.shape)   # node id or -1
     rows, cols = np.divmod(np.flatnonzero(drivable), da_grid.width)
     h, w = da_grid.shape
@@ -382,18 +361,16 @@ def adaptor_indices(da_nodes, fine: Grid, max_distance: float) -> np.ndarray:
 def demonstration(future_xy, coarse: Grid, horizon: int, scenario_id: str = ""):
     """Quantize the focal future (agent frame) into coarse cells padded to ``horizon`` (Sec. 3.4).
 
-    The agent's present position (the origin) is prepended, so the plan starts at the agent's cell.
+    The agent's present position (the origin) is prepended, so the plan starts at the agent's cell;
+    ``quantize_trajectory`` joins cells 8-connected, erases loops and cuts where the path leaves the grid.
     Returns (demo_cells (horizon, 2) int, demo_length int); a plan longer than ``horizon`` is cut.
     """
     if not coarse.inside(coarse.cell_of(np.zeros((1, 2))))[0]:
         raise ValueError(f"Scenario {scenario_id}: the focal agent (agent-frame origin) lies off the "
                          f"coarse grid with extent {coarse.extent}")
-    from goirl_ref.irl import quantize_trajectory
-    cells = np.asarray(quantize_trajectory(np.vstack([np.zeros((1, 2)), future_xy]), coarse), dtype=np.int64)
-    length = min(len(cells), horizon)
-    demo = np.repeat(cells[length - 1:length], horizon, axis=0)
-    demo[:length] = cells[:length]
-    return demo, length
+    plan = quantize_trajectory(np.vstack([np.zeros((1, 2)), future_xy]), coarse)
+    cells, lengths = pad_plans([plan], horizon)
+    return cells[0], int(lengths[0])
 
 
 # ------------------------------------------------------------------------------------------- pipeline
@@ -402,8 +379,10 @@ def preprocess(scenario: Scenario, config: PreprocessConfig = PreprocessConfig()
     """Scenario -> SceneInputs (see the class docstring for every field and shape).
 
     ``timings``: optional dict that receives the seconds spent in each stage (frame, agents, lanes,
-    drivable, adaptor, demo).
+    drivable, adaptor, demo). The scenario is checked first with ``validate_scenario`` (ValueError
+    naming the field on malformed input).
     """
+    validate_scenario(scenario)
     clock = [time.perf_counter()]
 
     def lap(name):
