@@ -1,0 +1,256 @@
+"""GRU cell, masked GRU over a sequence, and the bidirectional GRU of the plan encoder (Sec. 3.5).
+
+The decoder runs a GRU cell ``G`` recurrently, Eq. (7) ``h_{i+1} = G(Att(E(tau), h_i), h_i)``, and the
+plan encoder aggregates the state embeddings ``e(s_i)`` of a plan with a BiGRU into ``E(tau)``. All
+equations, the gate order (r, z, n), the weight shapes and the parameter names are those of
+``torch.nn.GRUCell`` / ``torch.nn.GRU``, so a ``state_dict`` copies over unchanged:
+
+    r  = sigma(W_ir x + b_ir + W_hr h + b_hr)
+    z  = sigma(W_iz x + b_iz + W_hz h + b_hz)
+    n  = tanh(W_in x + b_in + r * (W_hn h + b_hn))
+    h' = (1 - z) * n + z * h
+
+with ``weight_ih = [W_ir; W_iz; W_in]`` (3H, F_in), ``weight_hh = [W_hr; W_hz; W_hn]`` (3H, H) and the
+biases split the same way. The sequence ops loop over time steps only (never over batch rows).
+"""
+from typing import NamedTuple
+
+import numpy as np
+
+DTYPE = np.float64
+GRU_KEYS = ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
+
+
+def _sigmoid(a):
+    """Logistic function without overflow warnings for large |a|."""
+    e = np.exp(-np.abs(a))
+    return np.where(a >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+
+
+def _check_gru_params(params, f_in, op):
+    """Keys exactly GRU_KEYS, shapes (3H, F_in), (3H, H), (3H,), (3H,); returns H."""
+    missing = [k for k in GRU_KEYS if k not in params]
+    extra = [k for k in params if k not in GRU_KEYS]
+    if missing or extra:
+        raise ValueError(f"{op}: params must have keys {list(GRU_KEYS)}; missing {missing}, unexpected {extra}")
+    hidden = np.shape(params["weight_hh"])[-1] if np.ndim(params["weight_hh"]) == 2 else -1
+    expected = {"weight_ih": (3 * hidden, f_in), "weight_hh": (3 * hidden, hidden),
+                "bias_ih": (3 * hidden,), "bias_hh": (3 * hidden,)}
+    for k, shape in expected.items():
+        if hidden < 1 or np.shape(params[k]) != shape:
+            raise ValueError(f"{op}: params['{k}'] has shape {np.shape(params[k])}, expected {shape} "
+                             f"(3 * hidden, ...) with hidden = weight_hh.shape[1] and F_in = {f_in}")
+    return hidden
+
+
+# ---------------------------------------------------------------------------------------------------
+# one GRU cell
+# ---------------------------------------------------------------------------------------------------
+
+class GRUCellCache(NamedTuple):
+    x: np.ndarray          # (B, F_in)
+    h: np.ndarray          # (B, H)
+    weight_ih: np.ndarray  # (3H, F_in)
+    weight_hh: np.ndarray  # (3H, H)
+    r: np.ndarray          # (B, H) reset gate
+    z: np.ndarray          # (B, H) update gate
+    n: np.ndarray          # (B, H) candidate state
+    hn: np.ndarray         # (B, H) W_hn h + b_hn, the part the reset gate multiplies
+
+
+def gru_cell_forward(x, h, params):
+    """Eq. (7)'s ``G``: ``h' = (1 - z) * n + z * h`` with the torch.nn.GRUCell gates (module docstring).
+
+    Backward (``a_r, a_z`` the gate pre-activations, ``a_n`` the argument of tanh, ``hn = W_hn h + b_hn``):
+        dn = dh' (1 - z),   dz = dh' (h - n),   dh_direct = dh' z
+        da_n = dn (1 - n^2),   da_z = dz z (1 - z),   da_r = (da_n hn) r (1 - r)
+        d(x W_ih^T + b_ih) = [da_r, da_z, da_n]          -> dW_ih, db_ih, dx
+        d(h W_hh^T + b_hh) = [da_r, da_z, da_n * r]      -> dW_hh, db_hh, dh = ... W_hh + dh_direct
+
+    Inputs: x (B, F_in), h (B, H), params {"weight_ih": (3H, F_in), "weight_hh": (3H, H),
+            "bias_ih": (3H,), "bias_hh": (3H,)} (torch.nn.GRUCell state_dict).
+    Returns: h_new (B, H), cache. NaN/inf in any input propagate into h_new.
+    """
+    x = np.asarray(x, dtype=DTYPE)
+    h = np.asarray(h, dtype=DTYPE)
+    if x.ndim != 2 or h.ndim != 2 or x.shape[0] != h.shape[0]:
+        raise ValueError(f"gru_cell_forward: x must be (B, F_in) and h (B, H), got {x.shape} and {h.shape}")
+    hidden = _check_gru_params(params, x.shape[1], "gru_cell_forward")
+    if h.shape[1] != hidden:
+        raise ValueError(f"gru_cell_forward: h has {h.shape[1]} features, params have hidden = {hidden}")
+    w_ih, w_hh, b_ih, b_hh = (np.asarray(params[k], dtype=DTYPE) for k in GRU_KEYS)
+    gi = x @ w_ih.T + b_ih                               # B, 3H   input part of the gates
+    gh = h @ w_hh.T + b_hh                               # B, 3H   hidden part of the gates
+    i_r, i_z, i_n = np.split(gi, 3, axis=1)
+    h_r, h_z, hn = np.split(gh, 3, axis=1)
+    r = _sigmoid(i_r + h_r)
+    z = _sigmoid(i_z + h_z)
+    n = np.tanh(i_n + r * hn)
+    h_new = (1.0 - z) * n + z * h
+    return h_new, GRUCellCache(x, h, w_ih, w_hh, r, z, n, hn)
+
+
+def gru_cell_backward(dh_new, cache):
+    """dh_new (B, H) -> (dx (B, F_in), dh (B, H), grads {weight_ih, weight_hh, bias_ih, bias_hh})."""
+    c = cache
+    dh_new = np.asarray(dh_new, dtype=DTYPE)
+    dn = dh_new * (1.0 - c.z)
+    dz = dh_new * (c.h - c.n)
+    da_n = dn * (1.0 - c.n * c.n)
+    da_z = dz * c.z * (1.0 - c.z)
+    da_r = da_n * c.hn * c.r * (1.0 - c.r)
+    dgi = np.concatenate([da_r, da_z, da_n], axis=1)              # B, 3H
+    dgh = np.concatenate([da_r, da_z, da_n * c.r], axis=1)        # B, 3H
+    grads = {"weight_ih": dgi.T @ c.x, "weight_hh": dgh.T @ c.h,
+             "bias_ih": dgi.sum(axis=0), "bias_hh": dgh.sum(axis=0)}
+    dx = dgi @ c.weight_ih
+    dh = dgh @ c.weight_hh + dh_new * c.z
+    return dx, dh, grads
+
+
+def init_gru_cell(rng, f_in, hidden):
+    """torch's GRUCell init: every weight and bias ~ U(-1/sqrt(H), 1/sqrt(H)). Returns a fresh dict."""
+    bound = 1.0 / np.sqrt(hidden)
+    shapes = {"weight_ih": (3 * hidden, f_in), "weight_hh": (3 * hidden, hidden),
+              "bias_ih": (3 * hidden,), "bias_hh": (3 * hidden,)}
+    return {k: rng.uniform(-bound, bound, size=s).astype(DTYPE) for k, s in shapes.items()}
+
+
+# ---------------------------------------------------------------------------------------------------
+# masked GRU over a sequence
+# ---------------------------------------------------------------------------------------------------
+
+class GRUCache(NamedTuple):
+    cells: tuple           # T GRUCellCache, one per time step
+    mask: np.ndarray       # (B, T) bool
+    x_shape: tuple         # (B, T, F_in)
+
+
+def _check_sequence(x, mask, op):
+    x = np.asarray(x, dtype=DTYPE)
+    if x.ndim != 3 or x.shape[1] == 0:
+        raise ValueError(f"{op}: x must be (B, T, F_in) with T >= 1, got shape {x.shape}")
+    mask = np.asarray(mask)
+    if mask.shape != x.shape[:2] or mask.dtype != np.bool_:
+        raise ValueError(f"{op}: mask must be a bool array of shape {x.shape[:2]} (B, T), "
+                         f"got {mask.dtype} {mask.shape}")
+    return x, mask
+
+
+def gru_forward(x, mask, h0, params):
+    """Run ``h_t = G(x_t, h_{t-1})`` for t = 0..T-1 where ``mask[:, t]``; elsewhere ``h_t = h_{t-1}``.
+
+    ``outputs[:, t] = h_t`` at valid steps and 0 at masked ones; ``h_last = h_{T-1}``, i.e. the state
+    after the last valid step. With a prefix mask (valid steps first) this is ``torch.nn.GRU`` on a
+    ``pack_padded_sequence``. Values of ``x`` at masked steps are ignored (they may even be NaN).
+
+    Backward (through time): ``g_t`` = gradient reaching ``h_t`` = ``dh_last`` at t = T-1, then
+        valid step:  (dx_t, g_{t-1}, dW_t) = gru_cell_backward(g_t + doutputs_t)
+        masked step: dx_t = 0, g_{t-1} = g_t
+    and the parameter gradients add up over the time steps.
+
+    Inputs: x (B, T, F_in), mask (B, T) bool (True = valid), h0 (B, H), params as gru_cell_forward.
+    Returns: outputs (B, T, H), h_last (B, H), cache.
+    """
+    x, mask = _check_sequence(x, mask, "gru_forward")
+    hidden = _check_gru_params(params, x.shape[2], "gru_forward")
+    h = np.asarray(h0, dtype=DTYPE)
+    if h.shape != (x.shape[0], hidden):
+        raise ValueError(f"gru_forward: h0 must be (B, H) = {(x.shape[0], hidden)}, got {h.shape}")
+    outputs, cells = [], []
+    for t in range(x.shape[1]):
+        valid = mask[:, t, None]                                        # B, 1
+        x_t = np.where(valid, x[:, t], 0.0)                             # padded input never enters
+        h_step, cell = gru_cell_forward(x_t, h, params)
+        h = np.where(valid, h_step, h)
+        outputs.append(np.where(valid, h_step, 0.0))
+        cells.append(cell)
+    return np.stack(outputs, axis=1), h, GRUCache(tuple(cells), mask, x.shape)
+
+
+def gru_backward(doutputs, dh_last, cache):
+    """doutputs (B, T, H), dh_last (B, H) -> (dx (B, T, F_in), dh0 (B, H), grads)."""
+    doutputs = np.asarray(doutputs, dtype=DTYPE)
+    dh = np.asarray(dh_last, dtype=DTYPE)                               # gradient reaching h_t
+    dx = np.zeros(cache.x_shape, dtype=DTYPE)
+    first = cache.cells[0]
+    grads = {"weight_ih": np.zeros_like(first.weight_ih), "weight_hh": np.zeros_like(first.weight_hh),
+             "bias_ih": np.zeros(first.weight_hh.shape[0], dtype=DTYPE),
+             "bias_hh": np.zeros(first.weight_hh.shape[0], dtype=DTYPE)}
+    for t in reversed(range(cache.x_shape[1])):
+        valid = cache.mask[:, t, None]                                  # B, 1
+        d_step = np.where(valid, dh + doutputs[:, t], 0.0)
+        dx[:, t], dh_prev, g = gru_cell_backward(d_step, cache.cells[t])   # dx_t = 0 at masked rows
+        dh = np.where(valid, dh_prev, dh)                               # masked step: h_t = h_{t-1}
+        for k in grads:                                                 # weights shared over time
+            grads[k] += g[k]
+    return dx, dh, grads
+
+
+# ---------------------------------------------------------------------------------------------------
+# bidirectional GRU (torch.nn.GRU(bidirectional=True, batch_first=True, num_layers=1))
+# ---------------------------------------------------------------------------------------------------
+
+def _direction_keys(suffix):
+    return {k: f"{k}_l0{suffix}" for k in GRU_KEYS}
+
+
+BIGRU_KEYS = tuple(v for s in ("", "_reverse") for v in _direction_keys(s).values())
+
+
+class BiGRUCache(NamedTuple):
+    forward: GRUCache
+    backward: GRUCache     # run on the time-reversed sequence
+    hidden: int
+
+
+def bigru_forward(x, mask, params):
+    """Plan encoder BiGRU (Sec. 3.5): a forward GRU over t = 0..T-1 and a reverse GRU over
+    t = T-1..0, both from h0 = 0, concatenated: ``outputs_t = [h_t^fwd || h_t^bwd]``.
+
+    With a prefix mask (valid steps first) this equals ``torch.nn.GRU(bidirectional=True,
+    batch_first=True)`` on ``pack_padded_sequence(x, lengths)``: the reverse direction starts at each
+    row's last valid step, outputs at padded steps are 0. A row with no valid step gives zeros
+    (torch rejects length 0). Backward: the two directions' ``gru_backward`` (the reverse one on
+    time-reversed gradients), ``dx`` summed.
+
+    Inputs: x (B, T, F_in), mask (B, T) bool, params with torch's keys weight_ih_l0, weight_hh_l0,
+            bias_ih_l0, bias_hh_l0 and the same + "_reverse".
+    Returns: outputs (B, T, 2H), h_last (B, 2H) = [forward final || reverse final (after step 0)], cache.
+    """
+    x, mask = _check_sequence(x, mask, "bigru_forward")
+    missing = [k for k in BIGRU_KEYS if k not in params]
+    extra = [k for k in params if k not in BIGRU_KEYS]
+    if missing or extra:
+        raise ValueError(f"bigru_forward: params must have keys {list(BIGRU_KEYS)}; "
+                         f"missing {missing}, unexpected {extra}")
+    p_fwd = {k: params[v] for k, v in _direction_keys("").items()}
+    p_bwd = {k: params[v] for k, v in _direction_keys("_reverse").items()}
+    hidden = _check_gru_params(p_fwd, x.shape[2], "bigru_forward (forward direction)")
+    h0 = np.zeros((x.shape[0], hidden), dtype=DTYPE)
+    out_fwd, h_fwd, cache_fwd = gru_forward(x, mask, h0, p_fwd)
+    out_bwd, h_bwd, cache_bwd = gru_forward(x[:, ::-1], mask[:, ::-1], h0, p_bwd)
+    outputs = np.concatenate([out_fwd, out_bwd[:, ::-1]], axis=2)       # B, T, 2H
+    h_last = np.concatenate([h_fwd, h_bwd], axis=1)                     # B, 2H
+    return outputs, h_last, BiGRUCache(cache_fwd, cache_bwd, hidden)
+
+
+def bigru_backward(doutputs, dh_last, cache):
+    """doutputs (B, T, 2H), dh_last (B, 2H) -> (dx (B, T, F_in), grads with the 8 torch keys)."""
+    doutputs = np.asarray(doutputs, dtype=DTYPE)
+    dh_last = np.asarray(dh_last, dtype=DTYPE)
+    H = cache.hidden
+    dx_fwd, _, g_fwd = gru_backward(doutputs[..., :H], dh_last[:, :H], cache.forward)
+    dx_bwd, _, g_bwd = gru_backward(doutputs[:, ::-1, H:], dh_last[:, H:], cache.backward)
+    grads = {v: g_fwd[k] for k, v in _direction_keys("").items()}
+    grads.update({v: g_bwd[k] for k, v in _direction_keys("_reverse").items()})
+    return dx_fwd + dx_bwd[:, ::-1], grads
+
+
+def init_bigru(rng, f_in, hidden):
+    """torch's nn.GRU init for both directions: every tensor ~ U(-1/sqrt(H), 1/sqrt(H))."""
+    params = {}
+    for suffix in ("", "_reverse"):
+        cell = init_gru_cell(rng, f_in, hidden)
+        params.update({v: cell[k] for k, v in _direction_keys(suffix).items()})
+    return params
