@@ -1,0 +1,75 @@
+"""Plan sampling from the MaxEnt policy (the paper's "MCMC" sampling of L plans, Sec. 3.5 / 4.1).
+
+A plan is a rollout of the policy from the agent's cell: at its state ``s_{t+1}`` the plan draws
+``a_t ~ pi_t(. | s_{t+1})`` (Eq. (4); ``pi_t = policy[t]`` for a time-dependent policy, the same
+``policy`` otherwise); a move goes to ``T(s, a)``, END stops. At the ``horizon``-th state the plan is
+full and stops (forced END): the same rule as ``expected_svf``, so the visitation frequencies of many
+samples converge to ``svf`` and ``goal_svf``.
+
+Vectorised over all ``B * L`` plans: one ``rng.random`` call per step gives a uniform ``u`` per plan,
+and inverse-CDF sampling picks ``a = #{k < 8 : F_k <= u}`` with ``F_k = sum_{j <= k} pi(j | s)``, the
+cumulative probabilities of the 8 moves (END takes the rest, ``u >= F_7``). A zero-probability action
+has ``F_k = F_{k-1}`` and can never be picked; an invalid move is never taken. States are kept as flat
+indices ``r * W + c`` and advanced with ``mdp.shift_maps(H, W).next_index``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .mdp import END, check_count, check_policy, check_start, shift_maps
+
+
+def _move_cdf(policy_t) -> np.ndarray:
+    """(B, 9, H, W) policy -> (B * H * W, 8) cumulative probabilities of the 8 moves, row = b*H*W + cell."""
+    batch, _, height, width = policy_t.shape
+    moves = policy_t[:, :END].reshape(batch, END, height * width).transpose(0, 2, 1)   # B, HW, 8
+    return np.cumsum(moves, axis=2).reshape(batch * height * width, END)
+
+
+def sample_plans(policy, start, horizon, n_samples, rng):
+    """Draw ``n_samples`` plans per scenario from the policy, with the forcing rule of ``expected_svf``.
+
+    Inputs:
+        policy:    (B, 9, H, W) stationary or (T, B, 9, H, W) time-dependent (``T >= horizon``).
+        start:     (B, 2) int cells (row, col), the first state of every plan.
+        horizon:   int >= 1, maximum number of states of a plan.
+        n_samples: int >= 1, L plans per scenario.
+        rng:       np.random.Generator (``horizon - 1`` calls of ``rng.random((B, L))``).
+    Returns:
+        cells:   (B, L, horizon, 2) int64 (row, col); ``cells[b, l, :lengths[b, l]]`` is the plan,
+                 later entries repeat its final cell.
+        lengths: (B, L) int64 in [1, horizon], the number of states including the final one.
+    Raises ValueError on a malformed policy, a start outside the grid, bad counts or a non-Generator rng.
+    """
+    where = "sample_plans"
+    horizon = check_count(horizon, "horizon", where)
+    n_samples = check_count(n_samples, "n_samples", where)
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"{where}: rng must be a np.random.Generator (np.random.default_rng(seed)), "
+                         f"got {type(rng).__name__}")
+    policy, time_dependent = check_policy(policy, where, horizon)
+    batch, height, width = policy.shape[-4], policy.shape[-2], policy.shape[-1]
+    start = check_start(start, batch, (height, width), where)
+    next_index = shift_maps(height, width).next_index                      # HW, 9
+
+    n_plans = batch * n_samples
+    row_offset = np.repeat(np.arange(batch) * (height * width), n_samples)  # N: first cdf row of b
+    state = np.repeat(start[:, 0] * width + start[:, 1], n_samples)          # N flat cells
+    plan = np.empty((horizon, n_plans), dtype=np.int64)
+    plan[0] = state
+    lengths = np.ones(n_plans, dtype=np.int64)
+    ended = np.zeros(n_plans, dtype=bool)
+    cdf = None if time_dependent else _move_cdf(policy)
+    for t in range(horizon - 1):                                            # the last state: forced END
+        if time_dependent:
+            cdf = _move_cdf(policy[t])
+        u = rng.random((batch, n_samples)).reshape(n_plans)
+        action = (cdf[row_offset + state] <= u[:, None]).sum(axis=1)      # N in [0, 8]; 8 = END
+        action[ended] = END
+        ended |= action == END
+        state = next_index[state, action]                                   # END -> same cell
+        lengths += ~ended
+        plan[t + 1] = state
+
+    rows, cols = np.divmod(plan.T.reshape(batch, n_samples, horizon), width)
+    return np.stack([rows, cols], axis=-1), lengths.reshape(batch, n_samples)

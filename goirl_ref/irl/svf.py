@@ -1,0 +1,76 @@
+"""Expected state visitation frequencies (SVF): the forward pass of MaxEnt IRL.
+
+Ziebart et al. 2008, Alg. 1 forward pass, in the paper's notation (Sec. 3.4, the ``E[mu]`` of Eq. (3)).
+Let ``D_t(s)`` be the probability that the plan is at ``s`` after ``t`` moves and has not ended yet:
+
+    D_0 = onehot(start)
+    goal_svf(s) += D_t(s) pi_t(END | s)                         the plan ends at s
+    svf(s)      += D_t(s) (1 - pi_t(END | s))                  a move is taken from s
+    D_{t+1}(s') = sum_{s, a: T(s, a) = s'} D_t(s) pi_t(a | s)
+
+``pi_t`` is ``policy[t]`` for a time-dependent policy and the same ``policy`` at every step for the
+stationary one. A plan holds at most ``horizon`` states: at the last state (``t = horizon - 1``) the
+mass still moving is forced to END, ``goal_svf += D_{horizon-1}``. Hence ``goal_svf`` sums to 1 and
+``svf`` sums to the expected number of moves, ``E[M] - 1``.
+
+Why these are the MaxEnt gradients: with the time-dependent policy and ``horizon = T``,
+``log P(tau) = sum_{t<M} R(s_t) + R_goal(s_M) - V_T(s_1)``. Differentiating
+``V_T(s_1) = log sum_tau exp(R(tau))`` gives ``dV_T(s_1)/dR(s) = E[# moves from s] = svf(s)`` and
+``dV_T(s_1)/dR_goal(s) = P(plan ends at s) = goal_svf(s)``, so ``-d log P(demo)/dR = svf - mu_D``
+(Eq. (3), sign for descent). ``maxent_nll`` uses exactly this.
+
+Shifting the moving mass is ``d_next[target] += flow[source]`` with the slices of ``mdp.shift_maps``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .mdp import END, check_count, check_policy, check_start, shift_maps
+
+
+def _expected_svf(policy, time_dependent, start, horizon):
+    """Unchecked core of ``expected_svf`` (inputs already validated)."""
+    batch, height, width = policy.shape[-4], policy.shape[-2], policy.shape[-1]
+    maps = shift_maps(height, width)
+    batch_index = np.arange(batch)
+    svf = np.zeros((batch, height, width))
+    goal_svf = np.zeros((batch, height, width))
+    mass = np.zeros((batch, height, width))               # D_t
+    mass[batch_index, start[:, 0], start[:, 1]] = 1.0
+    flow = np.empty((batch, 8, height, width))            # D_t(s) pi_t(a | s) for the 8 moves
+    for t in range(horizon):
+        if t == horizon - 1:                              # the plan is full: forced END
+            goal_svf += mass
+            break
+        pi = policy[t] if time_dependent else policy      # B,9,H,W
+        np.multiply(mass[:, None], pi[:, :END], out=flow)
+        goal_svf += mass * pi[:, END]
+        svf += flow.sum(axis=1)
+        mass.fill(0.0)
+        for a, (src, dst) in enumerate(zip(maps.source, maps.target)):   # 8 moves
+            mass[:, dst[0], dst[1]] += flow[:, a, src[0], src[1]]
+    return svf, goal_svf
+
+
+def expected_svf(policy, start, horizon):
+    """Expected state visitation of the MaxEnt policy (Eq. (3)'s ``E[mu]``), with the forcing rule.
+
+    ``svf[s]`` = expected number of MOVES taken from ``s``; ``goal_svf[s]`` = probability that the plan
+    ends at ``s``. A plan holds at most ``horizon`` states; mass still moving at the last state is
+    forced to END (module docstring), so ``goal_svf.sum((1, 2)) == 1``. No backward pass: ``svf`` and
+    ``goal_svf`` are themselves the gradient of ``V(start)`` with respect to ``R`` and ``R_goal``.
+
+    Inputs:
+        policy:  (B, 9, H, W) stationary or (T, B, 9, H, W) time-dependent (``T >= horizon``), as
+                 returned by ``soft_value_iteration``.
+        start:   (B, 2) int cells (row, col) on the grid, the plan's first state.
+        horizon: int >= 1, the maximum number of states of a plan.
+    Returns:
+        svf (B, H, W), goal_svf (B, H, W).
+    Raises ValueError on a malformed policy, a start outside the grid, or a bad horizon.
+    """
+    where = "expected_svf"
+    horizon = check_count(horizon, "horizon", where)
+    policy, time_dependent = check_policy(policy, where, horizon)
+    start = check_start(start, policy.shape[-4], policy.shape[-2:], where)
+    return _expected_svf(policy, time_dependent, start, horizon)

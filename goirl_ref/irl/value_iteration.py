@@ -1,0 +1,120 @@
+"""Soft (MaxEnt) value iteration: the paper's Alg. 1 and its exact finite-horizon variant.
+
+Paper, Alg. 1 (approximate value iteration) and Eq. (4):
+
+    V(s) <- -inf
+    repeat N times:
+        Q(s, END) = R_goal(s)                        (the goal reward is the value of stopping)
+        Q(s, a)   = R(s) + V(T(s, a))                a one of the 8 moves, -inf if it leaves the grid
+        V(s)      = log sum_a exp Q(s, a)
+    pi(a | s) = exp(Q(s, a) - V(s))                  Eq. (4)
+
+After ``i`` sweeps ``V_i(s)`` is the log partition function of all plans from ``s`` with at most ``i``
+states, ``V_i(s) = log sum_{tau: s_1 = s, M <= i} exp(sum_{t<M} R(s_t) + R_goal(s_M))``; this is the
+MaxEnt plan distribution of Eq. (2), ``P(tau) = exp(R(tau)) / Z``, with ``Z = exp V``. (By induction:
+``V_1 = R_goal`` and ``exp V_i(s) = exp R_goal(s) + exp R(s) * sum_a exp V_{i-1}(T(s, a))``.)
+
+Stationary (default, the paper): one policy ``pi = exp(Q_N - V_N)`` is used for every decision of a
+plan. It is exact for the first decision and approximate for the later ones (a plan with ``t``
+decisions behind it has fewer than ``N`` states left, but the policy still plans for ``N``).
+
+Time-dependent (``time_dependent=True``): the exact policy of the finite horizon ``T = n_iters``.
+Decision ``t`` (0-based; the plan is at its state ``s_{t+1}``) has ``T - t`` states left, so it uses
+``V_{T-t}``: ``policy[t] = exp(Q_{T-t} - V_{T-t})``. ``policy[T-1]`` is END with probability 1 and
+``policy[0]`` equals the stationary policy of the same ``n_iters``. With it the product of the
+policy entries along a plan telescopes to Eq. (2) exactly:
+
+    log P(s_1..s_M) = sum_{t<M} R(s_t) + R_goal(s_M) - V_T(s_1).
+
+Everything stays in log space: invalid moves are ``-inf`` in ``Q`` and exactly 0 in ``pi``; ``END`` is
+always finite, so the max-shift of the log-sum-exp is finite and ``-inf - -inf`` never occurs.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .mdp import END, N_ACTIONS, check_count, check_reward_maps, shift_maps
+
+
+class SoftValueIteration(NamedTuple):
+    """Result of ``soft_value_iteration``.
+
+    Stationary:     q (B, 9, H, W), v (B, H, W) = V_N, policy (B, 9, H, W).
+    Time-dependent: q (T, B, 9, H, W), v (T, B, H, W), policy (T, B, 9, H, W); index t is the
+                    t-th decision of a plan (t = 0 first), ``v[t] = V_{T-t}``.
+    ``policy = exp(q - v)`` with ``v`` broadcast over the action axis.
+    """
+    q: np.ndarray
+    v: np.ndarray
+    policy: np.ndarray
+
+
+def _bellman_backup(reward, v_next, q_out, maps) -> None:
+    """Write ``Q(s, a) = R(s) + V(T(s, a))`` for the 8 moves into ``q_out`` (B, 9, H, W), in place.
+
+    Cells whose move leaves the grid are not touched: they must hold ``-inf`` already.
+    """
+    for a, (src, dst) in enumerate(zip(maps.source, maps.target)):   # 8 moves
+        np.add(reward[:, src[0], src[1]], v_next[:, dst[0], dst[1]], out=q_out[:, a, src[0], src[1]])
+
+
+def _soft_max_over_actions(q, policy_out):
+    """``V = logsumexp_a Q`` (max-shifted) and ``pi = exp(Q - V)`` written into ``policy_out``.
+
+    q: (B, 9, H, W) with a finite END entry everywhere. Returns V (B, H, W).
+    """
+    q_max = q.max(axis=1)                                           # B,H,W (finite: END is finite)
+    np.subtract(q, q_max[:, None], out=policy_out)
+    np.exp(policy_out, out=policy_out)                              # exp(Q - max) in (0, 1], 0 for -inf
+    total = policy_out.sum(axis=1)                                  # B,H,W, >= 1
+    policy_out /= total[:, None]
+    return q_max + np.log(total)
+
+
+def soft_value_iteration(reward, goal_reward, n_iters, *, time_dependent=False) -> SoftValueIteration:
+    """Alg. 1 of the paper (stationary) or its exact finite-horizon form; Eq. (4) ``pi = exp(Q - V)``.
+
+    ``Q(s, END) = R_goal(s)``, ``Q(s, a) = R(s) + V(T(s, a))``, ``V = logsumexp_a Q`` (module docstring).
+    There is no backward pass here: the MaxEnt gradient of the plan likelihood needs only the
+    forward visitation (``expected_svf``, ``maxent_nll``).
+
+    Inputs:
+        reward:      (B, H, W) float, R(s), finite (rewards <= 0 keep V bounded; any finite value works).
+        goal_reward: (B, H, W) float, R_goal(s), the reward of ending the plan at s.
+        n_iters:     int >= 1, N sweeps (stationary) or the horizon T (time-dependent).
+        time_dependent: False -> the paper's stationary policy; True -> exact per-step policies.
+    Returns:
+        SoftValueIteration(q, v, policy): stationary (B, 9, H, W), (B, H, W), (B, 9, H, W);
+        time-dependent (T, B, 9, H, W), (T, B, H, W), (T, B, 9, H, W).
+    Raises ValueError on wrong shapes, NaN / inf rewards or a non-positive ``n_iters``.
+    """
+    where = "soft_value_iteration"
+    reward, goal_reward = check_reward_maps(reward, goal_reward, where)
+    n_iters = check_count(n_iters, "n_iters", where)
+    batch, height, width = reward.shape
+    maps = shift_maps(height, width)
+
+    if time_dependent:
+        q = np.full((n_iters, batch, N_ACTIONS, height, width), -np.inf)
+        v = np.empty((n_iters, batch, height, width))
+        policy = np.empty_like(q)
+        q[:, :, END] = goal_reward
+        v[-1] = goal_reward                        # last decision: only END is possible
+        policy[-1] = 0.0
+        policy[-1, :, END] = 1.0
+        for t in range(n_iters - 2, -1, -1):       # backwards in time: Q_t from V_{t+1}
+            _bellman_backup(reward, v[t + 1], q[t], maps)
+            v[t] = _soft_max_over_actions(q[t], policy[t])
+        return SoftValueIteration(q, v, policy)
+
+    q = np.full((batch, N_ACTIONS, height, width), -np.inf)
+    q[:, END] = goal_reward
+    policy = np.empty_like(q)
+    v = None                                       # V = -inf: the first sweep leaves every move at -inf
+    for _ in range(n_iters):
+        if v is not None:
+            _bellman_backup(reward, v, q, maps)
+        v = _soft_max_over_actions(q, policy)
+    return SoftValueIteration(q, v, policy)
