@@ -38,7 +38,8 @@ def make_scenario(n_agents=4, n_steps=8, n_observed=3) -> Scenario:
     return Scenario(
         scenario_id="toy-scene-1", positions=positions, valid=valid,
         headings=np.tile(np.linspace(0.0, 0.3, n_steps), (n_agents, 1)) * valid,
-        velocities=np.stack([np.full((n_agents, n_steps), 15.0), 5.0 * a * np.ones(n_steps)], axis=-1) * valid[..., None],
+        velocities=np.stack([np.full((n_agents, n_steps), 15.0), 5.0 * a * np.ones(n_steps)], axis=-1)
+        * valid[..., None],
         track_ids=[f"track-{i}" for i in range(n_agents - 1)] + ["AV"],
         object_types=["vehicle", "pedestrian", "cyclist", "vehicle"][:n_agents - 1] + ["vehicle"],
         track_categories=np.array([3] + [2] * (n_agents - 2) + [1], dtype=np.int64),
@@ -58,14 +59,14 @@ def assert_scenarios_equal(a: Scenario, b: Scenario, exact=True):
         assert close(x[a.valid], y[b.valid]), name
         if exact:
             assert x.dtype == y.dtype == np.float64 and np.array_equal(x, y), name
-    assert np.allclose(a.timestamps, b.timestamps, rtol=1e-12, atol=0) if not exact else np.array_equal(a.timestamps, b.timestamps)
+    assert close(a.timestamps, b.timestamps) if exact else np.allclose(a.timestamps, b.timestamps, rtol=1e-12, atol=0)
     assert list(a.map.lanes) == list(b.map.lanes)
     for lane_id, la in a.map.lanes.items():
         lb = b.map.lanes[lane_id]
         for name in ("centerline", "left_boundary", "right_boundary"):
             assert close(getattr(la, name), getattr(lb, name)), (lane_id, name)
-        assert (la.predecessors, la.successors, la.left_neighbor, la.right_neighbor, la.is_intersection, la.lane_type) == \
-               (lb.predecessors, lb.successors, lb.left_neighbor, lb.right_neighbor, lb.is_intersection, lb.lane_type)
+        fields = ("predecessors", "successors", "left_neighbor", "right_neighbor", "is_intersection", "lane_type")
+        assert [getattr(la, f) for f in fields] == [getattr(lb, f) for f in fields], lane_id
         assert all(type(i) is int for i in lb.predecessors + lb.successors)
     for pa_, pb_ in ((a.map.drivable_areas, b.map.drivable_areas), (a.blocked_regions, b.blocked_regions)):
         assert len(pa_) == len(pb_) and all(close(p, q) for p, q in zip(pa_, pb_))

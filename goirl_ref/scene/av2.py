@@ -287,7 +287,7 @@ def load_scenario(folder, n_observed: Optional[int] = 20, n_future: Optional[int
         if np.any(bad):
             row = np.flatnonzero(bad)[0]
             raise ValueError(f"{path}: column '{name}' is NaN/inf on {bad.sum()} rows "
-                             f"(first: track {c['track_id'][row]!r}, timestep {steps[row]})")
+                             f"(first: track {str(c['track_id'][row])!r}, timestep {steps[row]})")
     n_history = int(steps[c["observed"]].max()) + 1 if c["observed"].any() else 0
     if n_history == 0 or np.any(c["observed"] != (steps < n_history)):
         raise ValueError(f"{path}: column 'observed' must be True exactly on the timesteps before the "
