@@ -56,7 +56,8 @@ def test_attention_finite_differences(rng):
     assert rel_error(dquery, numerical_grad(lambda x: run(query=x), query, dcontext, h=FD_STEP)) < 1e-7
     assert rel_error(dkeys, numerical_grad(lambda x: run(keys=x), keys, dcontext, h=FD_STEP)) < 1e-7
     for k in params:
-        assert rel_error(grads[k], numerical_grad(lambda x: run(**{k: x}), params[k], dcontext, h=FD_STEP)) < 1e-7, k
+        num = numerical_grad(lambda x: run(**{k: x}), params[k], dcontext, h=FD_STEP)
+        assert rel_error(grads[k], num) < 1e-7, k
 
 
 def test_attention_readonly_inputs(rng):
