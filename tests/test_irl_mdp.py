@@ -1,0 +1,64 @@
+"""goirl_ref.irl.mdp: the action set, the transition as shifts, and the shared input checks."""
+import numpy as np
+import pytest
+
+from goirl_ref.irl import END, MOVES, N_ACTIONS, action_of_step, shift_maps
+from goirl_ref.irl.mdp import check_policy, check_reward_maps, check_start
+
+
+def test_action_set_is_the_documented_one():
+    assert MOVES.tolist() == [[-1, -1], [-1, 0], [-1, 1], [0, -1], [0, 1], [1, -1], [1, 0], [1, 1]]
+    assert MOVES.dtype.kind == "i" and END == 8 and N_ACTIONS == 9
+    assert not MOVES.flags.writeable
+
+
+def test_action_of_step_inverts_moves():
+    assert action_of_step(MOVES).tolist() == list(range(8))
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 4), (3, 3), (4, 6)])
+def test_shift_maps_match_moves(shape):
+    height, width = shape
+    maps = shift_maps(height, width)
+    rows, cols = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    for a, (dr, dc) in enumerate(MOVES):
+        nr, nc = rows + dr, cols + dc
+        inside = (nr >= 0) & (nr < height) & (nc >= 0) & (nc < width)
+        np.testing.assert_array_equal(maps.valid[a], inside)
+        src, dst = maps.source[a], maps.target[a]
+        np.testing.assert_array_equal(rows[src] + dr, rows[dst])     # the slices are the shift
+        np.testing.assert_array_equal(cols[src] + dc, cols[dst])
+        assert inside[src].all() and inside.sum() == rows[src].size
+        flat_next = (nr * width + nc)[inside]
+        np.testing.assert_array_equal(maps.next_index[:, a].reshape(height, width)[inside], flat_next)
+    assert maps.valid[END].all()
+    np.testing.assert_array_equal(maps.next_index[:, END], np.arange(height * width))
+
+
+def test_checks_raise_clear_errors():
+    good = np.zeros((2, 3, 4))
+    with pytest.raises(ValueError, match="reward must have shape"):
+        check_reward_maps(np.zeros((3, 4)), np.zeros((3, 4)), "f")
+    with pytest.raises(ValueError, match="same shape"):
+        check_reward_maps(good, np.zeros((2, 3, 5)), "f")
+    with pytest.raises(ValueError, match="goal_reward holds NaN"):
+        check_reward_maps(good, np.full((2, 3, 4), np.nan), "f")
+    with pytest.raises(ValueError, match="outside the 3 x 4 grid"):
+        check_start(np.array([[0, 0], [3, 0]]), 2, (3, 4), "f")
+    with pytest.raises(ValueError, match="start must have shape"):
+        check_start(np.array([0, 0]), 2, (3, 4), "f")
+    with pytest.raises(ValueError, match="integer"):
+        check_start(np.array([[0.5, 0.0], [1.0, 1.0]]), 2, (3, 4), "f")
+    policy = np.zeros((2, 9, 3, 4))
+    policy[:, END] = 1.0
+    check_policy(policy, "f", 5)
+    with pytest.raises(ValueError, match="sum to 1"):
+        check_policy(policy * 0.5, "f", 5)
+    bad = policy.copy()
+    bad[0, 0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        check_policy(bad, "f", 5)
+    with pytest.raises(ValueError, match="fewer than horizon"):
+        check_policy(policy[None].repeat(3, axis=0), "f", 5)
+    with pytest.raises(ValueError, match=r"\(B, 9, H, W\)"):
+        check_policy(np.ones((2, 8, 3, 4)), "f", 5)
