@@ -74,6 +74,14 @@ def test_gather_and_scatter_add_are_adjoint(rng):
     assert abs(lhs - rhs) < 1e-12 * (abs(lhs) + 1)
 
 
+def test_gather_and_scatter_add_nan_reaches_only_its_rows():
+    x = np.array([[1.0], [np.nan], [3.0]])
+    out, _ = gather_forward(x, np.array([0, 1, 2, 1]))
+    assert np.array_equal(np.isnan(out[:, 0]), [False, True, False, True])
+    total, _ = scatter_add_forward(out, np.array([0, 0, 1, 2]), 3)
+    assert np.isnan(total[0, 0]) and total[1, 0] == 3.0 and np.isnan(total[2, 0])
+
+
 # ---------------------------------------------------------------------------------------- segment max
 
 def torch_segment_max(torch, x, segment, n_segments):
