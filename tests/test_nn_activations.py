@@ -53,7 +53,8 @@ def test_finite_differences(name, rng):
     x = _away_from_zero(rng, (2, 3))
     dout = rng.normal(size=x.shape)
     dx = backward(dout, forward(x)[1])
-    dx_num = numerical_grad(lambda v: forward(v)[0], x, dout)
+    # h = 1e-5 (~eps^(1/3)): LeakyReLU's 0.01-slope entries are small, so rounding (~eps/h) must stay low
+    dx_num = numerical_grad(lambda v: forward(v)[0], x, dout, h=1e-5)
     assert rel_error(dx, dx_num) < 1e-7
 
 
