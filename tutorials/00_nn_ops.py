@@ -15,7 +15,7 @@
 # ```
 #
 # No autograd: each backward is derived on paper and written out. This notebook does that once, in full,
-# for the op the trajectory decoder leans on: the GRU cell $\mathcal{G}$ of Sec. 3.5, Eq. (7),
+# for the op the trajectory decoder leans on: the GRU cell $\mathcal{G}$ of Sec. 3.5, Eq. (9),
 # $h_{i+1} = \mathcal{G}(\texttt{Att}(\mathcal{E}(\tau), h_i), h_i)$ (the BiGRU plan encoder runs the same
 # cell over the states of a plan). We
 #
@@ -256,5 +256,5 @@ assert np.array_equal(h_last[0], outputs[0, 3])
 # %% [markdown]
 # The other ops follow the same pattern and are tested the same way (torch autograd at rtol $10^{-10}$
 # in float64 and centred differences): `graph` (gather, scatter-add, segment max / softmax for the
-# fusion layers), `attention` (the additive attention $\texttt{Att}$ of Eq. (7)), `losses` (Huber on the
+# fusion layers), `attention` (the additive attention $\texttt{Att}$ of Eq. (9)), `losses` (Huber on the
 # per-step distance and the hinge loss of App. A.2) and `optim.AdamW`.

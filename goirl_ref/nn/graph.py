@@ -1,8 +1,8 @@
 """Graph message passing on edge lists: gather, scatter-add, segment max, segment softmax.
 
-The fusion layers of the context encoder (App. A.1: A2L, L2A, D2L, L2D, A2A graph attention; LaneConv,
-Eq. (14), ``C_L = sum_i Upsilon_i U Theta_i``; PointDA max-pooling over the eight dilated neighbours) are
-all built from four primitives on an edge list ``(src_e, dst_e)``:
+The fusion layers of the context encoder (App. A.1: A2L, L2A, D2L, L2D, A2A graph attention; LaneConv
+``C_L = sum_i Upsilon_i U Theta_i``; PointDA max-pooling over the eight dilated neighbours) are all built
+from four primitives on an edge list ``(src_e, dst_e)``:
 
     gather        m_e  = x[src_e]                          (read node features onto edges)
     scatter_add   y_n  = sum_{e: dst_e = n} m_e            (Upsilon U: sum messages into nodes)

@@ -1,8 +1,8 @@
 """Stage-2 training losses of App. A.2: Huber on the per-step Euclidean distance, and the hinge loss.
 
-    L_reg  = 1/t_f sum_i Huber(||y_hat_i - y_i||_2)                                     Eq. (15)
-    Huber(d) = 0.5 d^2 if d < 1 else d - 0.5                                            Eq. (16)
-    L_cls  = 1/(K-1) sum_{k != k*} max(P_cls(k) - P_cls(k*) + eps, 0),  eps = 0.2       Eq. (17)
+    L_reg^T  = 1/t_f sum_i Huber(||y_hat_i^{k*} - y_i^GT||_2)          regression loss (L^P, L^G alike)
+    Huber(d) = 0.5 d^2 if d < 1 else d - 0.5                            smooth L1
+    L_cls    = 1/(K-1) sum_{k != k*} max(P_cls(k) - P_cls(k*) + eps, 0),  eps = 0.2    hinge
 
 Huber is applied to the distance ``d``, as the appendix writes it, not per coordinate as torch's
 ``smooth_l1_loss`` does (DESIGN.md section 5). The winner ``k*`` (min final displacement) is chosen by
@@ -22,7 +22,7 @@ class HuberCache(NamedTuple):
 
 
 def huber_distance_forward(pred, target, mask=None):
-    """Eq. (15)-(16): ``loss = sum_t w_t Huber(d_t)``, ``d_t = ||pred_t - target_t||_2``,
+    """App. A.2, L_reg with Huber: ``loss = sum_t w_t Huber(d_t)``, ``d_t = ||pred_t - target_t||_2``,
     ``w_t = 1/T`` (or ``mask_t / sum_t mask_t``).
 
     Backward: ``Huber'(d) = d`` if ``d < 1`` else 1 and ``dd/dpred_t = (pred_t - target_t) / d_t``, so
@@ -71,7 +71,7 @@ class HingeCache(NamedTuple):
 
 
 def hinge_forward(p_cls, winner, margin=0.2):
-    """Eq. (17): ``loss_b = 1/(K-1) sum_{k != k*} max(p_k - p_k* + margin, 0)``, ``k* = winner_b``.
+    """App. A.2, L_cls: ``loss_b = 1/(K-1) sum_{k != k*} max(p_k - p_k* + margin, 0)``, ``k* = winner_b``.
 
     Backward: with ``a_k = [k != k*] [p_k - p_k* + margin > 0]`` (0 at the kink itself, as ReLU),
         dp_k = dloss a_k / (K-1) for k != k*,   dp_k* = -dloss sum_k a_k / (K-1).
