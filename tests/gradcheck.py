@@ -39,7 +39,7 @@ def readonly(*arrays):
     return out if len(out) != 1 else out[0]
 
 
-def numerical_grad(f, x, dout, h=1e-6):
+def numerical_grad(f, x, dout, h=1e-5):
     """Centred differences of ``sum(f(x) * dout)`` with respect to the float array ``x``.
 
     ``f`` takes a float array shaped like ``x`` and returns an array shaped like ``dout``.
