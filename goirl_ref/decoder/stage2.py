@@ -1,0 +1,310 @@
+"""Stage 2 of GoIRL: the hierarchical trajectory decoder, its losses and its backward (Sec. 3.5-3.6).
+
+    plans (B, L, H, 2) --plan_encoder--> E(tau) --proposal--> proposals (B, L, t_f, 2)
+      --cluster (K-means)--> modes \\bar Y (B, K, t_f, 2), P_mcmc --refine--> Y, P_cls --Eq. 13--> P
+
+Loss (Sec. 3.6, App. A.2, DESIGN.md section 5), averaged over the B scenes:
+
+    k* = argmin_k ||Y_{k, t_f} - y^GT_{t_f}||                         (winner: min FDE of refined modes)
+    L = L_reg^P + alpha L_reg^T + beta L_reg^G + gamma L_cls,          alpha = beta = 1, gamma = 3
+    L_reg^P = (1/t_f) sum_t Huber(||\\bar Y_{k*,t} - y^GT_t||)          (the winning cluster mean)
+    L_reg^T = (1/t_f) sum_t Huber(||Y_{k*,t} - y^GT_t||),    L_reg^G = Huber(||Y_{k*,t_f} - y^GT_{t_f}||)
+    L_cls = 1/(K-1) sum_{k != k*} max(P_cls(k) - P_cls(k*) + 0.2, 0)
+
+The winner and the K-means assignment are discrete choices of the forward pass (no gradient); the
+backward runs through everything else: refinement -> cluster means -> member proposals -> Bezier
+control points -> GRU decoder + attention -> BiGRU -> state MLPs.
+
+Ablations (``Stage2Config``, Table 4): ``refine=False`` drops the whole fine-scale module (no offsets,
+no classification head): ``Y = \\bar Y``, ``P = P_mcmc``, ``L_cls = 0`` and the loss keeps its form
+(``L_reg^T``, ``L_reg^G`` on ``Y = \\bar Y``); ``use_p_mcmc=False`` reports ``P = P_cls``; at least one
+probability source must stay on. ``bezier`` / ``recurrent``: see ``decoder.proposal``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import NamedTuple, Optional
+
+import numpy as np
+
+from goirl_ref import nn
+from goirl_ref.decoder.cluster import cluster_mean_backward, cluster_mean_forward, kmeans_assign
+from goirl_ref.decoder.plan_encoder import init_plan_encoder, plan_encoder_backward, plan_encoder_forward
+from goirl_ref.decoder.proposal import init_proposal, n_points_of, proposal_backward, proposal_forward
+from goirl_ref.decoder.refine import (fuse_probabilities_backward, fuse_probabilities_forward, init_refine,
+                                      refine_backward, refine_forward)
+
+DTYPE = np.float64
+
+
+@dataclass(frozen=True)
+class Stage2Config:
+    """Stage-2 settings. Paper values: n = 5, K = 6 (Argoverse), t_f = 30 (3 s at 10 Hz), L = 600.
+
+    ``n_plans_train`` (L during training, 64: the decoder back-propagates through every plan, so a
+    smaller L keeps a CPU step fast) and ``n_plans_eval`` (L = 600, the paper's setting, for
+    ``predict``) tell the caller how many plans to sample; the forward uses whatever L it gets.
+    ``t_obs`` = history length (Argoverse 1: 20 observed steps, the last one the present position),
+    needed by the location embedding of the complete trajectory. ``position_scale`` (metres): grid
+    half-width, divides every metric coordinate fed into a network (cell centres, previous control
+    point, complete trajectory); network outputs (control points, offsets) are in metres.
+    """
+    n_bezier: int = 5
+    n_modes: int = 6
+    t_f: int = 30
+    t_obs: int = 20
+    n_plans_train: int = 64
+    n_plans_eval: int = 600
+    refine: bool = True
+    bezier: bool = True
+    recurrent: bool = True
+    use_p_mcmc: bool = True
+    d_state_coarse: int = 32          # f_1 output width
+    d_state_reward: int = 16          # f_2
+    d_state_loc: int = 16             # f_3
+    plan_hidden: int = 64             # BiGRU width per direction: E(tau) has 2 * plan_hidden features
+    decoder_hidden: int = 128         # GRU cell of the proposal decoder (width of h_0)
+    attention_dim: int = 64
+    phi_hidden: int = 64
+    d_loc: int = 64                   # refinement location embedding
+    d_refine: int = 128               # refinement residual blocks
+    n_res_blocks: int = 2
+    position_scale: float = 50.0
+    margin: float = 0.2
+    alpha: float = 1.0
+    beta: float = 1.0
+    gamma: float = 3.0
+    kmeans_seed: int = 0
+
+    def __post_init__(self):
+        for name in ("n_bezier", "n_modes", "t_f", "t_obs", "n_plans_train", "n_plans_eval", "d_state_coarse",
+                     "d_state_reward", "d_state_loc", "plan_hidden", "decoder_hidden", "attention_dim",
+                     "phi_hidden", "d_loc", "d_refine", "n_res_blocks"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"Stage2Config.{name} must be a positive int, got {getattr(self, name)!r}")
+        if self.n_modes < 2:
+            raise ValueError(f"Stage2Config.n_modes must be >= 2 (the hinge loss compares modes), got {self.n_modes}")
+        if min(self.n_plans_train, self.n_plans_eval) < self.n_modes:
+            raise ValueError("Stage2Config: n_plans_train and n_plans_eval must be >= n_modes")
+        if not self.refine and not self.use_p_mcmc:
+            raise ValueError("Stage2Config: refine=False and use_p_mcmc=False leave no probability source")
+        if not self.position_scale > 0:
+            raise ValueError(f"Stage2Config.position_scale must be > 0, got {self.position_scale}")
+
+
+class Stage2Inputs(NamedTuple):
+    plan_cells: np.ndarray        # (B, L, H, 2) int coarse cells, irl.sample_plans
+    plan_lengths: np.ndarray      # (B, L) int
+    coarse_features: np.ndarray   # (B, F_c, H_c, W_c) C_coarse
+    reward: np.ndarray            # (B, H_c, W_c) R
+    fine_features: np.ndarray     # (B, F_d, H_f, W_f) C_fine
+    agent_feature: np.ndarray     # (B, F) fused target-agent feature
+    history: np.ndarray           # (B, T_obs, 2) focal history, agent frame
+    coarse_grid: object           # irl.grid.Grid of the coarse maps
+    fine_grid: object             # irl.grid.Grid of the fine map
+
+
+class Stage2Outputs(NamedTuple):
+    proposals: np.ndarray         # (B, L, t_f, 2)
+    points: np.ndarray            # (B, L, n+1, 2) control points (or (B, L, t_f, 2) with bezier=False)
+    assignments: np.ndarray       # (B, L) int cluster of each proposal
+    modes: np.ndarray             # (B, K, t_f, 2) cluster means \bar Y
+    p_mcmc: np.ndarray            # (B, K)
+    offsets: np.ndarray           # (B, K, t_f, 2) (zeros with refine=False)
+    trajectories: np.ndarray      # (B, K, t_f, 2) Y = \bar Y + Delta Y
+    p_cls: Optional[np.ndarray]   # (B, K), None with refine=False
+    p: np.ndarray                 # (B, K) fused probabilities, Eq. (13)
+
+
+class Stage2Cache(NamedTuple):
+    plan_encoder: tuple
+    proposal: tuple
+    cluster: tuple
+    refine: tuple                 # () with refine=False
+    fusion: tuple                 # () unless refine and use_p_mcmc
+    config: Stage2Config
+
+
+def init_stage2(rng, config: Stage2Config, f_agent, f_coarse, f_fine):
+    """Fresh parameters, flat dotted keys ``plan_encoder.*``, ``proposal.*`` and (refine) ``refine.*``
+    (see ``init_plan_encoder``, ``init_proposal``, ``init_refine``)."""
+    c = config
+    parts = [("plan_encoder", init_plan_encoder(rng, f_coarse, c.d_state_coarse, c.d_state_reward,
+                                                c.d_state_loc, c.plan_hidden)),
+             ("proposal", init_proposal(rng, f_agent, 2 * c.plan_hidden, c.decoder_hidden, c.attention_dim,
+                                        c.phi_hidden, n_points_of(c.n_bezier, c.t_f, c.bezier), c.recurrent))]
+    if c.refine:
+        parts.append(("refine", init_refine(rng, f_fine, f_agent, c.t_obs + c.t_f, c.t_f, c.d_loc, c.d_refine,
+                                            c.n_res_blocks)))
+    return {f"{name}.{k}": v for name, sub in parts for k, v in sub.items()}
+
+
+@lru_cache(maxsize=32)
+def _param_shapes(config, f_agent, f_coarse, f_fine):
+    return {k: v.shape for k, v in init_stage2(np.random.default_rng(0), config, f_agent, f_coarse, f_fine).items()}
+
+
+def check_inputs(params, inputs: Stage2Inputs, config: Stage2Config):
+    """Shapes, dtypes, finiteness and parameter keys; raises ValueError naming the field."""
+    if not isinstance(inputs, Stage2Inputs):
+        raise ValueError(f"stage2: inputs must be a Stage2Inputs, got {type(inputs).__name__}")
+    b_ = np.shape(inputs.plan_cells)[0] if np.ndim(inputs.plan_cells) else 0
+    expect = {"coarse_features": 4, "reward": 3, "fine_features": 4, "agent_feature": 2, "history": 3}
+    for name, ndim in expect.items():
+        a = np.asarray(getattr(inputs, name))
+        if a.ndim != ndim or a.shape[0] != b_ or a.dtype.kind != "f":
+            raise ValueError(f"stage2: inputs.{name} must be a float {ndim}-D array with B={b_} first, "
+                             f"got {a.dtype} {a.shape}")
+        nn.check_finite(f"stage2 inputs.{name}", a)
+    if np.shape(inputs.history)[1:] != (config.t_obs, 2):
+        raise ValueError(f"stage2: inputs.history must be (B, t_obs={config.t_obs}, 2), got {np.shape(inputs.history)}")
+    if np.shape(inputs.plan_cells)[1:2] and np.shape(inputs.plan_cells)[1] < config.n_modes:
+        raise ValueError(f"stage2: need L >= K={config.n_modes} plans per scene, got {np.shape(inputs.plan_cells)}")
+    shapes = _param_shapes(config, np.shape(inputs.agent_feature)[1], np.shape(inputs.coarse_features)[1],
+                           np.shape(inputs.fine_features)[1])
+    got = {k: np.shape(v) for k, v in params.items()}
+    if got != shapes:
+        missing = sorted(set(shapes) - set(got))
+        extra = sorted(set(got) - set(shapes))
+        wrong = sorted(k for k in set(shapes) & set(got) if shapes[k] != got[k])
+        raise ValueError(f"stage2: params do not fit config + input widths: missing {missing[:5]}, "
+                         f"unexpected {extra[:5]}, wrong shape {wrong[:5]}")
+
+
+def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None, assignments=None):
+    """Plans -> K trajectories with probabilities.
+
+    ``rng`` (np.random.Generator or None): draws each scene's K-means ``random_state``; None uses
+    ``config.kmeans_seed`` for every scene (deterministic, what ``predict`` does). ``assignments``
+    (B, L) int: skip K-means and use this clustering (the torch twin reuses the NumPy one).
+    Returns (Stage2Outputs, Stage2Cache).
+    """
+    check_inputs(params, inputs, config)
+    c = config
+    (plan_features, _, mask), c_pe = plan_encoder_forward(
+        inputs.plan_cells, inputs.plan_lengths, inputs.coarse_features, inputs.reward, inputs.coarse_grid,
+        nn.subparams(params, "plan_encoder"), c.position_scale)
+    (proposals, points), c_prop = proposal_forward(
+        plan_features, mask, inputs.agent_feature, nn.subparams(params, "proposal"),
+        n_points=n_points_of(c.n_bezier, c.t_f, c.bezier), t_f=c.t_f, bezier=c.bezier, recurrent=c.recurrent,
+        position_scale=c.position_scale)
+    nn.check_finite("stage2 proposals", proposals)
+    b_ = proposals.shape[0]
+    if assignments is None:
+        seeds = c.kmeans_seed if rng is None else rng.integers(0, 2**31 - 1, size=b_)
+        assignments = kmeans_assign(proposals, c.n_modes, seeds)
+    (modes, p_mcmc), c_cl = cluster_mean_forward(proposals, assignments, c.n_modes)
+    c_ref, c_fuse = (), ()
+    if c.refine:
+        (trajectories, offsets, p_cls), c_ref = refine_forward(
+            modes, inputs.history, inputs.fine_features, inputs.fine_grid, inputs.agent_feature,
+            nn.subparams(params, "refine"), n_blocks=c.n_res_blocks, position_scale=c.position_scale)
+        if c.use_p_mcmc:
+            p, c_fuse = fuse_probabilities_forward(p_cls, p_mcmc)
+        else:
+            p = p_cls.copy()
+    else:
+        trajectories, offsets, p_cls, p = modes.copy(), np.zeros_like(modes), None, p_mcmc.copy()
+    nn.check_finite("stage2 trajectories", trajectories)
+    outputs = Stage2Outputs(proposals, points, np.asarray(assignments), modes, p_mcmc, offsets, trajectories,
+                            p_cls, p)
+    return outputs, Stage2Cache(c_pe, c_prop, c_cl, c_ref, c_fuse, c)
+
+
+def stage2_backward(d_outputs, cache: Stage2Cache):
+    """Backward from upstream gradients of the differentiable outputs.
+
+    ``d_outputs``: dict with any of ``proposals``, ``modes``, ``trajectories``, ``p_cls``, ``p``
+    (shapes as in Stage2Outputs; ``p_cls`` / ``p`` gradients need refine=True).
+    Returns (grads with the keys of params, d_inputs dict: ``agent_feature``, ``coarse_features``,
+    ``reward``, ``history`` and ``fine_features`` (the last two only with refine=True)).
+    """
+    unknown = set(d_outputs) - {"proposals", "modes", "trajectories", "p_cls", "p"}
+    if unknown:
+        raise ValueError(f"stage2_backward: no gradient flows through {sorted(unknown)}")
+    c = cache.config
+    grads, d_inputs = {}, {}
+    dmodes = np.array(d_outputs.get("modes", 0.0), dtype=DTYPE)
+    dtraj = d_outputs.get("trajectories")
+    if c.refine:
+        dp_cls = np.array(d_outputs.get("p_cls", 0.0), dtype=DTYPE)
+        if "p" in d_outputs:
+            if cache.fusion:
+                dp_cls = dp_cls + fuse_probabilities_backward(d_outputs["p"], cache.fusion)[0]
+            else:
+                dp_cls = dp_cls + d_outputs["p"]
+        b_, k_ = cache.cluster.weights.shape[:2]
+        shape = (b_, k_, c.t_f, 2)
+        dm, g_ref, dhistory, dfine, dagent_ref = refine_backward(
+            np.broadcast_to(0.0 if dtraj is None else dtraj, shape), np.broadcast_to(dp_cls, (b_, k_)), cache.refine)
+        dmodes = dmodes + dm
+        nn.accumulate(grads, g_ref, "refine")
+        d_inputs.update(history=dhistory, fine_features=dfine)
+    else:
+        if {"p_cls", "p"} & set(d_outputs):
+            raise ValueError("stage2_backward: with refine=False the probabilities are P_mcmc (no gradient)")
+        dagent_ref = 0.0
+        if dtraj is not None:
+            dmodes = dmodes + dtraj                                   # Y = \bar Y
+    dproposals = cluster_mean_backward(np.broadcast_to(dmodes, cache.cluster.weights.shape[:2] + (c.t_f, 2)),
+                                       cache.cluster)
+    if "proposals" in d_outputs:
+        dproposals = dproposals + d_outputs["proposals"]
+    dplan, dagent, g_prop = proposal_backward(dproposals, cache.proposal)
+    nn.accumulate(grads, g_prop, "proposal")
+    g_pe, dcoarse, dreward = plan_encoder_backward(dplan, np.zeros((dplan.shape[0], dplan.shape[2])),
+                                                   cache.plan_encoder)
+    nn.accumulate(grads, g_pe, "plan_encoder")
+    d_inputs.update(agent_feature=dagent + dagent_ref, coarse_features=dcoarse, reward=dreward)
+    return grads, d_inputs
+
+
+def stage2_loss_from_outputs(outputs: Stage2Outputs, gt, config: Stage2Config):
+    """The Sec. 3.6 loss of a forward's outputs -> (loss, parts, d_outputs for ``stage2_backward``).
+
+    ``parts``: floats ``proposal``, ``trajectory``, ``goal``, ``cls``, ``total`` (batch means, before
+    the alpha / beta / gamma weights) and ``winner`` (B,) int.
+    """
+    c = config
+    gt = np.asarray(gt, dtype=DTYPE)
+    b_, k_, t_f, _ = outputs.trajectories.shape
+    if gt.shape != (b_, t_f, 2):
+        raise ValueError(f"stage2_loss: gt must be (B={b_}, t_f={t_f}, 2), got {gt.shape}")
+    nn.check_finite("stage2_loss gt", gt)
+    fde = np.linalg.norm(outputs.trajectories[:, :, -1] - gt[:, None, -1], axis=-1)     # B, K
+    winner = np.argmin(fde, axis=1)
+    rows = np.arange(b_)
+    l_p, c_p = nn.huber_distance_forward(outputs.modes[rows, winner], gt)              # B
+    l_t, c_t = nn.huber_distance_forward(outputs.trajectories[rows, winner], gt)
+    l_g, c_g = nn.huber_distance_forward(outputs.trajectories[rows, winner][:, -1:], gt[:, -1:])
+    dmodes = np.zeros_like(outputs.modes)
+    dtraj = np.zeros_like(outputs.trajectories)
+    ones = np.full(b_, 1.0 / b_)
+    dmodes[rows, winner] = nn.huber_distance_backward(ones, c_p)
+    dtraj[rows, winner] = c.alpha * nn.huber_distance_backward(ones, c_t)
+    dtraj[rows, winner, -1:] += c.beta * nn.huber_distance_backward(ones, c_g)
+    d_outputs = {"modes": dmodes, "trajectories": dtraj}
+    l_cls = 0.0
+    if c.refine:
+        hinge, c_h = nn.hinge_forward(outputs.p_cls, winner, margin=c.margin)
+        l_cls = float(hinge.mean())
+        d_outputs["p_cls"] = c.gamma * nn.hinge_backward(ones, c_h)
+    parts = {"proposal": float(l_p.mean()), "trajectory": float(l_t.mean()), "goal": float(l_g.mean()),
+             "cls": l_cls}
+    loss = parts["proposal"] + c.alpha * parts["trajectory"] + c.beta * parts["goal"] + c.gamma * l_cls
+    parts.update(total=loss, winner=winner)
+    return loss, parts, d_outputs
+
+
+def stage2_loss(params, inputs: Stage2Inputs, gt, config: Stage2Config, rng=None, assignments=None):
+    """Forward + Sec. 3.6 loss + backward -> (loss, parts, grads); grads has exactly the keys of params."""
+    outputs, cache = stage2_forward(params, inputs, config, rng, assignments)
+    loss, parts, d_outputs = stage2_loss_from_outputs(outputs, gt, config)
+    grads, _ = stage2_backward(d_outputs, cache)
+    return loss, parts, grads
+
+
+def predict(params, inputs: Stage2Inputs, config: Stage2Config) -> Stage2Outputs:
+    """Inference (L = ``config.n_plans_eval`` plans in the paper): deterministic K-means seed."""
+    return stage2_forward(params, inputs, config)[0]
