@@ -9,7 +9,8 @@ All ops are parameter-free and work on arrays of any shape; ``*_backward(dout, c
 
 NaN / inf: inputs are not checked here. A NaN in ``x`` gives NaN at the same position of the output
 (every op below); the derivative at a NaN entry is 0 for ReLU and ``negative_slope`` for LeakyReLU
-(``NaN > 0`` is False, exactly as torch) and NaN for the others. Model-level code calls ``params.check_finite`` where a NaN must not pass.
+(``NaN > 0`` is False, exactly as torch) and NaN for the others. Model-level code calls
+``params.check_finite`` where a NaN must not pass.
 """
 from typing import NamedTuple
 

@@ -127,8 +127,9 @@ def residual_block_forward(x, params):
     f_in, f_out = x.shape[-1], np.shape(params["lin1.weight"])[0]
     has_shortcut = [k in params for k in _SHORTCUT_KEYS]
     if any(has_shortcut) != (f_in != f_out) or any(has_shortcut) != all(has_shortcut):
+        given = [k for k in _SHORTCUT_KEYS if k in params]
         raise ValueError(f"residual_block_forward: F_in = {f_in}, F_out = {f_out}: the keys {_SHORTCUT_KEYS} "
-                         f"must be given exactly when F_in != F_out (given: {[k for k in _SHORTCUT_KEYS if k in params]})")
+                         f"must be given exactly when F_in != F_out (given: {given})")
     hidden, lin1 = linear_forward(x, subparams(params, "lin1"))
     hidden, norm1 = layer_norm_forward(hidden, subparams(params, "norm1"))
     hidden, relu1 = relu_forward(hidden)

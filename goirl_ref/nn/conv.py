@@ -73,7 +73,8 @@ def _conv_forward(op, layout, x, params, stride, padding, n):
     kernel = weight.shape[2:]
     padded = tuple(size + 2 * p for size, p in zip(x.shape[2:], pads))
     if any(k > size for k, size in zip(kernel, padded)):
-        raise ValueError(f"{op}: kernel {kernel} is larger than the padded input {padded} (x {x.shape}, padding {pads})")
+        raise ValueError(f"{op}: kernel {kernel} is larger than the padded input {padded} "
+                         f"(x {x.shape}, padding {pads})")
     x_padded = np.pad(x, [(0, 0), (0, 0)] + [(p, p) for p in pads])
     windows = _windows(x_padded, kernel, strides)                     # B, C_in, *out, *kernel
     contract = ([1] + list(range(2 + n, 2 + 2 * n)), list(range(1, 2 + n)))
