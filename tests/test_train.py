@@ -7,7 +7,7 @@ import pytest
 from goirl_ref.nn import AdamW
 from goirl_ref.train import epoch_order, load_checkpoint, train_loop
 
-TARGETS = np.random.default_rng(1).normal(size=(40, 3))
+TARGETS = np.random.default_rng(1).normal(size=(40, 3)) + [3.0, -2.0, 1.0]
 
 
 def _problem():
@@ -29,7 +29,7 @@ def test_epoch_order_is_a_permutation_per_epoch():
 
 def test_resume_after_interrupt_is_bit_identical(tmp_path):
     params, f, batches = _problem()
-    full = train_loop(f, batches, params, AdamW(params, lr=0.1), 12, tmp_path / "full",
+    full = train_loop(f, batches, params, AdamW(params, lr=0.5), 12, tmp_path / "full",
                       checkpoint_every=4, progress=False)
 
     params2, f2, _ = _problem()
@@ -42,14 +42,14 @@ def test_resume_after_interrupt_is_bit_identical(tmp_path):
         return f2(p, b)
 
     with pytest.raises(KeyboardInterrupt):
-        train_loop(crashing, batches, params2, AdamW(params2, lr=0.1), 12, tmp_path / "resumed",
+        train_loop(crashing, batches, params2, AdamW(params2, lr=0.5), 12, tmp_path / "resumed",
                    checkpoint_every=4, progress=False)
     # the checkpoint holds the 4 steps completed before the last checkpoint
     step, losses = load_checkpoint(tmp_path / "resumed" / "checkpoint.npz", {k: v.copy() for k, v in params2.items()},
                                    AdamW({k: v.copy() for k, v in params2.items()}))
     assert step == 4 and len(losses) == 4
     params3, f3, _ = _problem()
-    resumed = train_loop(f3, batches, params3, AdamW(params3, lr=0.1), 12, tmp_path / "resumed",
+    resumed = train_loop(f3, batches, params3, AdamW(params3, lr=0.5), 12, tmp_path / "resumed",
                          checkpoint_every=4, progress=False)
     assert resumed["losses"] == full["losses"]                       # exact, not approximate
     np.testing.assert_array_equal(params3["w"], params["w"])
