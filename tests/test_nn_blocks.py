@@ -129,6 +129,14 @@ def test_backward_readonly_nested_caches(rng):
             np.testing.assert_array_equal(p_ro[k], params[k])
 
 
+def test_nan_row_propagates_to_its_output_row_only(rng):
+    x = rng.normal(size=(4, 5))
+    x[2, 3] = np.nan
+    for out in (mlp_forward(x, init_mlp(rng, 5, 6, 3))[0], residual_block_forward(x, init_residual_block(rng, 5, 3))[0],
+                residual_block_forward(x, init_residual_block(rng, 5, 5))[0]):
+        assert np.all(np.isnan(out[2])) and np.all(np.isfinite(np.delete(out, 2, axis=0)))
+
+
 def test_keys_are_validated(rng):
     mlp = init_mlp(rng, 4, 5, 3)
     with pytest.raises(ValueError, match="unexpected"):

@@ -138,14 +138,27 @@ def test_backward_readonly(rng):
     for k in g_ref:
         np.testing.assert_array_equal(g[k], g_ref[k])
     np.testing.assert_array_equal(x_ro, x)
-    # 1x1 and upsampling
-    dout1 = readonly(rng.normal(size=(2, 4, 7, 6)))
-    p1 = {k: readonly(v) for k, v in init_conv(rng, 3, 4, 1, dims=2).items()}
-    conv1x1_backward(dout1, _freeze(conv1x1_forward(x_ro, p1)[1]))
-    x1 = readonly(rng.normal(size=(2, 3, 5)))
+    # conv1d, 1x1 and upsampling: same results from read-only inputs and frozen caches
+    x1 = rng.normal(size=(2, 3, 5))
+    p1 = init_conv(rng, 3, 2, 3, dims=1)
+    d1 = rng.normal(size=(2, 2, 3))
+    p11 = init_conv(rng, 3, 4, 1, dims=2)
+    d11 = rng.normal(size=(2, 4, 7, 6))
+    x1_ro, d1_ro, d11_ro = readonly(x1, d1, d11)
+    runs = [(conv1d_backward, lambda x, p: conv1d_forward(x, p, stride=2, padding=1), x1, x1_ro, p1, d1, d1_ro),
+            (conv1x1_backward, conv1x1_forward, x, x_ro, p11, d11, d11_ro)]
+    for backward, forward, xa, xa_ro, pa, da, da_ro in runs:
+        dx_ref, g_ref = backward(da, forward(xa, pa)[1])
+        dx, g = backward(da_ro, _freeze(forward(xa_ro, {k: readonly(v) for k, v in pa.items()})[1]))
+        np.testing.assert_array_equal(dx, dx_ref)
+        for k in g_ref:
+            np.testing.assert_array_equal(g[k], g_ref[k])
+    d_up = rng.normal(size=(2, 3, 10))
     for mode in ("nearest", "linear"):
-        out, cache = upsample1d_forward(x1, 2, mode=mode)
-        upsample1d_backward(readonly(np.ones_like(out)), _freeze(cache))
+        dx_ref = upsample1d_backward(d_up, upsample1d_forward(x1, 2, mode=mode)[1])
+        dx = upsample1d_backward(readonly(d_up), _freeze(upsample1d_forward(x1_ro, 2, mode=mode)[1]))
+        np.testing.assert_array_equal(dx, dx_ref)
+    np.testing.assert_array_equal(x1_ro, x1)
 
 
 def test_nan_reaches_exactly_the_windows_that_cover_it(rng):
