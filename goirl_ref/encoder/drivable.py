@@ -1,0 +1,166 @@
+"""Drivable-area encoder (App. A.1): ``PointDA`` blocks, PointNet-like, over the dilated DA lattice.
+
+The DA nodes ``V_d in R^{N_d x 2}`` (1 m lattice inside the drivable polygons) are linked to their
+eight neighbours at several lattice offsets (``SceneInputs.da_edges``: row 0 source j, row 1
+destination i, every edge in both directions). One PointDA block, for destination node i with
+incoming edges j -> i:
+
+    m_ij = phi([x_j - x_i, f_j])                 neighbour MLP on the relative offset and the feature
+    g_i  = max_{j -> i} m_ij                     max-pooling over the incoming edges (segment_max)
+    f_i' = relu(f_i + rho([f_i, g_i]))           concat with the node's own feature, MLP, residual
+
+``phi`` and ``rho`` are ``nn.mlp_forward`` blocks (Linear, LayerNorm, ReLU, Linear), so ``m_ij`` is
+the linear output without a final ReLU (ties in the max have probability zero). A node with no
+incoming edge gets ``g_i = 0`` (``segment_max`` of an empty segment). The encoder first lifts the
+node positions, ``f_i = psi(x_i)`` (2 -> F_d -> F_d MLP; the paper names no other DA attribute), then
+applies ``blocks.0 .. blocks.{B-1}``. The same block is the D2D step of the fusion (Fig. 6).
+
+Backward: ``df_i`` collects the residual term, the ``f_i``-half of ``rho``'s input gradient and,
+through the gather ``f_j -> m_ij``, the gradient of every edge j -> i that won a max.
+``x_j - x_i`` is data (no gradient).
+
+Parameter keys: ``input.*`` (psi), ``blocks.{b}.neighbor.*`` (phi), ``blocks.{b}.fuse.*`` (rho), each
+with the ``nn.mlp`` keys ``0.weight 0.bias norm.weight norm.bias 1.weight 1.bias``.
+"""
+from typing import NamedTuple
+
+import numpy as np
+
+from goirl_ref.nn import (
+    DTYPE, gather_forward, gather_backward, segment_max_forward, segment_max_backward, mlp_forward,
+    mlp_backward, relu_forward, relu_backward, init_mlp, subparams, accumulate,
+)
+
+
+def check_edges(edges, n_nodes, name="da_edges"):
+    """(2, E) int edge list with values in [0, n_nodes) -> (src (E,), dst (E,)) int64, else ValueError."""
+    edges = np.asarray(edges)
+    if edges.ndim != 2 or edges.shape[0] != 2:
+        raise ValueError(f"{name} must have shape (2, E), got {edges.shape}")
+    if edges.size and edges.dtype.kind not in "iu":
+        raise ValueError(f"{name} must hold integers, got dtype {edges.dtype}")
+    edges = edges.astype(np.int64, copy=False)
+    if edges.size and (edges.min() < 0 or edges.max() >= n_nodes):
+        raise ValueError(f"{name} values must lie in [0, {n_nodes}), got [{edges.min()}, {edges.max()}]")
+    return edges[0], edges[1]
+
+
+class PointDACache(NamedTuple):
+    gather: tuple
+    neighbor: tuple
+    pool: tuple
+    fuse: tuple
+    relu_out: tuple
+    n_feat: int
+
+
+def init_pointda(rng, f):
+    """One PointDA block on F-dim node features."""
+    params = {}
+    accumulate(params, init_mlp(rng, 2 + f, f, f), "neighbor")
+    accumulate(params, init_mlp(rng, 2 * f, f, f), "fuse")
+    return params
+
+
+def pointda_forward(f, positions, src, dst, params):
+    """One PointDA block: ``f_i' = relu(f_i + rho([f_i, max_{j->i} phi([x_j - x_i, f_j])]))``.
+
+    Backward: ``pointda_backward``.
+
+    Inputs: f (N_d, F) node features; positions (N_d, 2); src, dst (E,) int edges j -> i;
+            params (``init_pointda`` keys).
+    Returns: f' (N_d, F), PointDACache.
+    """
+    f = np.asarray(f, dtype=DTYPE)
+    n_nodes, n_feat = f.shape
+    offset = positions[src] - positions[dst]                                  # E, 2  (data)
+    f_src, gather = gather_forward(f, src)                                     # E, F
+    m, neighbor = mlp_forward(np.concatenate([offset, f_src], axis=1), subparams(params, "neighbor"))
+    pooled, pool = segment_max_forward(m, dst, n_nodes)                        # N, F
+    o, fuse = mlp_forward(np.concatenate([f, pooled], axis=1), subparams(params, "fuse"))
+    out, relu_out = relu_forward(f + o)
+    return out, PointDACache(gather, neighbor, pool, fuse, relu_out, n_feat)
+
+
+def pointda_backward(dout, cache):
+    """dout (N_d, F) -> (df (N_d, F), grads)."""
+    grads = {}
+    d = relu_backward(dout, cache.relu_out)
+    dy, g = mlp_backward(d, cache.fuse)
+    accumulate(grads, g, "fuse")
+    f = cache.n_feat
+    dm = segment_max_backward(dy[:, f:], cache.pool)
+    dz, g = mlp_backward(dm, cache.neighbor)
+    accumulate(grads, g, "neighbor")
+    df = d + dy[:, :f] + gather_backward(dz[:, 2:], cache.gather)
+    return df, grads
+
+
+def _n_blocks(params, prefix="blocks"):
+    ids = {int(k.split(".")[1]) for k in params if k.startswith(prefix + ".")}
+    return max(ids) + 1 if ids else 0
+
+
+def pointda_stack_forward(f, positions, src, dst, params):
+    """``blocks.0 .. blocks.{B-1}`` PointDA blocks in turn. Returns (f', list of caches)."""
+    caches = []
+    for b in range(_n_blocks(params)):
+        f, c = pointda_forward(f, positions, src, dst, subparams(params, f"blocks.{b}"))
+        caches.append(c)
+    return f, caches
+
+
+def pointda_stack_backward(dout, caches):
+    """dout (N_d, F) -> (df, grads keyed ``blocks.{b}.*``)."""
+    grads = {}
+    df = np.asarray(dout, dtype=DTYPE)
+    for b in range(len(caches) - 1, -1, -1):
+        df, g = pointda_backward(df, caches[b])
+        accumulate(grads, g, f"blocks.{b}")
+    return df, grads
+
+
+def init_pointda_stack(rng, f, n_blocks):
+    params = {}
+    for b in range(n_blocks):
+        accumulate(params, init_pointda(rng, f), f"blocks.{b}")
+    return params
+
+
+# ------------------------------------------------------------------------------------ DA encoder
+
+class DAEncoderCache(NamedTuple):
+    input: tuple
+    blocks: list
+
+
+def init_da_encoder(rng, f, n_blocks):
+    """``input`` (2 -> F_d -> F_d MLP on the node position) and ``blocks.{b}`` PointDA blocks."""
+    params = {}
+    accumulate(params, init_mlp(rng, 2, f, f), "input")
+    params.update(init_pointda_stack(rng, f, n_blocks))
+    return params
+
+
+def da_encoder_forward(positions, edges, params):
+    """DA lattice -> C_D: ``f_i = psi(x_i)`` followed by the PointDA blocks (App. A.1).
+
+    Backward: ``da_encoder_backward``.
+
+    Inputs: positions (N_d, 2) DA node positions; edges (2, E) int (source row 0, destination row 1);
+            params (``init_da_encoder`` keys).
+    Returns: C_D (N_d, F_d), DAEncoderCache.
+    """
+    positions = np.asarray(positions, dtype=DTYPE).reshape(-1, 2)
+    src, dst = check_edges(edges, positions.shape[0])
+    f, inp = mlp_forward(positions, subparams(params, "input"))
+    f, blocks = pointda_stack_forward(f, positions, src, dst, params)
+    return f, DAEncoderCache(inp, blocks)
+
+
+def da_encoder_backward(dC_D, cache):
+    """dC_D (N_d, F_d) -> grads."""
+    df, grads = pointda_stack_backward(dC_D, cache.blocks)
+    _, g = mlp_backward(df, cache.input)
+    accumulate(grads, g, "input")
+    return grads
