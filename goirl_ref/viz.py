@@ -26,6 +26,7 @@ PREDICTION_COLOR = "#00A651"     # green
 OTHER_AGENT_COLOR = "#3C6E9F"    # blue-grey tracks of the other agents
 BLOCKED_COLOR = "#D62728"        # red barricades
 PLAN_COLOR = "#1F77B4"
+LANE_EDGE_COLOR = "#2A9D8F"      # lane-graph edges in the agent-frame plots
 
 
 def _axes(ax, figsize=(7, 7)):
@@ -110,39 +111,58 @@ def plot_scenario(scenario, ax=None, step=None, show_future=True, boundaries=Fal
 
 
 def plot_scene_inputs(inputs, ax=None, adjacency="pre", dilation=1, show_drivable=True, show_agents=True,
-                      title=None):
+                      show_lanes=True, da_dilation=None, title=None):
     """Preprocessed ``SceneInputs`` in the agent frame.
 
-    Draws the DA lattice (small grey dots), the lane nodes with the edges of one adjacency
-    (``adjacency`` in "pre", "suc", "left", "right"; ``dilation`` one of ``inputs.lane_dilations`` for
-    pre/suc), the agents' histories (focal orange-red, others blue-grey) and the focal ground truth.
+    Draws the DA lattice (small grey dots; with ``da_dilation`` one of ``inputs.da_dilations`` also its
+    edges at that dilation), the lane nodes with the edges of one adjacency (``adjacency`` in "pre",
+    "suc", "left", "right"; ``dilation`` one of ``inputs.lane_dilations`` for pre/suc), the agents'
+    histories (focal orange-red, others blue-grey with a dot at present) and the focal ground truth.
     """
     ax = _axes(ax)
     if show_drivable:
         ax.scatter(*inputs.da_nodes.T, s=2, color=DRIVABLE_COLOR, alpha=DRIVABLE_ALPHA, lw=0, zorder=0)
+    if da_dilation is not None:
+        if da_dilation not in inputs.da_dilations:
+            raise ValueError(f"plot_scene_inputs: da_dilation {da_dilation} not in {inputs.da_dilations}")
+        src, dst = inputs.da_edges[:, inputs.da_edge_dilation == inputs.da_dilations.index(da_dilation)]
+        _polylines(ax, np.stack([inputs.da_nodes[src], inputs.da_nodes[dst]], axis=1), colors=DRIVABLE_COLOR,
+                   linewidths=0.4, alpha=DRIVABLE_ALPHA, zorder=0)
     if adjacency in ("pre", "suc"):
         if dilation not in inputs.lane_dilations:
             raise ValueError(f"plot_scene_inputs: dilation {dilation} not in {inputs.lane_dilations}")
         matrix = getattr(inputs, f"lane_{adjacency}")[inputs.lane_dilations.index(dilation)]
+        label = f"lane graph: {adjacency} (dilation {dilation})"
     elif adjacency in ("left", "right"):
-        matrix = getattr(inputs, f"lane_{adjacency}")
+        matrix, label = getattr(inputs, f"lane_{adjacency}"), f"lane graph: {adjacency} neighbours"
     else:
         raise ValueError(f"plot_scene_inputs: adjacency must be pre, suc, left or right, got {adjacency!r}")
-    u, v = matrix.nonzero()
-    _polylines(ax, np.stack([inputs.lane_nodes[u], inputs.lane_nodes[v]], axis=1), colors=PLAN_COLOR,
-               linewidths=0.7, alpha=0.5, zorder=1)
-    ax.scatter(*inputs.lane_nodes.T, s=5, color="#555555", zorder=2)
+    if show_lanes:
+        u, v = matrix.nonzero()
+        _polylines(ax, np.stack([inputs.lane_nodes[u], inputs.lane_nodes[v]], axis=1), colors=LANE_EDGE_COLOR,
+                   linewidths=0.7, alpha=0.6, zorder=1)
+        ax.scatter(*inputs.lane_nodes.T, s=5, color="#555555", zorder=2)
     if show_agents:
         valid = inputs.agent_history_valid
         _polylines(ax, _track_segments(inputs.agent_history[1:], valid[1:]), colors=OTHER_AGENT_COLOR,
                    linewidths=1.0, zorder=3)
+        ax.scatter(*inputs.agent_positions[1:].T, s=16, color=OTHER_AGENT_COLOR, zorder=3)
         _polylines(ax, _track_segments(inputs.agent_history[:1], valid[:1]), colors=HISTORY_COLOR,
                    linewidths=2.0, zorder=4)
         _polylines(ax, _track_segments(inputs.focal_future[None], inputs.focal_future_valid[None]),
                    colors=GROUND_TRUTH_COLOR, linewidths=2.0, zorder=4)
     x0, x1, y0, y1 = inputs.fine_grid.extent
     ax.set_xlim(x0, x1), ax.set_ylim(y0, y1)
-    return _finish(ax, title if title is not None else f"lane graph: {adjacency} (dilation {dilation})")
+    return _finish(ax, title if title is not None else label)
+
+
+def plot_grid_lines(grid: Grid, ax=None, color="k", linewidth=0.2):
+    """The cell boundaries of ``grid`` (e.g. the 25 x 25 coarse grid over a fine-frame plot)."""
+    ax = _axes(ax)
+    x0, x1, y0, y1 = grid.extent
+    ax.vlines(np.linspace(x0, x1, grid.width + 1), y0, y1, colors=color, linewidths=linewidth, zorder=1)
+    ax.hlines(np.linspace(y0, y1, grid.height + 1), x0, x1, colors=color, linewidths=linewidth, zorder=1)
+    return _finish(ax, None)
 
 
 def plot_grid_feature(feature, grid: Grid, ax=None, cmap="viridis", colorbar=True, title=None, **kwargs):

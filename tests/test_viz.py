@@ -64,6 +64,14 @@ def test_plot_scene_inputs(tmp_path):
     _save(ax, tmp_path, "inputs")
     ax = viz.plot_scene_inputs(inputs, adjacency="left", show_drivable=False, show_agents=False)
     assert len(_line_collections(ax)) == 1 and len(_line_collections(ax)[0].get_segments()) == 40
+    assert ax.get_title() == "lane graph: left neighbours"
+    ax = viz.plot_scene_inputs(inputs, show_lanes=False, show_agents=False, da_dilation=4)
+    lines = _line_collections(ax)
+    assert len(lines) == 1 and len(lines[0].get_segments()) == (inputs.da_edge_dilation == 2).sum() > 0
+    ax = viz.plot_grid_lines(inputs.coarse_grid, ax=ax)
+    assert len(_line_collections(ax)) == 3 and len(_line_collections(ax)[1].get_segments()) == 26
+    with pytest.raises(ValueError, match="da_dilation"):
+        viz.plot_scene_inputs(inputs, da_dilation=3)
     with pytest.raises(ValueError, match="dilation"):
         viz.plot_scene_inputs(inputs, dilation=3)
     with pytest.raises(ValueError, match="adjacency"):

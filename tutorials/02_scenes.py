@@ -1,0 +1,268 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 02 · Scenes: from a driving scenario to graphs and grids
+#
+# GoIRL reads a scene through three graphs and two grids (paper Sec. 3.3 and App. A.1):
+#
+# * the **agents'** observed tracks, as per-step displacements in the focal agent's frame;
+# * the **lane graph**: lane centerlines resampled every ~2 m, one node per step, linked by
+#   predecessor / successor relations at dilations $\sigma \in \{1, 2, 4, 8, 16, 32\}$ and by
+#   left / right neighbours: the inputs of LaneGCN's dilated `LaneConv`
+#   $C_L = \sum_\sigma (\Upsilon_{pre}^\sigma U \Theta_{pre}^\sigma + \Upsilon_{suc}^\sigma U \Theta_{suc}^\sigma) + \dots$;
+# * the **drivable-area (DA) lattice**: nodes every 1 m inside the drivable area with 8-neighbour
+#   dilated edges (the `PointDA` graph);
+# * the **fine grid** (100 x 100 at 1 m) onto which the feature adaptor copies the nearest DA node's
+#   features, and the **coarse grid** (25 x 25, 4 m cells) on which MaxEnt IRL plans.
+#
+# This notebook builds scenes (synthetic layouts, the traffic model, a real Argoverse 2 scene), puts a
+# barricade into one (the paper's Fig. 1) and shows every output of `goirl_ref.scene.preprocess`.
+
+# %%
+# %matplotlib inline
+import os
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from goirl_ref import viz
+from goirl_ref.scene import synthetic
+from goirl_ref.scene.preprocess import PreprocessConfig, benchmark_preprocess, preprocess
+from goirl_ref.scene.scenario import block
+from goirl_ref.scene.traffic import scenarios_on_map
+
+FAST = os.environ.get("GOIRL_FAST") == "1"
+rng = np.random.default_rng(2)
+
+# %% [markdown]
+# ## 1. Layout families of the synthetic generator
+#
+# Every family has randomised geometry (lane counts, widths, arm angles, curvature), a lane graph in
+# the Argoverse 2 vocabulary and drivable-area polygons (`synthetic.make_map`). The traffic model
+# (`traffic.scenarios_on_map`) then drives on it and one vehicle becomes the focal agent: orange-red its 2 s history, magenta its 3 s ground truth, blue-grey the
+# other agents.
+
+# %%
+def synthetic_scene(layout, rng, tries=5):
+    """A map of family ``layout`` with simulated traffic, recorded around one focal vehicle."""
+    for _ in range(tries):            # a run can end with no vehicle that qualifies as focal
+        found = scenarios_on_map(synthetic.make_map(rng, layout), rng, n_observed=20, n_future=30)
+        if found:
+            return found[0]
+    raise RuntimeError(f"no focal vehicle in {tries} runs on {layout}")
+
+
+scenes = {layout: synthetic_scene(layout, rng) for layout in synthetic.LAYOUTS}
+fig, axes = plt.subplots(2, 3, figsize=(15, 10))
+for ax, (layout, scenario) in zip(axes.ravel(), scenes.items()):
+    viz.plot_scenario(scenario, ax=ax, title=f"{layout}: {len(scenario.map.lanes)} lanes, "
+                                             f"{scenario.n_agents} agents")
+plt.tight_layout()
+for layout, scenario in scenes.items():
+    assert len(scenario.map.lanes) > 0 and len(scenario.map.drivable_areas) > 0, layout
+    assert scenario.valid[scenario.focal_index, scenario.n_observed - 1], layout
+
+# %% [markdown]
+# ## 2. The traffic model at work
+#
+# The same crossing at a few time steps: vehicles follow lane-graph routes (route choice at the
+# junction), keep their distance (IDM), slow down for curves and change lanes. The line behind each
+# agent is its track so far.
+
+# %%
+crossing = scenes["crossing"]
+steps = np.linspace(0, crossing.n_steps - 1, 4).astype(int)
+fig, axes = plt.subplots(1, 4, figsize=(20, 5))
+for ax, step in zip(axes, steps):
+    viz.plot_scenario(crossing, ax=ax, step=step, show_future=False,
+                      title=f"t = {crossing.timestamps[step] - crossing.timestamps[0]:.1f} s")
+plt.tight_layout()
+moved = np.hypot(*(crossing.positions[:, -1] - crossing.positions[:, 0]).T)[crossing.valid[:, [0, -1]].all(1)]
+print(f"{len(moved)} agents seen at the first and last step moved {moved.mean():.1f} m on average")
+assert moved.max() > 5.0
+
+# %% [markdown]
+# ## 3. A real Argoverse 2 scene
+#
+# The reader `goirl_ref.scene.av2.load_scenario` produces the same `Scenario` from an AV2
+# `scenario_*.parquet` + `log_map_archive_*.json` folder (no `av2` package needed). The sample
+# lives outside the repository (CC BY-NC-SA 4.0 data); this section is skipped when it is absent.
+
+# %%
+AV2_SAMPLE = Path("../../shared/av2_sample")
+av2_folders = sorted(p for p in AV2_SAMPLE.glob("*") if p.is_dir()) if AV2_SAMPLE.is_dir() else []
+if av2_folders:
+    from goirl_ref.scene.av2 import load_scenario
+
+    real = load_scenario(av2_folders[0])
+    ax = viz.plot_scenario(real, boundaries=True, title=f"Argoverse 2 {real.scenario_id[:8]}")
+    print(f"{real.n_agents} agents, {len(real.map.lanes)} lane segments, "
+          f"{len(real.map.drivable_areas)} drivable polygons, {real.n_observed} observed steps")
+    assert real.n_observed == 20 and len(real.map.lanes) > 0
+else:
+    real = None
+    print(f"no Argoverse 2 sample at {AV2_SAMPLE.resolve()}: section skipped")
+
+# %% [markdown]
+# ## 4. A barricade (paper Fig. 1)
+#
+# `block(scenario, polygon)` returns a new scenario with the polygon marked undrivable. We put a
+# 6 m x 8 m barricade across the focal agent's ground-truth path, 12 m ahead of it: preprocessing
+# drops the DA nodes inside, so a model that reads the drivable area has to route around it.
+# (`goirl_ref.scene.barricade.arm_barricade` instead blocks the whole junction arm the ground truth
+# enters, when it has one.)
+
+# %%
+scenario = scenes["crossing"]
+f, present = scenario.focal_index, scenario.n_observed - 1
+future = scenario.positions[f, present:][scenario.valid[f, present:]]
+ahead = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(future, axis=0).T))])
+i = min(int(np.searchsorted(ahead, 12.0)), len(future) - 2)
+centre = future[i]
+direction = (future[i + 1] - future[max(i - 1, 0)]) / np.hypot(*(future[i + 1] - future[max(i - 1, 0)]))
+normal = np.array([-direction[1], direction[0]])
+barricade = np.array([centre + 3 * direction + 4 * normal, centre - 3 * direction + 4 * normal,
+                      centre - 3 * direction - 4 * normal, centre + 3 * direction - 4 * normal])
+blocked = block(scenario, barricade)
+fig, axes = plt.subplots(1, 2, figsize=(14, 7))
+viz.plot_scenario(scenario, ax=axes[0], title="original")
+viz.plot_scenario(blocked, ax=axes[1], title="with a barricade")
+for ax in axes:
+    ax.set_xlim(centre[0] - 50, centre[0] + 50), ax.set_ylim(centre[1] - 50, centre[1] + 50)
+assert len(blocked.blocked_regions) == 1 and len(scenario.blocked_regions) == 0
+
+# %% [markdown]
+# ## 5. Preprocessing
+#
+# `preprocess(scenario, PreprocessConfig())` returns a `SceneInputs` in the **agent frame**: origin at
+# the focal agent's present position, +x along its heading (from its last 0.5 s of motion; the
+# recorded heading when it is slower than 1 m/s). The rotation and origin are kept, so predictions
+# map back to the world.
+
+# %%
+config = PreprocessConfig()
+inputs = preprocess(scenario, config)
+blocked_inputs = preprocess(blocked, config)
+print(config)
+for name in ("agent_features", "agent_history", "focal_future", "lane_nodes", "lane_dv", "da_nodes",
+             "da_edges", "adaptor_index", "demo_cells"):
+    print(f"{name:16s} {getattr(inputs, name).shape}")
+print("lane_pre nnz per dilation:", dict(zip(inputs.lane_dilations, [m.nnz for m in inputs.lane_pre])))
+
+np.testing.assert_allclose(inputs.agent_positions[0], 0.0, atol=1e-9)
+np.testing.assert_allclose(inputs.to_world_frame(inputs.agent_positions),
+                           scenario.positions[inputs.agent_indices, present], atol=1e-9)
+assert abs(inputs.agent_history[0, -6, 1]) < 0.5        # the focal came from behind, along -x
+
+# %% [markdown]
+# ### 5.1 The lane graph and its dilated adjacency
+#
+# Each node is the midpoint of one ~2 m centerline step; `lane_pre[k][u, v] = 1` iff `v` is reached
+# from `u` by exactly $\sigma_k$ predecessor steps, within a lane and across lane joints. The dilated
+# matrices are binarised sparse matrix powers of the one-step matrix; `lane_suc[k]` is the
+# transpose. Below: one-step edges, 8-step edges, and the left-neighbour links.
+
+# %%
+fig, axes = plt.subplots(1, 3, figsize=(21, 7))
+viz.plot_scene_inputs(inputs, ax=axes[0], adjacency="pre", dilation=1)
+viz.plot_scene_inputs(inputs, ax=axes[1], adjacency="pre", dilation=8, show_drivable=False)
+viz.plot_scene_inputs(inputs, ax=axes[2], adjacency="left", show_drivable=False)
+plt.tight_layout()
+
+# %% [markdown]
+# The same two-hop relation written as a readable loop over nodes, checked against the sparse power:
+
+# %%
+pre1 = inputs.lane_pre[0].tolil().rows                    # predecessors of every node
+two_hops = np.zeros(inputs.lane_pre[1].shape, dtype=bool)
+for u, preds in enumerate(pre1):
+    for v in preds:
+        for w in pre1[v]:
+            two_hops[u, w] = True
+assert np.array_equal(two_hops, inputs.lane_pre[1].toarray() > 0)
+assert np.array_equal(inputs.lane_suc[3].toarray(), inputs.lane_pre[3].toarray().T)
+
+# %% [markdown]
+# ### 5.2 The drivable-area lattice, before and after the barricade
+#
+# DA nodes sit at the centres of the 1 m cells of the fine grid's extent that fall inside a drivable
+# polygon and outside every blocked region. Edges link each node to its 8 neighbours at lattice
+# offsets of 1, 2, 4 and 8 cells, in both directions.
+
+# %%
+removed = len(inputs.da_nodes) - len(blocked_inputs.da_nodes)
+local_barricade = inputs.to_agent_frame(barricade)
+zoom = local_barricade.mean(axis=0)
+fig, axes = plt.subplots(1, 2, figsize=(14, 7))
+for ax, item, title in ((axes[0], inputs, "DA lattice, 1-step edges"),
+                        (axes[1], blocked_inputs, f"with the barricade: {removed} nodes fewer")):
+    viz.plot_scene_inputs(item, ax=ax, show_lanes=False, da_dilation=1, title=title)
+    ax.fill(*local_barricade.T, facecolor="none", edgecolor=viz.BLOCKED_COLOR, lw=2)
+    ax.set_xlim(zoom[0] - 15, zoom[0] + 15), ax.set_ylim(zoom[1] - 15, zoom[1] + 15)
+print(f"DA nodes {len(inputs.da_nodes)} -> {len(blocked_inputs.da_nodes)}, edges per dilation:",
+      dict(zip(config.da_dilations, np.bincount(inputs.da_edge_dilation, minlength=4))))
+assert removed > 0
+
+# %% [markdown]
+# The 8-neighbour edges at dilation 1 as a loop over nodes, against the vectorised index-image build:
+
+# %%
+cell_to_node = {tuple(c): i for i, c in enumerate(inputs.da_cells)}
+loop_edges = {(i, cell_to_node[(r + dr, c + dc)]) for i, (r, c) in enumerate(inputs.da_cells)
+              for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (dr, dc) != (0, 0) and (r + dr, c + dc) in cell_to_node}
+first = inputs.da_edge_dilation == 0
+assert loop_edges == set(zip(*inputs.da_edges[:, first].tolist()))
+
+# %% [markdown]
+# ### 5.3 The fine grid and the feature adaptor
+#
+# For every fine cell the adaptor takes the nearest DA node (a KD-tree query); cells farther than
+# 1 m from every node are undrivable and get zeros. `adaptor_index` holds the node index, -1 there.
+
+# %%
+mask = (blocked_inputs.adaptor_index >= 0).reshape(blocked_inputs.fine_grid.shape)
+ax = viz.plot_grid_feature(mask.astype(float), blocked_inputs.fine_grid, cmap="Greys", colorbar=False,
+                           title=f"adaptor mask: {mask.sum()} of {mask.size} fine cells get a DA feature")
+ax.fill(*local_barricade.T, facecolor="none", edgecolor=viz.BLOCKED_COLOR, hatch="///")
+assert mask.sum() >= len(blocked_inputs.da_nodes)
+
+# %% [markdown]
+# ### 5.4 The coarse grid and the demonstration
+#
+# MaxEnt IRL plans on the 25 x 25 coarse grid (4 m cells). The ground-truth future becomes a
+# demonstration by quantization (blue, through the cell centres): the agent's cell, then the cells
+# the ground truth (magenta) passes through, joined 8-connected, padded to the horizon H = 25 like
+# the sampled plans.
+
+# %%
+ax = viz.plot_scene_inputs(inputs, adjacency="pre", dilation=1, title="coarse grid + demonstration")
+viz.plot_grid_lines(inputs.coarse_grid, ax=ax)
+viz.plot_plans(inputs.demo_cells[None], np.array([inputs.demo_length]), inputs.coarse_grid, ax=ax,
+               color=viz.PLAN_COLOR, alpha=1.0, linewidth=3)
+demo = inputs.demo_cells[:inputs.demo_length]
+print("demo cells:", demo.tolist())
+assert np.array_equal(demo[0], inputs.coarse_grid.cell_of(np.zeros((1, 2)))[0])     # starts at the agent
+assert np.all(np.abs(np.diff(demo, axis=0)).max(axis=1) == 1)                        # 8-connected
+
+# %% [markdown]
+# ### 5.5 How long does it take?
+#
+# Everything is vectorised (sparse matrix products, one `np.interp` for all centerlines, a KD-tree for
+# the adaptor and the left/right links, an index image for the DA edges).
+
+# %%
+timing = benchmark_preprocess(list(scenes.values()) + ([real] if real is not None else []),
+                              repeats=1 if FAST else 3)
+assert timing["total_ms"].shape == (len(scenes) + (real is not None),)
