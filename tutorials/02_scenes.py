@@ -44,6 +44,7 @@ from goirl_ref.scene.scenario import block
 from goirl_ref.scene.traffic import scenarios_on_map
 
 FAST = os.environ.get("GOIRL_FAST") == "1"
+plt.rcParams["figure.dpi"] = 72          # keeps the committed notebook small
 rng = np.random.default_rng(2)
 
 # %% [markdown]
@@ -175,7 +176,7 @@ assert abs(inputs.agent_history[0, -6, 1]) < 0.5        # the focal came from be
 # transpose. Below: one-step edges, 8-step edges, and the left-neighbour links.
 
 # %%
-fig, axes = plt.subplots(1, 3, figsize=(21, 7))
+fig, axes = plt.subplots(1, 3, figsize=(18, 6))
 viz.plot_scene_inputs(inputs, ax=axes[0], adjacency="pre", dilation=1)
 viz.plot_scene_inputs(inputs, ax=axes[1], adjacency="pre", dilation=8, show_drivable=False)
 viz.plot_scene_inputs(inputs, ax=axes[2], adjacency="left", show_drivable=False)
@@ -205,7 +206,7 @@ assert np.array_equal(inputs.lane_suc[3].toarray(), inputs.lane_pre[3].toarray()
 removed = len(inputs.da_nodes) - len(blocked_inputs.da_nodes)
 local_barricade = inputs.to_agent_frame(barricade)
 zoom = local_barricade.mean(axis=0)
-fig, axes = plt.subplots(1, 2, figsize=(14, 7))
+fig, axes = plt.subplots(1, 2, figsize=(12, 6))
 for ax, item, title in ((axes[0], inputs, "DA lattice, 1-step edges"),
                         (axes[1], blocked_inputs, f"with the barricade: {removed} nodes fewer")):
     viz.plot_scene_inputs(item, ax=ax, show_lanes=False, da_dilation=1, title=title)
