@@ -273,3 +273,32 @@ def test_vectorised_lattice_timing():
     print(f"\npreprocess of a 2000-node DA lattice + {len(inputs.lane_nodes)} lane nodes: {1e3 * elapsed:.1f} ms")
     result = benchmark_preprocess([scenario, road_scene()], repeats=2)
     assert result["total_ms"].shape == (2,) and result["n_da_nodes"][0] == 2000
+
+
+AV2_SAMPLE = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "av2_sample"
+
+
+@pytest.mark.skipif(not AV2_SAMPLE.is_dir(), reason="no Argoverse 2 sample beside the repository")
+def test_real_argoverse2_scene():
+    from goirl_ref.scene.av2 import load_scenario
+
+    folder = sorted(p for p in AV2_SAMPLE.iterdir() if p.is_dir())[0]
+    scenario = load_scenario(folder)
+    inputs = preprocess(scenario)
+    present = scenario.n_observed - 1
+    np.testing.assert_allclose(inputs.to_world_frame(inputs.agent_positions),
+                               scenario.positions[inputs.agent_indices, present], atol=1e-9)
+    assert inputs.agent_indices[0] == scenario.focal_index and len(inputs.agent_indices) > 1
+    assert np.all(np.hypot(*inputs.agent_positions.T) <= 80.0)
+    assert len(inputs.lane_nodes) > 100 and np.all(np.hypot(*inputs.lane_nodes.T) <= 80.0)
+    steps = np.hypot(*inputs.lane_dv.T)
+    assert steps.max() <= 2.0 + 1e-9 and steps.min() > 0.5           # AV2 centerlines: ~2 m steps
+    for pre, suc in zip(inputs.lane_pre, inputs.lane_suc):
+        assert (pre != suc.T).nnz == 0
+    u, v = inputs.lane_pre[0].nonzero()                                # a predecessor lies behind, ~2 m
+    assert np.median(np.hypot(*(inputs.lane_nodes[u] - inputs.lane_nodes[v]).T)) < 2.5
+    assert inputs.lane_left.nnz > 0 and inputs.lane_right.nnz > 0
+    src, dst = inputs.da_edges
+    assert len(inputs.da_nodes) > 500 and src.size == dst.size > 0
+    assert {(a, b) for a, b in zip(src.tolist(), dst.tolist())} == {(b, a) for a, b in zip(src.tolist(), dst.tolist())}
+    assert inputs.demo_cells.shape == (25, 2) and inputs.demo_length >= 1

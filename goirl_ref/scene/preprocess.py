@@ -1,22 +1,16 @@
 """Scene preprocessing: a ``Scenario`` -> the arrays the encoders and the MaxEnt core read (Sec. 3.3, App. A.1).
 
-Everything is expressed in the **agent-centric frame** (Sec. 4.1, "target-centric coordinate system"):
-origin at the focal agent's last observed position, +x along its heading. A world point ``p`` maps to
-``R (p - origin)``; ``SceneInputs.to_world_frame`` maps predictions back.
-
-Three graphs and two grids come out of it (App. A.1):
-
-* agents ``A in R^{N_a x t_p x F'_a}``: per-step displacements, validity mask, relative time;
-* the lane graph ``V_l in R^{N_l x 2}``: midpoints of consecutive centerline points resampled every
-  ~2 m, with displacements ``dv`` (the paper's ``u_i = psi_1(dv_i) + psi_2(v_i)``, Eq. 14) and the
-  adjacencies ``Upsilon_pre^sigma``, ``Upsilon_suc^sigma`` (sigma in {1,2,4,8,16,32}), ``Upsilon_left``,
-  ``Upsilon_right`` of the dilated LaneConv (Eq. 15) as ``scipy.sparse`` CSR matrices;
-* the drivable-area lattice ``V_d in R^{N_d x 2}``: nodes every 1 m inside the drivable polygons and
-  outside the blocked regions (barricades), with 8-neighbour dilated edges;
-* the fine grid (100 x 100 at 1 m) with the feature adaptor's nearest-DA-node index per cell, and the
-  coarse MDP grid (25 x 25) with the focal's quantized future as the demonstration (Sec. 3.4).
-
-Choices where the paper is silent are written in ``PreprocessConfig`` and ``SceneInputs``.
+Everything is in the **agent-centric frame** (Sec. 4.1): origin at the focal agent's last observed
+position, +x along its heading; ``SceneInputs.to_world_frame`` maps predictions back. Out come
+(App. A.1): the agents' kinematic histories ``A in R^{N_a x t_p x F'_a}``; the lane graph
+``V_l in R^{N_l x 2}`` of midpoints of centerlines resampled every ~2 m with their displacements
+(App. A.1 ``u_i = psi_1(dv_i) + psi_2(v_i)``) and the adjacencies of the dilated LaneConv
+``Upsilon_pre^sigma, Upsilon_suc^sigma`` (sigma in {1,2,4,8,16,32}), ``Upsilon_left, Upsilon_right``
+(App. A.1 ``C_L``) as ``scipy.sparse`` CSR; the drivable-area lattice ``V_d in R^{N_d x 2}`` (1 m, minus the
+barricades) with 8-neighbour dilated edges; the fine grid (100 x 100 at 1 m) with the feature
+adaptor's nearest-DA-node index per cell; the coarse MDP grid (25 x 25) with the focal's quantized
+future as the demonstration (Sec. 3.4). Choices where the paper is silent are written in
+``PreprocessConfig`` and ``SceneInputs``.
 """
 from __future__ import annotations
 
@@ -43,7 +37,7 @@ class PreprocessConfig:
     agent_radius: float = 80.0             # agents farther than this from the focal at present are dropped
     lane_radius: float = 80.0              # lane nodes farther than this from the origin are dropped
     lane_spacing: float = 2.0              # centerlines resampled with steps of at most this length
-    lane_dilations: tuple = (1, 2, 4, 8, 16, 32)   # sigma of Eq. 15
+    lane_dilations: tuple = (1, 2, 4, 8, 16, 32)   # sigma of the LaneConv C_L (App. A.1)
     lateral_max_distance: float = 4.0      # left/right: nearest node of the neighbour lane within this
     da_resolution: float = 1.0             # DA lattice spacing (App. A.1: 1 m)
     da_dilations: tuple = (1, 2, 4, 8)     # DA 8-neighbour edges at these lattice offsets
