@@ -372,11 +372,10 @@ def demonstration(future_xy, coarse: Grid, horizon: int, scenario_id: str = ""):
 def preprocess(scenario: Scenario, config: PreprocessConfig = PreprocessConfig(), timings=None) -> SceneInputs:
     """Scenario -> SceneInputs (see the class docstring for every field and shape).
 
-    ``timings``: optional dict that receives the seconds spent in each stage (frame, agents, lanes,
-    drivable, adaptor, demo). The scenario is checked first with ``validate_scenario`` (ValueError
+    ``timings``: optional dict that receives the seconds spent in each stage (validate, frame, agents,
+    lanes, drivable, adaptor, demo). The scenario is checked first with ``validate_scenario`` (ValueError
     naming the field on malformed input).
     """
-    validate_scenario(scenario)
     clock = [time.perf_counter()]
 
     def lap(name):
@@ -385,6 +384,8 @@ def preprocess(scenario: Scenario, config: PreprocessConfig = PreprocessConfig()
             timings[name] = timings.get(name, 0.0) + now - clock[0]
         clock[0] = now
 
+    validate_scenario(scenario)
+    lap("validate")
     origin, rotation, heading = agent_frame(scenario, config)
     lap("frame")
     agents = _agents(scenario, config, origin, rotation)
