@@ -4,9 +4,10 @@
 trajectories from the set of L candidates ... the proportion of trajectories associated with each
 clustered modality, P_mcmc". Here (DESIGN.md section 5):
 
-* ``kmeans_assign``: scikit-learn ``KMeans(n_clusters=K, n_init=1, random_state=seed)`` on the
-  flattened proposals ``(L, 2 t_f)`` of each scene (a loop over the B scenes; assignments are not
-  differentiable, the clustering is a discrete choice made in the forward pass).
+* ``kmeans_assign``: scikit-learn ``KMeans(n_clusters=K, n_init=1, random_state=seed)`` (Lloyd,
+  k-means++ init, run on one thread) on the flattened proposals ``(L, 2 t_f)`` of each scene (a loop
+  over the B scenes; assignments are not differentiable, the clustering is a discrete choice made in
+  the forward pass).
 * ``cluster_mean_forward``: mode ``k`` is the mean of its members and ``P_mcmc(k) = |members_k| / L``.
 
     forward   \\bar Y_k = (1 / |S_k|) \\sum_{l \\in S_k} \\bar y_l,      P_mcmc(k) = |S_k| / L
@@ -57,6 +58,7 @@ def kmeans_assign(proposals, n_modes, seeds):
         assignments (B, L) int64 in [0, K), every cluster non-empty, cluster 0 the largest.
     """
     from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits      # a scikit-learn dependency
 
     proposals = np.asarray(proposals, dtype=DTYPE)
     if proposals.ndim != 4 or proposals.shape[-1] != 2:
@@ -75,8 +77,10 @@ def kmeans_assign(proposals, n_modes, seeds):
             labels = np.zeros(l_, dtype=np.int64)
         else:
             km = KMeans(n_clusters=min(n_modes, n_distinct), n_init=1, random_state=int(seeds[b]))
-            with warnings.catch_warnings():       # "fewer distinct clusters" is handled below
-                warnings.simplefilter("ignore")
+            # one thread: (L, 2 t_f) = (600, 60) is tiny, and OpenMP threads on a busy CPU cost up to
+            # 50x (measured: 3 ms vs 177 ms on the 2-core dev machine)
+            with warnings.catch_warnings(), threadpool_limits(limits=1):
+                warnings.simplefilter("ignore")      # "fewer distinct clusters" is handled below
                 labels = km.fit(flat[b]).labels_.astype(np.int64)
         assignments[b] = _complete_clusters(flat[b], labels, n_modes)
     return assignments

@@ -1,0 +1,159 @@
+"""Benchmark: the stage-2 decoder in NumPy (goirl_ref.decoder) vs its torch twin (tests/twin_stage2.py).
+
+Training step: forward + loss + backward for B = 2 scenes with L = 64 plans (``Stage2Config``
+defaults: n = 5, K = 6, t_f = 30, horizon 25 on the 25 x 25 coarse grid, 100 x 100 fine grid,
+F = 128, F_c = F_d = 32). Both sides run the same scikit-learn K-means on their own proposals, so
+the comparison is like for like. Inference: ``predict`` for one scene with L = 600 plans (torch:
+the twin under ``torch.no_grad``). Both sides run in the same process, alternating, with the same
+BLAS thread count (``--threads``, default 1: on a shared 2-core machine multi-threaded OpenBLAS on
+these small matrices is up to 10x slower than one thread); the median of ``--reps`` runs is reported.
+
+    pip install -e . && python benchmarks/bench_stage2.py [--reps 5] [--threads 1]
+
+Prints the NumPy / torch time ratios and scenes/s and writes benchmarks/results/bench_stage2.json.
+"""
+import argparse
+import importlib.util
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from goirl_ref.decoder import (Stage2Config, Stage2Inputs, init_stage2, kmeans_assign, predict, stage2_backward,
+                               stage2_forward, stage2_loss_from_outputs)
+from goirl_ref.irl.grid import Grid
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results" / "bench_stage2.json"
+
+
+def load_twin():
+    spec = importlib.util.spec_from_file_location("twin_stage2", ROOT / "tests" / "twin_stage2.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def make_inputs(rng, twin, b, l, horizon=25, f_agent=128, f_coarse=32, f_fine=32, t_obs=20):
+    coarse_grid, fine_grid = Grid.centered(25, 4.0), Grid.centered(100, 1.0)
+    cells, lengths = twin.random_plans(rng, b, l, horizon, coarse_grid)
+    history = np.cumsum(rng.normal(0.8, 0.3, size=(b, t_obs, 2)), axis=1)
+    history -= history[:, -1:]
+    return Stage2Inputs(cells, lengths, rng.normal(size=(b, f_coarse, 25, 25)), -rng.uniform(0.1, 3, size=(b, 25, 25)),
+                        rng.normal(size=(b, f_fine, 100, 100)), rng.normal(size=(b, f_agent)), history,
+                        coarse_grid, fine_grid)
+
+
+def numpy_step(params, inputs, gt, config):
+    outputs, cache = stage2_forward(params, inputs, config)
+    loss, _, d_outputs = stage2_loss_from_outputs(outputs, gt, config)
+    return loss, stage2_backward(d_outputs, cache)[0]
+
+
+def torch_step(twin, torch, tp, inputs, gt, config):
+    """The twin, with K-means run on its own proposals (same sklearn call as the NumPy side)."""
+    for v in tp.values():
+        v.grad = None
+    t = lambda name: torch.from_numpy(np.asarray(getattr(inputs, name)))  # noqa: E731
+    E, mask = twin.plan_encoder(twin.sub(tp, "plan_encoder"), inputs.plan_cells, inputs.plan_lengths,
+                                t("coarse_features"), t("reward"), inputs.coarse_grid, config.position_scale, torch)
+    proposals = twin.proposal(twin.sub(tp, "proposal"), E, mask, t("agent_feature"), config, torch)
+    assignments = kmeans_assign(proposals.detach().numpy(), config.n_modes, config.kmeans_seed)
+    modes, p_mcmc = twin.cluster_means(proposals, assignments, config.n_modes, torch)
+    traj, offsets, p_cls = twin.refine(twin.sub(tp, "refine"), modes, t("history"), t("fine_features"),
+                                       inputs.fine_grid, t("agent_feature"), config, torch)
+    fused = p_cls * p_mcmc
+    out = {"proposals": proposals, "modes": modes, "trajectories": traj, "p_cls": p_cls,
+           "p": fused / fused.sum(1, keepdim=True)}
+    total = twin.loss(out, gt, config, torch)[0]
+    total.backward()
+    return total.item()
+
+
+def torch_predict(twin, torch, tp, inputs, config):
+    """Twin inference: proposals, the same K-means, then the whole twin forward with that clustering."""
+    t = lambda name: torch.from_numpy(np.asarray(getattr(inputs, name)))  # noqa: E731
+    with torch.no_grad():
+        E, mask = twin.plan_encoder(twin.sub(tp, "plan_encoder"), inputs.plan_cells, inputs.plan_lengths,
+                                    t("coarse_features"), t("reward"), inputs.coarse_grid, config.position_scale, torch)
+        proposals = twin.proposal(twin.sub(tp, "proposal"), E, mask, t("agent_feature"), config, torch)
+        assignments = kmeans_assign(proposals.numpy(), config.n_modes, config.kmeans_seed)
+        modes, p_mcmc = twin.cluster_means(proposals, assignments, config.n_modes, torch)
+        traj, _, p_cls = twin.refine(twin.sub(tp, "refine"), modes, t("history"), t("fine_features"),
+                                     inputs.fine_grid, t("agent_feature"), config, torch)
+        fused = p_cls * p_mcmc
+        return traj, fused / fused.sum(1, keepdim=True)
+
+
+def timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
+def run(reps, threads):
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(threads)
+    twin = load_twin()
+    config = Stage2Config()
+    rng = np.random.default_rng(0)
+    b, l_train, l_eval = 2, config.n_plans_train, config.n_plans_eval
+    train_inputs = make_inputs(rng, twin, b, l_train)
+    eval_inputs = make_inputs(rng, twin, 1, l_eval)
+    params = init_stage2(rng, config, 128, 32, 32)
+    gt = twin.random_gt(rng, b, config.t_f)
+    tp = twin.leaves(params, torch)
+    times = {k: [] for k in ("numpy_train", "torch_train", "numpy_infer", "torch_infer")}
+    with threadpool_limits(limits=threads):
+        loss_np, _ = numpy_step(params, train_inputs, gt, config)                  # warm-up + agreement
+        loss_t = torch_step(twin, torch, tp, train_inputs, gt, config)
+        assert abs(loss_np - loss_t) <= 1e-8 * abs(loss_t), (loss_np, loss_t)
+        for _ in range(reps):
+            times["numpy_train"].append(timed(lambda: numpy_step(params, train_inputs, gt, config))[1])
+            times["torch_train"].append(timed(lambda: torch_step(twin, torch, tp, train_inputs, gt, config))[1])
+        eval_assign = predict(params, eval_inputs, config).assignments
+        for _ in range(reps):
+            times["numpy_infer"].append(timed(lambda: predict(params, eval_inputs, config))[1])
+            times["torch_infer"].append(timed(lambda: torch_predict(twin, torch, tp, eval_inputs, config))[1])
+        assert eval_assign.shape == (1, l_eval)
+    med = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
+    return {
+        "setting": {"train": {"batch": b, "n_plans": l_train}, "infer": {"batch": 1, "n_plans": l_eval},
+                    "horizon": 25, "n_bezier": config.n_bezier, "n_modes": config.n_modes, "t_f": config.t_f,
+                    "f_agent": 128, "f_coarse": 32, "f_fine": 32, "reps": reps, "dtype": "float64",
+                    "config": {k: getattr(config, k) for k in config.__dataclass_fields__}},
+        "machine": {"python": platform.python_version(), "numpy": np.__version__, "torch": torch.__version__,
+                    "threads": threads, "processor": platform.machine()},
+        "median_ms": med,
+        "ratio_numpy_over_torch": {"train_step": med["numpy_train"] / med["torch_train"],
+                                   "inference": med["numpy_infer"] / med["torch_infer"]},
+        "scenes_per_s": {"numpy_train": b / med["numpy_train"] * 1e3, "torch_train": b / med["torch_train"] * 1e3,
+                         "numpy_infer": 1e3 / med["numpy_infer"], "torch_infer": 1e3 / med["torch_infer"]},
+        "n_params": int(sum(v.size for v in params.values())),
+    }
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    result = run(args.reps, args.threads)
+    med, ratio = result["median_ms"], result["ratio_numpy_over_torch"]
+    print(f"stage 2, {result['n_params']} parameters, {args.threads} BLAS/torch thread(s), median of {args.reps}")
+    print(f"  train step B=2 L=64  numpy {med['numpy_train']:8.1f} ms  torch {med['torch_train']:8.1f} ms  "
+          f"ratio {ratio['train_step']:.2f}  ({result['scenes_per_s']['numpy_train']:.1f} scenes/s numpy)")
+    print(f"  inference  L=600     numpy {med['numpy_infer']:8.1f} ms  torch {med['torch_infer']:8.1f} ms  "
+          f"ratio {ratio['inference']:.2f}  per scene")
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
