@@ -72,7 +72,8 @@ def kmeans_assign(proposals, n_modes, seeds):
     flat = proposals.reshape(b_, l_, -1)
     assignments = np.empty((b_, l_), dtype=np.int64)
     for b in range(b_):                                                   # sklearn: one call per scene
-        n_distinct = len(np.unique(flat[b], axis=0))
+        # distinct up to 1 nm: copies of a plan may differ in the last bit after BLAS kernels
+        n_distinct = len(np.unique(np.round(flat[b], 9), axis=0))
         if n_distinct == 1:
             labels = np.zeros(l_, dtype=np.int64)
         else:
