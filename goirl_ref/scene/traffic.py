@@ -1,0 +1,712 @@
+"""Traffic on any lane graph: lane-graph routes, IDM car following, curvature limits, lane changes.
+
+A microscopic simulator at 10 Hz that only needs a ``MapData`` lane graph, so it runs on the synthetic
+layouts of ``scene/synthetic.py`` and on a real Argoverse 2 map alike (DESIGN Sec. 7). Each vehicle
+holds a *route* (a chain of lanes drawn among the successors, turns weighted by ``turn_weight``) and
+its arclength ``s`` along it. One Python loop over time steps; every step is vectorised over vehicles:
+
+* leader: the nearest vehicle ahead on the route. Each vehicle b is entered on its current lane and
+  its next two at ``u_b(c) = s_b - start_b(c)`` (negative before b reaches c); a's leader is the
+  nearest entry ahead of ``u_a(c)`` on a's next ``K_AHEAD`` lanes, found by one sort and one
+  ``searchsorted``. On a shared lane that is the car in front; before a merge it is the car nearer to
+  the merge point (a "virtual vehicle"), so merging vehicles queue instead of overlapping.
+* desired speed ``v_des = min(v0, v_allow)``: the curvature limit ``v <= sqrt(a_lat_max / kappa)``
+  braked for comfortably, ``v_allow(s) = min_{s' >= s} sqrt(v_lim(s')^2 + 2 b (s' - s))``;
+* IDM (Treiber, Hennecke & Helbing 2000): ``a = a_max [1 - (v / v_des)^4 - (s*(v, dv) / gap)^2]``,
+  ``s* = s0 + v T + v dv / (2 sqrt(a_max b))``, gap bumper to bumper, never below 0.2 m; a stopping
+  vehicle brakes for a virtual obstacle, waits 1-3 s and drives on (stop-and-go);
+* every ``lc_every`` steps a MOBIL-lite lane change (Kesting, Treiber & Helbing 2007) to a left / right
+  neighbour: safe if both new gaps exceed s0 and the new follower brakes less than ``b_safe``; taken if
+  ``a_new - a_old + p (a_f_new - a_f_old) > lc_threshold``, or at random (``lc_discretionary``) when
+  safe. The lateral move is a smoothstep over ``lc_duration``;
+* vehicles enter at lanes without predecessors (``spawn_rate``) and leave where their route ends.
+
+``simulate_traffic_batch`` runs several maps at once (their lane graphs side by side), which is how the
+dataset generator gets its throughput; ``scenarios_on_maps`` turns runs into recorded ``Scenario``s.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import NamedTuple
+
+import numpy as np
+from scipy.signal import lfilter
+
+from goirl_ref.scene.scenario import Scenario
+
+V_CAP = 30.0       # m/s, speed limit where a lane is straight
+K_AHEAD = 4        # route lanes searched for a leader (current + 3)
+B_CURVE = 2.0      # m/s^2, comfortable braking used for the curve speed profile
+
+
+@dataclass(frozen=True)
+class TrafficConfig:
+    """Every knob of the traffic model and of the scene recording (SI units)."""
+    dt: float = 0.1
+    a_lat_max: float = 3.0                 # curvature speed limit v <= sqrt(a_lat_max / kappa)
+    density: tuple = (1 / 35, 1 / 14)      # vehicles per metre of lane at the start (range per run)
+    approach_boost: float = 3.0            # density factor on lanes leading to a route choice
+    v0: tuple = (5.0, 14.5)                # desired speeds of ordinary vehicles
+    slow_share: float = 0.1                # slow leaders with desired speed in ``slow_v0``
+    slow_v0: tuple = (3.0, 5.0)
+    bus_share: float = 0.05                # 11-12 m long, desired speed 5-9 m/s
+    stop_share: float = 0.1                # vehicles that stop once for 1-3 s
+    spawn_rate: float = 0.25               # vehicles / s entering at each lane without predecessor
+    turn_weight: float = 1.5               # route choice weight of a turning successor (straight: 1)
+    lc_every: int = 5                      # steps between lane-change decisions
+    lc_threshold: float = 0.2              # m/s^2, MOBIL incentive threshold
+    lc_politeness: float = 0.3
+    lc_discretionary: float = 0.015        # chance of a safe lane change without incentive, per decision
+    lc_duration: float = 3.0               # s, lateral move from one lane centre to the other
+    b_safe: float = 4.0                    # m/s^2, the most a lane change may make the new follower brake
+    route_length: float = 250.0            # m of lanes chosen ahead at spawn / lane change
+    lookahead: float = 100.0               # m, farther leaders are ignored
+    lane_types: tuple = ("VEHICLE", "BUS")
+    # scene recording (used by ``scenarios_on_maps``)
+    warmup: int = 10                       # steps simulated before the earliest scene window
+    window_shifts: tuple = (0, 5, 10, 15, 20, 25, 30, 35, 40)   # scene windows start at warmup + shift
+    decision_within: int = 20              # a junction decision must fall in the first steps of the future
+    view_radius: float = 60.0              # m, other agents are valid while this close to the focal
+    position_noise: float = 0.05           # m, AR(1) tracking noise (stationary std) on positions
+    noise_correlation: float = 0.9         # AR(1) coefficient per step
+    velocity_noise: float = 0.1            # m/s
+    heading_noise: float = 0.02            # rad
+    min_focal_speed: float = 2.0           # m/s at the present step
+    junction_share: float = 0.75           # chance to pick a focal that passes a junction decision
+    turn_share: float = 0.5                # among those, chance to pick one that turns
+
+    @classmethod
+    def from_options(cls, **options) -> "TrafficConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValueError(f"TrafficConfig: unknown option(s) {unknown}; known: {sorted(known)}")
+        return cls(**options)
+
+
+class LaneGraph(NamedTuple):
+    """A ``MapData`` lane graph as arrays (L drivable lanes, P resampled centerline points)."""
+    ids: np.ndarray            # (L,) map lane ids
+    points: np.ndarray         # (P, 2) centerlines, each lane resampled every <= 1 m
+    first: np.ndarray          # (L,) index of a lane's first point
+    n_points: np.ndarray       # (L,)
+    step: np.ndarray           # (L,) spacing of a lane's points
+    length: np.ndarray         # (L,)
+    v_allow: np.ndarray        # (P,) fastest speed from which every curve ahead (same lane) is reachable
+    successors: np.ndarray     # (L, S) lane indices, -1 padded
+    successor_weight: np.ndarray  # (L, S) route-choice weights (0 where padded)
+    left: np.ndarray           # (L,) neighbour lane index or -1 (same direction only)
+    right: np.ndarray
+    is_intersection: np.ndarray  # (L,) bool
+    sources: np.ndarray        # lanes without a predecessor (vehicles enter here)
+
+
+def _padded(rows: list, fill, dtype) -> np.ndarray:
+    width = max([len(r) for r in rows] + [1])
+    out = np.full((len(rows), width), fill, dtype=dtype)
+    for i, r in enumerate(rows):
+        out[i, :len(r)] = r
+    return out
+
+
+def build_lane_graph(map_data, config: TrafficConfig = TrafficConfig(), b_comf: float = B_CURVE) -> LaneGraph:
+    """Arrays of the drivable lanes (``lane_type`` in ``config.lane_types``, length > 0.1 m).
+
+    Curvature per point ``kappa = |wrap(psi_{i+1} - psi_{i-2})| / (3 h)`` from segment headings psi;
+    ``v_lim = min(sqrt(a_lat_max / kappa), V_CAP)``; ``v_allow_i = sqrt(min_{j >= i} (v_lim_j^2 + 2 b s_j)
+    - 2 b s_i)`` within the lane (a reverse cumulative minimum). Unknown neighbour / successor ids and
+    neighbours driving the other way are dropped.
+    """
+    lanes = [l for l in map_data.lanes.values() if l.lane_type in config.lane_types]
+    raw = [np.asarray(l.centerline, dtype=np.float64).reshape(-1, 2) for l in lanes]
+    length = np.array([np.hypot(*np.diff(c, axis=0).T).sum() for c in raw])
+    lanes = [l for l, n in zip(lanes, length) if n > 0.1]
+    if not lanes:
+        raise ValueError("build_lane_graph: the map has no drivable lane (lane_type in "
+                         f"{config.lane_types}, length > 0.1 m)")
+    raw = [np.asarray(l.centerline, dtype=np.float64).reshape(-1, 2) for l in lanes]
+    if not all(np.all(np.isfinite(c)) for c in raw):
+        raise ValueError("build_lane_graph: a lane centerline holds NaN or inf")
+    n_lanes = len(lanes)
+    # resample every lane at once: one interp over the concatenated arclength (strictly increasing)
+    counts = np.array([len(c) for c in raw])
+    cat = np.concatenate(raw)
+    owner = np.repeat(np.arange(n_lanes), counts)
+    seg = np.where(owner[1:] == owner[:-1], np.hypot(*np.diff(cat, axis=0).T), 1.0)
+    arc = np.concatenate([[0.0], np.cumsum(seg)]) + 1e-9 * np.arange(len(cat))
+    start = arc[np.cumsum(counts) - counts]
+    length = arc[np.cumsum(counts) - 1] - start
+    n_seg = np.maximum(np.ceil(length / 1.0), 1).astype(np.int64)
+    first = np.cumsum(n_seg + 1) - (n_seg + 1)
+    lane_of = np.repeat(np.arange(n_lanes), n_seg + 1)
+    local = np.arange(lane_of.size) - first[lane_of]
+    step = length / n_seg
+    query = start[lane_of] + local * step[lane_of]
+    points = np.stack([np.interp(query, arc, cat[:, 0]), np.interp(query, arc, cat[:, 1])], axis=1)
+
+    # curvature and the comfortable speed profile
+    d = np.diff(points, axis=0, append=points[-1:])
+    psi = np.arctan2(d[:, 1], d[:, 0])                              # heading of segment i -> i+1
+    lo = first[lane_of] + np.maximum(local - 2, 0)
+    hi = first[lane_of] + np.minimum(local + 1, n_seg[lane_of] - 1)
+    turn = np.abs(np.pi - np.mod(np.pi - (psi[hi] - psi[lo]), 2 * np.pi))
+    kappa = np.where(hi > lo, turn / np.maximum(hi - lo, 1) / step[lane_of], 0.0)
+    v_lim = np.minimum(np.sqrt(config.a_lat_max / np.maximum(kappa, 1e-9)), V_CAP)
+    s_local = local * step[lane_of]
+    q = np.full((n_lanes, int(n_seg.max()) + 1), np.inf)
+    q[lane_of, local] = v_lim ** 2 + 2 * b_comf * s_local
+    q = np.minimum.accumulate(q[:, ::-1], axis=1)[:, ::-1]
+    v_allow = np.sqrt(np.maximum(q[lane_of, local] - 2 * b_comf * s_local, 0.0))
+
+    index = {l.id: i for i, l in enumerate(lanes)}
+    heading_in = psi[first]
+    heading_out = psi[first + n_seg - 1]
+    succ = [[index[s] for s in l.successors if s in index] for l in lanes]
+    has_pred = np.zeros(n_lanes, dtype=bool)
+    for i, l in enumerate(lanes):
+        has_pred[i] = any(p in index for p in l.predecessors)
+        for s in succ[i]:
+            has_pred[s] = True
+    successors = _padded(succ, -1, np.int64)
+    turning = np.abs(np.pi - np.mod(np.pi - (heading_out - heading_in), 2 * np.pi)) > np.deg2rad(30)
+    weight = np.where(successors >= 0, np.where(turning[successors], config.turn_weight, 1.0), 0.0)
+
+    def neighbour(name):
+        nb = np.array([index.get(getattr(l, name), -1) for l in lanes], dtype=np.int64)
+        same_way = np.cos(heading_in - heading_in[nb]) > 0.5
+        return np.where((nb >= 0) & same_way, nb, -1)
+
+    return LaneGraph(ids=np.array([l.id for l in lanes], dtype=np.int64), points=points, first=first,
+                     n_points=n_seg + 1, step=step, length=length, v_allow=v_allow, successors=successors,
+                     successor_weight=weight, left=neighbour("left_neighbor"), right=neighbour("right_neighbor"),
+                     is_intersection=np.array([bool(l.is_intersection) for l in lanes]),
+                     sources=np.flatnonzero(~has_pred))
+
+
+def merge_graphs(graphs: list) -> tuple:
+    """Several lane graphs side by side as one (indices shifted); returns ``(graph, lane_offsets)``."""
+    if len(graphs) == 1:
+        return graphs[0], np.zeros(1, dtype=np.int64)
+    n_lanes = np.array([len(g.ids) for g in graphs])
+    lane_off = np.concatenate([[0], np.cumsum(n_lanes)[:-1]])
+    point_off = np.concatenate([[0], np.cumsum([len(g.points) for g in graphs])[:-1]])
+    width = max(g.successors.shape[1] for g in graphs)
+    shift = lambda a, o: np.where(a >= 0, a + o, -1)  # noqa: E731
+    pad = lambda a, fill: np.pad(a, ((0, 0), (0, width - a.shape[1])), constant_values=fill)  # noqa: E731
+    cat = lambda name: np.concatenate([getattr(g, name) for g in graphs])  # noqa: E731
+    merged = LaneGraph(
+        ids=cat("ids"), points=cat("points"), first=np.concatenate([g.first + o for g, o in zip(graphs, point_off)]),
+        n_points=cat("n_points"), step=cat("step"), length=cat("length"), v_allow=cat("v_allow"),
+        successors=np.concatenate([pad(shift(g.successors, o), -1) for g, o in zip(graphs, lane_off)]),
+        successor_weight=np.concatenate([pad(g.successor_weight, 0.0) for g in graphs]),
+        left=np.concatenate([shift(g.left, o) for g, o in zip(graphs, lane_off)]),
+        right=np.concatenate([shift(g.right, o) for g, o in zip(graphs, lane_off)]),
+        is_intersection=cat("is_intersection"), sources=np.concatenate([g.sources + o for g, o in zip(graphs, lane_off)]))
+    return merged, lane_off
+
+
+def locate(graph: LaneGraph, lane, s_lane):
+    """(K,) lane indices and arclengths on them -> ((K, 2) points, (K, 2) unit tangents, (K,) v_allow)."""
+    h = graph.step[lane]
+    k = np.minimum(np.maximum(np.floor(s_lane / h).astype(np.int64), 0), graph.n_points[lane] - 2)
+    j = graph.first[lane] + k
+    frac = np.minimum(np.maximum(s_lane / h - k, 0.0), 1.0)[:, None]
+    chord = graph.points[j + 1] - graph.points[j]
+    return graph.points[j] + frac * chord, chord / h[:, None], graph.v_allow[j + 1]
+
+
+def sample_routes(graph: LaneGraph, start_lane, rng, config: TrafficConfig):
+    """Random lane chains from ``start_lane`` (K,): successors drawn with ``successor_weight``.
+
+    Returns ``(route (K, R) lane indices -1 padded, offsets (K, R + 1) arclength where each route lane
+    starts, inf after the end)``; chains stop after ``config.route_length`` metres or at a dead end.
+    """
+    k = len(start_lane)
+    route = np.full((k, 40), -1, dtype=np.int64)
+    route[:, 0] = start_lane
+    total = graph.length[start_lane].copy()
+    n_used = 1
+    for r in range(1, route.shape[1]):                   # loop over route depth, vectorised over vehicles
+        last = route[:, r - 1]
+        going = (last >= 0) & (total < config.route_length)
+        if not going.any():
+            break
+        w = graph.successor_weight[last] * going[:, None]
+        cum = np.cumsum(w, axis=1)
+        pick = (cum <= rng.random(k)[:, None] * cum[:, -1:]).sum(axis=1)
+        nxt = np.where(cum[:, -1] > 0, graph.successors[last, np.minimum(pick, w.shape[1] - 1)], -1)
+        route[:, r] = nxt
+        total += np.where(nxt >= 0, graph.length[nxt], 0.0)
+        n_used = r + 1
+    route = route[:, :n_used]
+    lengths = np.where(route >= 0, graph.length[route], np.inf)
+    return route, np.concatenate([np.zeros((k, 1)), np.cumsum(lengths, axis=1)], axis=1)
+
+
+# ------------------------------------------------------------------------------------------ simulation
+
+class TrafficResult(NamedTuple):
+    """Ground truth of one run on one map: A vehicles (every one ever on it), T steps."""
+    positions: np.ndarray      # (A, T, 2) true positions (lane centre + lane-change offset), 0 when inactive
+    headings: np.ndarray       # (A, T)
+    velocities: np.ndarray     # (A, T, 2)
+    speed: np.ndarray          # (A, T) along the route
+    active: np.ndarray         # (A, T) bool, on the map at that step
+    lane: np.ndarray           # (A, T) lane index into ``graph`` (-1 when inactive)
+    s_lane: np.ndarray         # (A, T) arclength on that lane
+    length: np.ndarray         # (A,) vehicle lengths
+    is_bus: np.ndarray         # (A,) bool
+    graph: LaneGraph
+
+
+def idm_acceleration(v, v_des, gap, dv, a_max, b_comf, headway, s0):
+    """IDM: ``a_max [1 - (v / v_des)^4 - (s* / gap)^2]``, ``s* = s0 + max(0, v T + v dv / (2 sqrt(a b)))``.
+
+    ``gap`` may be inf (free road); the result is clipped to [-9, a_max] m/s^2.
+    """
+    s_star = s0 + np.maximum(0.0, v * headway + v * dv / (2.0 * np.sqrt(a_max * b_comf)))
+    a = a_max * (1.0 - (v / np.maximum(v_des, 0.5)) ** 4 - (s_star / np.maximum(gap, 0.1)) ** 2)
+    return np.maximum(np.minimum(a, a_max), -9.0)
+
+
+class _Fleet:
+    """Per-vehicle state arrays (capacity A; a slot is used once, so a slot is one track)."""
+
+    def __init__(self, graph: LaneGraph, capacity: int, config: TrafficConfig, rng):
+        self.g, self.cfg, self.rng, self.n = graph, config, rng, 0
+        a = capacity
+        self.active = np.zeros(a, dtype=bool)
+        self.route = np.full((a, K_AHEAD), -1, dtype=np.int64)    # (A, W) lanes, >= K_AHEAD spare -1 columns
+        self.offset = np.full((a, K_AHEAD + 1), np.inf)            # (A, W + 1) where each route lane starts
+        self.s, self.v, self.d0, self.lc_t = np.zeros(a), np.zeros(a), np.zeros(a), np.full(a, np.inf)
+        self.lc_cool = np.zeros(a)
+        self.stop_at, self.stop_wait, self.s_stop = np.full(a, -1), np.zeros(a), np.full(a, np.inf)
+        self.stop_steps = set()
+        self.length, self.v0, self.is_bus = np.full(a, 4.5), np.full(a, 10.0), np.zeros(a, dtype=bool)
+        self.a_max, self.b_comf, self.headway, self.s0 = np.ones(a), np.full(a, 2.0), np.ones(a), np.full(a, 2.0)
+
+    def set_routes(self, idx, start_lane):
+        route, offset = sample_routes(self.g, start_lane, self.rng, self.cfg)
+        if route.shape[1] + K_AHEAD > self.route.shape[1]:         # widen, keeping K_AHEAD spare columns
+            pad = route.shape[1] + K_AHEAD - self.route.shape[1]
+            self.route = np.pad(self.route, ((0, 0), (0, pad)), constant_values=-1)
+            self.offset = np.pad(self.offset, ((0, 0), (0, pad)), constant_values=np.inf)
+        self.route[idx], self.offset[idx] = -1, np.inf
+        self.route[idx, :route.shape[1]] = route
+        self.offset[idx, :offset.shape[1]] = offset
+
+    def spawn(self, lanes, s_lane, step, n_steps, speed_cap):
+        """New vehicles on ``lanes`` at ``s_lane`` (vectorised over the K newcomers)."""
+        k = min(len(lanes), len(self.active) - self.n)
+        if k <= 0:
+            return
+        idx = np.arange(self.n, self.n + k)
+        self.n += k
+        rng, cfg = self.rng, self.cfg
+        kind = rng.random(k)
+        bus, slow = kind < cfg.bus_share, (kind >= cfg.bus_share) & (kind < cfg.bus_share + cfg.slow_share)
+        self.is_bus[idx] = bus
+        self.length[idx] = np.where(bus, rng.uniform(11.0, 12.0, k), rng.uniform(4.0, 5.2, k))
+        self.v0[idx] = np.where(bus, rng.uniform(5.0, 9.0, k),
+                                np.where(slow, rng.uniform(*cfg.slow_v0, k), rng.uniform(*cfg.v0, k)))
+        self.a_max[idx], self.b_comf[idx] = rng.uniform(1.0, 2.0, k), rng.uniform(1.5, 2.5, k)
+        self.headway[idx], self.s0[idx] = rng.uniform(1.0, 1.8, k), rng.uniform(1.5, 3.0, k)
+        stops = rng.random(k) < cfg.stop_share
+        self.stop_at[idx] = np.where(stops, step + rng.integers(0, max(n_steps - step, 1), k), -1)
+        self.stop_wait[idx] = rng.uniform(1.0, 3.0, k) / cfg.dt
+        self.stop_steps.update(self.stop_at[idx][stops].tolist())
+        self.set_routes(idx, lanes[:k])
+        self.s[idx] = s_lane[:k]
+        _, _, v_allow = locate(self.g, lanes[:k], s_lane[:k])
+        self.v[idx] = np.minimum(np.minimum(self.v0[idx] * rng.uniform(0.7, 1.0, k), v_allow), speed_cap[:k])
+        self.active[idx] = True
+
+
+def _initial_positions(graph: LaneGraph, rng, config: TrafficConfig, density):
+    """Vehicles scattered over the non-intersection lanes, at least 12 m apart on a lane; lanes ending in
+    a route choice and their predecessors get ``approach_boost`` times the density (per lane, (L,))."""
+    lanes = np.flatnonzero(~graph.is_intersection)
+    if lanes.size == 0:
+        lanes = np.arange(len(graph.ids))
+    choice = ((graph.successors >= 0).sum(axis=1) >= 2) & ~graph.is_intersection        # route choice at its end
+    approach = choice | (choice[graph.successors] & (graph.successors >= 0)).any(axis=1)
+    weight = graph.length[lanes] * np.where(approach[lanes], config.approach_boost, 1.0) * density[lanes]
+    n = rng.poisson(weight.sum())
+    lane = lanes[np.minimum(np.searchsorted(np.cumsum(weight) / weight.sum(), rng.random(n)), lanes.size - 1)]
+    s = rng.random(n) * graph.length[lane]
+    order = np.lexsort((s, lane))
+    lane, s = lane[order], s[order]
+    keep = np.concatenate([[True], (lane[1:] != lane[:-1]) | (np.diff(s) > 12.0)])[:n]
+    lane, s = lane[keep], s[keep]
+    gap_ahead = np.where(np.append(lane[1:] == lane[:-1], False), np.append(np.diff(s), np.inf), np.inf)
+    return lane, s, np.maximum((gap_ahead - 8.0) / 1.5, 0.0)
+
+
+def _nearest_ahead(sorted_keys, owners, query, valid, bound, side="right"):
+    """For each query key (``lane * span + u``): the first sorted entry after it, if below ``bound``
+    (the end of the query's lane) and ``valid``. Returns ``(distance key - query (inf if none), owner)``."""
+    idx = np.searchsorted(sorted_keys, query, side=side)
+    at = np.minimum(idx, len(sorted_keys) - 1)
+    hit = valid & (idx < len(sorted_keys)) & (sorted_keys[at] < bound)
+    return np.where(hit, sorted_keys[at], np.inf) - np.where(hit, query, 0.0), owners[at]
+
+
+def _lane_changes(f: _Fleet, g: LaneGraph, lane, s_lane, v_des, acc, span) -> None:
+    """MOBIL-lite decisions for every candidate vehicle at once; at most one vehicle enters a given lane."""
+    cfg = f.cfg
+    safe_lane = np.maximum(lane, 0)
+    ready = (f.active & (f.lc_cool <= 0) & ((g.left[safe_lane] >= 0) | (g.right[safe_lane] >= 0))
+             & ~g.is_intersection[safe_lane] & (s_lane > 3.0) & (g.length[safe_lane] - s_lane > 15.0)
+             & ~np.isfinite(f.s_stop))
+    c = np.flatnonzero(ready)                                   # C candidates
+    if c.size == 0:
+        return
+    key = np.where(f.active, lane * span + s_lane, np.inf)     # everybody on its current lane
+    order = np.argsort(key)
+    sorted_keys, rev_keys, rev_order = key[order], -key[order][::-1], order[::-1]
+    chance = f.rng.random(c.size) < cfg.lc_discretionary
+    best_gain, best_target, best_s = np.full(c.size, -np.inf), np.full(c.size, -1), np.zeros(c.size)
+    v, length = f.v[c], f.length[c]
+    for side in (g.left, g.right):
+        target = side[safe_lane[c]]
+        s_target = s_lane[c] * g.length[np.maximum(target, 0)] / g.length[safe_lane[c]]
+        q = target * span + s_target
+        ok = target >= 0
+        d_front, lead = _nearest_ahead(sorted_keys, order, q, ok, (target + 0.5) * span, side="left")
+        d_back, nf = _nearest_ahead(rev_keys, rev_order, -q, ok, (0.5 - target) * span)   # nearest behind
+        gap_front = d_front - 0.5 * (length + f.length[lead])
+        gap_back = d_back - 0.5 * (length + f.length[nf])
+        a_self = idm_acceleration(v, v_des[c], gap_front, v - f.v[lead], f.a_max[c], f.b_comf[c], f.headway[c], f.s0[c])
+        has_follower = np.isfinite(gap_back)
+        a_follow_new = np.where(has_follower, idm_acceleration(f.v[nf], v_des[nf], gap_back, f.v[nf] - v, f.a_max[nf],
+                                                              f.b_comf[nf], f.headway[nf], f.s0[nf]), 0.0)
+        a_follow_old = np.where(has_follower, acc[nf], 0.0)
+        safe = (target >= 0) & (gap_front > f.s0[c]) & (gap_back > f.s0[c]) & (a_follow_new > -cfg.b_safe)
+        gain = a_self - acc[c] + cfg.lc_politeness * (a_follow_new - a_follow_old)
+        better = safe & ((gain > cfg.lc_threshold) | chance) & (gain > best_gain)
+        best_gain = np.where(better, gain, best_gain)
+        best_target, best_s = np.where(better, target, best_target), np.where(better, s_target, best_s)
+    pick = np.flatnonzero(best_target >= 0)
+    if pick.size == 0:
+        return
+    _, first = np.unique(best_target[pick], return_index=True)
+    pick = pick[np.sort(first)]
+    movers, target, s_new = c[pick], best_target[pick], best_s[pick]
+    xy, _, _ = locate(g, lane[movers], s_lane[movers])    # on the lane centre: lc_cool <= 0 => no offset
+    f.set_routes(movers, target)
+    f.s[movers] = s_new
+    point, tangent, _ = locate(g, target, s_new)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+    f.d0[movers] = np.sum((xy - point) * normal, axis=1)        # start where the car is, glide to 0
+    f.lc_t[movers] = 0.0
+    f.lc_cool[movers] = cfg.lc_duration + 2.0
+
+
+def simulate_traffic(map_data, rng: np.random.Generator, n_steps: int, config: TrafficConfig = TrafficConfig(),
+                     graph: LaneGraph | None = None) -> TrafficResult:
+    """Run the traffic model for ``n_steps`` steps of ``config.dt`` on one ``MapData`` (synthetic or a
+    real Argoverse 2 map; ``graph``: a prebuilt ``build_lane_graph`` of it). See
+    ``simulate_traffic_batch``."""
+    return simulate_traffic_batch([map_data], rng, n_steps, config, None if graph is None else [graph])[0]
+
+
+def simulate_traffic_batch(maps: list, rng: np.random.Generator, n_steps: int,
+                           config: TrafficConfig = TrafficConfig(), graphs: list | None = None) -> list:
+    """Independent runs on several maps at once (lane graphs side by side, no interaction across maps).
+
+    Inputs: ``maps`` list of ``MapData`` (ignored where ``graphs`` holds prebuilt lane graphs), ``rng``
+    the only randomness, ``n_steps`` >= 1. Returns one ``TrafficResult`` per map with the true state of
+    every vehicle ever on it (rows in spawn order); step 0 is the initial state.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"simulate_traffic: rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    if int(n_steps) < 1:
+        raise ValueError(f"simulate_traffic: n_steps must be >= 1, got {n_steps}")
+    n_steps, cfg = int(n_steps), config
+    graphs = [build_lane_graph(m, cfg) for m in maps] if graphs is None else list(graphs)
+    g, lane_off = merge_graphs(graphs)
+    map_of_lane = np.repeat(np.arange(len(graphs)), [len(gr.ids) for gr in graphs])
+    span = 4.0 * g.length.max() + 10.0                  # lane key spacing: |u| < 2 max length
+    lane0, s0, cap0 = _initial_positions(g, rng, cfg, rng.uniform(*cfg.density, size=len(graphs))[map_of_lane])
+    capacity = len(lane0) + int(2 * len(g.sources) * cfg.spawn_rate * n_steps * cfg.dt) + 8
+    f = _Fleet(g, capacity, cfg, rng)
+    f.spawn(lane0, s0, 0, n_steps, cap0)
+    v_entry = g.v_allow[g.first]
+    rec = {k: np.zeros((n_steps, capacity)) for k in ("s_lane", "speed", "d0", "lc_t")}
+    rec["lane"] = np.full((n_steps, capacity), -1, dtype=np.int64)
+    ar, cols = np.arange(capacity), np.arange(K_AHEAD)
+    stopping = False
+    for t in range(n_steps):
+        # --- where everybody is: route index r; the current lane and the next ones; where they start
+        r = np.argmax(f.offset[:, 1:] > f.s[:, None], axis=1)            # offsets end in inf
+        ahead = f.route[ar[:, None], r[:, None] + cols]                   # A, K lane indices
+        f.active &= ahead[:, 0] >= 0                 # beyond the route's last lane: left the map
+        ahead[~f.active] = -1
+        u = f.s[:, None] - f.offset[ar[:, None], r[:, None] + cols]       # A, K position relative to lane starts
+        lane = ahead[:, 0]
+        s_lane = np.where(f.active, u[:, 0], 0.0)
+        rec["lane"][t], rec["s_lane"][t], rec["speed"][t], rec["d0"][t], rec["lc_t"][t] = lane, s_lane, f.v, f.d0, f.lc_t
+        if t == n_steps - 1:
+            break
+
+        # --- leader: nearest entry (vehicle on its current or next two lanes) ahead on the next K lanes
+        key = np.where(ahead >= 0, ahead * span + u, np.inf)              # A, K
+        entries = key[:, :3].ravel()
+        order = np.argsort(entries)
+        dist, owner = _nearest_ahead(entries[order], order // 3, key, ahead >= 0, (ahead + 0.5) * span)
+        # (a's own entries equal its query keys and are skipped by side="right")
+        k_best = np.argmin(dist, axis=1)
+        lead = owner[ar, k_best]
+        gap = dist[ar, k_best] - 0.5 * (f.length + f.length[lead])
+        gap[gap > cfg.lookahead] = np.inf
+        hard_gap, v_lead = gap, f.v[lead]
+        # --- stop-and-go: a virtual obstacle ahead of vehicles whose stop time has come
+        if t in f.stop_steps:
+            trigger = f.active & (f.stop_at == t)
+            f.s_stop = np.where(trigger, f.s + f.v ** 2 / (2 * f.b_comf) + 3.0, f.s_stop)
+            stopping = True
+        if stopping:
+            gap_stop = f.s_stop - f.s - 0.5 * f.length
+            at_stop = gap_stop < gap
+            gap, v_lead = np.where(at_stop, gap_stop, gap), np.where(at_stop, 0.0, v_lead)
+            waiting = np.isfinite(f.s_stop) & (f.v < 0.3) & (gap_stop < 5.0)
+            f.stop_wait -= waiting
+            f.s_stop[waiting & (f.stop_wait <= 0)] = np.inf
+            stopping = bool(np.isfinite(f.s_stop).any())
+
+        # --- desired speed: own wish, curves on this lane and at the entries of the next two lanes
+        safe_lane = np.maximum(lane, 0)
+        k = np.minimum((s_lane / g.step[safe_lane]).astype(np.int64), g.n_points[safe_lane] - 2)
+        v_next = np.where(ahead[:, 1:3] >= 0, np.sqrt(v_entry[ahead[:, 1:3]] ** 2
+                                                       + 2.0 * B_CURVE * np.maximum(-u[:, 1:3], 0.0)), np.inf)
+        v_allow = np.minimum(g.v_allow[g.first[safe_lane] + k + 1], np.minimum(v_next[:, 0], v_next[:, 1]))
+        v_des = np.minimum(f.v0, v_allow)
+        acc = idm_acceleration(f.v, v_des, gap, f.v - v_lead, f.a_max, f.b_comf, f.headway, f.s0)
+        if t % cfg.lc_every == 0:
+            _lane_changes(f, g, lane, s_lane, v_des, acc, span)
+
+        # --- integrate (ballistic); never closer than 0.2 m to the leader, never faster than the curve
+        v_new = np.minimum(np.maximum(f.v + acc * cfg.dt, 0.0), v_allow)
+        ds_free = 0.5 * (f.v + v_new) * cfg.dt
+        ds = np.minimum(ds_free, np.maximum(hard_gap - 0.2, 0.0))
+        f.v = np.where(ds < ds_free, np.minimum(v_new, v_lead), v_new) * f.active
+        f.s = f.s + ds * f.active
+        f.lc_t += cfg.dt
+        f.lc_cool -= cfg.dt
+
+        # --- vehicles entering at lanes without predecessors, when the entry is clear
+        draw = rng.random(len(g.sources)) < cfg.spawn_rate * cfg.dt
+        if draw.any():
+            src = g.sources[draw]
+            cur = np.sort(key[:, 0])
+            first_s, _ = _nearest_ahead(cur, ar, src * span - 1e-9, True, (src + 0.5) * span)
+            clear = first_s > 15.0
+            f.spawn(src[clear], np.zeros(clear.sum()), t + 1, n_steps, np.maximum((first_s[clear] - 10.0) / 1.5, 0.0))
+    return _split_runs(f, g, graphs, lane_off, map_of_lane, rec)
+
+
+def _split_runs(f: _Fleet, g: LaneGraph, graphs: list, lane_off, map_of_lane, rec: dict) -> list:
+    """Positions, headings, velocities of all steps at once (lane point + lane-change offset), per map."""
+    n = f.n
+    lane, s_lane = rec["lane"][:, :n].T, rec["s_lane"][:, :n].T                     # A, T
+    active = lane >= 0
+    point, tangent, _ = locate(g, np.maximum(lane, 0).ravel(), s_lane.ravel())
+    x = np.clip(rec["lc_t"][:, :n].T / f.cfg.lc_duration, 0.0, 1.0)
+    d0 = rec["d0"][:, :n].T
+    lateral = (d0 * (1.0 - x * x * (3.0 - 2.0 * x))).ravel()
+    lateral_rate = (-d0 * 6.0 * x * (1.0 - x) / f.cfg.lc_duration).ravel()
+    speed = rec["speed"][:, :n].T
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+    shape = lane.shape
+    positions = (point + lateral[:, None] * normal).reshape(shape + (2,))
+    velocities = (speed.ravel()[:, None] * tangent + lateral_rate[:, None] * normal).reshape(shape + (2,))
+    headings = (np.arctan2(tangent[:, 1], tangent[:, 0])
+                + np.arctan2(lateral_rate, np.maximum(speed.ravel(), 0.5))).reshape(shape)
+    first_lane = lane[np.arange(n), np.argmax(active, axis=1)]
+    vehicle_map = map_of_lane[np.maximum(first_lane, 0)]
+    out = []
+    for b, graph in enumerate(graphs):                  # loop over the runs of the batch
+        rows = np.flatnonzero(vehicle_map == b)
+        act = active[rows]
+        out.append(TrafficResult(
+            positions=np.where(act[..., None], positions[rows], 0.0), headings=np.where(act, headings[rows], 0.0),
+            velocities=np.where(act[..., None], velocities[rows], 0.0), speed=np.where(act, speed[rows], 0.0),
+            active=act, lane=np.where(act, lane[rows] - lane_off[b], -1), s_lane=np.where(act, s_lane[rows], 0.0),
+            length=f.length[rows].copy(), is_bus=f.is_bus[rows].copy(), graph=graph))
+    return out
+
+
+# ------------------------------------------------------------------------------- recorded scenes
+
+MANEUVERS = ("left", "right", "straight", "lane_change", "stationary")
+
+
+def classify_futures(xy, n_observed: int, turn_angle: float = np.deg2rad(30.0), lane_offset: float = 2.0):
+    """The manoeuvre of each of C (C, T, 2) tracks after the present step: (C,) array of ``MANEUVERS``.
+
+    Headings from 0.5-s displacements at the present step and at the end; ``|dpsi| > turn_angle`` is a
+    turn (left if dpsi > 0). Otherwise the end point's lateral offset in the present frame, minus the
+    offset a constant-curvature path with the same heading change would have (``d sin(dpsi / 2)``), is a
+    lane change when above ``lane_offset``. Less than 2 m travelled in the future is ``stationary``.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    p = int(n_observed) - 1
+    if xy.ndim != 3 or xy.shape[2] != 2 or not 6 <= n_observed <= xy.shape[1] - 5:
+        raise ValueError(f"classify_futures: need (C, T, 2) tracks with 6 <= n_observed <= T - 5, got {xy.shape}, "
+                         f"n_observed={n_observed}")
+    travel = xy[:, -1] - xy[:, p]
+    dist = np.hypot(travel[:, 0], travel[:, 1])
+    before, after = xy[:, p] - xy[:, p - 5], xy[:, -1] - xy[:, -6]
+    standing = np.hypot(before[:, 0], before[:, 1]) < 0.5       # use the first future motion instead
+    before = np.where(standing[:, None], xy[:, min(p + 5, xy.shape[1] - 1)] - xy[:, p], before)
+    psi0 = np.arctan2(before[:, 1], before[:, 0])
+    dpsi = np.pi - np.mod(np.pi - (np.arctan2(after[:, 1], after[:, 0]) - psi0), 2 * np.pi)
+    lateral = -np.sin(psi0) * travel[:, 0] + np.cos(psi0) * travel[:, 1]
+    label = np.where(np.abs(lateral - dist * np.sin(dpsi / 2)) > lane_offset, "lane_change", "straight")
+    label = np.where(np.abs(dpsi) > turn_angle, np.where(dpsi > 0, "left", "right"), label)
+    return np.where(dist < 2.0, "stationary", label).astype("<U11")
+
+
+def classify_future(xy, n_observed: int, **thresholds) -> str:
+    """``classify_futures`` of one (T, 2) track."""
+    xy = np.asarray(xy, dtype=np.float64)
+    if xy.ndim != 2:
+        raise ValueError(f"classify_future: need a (T, 2) track, got shape {xy.shape}")
+    return str(classify_futures(xy[None], n_observed, **thresholds)[0])
+
+
+class FocalInfo(NamedTuple):
+    track: int            # row of the focal in the TrafficResult
+    start: int            # first simulated step of the scene window
+    junction: bool        # passes from a lane with >= 2 successors into one of them early in the future
+    maneuver: str         # classify_future of its true track
+
+
+def _ar1_noise(rng, shape, sigma, rho):
+    """Stationary AR(1) noise along axis 1: e_0 ~ N(0, s^2), e_t = rho e_{t-1} + s sqrt(1 - rho^2) xi_t."""
+    white = rng.standard_normal(shape) * sigma
+    white[:, 1:] *= np.sqrt(1.0 - rho ** 2)
+    return lfilter([1.0], [1.0, -rho], white, axis=1)
+
+
+def focal_candidates(result: TrafficResult, start: int, n_observed: int, n_future: int,
+                     config: TrafficConfig = TrafficConfig()) -> list:
+    """``FocalInfo`` of every vehicle that may be the focal of the window ``[start, start + n_observed +
+    n_future)``: on the map throughout, no bus, faster than ``min_focal_speed`` at the present.
+
+    ``junction``: within the first ``decision_within`` future steps it passes from a lane with at least
+    two successors into one of them (a route choice the predictor has to make).
+    """
+    g, end, p = result.graph, start + n_observed + n_future, start + n_observed - 1
+    ok = result.active[:, start:end].all(axis=1) & ~result.is_bus & (result.speed[:, p] > config.min_focal_speed)
+    rows = np.flatnonzero(ok)
+    lanes = result.lane[rows, p:min(end, p + 1 + config.decision_within)]            # C, D + 1
+    prev, nxt = lanes[:, :-1], lanes[:, 1:]
+    n_succ = (g.successors >= 0).sum(axis=1)
+    passes = (g.successors[prev] == nxt[..., None]).any(axis=-1) & (n_succ[prev] >= 2)
+    maneuvers = classify_futures(result.positions[rows, start:end], n_observed) if rows.size else []
+    return [FocalInfo(int(a), int(start), bool(j), str(m)) for a, j, m in zip(rows, passes.any(axis=1), maneuvers)]
+
+
+def _pick_focals(candidates: list, n: int, rng, config: TrafficConfig, balance: dict) -> list:
+    """Up to ``n`` focals, one scene per vehicle.
+
+    A pick is a junction decision with chance ``junction_share`` (when the run has any), else another
+    candidate. Among junction decisions the kind (turn / straight) is the one behind its share
+    ``turn_share`` in the running counts ``balance`` (updated; shared across runs by the caller); when
+    that kind is used up in this run, the run gives no more scenes, so straight decisions do not crowd
+    out the rarer turns (the caller simulates more runs instead).
+    """
+    pools = {"turn": [], "straight": [], "other": []}
+    for c in candidates:
+        key = "other" if not c.junction else ("turn" if c.maneuver in ("left", "right") else "straight")
+        pools[key].append(c)
+    has_junction = bool(pools["turn"] or pools["straight"])
+    chosen, used = [], set()
+    while len(chosen) < n:
+        for key in pools:
+            pools[key] = [c for c in pools[key] if c.track not in used]
+        if has_junction and (rng.random() < config.junction_share or not pools["other"]):
+            junctions = balance["turn"] + balance["straight"] + 1
+            key = "turn" if balance["turn"] < config.turn_share * junctions else "straight"
+        else:
+            key = "other"
+        if not pools[key]:
+            break
+        chosen.append(pools[key][int(rng.integers(len(pools[key])))])
+        used.add(chosen[-1].track)
+        balance[key] += 1
+    return chosen
+
+
+def scenarios_on_map(map_data, rng: np.random.Generator, n_observed: int = 20, n_future: int = 30,
+                     n_scenes: int = 1, config: TrafficConfig = TrafficConfig(), graph: LaneGraph | None = None,
+                     id_prefix: str = "traffic", city: str = "", with_info: bool = False) -> list:
+    """Up to ``n_scenes`` recorded scenes of one traffic run on ``map_data`` (see ``scenarios_on_maps``)."""
+    return scenarios_on_maps([map_data], rng, n_observed, n_future, n_scenes, config,
+                             None if graph is None else [graph], [id_prefix], [city], with_info)[0]
+
+
+def scenarios_on_maps(maps: list, rng: np.random.Generator, n_observed: int = 20, n_future: int = 30,
+                      n_scenes: int = 1, config: TrafficConfig = TrafficConfig(), graphs: list | None = None,
+                      id_prefixes: list | None = None, cities: list | None = None, with_info: bool = False,
+                      balance: dict | None = None) -> list:
+    """One traffic run per map (simulated together) and up to ``n_scenes`` scenes per run, each around a
+    different focal vehicle, in windows starting at ``warmup + window_shifts`` (one per scene).
+
+    Recording: positions get AR(1) tracking noise, velocities and headings white noise; another
+    vehicle is valid while it is on the map and within ``view_radius`` of the focal's true position
+    (so agents appear and disappear); the focal is valid throughout. Track categories: focal 3,
+    valid throughout 2, valid at the present 1, else 0 (fragment). Returns, per map, a list of
+    ``Scenario`` (``(Scenario, FocalInfo)`` pairs with ``with_info``), possibly shorter than
+    ``n_scenes`` (see ``_pick_focals``; ``balance``: running counts of the focal kinds, a dict with
+    keys turn / straight / other, to keep the turn share across several calls). The scenes of a map
+    share its ``MapData`` object.
+    """
+    t = n_observed + n_future
+    if n_observed < 6 or n_future < 5:
+        raise ValueError(f"scenarios_on_maps: need n_observed >= 6 and n_future >= 5, got {n_observed}, {n_future}")
+    shifts = sorted({int(w) for w in config.window_shifts} | {0})
+    n_steps = config.warmup + max(shifts) + t
+    results = simulate_traffic_batch(maps, rng, n_steps, config, graphs)
+    id_prefixes = ["traffic"] * len(maps) if id_prefixes is None else id_prefixes
+    cities = [""] * len(maps) if cities is None else cities
+    balance = dict(turn=0, straight=0, other=0) if balance is None else balance
+    out = []
+    for map_data, result, prefix, city in zip(maps, results, id_prefixes, cities):     # loop over runs
+        candidates = [c for w in shifts for c in focal_candidates(result, config.warmup + w, n_observed, n_future,
+                                                                 config)]
+        out.append(_record(map_data, result, _pick_focals(candidates, n_scenes, rng, config, balance), rng, n_observed, t,
+                           config, prefix, city, with_info))
+    return out
+
+
+def _record(map_data, result, chosen, rng, n_observed, t, config, prefix, city, with_info) -> list:
+    if not chosen:
+        return []
+    n_agents, n_steps = result.active.shape
+    noisy_xy = result.positions + _ar1_noise(rng, (n_agents, n_steps, 2), config.position_noise,
+                                             config.noise_correlation)
+    headings = result.headings + config.heading_noise * rng.standard_normal((n_agents, n_steps))
+    velocities = result.velocities + config.velocity_noise * rng.standard_normal((n_agents, n_steps, 2))
+    run_id = f"{int(rng.integers(2 ** 40)):010x}"
+    out = []
+    for info in chosen:                               # a handful of scenes per run
+        f, win = info.track, slice(info.start, info.start + t)
+        true_xy = result.positions[:, win]
+        near = np.hypot(*(true_xy - true_xy[f][None]).transpose(2, 0, 1)) <= config.view_radius
+        valid = result.active[:, win] & near
+        keep = np.flatnonzero(valid.any(axis=1))
+        v = valid[keep]
+        focal = int(np.flatnonzero(keep == f)[0])
+        categories = np.where(v.all(axis=1), 2, np.where(v[:, n_observed - 1], 1, 0)).astype(np.int64)
+        categories[focal] = 3
+        scenario = Scenario(
+            scenario_id=f"{prefix}-{run_id}-{f:03d}", positions=np.where(v[..., None], noisy_xy[keep, win], 0.0),
+            valid=v, headings=np.where(v, headings[keep, win], 0.0),
+            velocities=np.where(v[..., None], velocities[keep, win], 0.0),
+            track_ids=[str(a) for a in keep], object_types=["bus" if result.is_bus[a] else "vehicle" for a in keep],
+            track_categories=categories, focal_index=focal, n_observed=int(n_observed),
+            timestamps=np.arange(t) * config.dt, map=map_data, city=city)
+        out.append((scenario, info) if with_info else scenario)
+    return out
