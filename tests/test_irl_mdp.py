@@ -16,19 +16,29 @@ def test_action_of_step_inverts_moves():
     assert action_of_step(MOVES).tolist() == list(range(8))
 
 
-@pytest.mark.parametrize("shape", [(1, 1), (1, 4), (3, 3), (4, 6)])
+@pytest.mark.parametrize("shape", [(1, 1), (1, 4), (4, 1), (2, 2), (3, 3), (4, 6)])
 def test_shift_maps_match_moves(shape):
     height, width = shape
     maps = shift_maps(height, width)
     rows, cols = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    flat = np.arange(height * width)
     for a, (dr, dc) in enumerate(MOVES):
         nr, nc = rows + dr, cols + dc
         inside = (nr >= 0) & (nr < height) & (nc >= 0) & (nc < width)
         np.testing.assert_array_equal(maps.valid[a], inside)
-        src, dst = maps.source[a], maps.target[a]
-        np.testing.assert_array_equal(rows[src] + dr, rows[dst])     # the slices are the shift
-        np.testing.assert_array_equal(cols[src] + dc, cols[dst])
-        assert inside[src].all() and inside.sum() == rows[src].size
+        # the flat slab: source + offset == target, and it covers every valid cell
+        src, dst = flat[maps.source[a]], flat[maps.target[a]]
+        assert len(src) == len(dst)
+        np.testing.assert_array_equal(dst - src, dr * width + dc)
+        in_slab = np.zeros(height * width, dtype=bool)
+        in_slab[src] = True
+        assert in_slab[inside.ravel()].all()
+        # the slab cells that are invalid are exactly the wrapping column
+        wrapped = np.zeros(height * width, dtype=bool)
+        if maps.wrap[a] is not None:
+            wrapped[flat[maps.wrap[a]]] = True
+        np.testing.assert_array_equal(in_slab & ~inside.ravel(), in_slab & wrapped)
+        assert not (wrapped & inside.ravel()).any()
         flat_next = (nr * width + nc)[inside]
         np.testing.assert_array_equal(maps.next_index[:, a].reshape(height, width)[inside], flat_next)
     assert maps.valid[END].all()
@@ -62,3 +72,7 @@ def test_checks_raise_clear_errors():
         check_policy(policy[None].repeat(3, axis=0), "f", 5)
     with pytest.raises(ValueError, match=r"\(B, 9, H, W\)"):
         check_policy(np.ones((2, 8, 3, 4)), "f", 5)
+    leaving = policy.copy()
+    leaving[1, END, 0, 3], leaving[1, 4, 0, 3] = 0.5, 0.5          # move right from the last column
+    with pytest.raises(ValueError, match="moves that leave the grid"):
+        check_policy(leaving, "f", 5)

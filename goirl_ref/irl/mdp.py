@@ -5,11 +5,13 @@ columns +x). Actions are the eight moves to the adjacent and diagonal cells plus
 termination of a plan. A move that would leave the grid is invalid: its Q-value is ``-inf`` and its
 policy entry is exactly 0.
 
-The transition is a shift of the whole grid, so everything here is expressed as precomputed slices:
-for move ``a = (dr, dc)`` the cells ``s`` in ``source_slice[a]`` land on ``s + (dr, dc)``, which is
-``target_slice[a]`` of the same array. ``Q(s, a) = R(s) + V(T(s, a))`` becomes
-``q[:, a][source] = reward[source] + v[target]`` (no index arrays, no copies) and pushing
-visitation forward becomes ``d_next[target] += flow[source]``.
+The transition is a shift of the whole grid, so everything here is expressed as precomputed slices.
+On the flat cell index ``r * W + c`` move ``a = (dr, dc)`` adds the offset ``o_a = dr * W + dc``;
+``Q(s, a) = R(s) + V(T(s, a))`` becomes one contiguous slab add per move,
+``q[:, a, source] = reward[:, source] + v[:, target]`` (no index arrays, no copies, long inner loops),
+and pushing visitation forward becomes ``d_next[:, target] += flow[:, a, source]``. The only cells of
+a slab whose move is invalid but whose flat target is on the grid are one column (the move wraps
+sideways onto the next row): ``ShiftMaps.wrap``.
 
 This module also holds the input checks shared by the MaxEnt core (one message style everywhere).
 """
@@ -34,42 +36,48 @@ ACTION_STEPS.setflags(write=False)
 class ShiftMaps(NamedTuple):
     """Precomputed transition of an ``H x W`` grid (see the module docstring).
 
-    source: 8 tuples of two slices (rows, cols) -- the cells from which move ``a`` stays on the grid.
-    target: 8 tuples of two slices -- where those cells land, ``T(s, a)``.
-    valid:  (9, H, W) bool, ``valid[a, r, c]`` True where action ``a`` is allowed at ``(r, c)``
-            (END always).
-    next_index: (H * W, 9) int64, flat index ``r * W + c`` of ``T(s, a)`` (END -> s itself;
-            invalid moves -> s itself too, they have probability 0 and are never taken).
+    On the flat layout (cell ``r * W + c``, arrays reshaped to (B, H*W)), move ``a`` is the offset
+    ``o_a = d_row * W + d_col``, and the hot loops use one contiguous slab per move:
+
+    source: 8 slices of flat cells ``s`` with ``s + o_a`` on the flat range (``[max(0, -o), HW - max(0, o))``).
+    target: 8 slices, ``source[a]`` shifted by ``o_a``: ``T(s, a)`` for the valid cells among them.
+    wrap:   8 slices (or None): the grid column whose move leaves the grid sideways but whose flat
+            index ``s + o_a`` wraps onto the next / previous row. Those entries are invalid moves;
+            value iteration resets them to ``-inf`` after the slab add, and the SVF needs nothing
+            because the policy there is exactly 0 (so the slab adds exact zeros).
+    valid:  (9, H, W) bool, ``valid[a, r, c]`` True where action ``a`` is allowed at ``(r, c)`` (END always).
+    next_index: (H * W, 9) int64, flat index of ``T(s, a)`` (END -> s itself; invalid moves -> s
+            itself too, they have probability 0 and are never taken).
     """
     source: tuple
     target: tuple
+    wrap: tuple
     valid: np.ndarray
     next_index: np.ndarray
 
 
-def _axis_slices(delta: int, size: int) -> tuple:
-    """(source, target) slices along one axis for a step of ``delta`` in {-1, 0, 1}."""
-    return slice(max(0, -delta), size - max(0, delta)), slice(max(0, delta), size - max(0, -delta))
-
-
 @lru_cache(maxsize=64)
 def shift_maps(height: int, width: int) -> ShiftMaps:
-    """The transition of an ``height x width`` grid as slices, validity mask and flat next-index table."""
-    source, target = [], []
+    """The transition of an ``height x width`` grid as flat slabs, validity mask and next-index table."""
+    size = height * width
+    rows, cols = np.divmod(np.arange(size), width)
+    source, target, wrap = [], [], []
     valid = np.zeros((N_ACTIONS, height, width), dtype=bool)
     valid[END] = True
-    flat = np.arange(height * width).reshape(height, width)
-    next_index = np.repeat(flat.reshape(-1, 1), N_ACTIONS, axis=1)      # H*W, 9 (default: stay)
+    next_index = np.repeat(np.arange(size).reshape(-1, 1), N_ACTIONS, axis=1)   # H*W, 9 (default: stay)
     for a, (dr, dc) in enumerate(MOVES):   # the 8 moves, not cells
-        rows_src, rows_dst = _axis_slices(int(dr), height)
-        cols_src, cols_dst = _axis_slices(int(dc), width)
-        source.append((rows_src, cols_src))
-        target.append((rows_dst, cols_dst))
-        valid[a, rows_src, cols_src] = True
-        next_index[flat[rows_src, cols_src].ravel(), a] = flat[rows_dst, cols_dst].ravel()
+        offset = int(dr) * width + int(dc)
+        lo = max(0, -offset)
+        hi = max(lo, size - max(0, offset))             # empty on a grid too small for the move
+        source.append(slice(lo, hi))
+        target.append(slice(lo + offset, hi + offset))
+        wrap.append(None if dc == 0 else slice(width - 1 if dc > 0 else 0, size, width))
+        inside = (rows + dr >= 0) & (rows + dr < height) & (cols + dc >= 0) & (cols + dc < width)
+        valid[a] = inside.reshape(height, width)
+        next_index[inside, a] = np.flatnonzero(inside) + offset
     valid.setflags(write=False)
     next_index.setflags(write=False)
-    return ShiftMaps(tuple(source), tuple(target), valid, next_index)
+    return ShiftMaps(tuple(source), tuple(target), tuple(wrap), valid, next_index)
 
 
 def action_of_step(delta) -> np.ndarray:
@@ -133,6 +141,10 @@ def check_policy(policy, where: str, horizon: int):
                          f"(max deviation {np.nanmax(np.abs(total - 1.0)) if np.isfinite(total).any() else 'NaN'})")
     if used.min() < 0:
         raise ValueError(f"{where}: policy has negative entries (min {used.min():.3g})")
+    invalid = ~shift_maps(policy.shape[-2], policy.shape[-1]).valid
+    if np.any(used[..., invalid] != 0):
+        raise ValueError(f"{where}: policy gives probability to moves that leave the grid "
+                         f"(they must be exactly 0, as soft_value_iteration returns them)")
     return policy, time_dependent
 
 

@@ -16,14 +16,33 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mdp import END, check_count, check_policy, check_start, shift_maps
+from .mdp import END, N_ACTIONS, check_count, check_policy, check_start, shift_maps
 
 
 def _move_cdf(policy_t) -> np.ndarray:
-    """(B, 9, H, W) policy -> (B * H * W, 8) cumulative probabilities of the 8 moves, row = b*H*W + cell."""
+    """(B, 9, H, W) policy -> (B * H * W, 8) cumulative probabilities of the 8 moves, row = b*H*W + cell.
+
+    Accumulated move by move (``F_k = F_{k-1} + pi(k | s)``, exact: a zero-probability move gives
+    ``F_k == F_{k-1}``) straight into the row-major layout the per-step gather reads; this is several
+    times faster than ``np.cumsum`` over a short axis.
+    """
     batch, _, height, width = policy_t.shape
-    moves = policy_t[:, :END].reshape(batch, END, height * width).transpose(0, 2, 1)   # B, HW, 8
-    return np.cumsum(moves, axis=2).reshape(batch * height * width, END)
+    moves = policy_t.reshape(batch, N_ACTIONS, height * width)
+    cdf = np.empty((batch, height * width, END))
+    cdf[:, :, 0] = moves[:, 0]
+    for k in range(1, END):                                                 # the 8 moves, not cells
+        np.add(cdf[:, :, k - 1], moves[:, k], out=cdf[:, :, k])
+    return cdf.reshape(batch * height * width, END)
+
+
+def _count_true_per_row(flags) -> np.ndarray:
+    """(N, 8) bool -> (N,) int64 number of True per row, by viewing each row as one 64-bit word.
+
+    Every byte is 0 or 1; multiplying by 0x0101010101010101 adds all eight bytes into the top byte
+    (no carries: the sum is <= 8). ~50x faster than ``flags.sum(axis=1)`` on short rows.
+    """
+    words = np.ascontiguousarray(flags).view(np.uint64).reshape(-1)
+    return ((words * np.uint64(0x0101010101010101)) >> np.uint64(56)).astype(np.int64)
 
 
 def sample_plans(policy, start, horizon, n_samples, rng):
@@ -50,13 +69,14 @@ def sample_plans(policy, start, horizon, n_samples, rng):
     policy, time_dependent = check_policy(policy, where, horizon)
     batch, height, width = policy.shape[-4], policy.shape[-2], policy.shape[-1]
     start = check_start(start, batch, (height, width), where)
-    next_index = shift_maps(height, width).next_index                      # HW, 9
+    next_index = shift_maps(height, width).next_index.ravel()              # HW*9: [s * 9 + a] -> T(s, a)
+    cell_table = np.stack(np.divmod(np.arange(height * width), width), axis=1)   # HW, 2: flat -> (row, col)
 
     n_plans = batch * n_samples
     row_offset = np.repeat(np.arange(batch) * (height * width), n_samples)  # N: first cdf row of b
     state = np.repeat(start[:, 0] * width + start[:, 1], n_samples)          # N flat cells
-    plan = np.empty((horizon, n_plans), dtype=np.int64)
-    plan[0] = state
+    plan = np.empty((n_plans, horizon), dtype=np.int64)
+    plan[:, 0] = state
     lengths = np.ones(n_plans, dtype=np.int64)
     ended = np.zeros(n_plans, dtype=bool)
     cdf = None if time_dependent else _move_cdf(policy)
@@ -64,12 +84,13 @@ def sample_plans(policy, start, horizon, n_samples, rng):
         if time_dependent:
             cdf = _move_cdf(policy[t])
         u = rng.random((batch, n_samples)).reshape(n_plans)
-        action = (cdf[row_offset + state] <= u[:, None]).sum(axis=1)      # N in [0, 8]; 8 = END
-        action[ended] = END
+        rows = np.take(cdf, row_offset + state, axis=0)                     # N, 8: F_k at each plan's state
+        action = _count_true_per_row(rows <= u[:, None])                    # N in [0, 8]; 8 = END
+        action = np.where(ended, END, action)                               # an ended plan stays ended
         ended |= action == END
-        state = next_index[state, action]                                   # END -> same cell
+        state = np.take(next_index, state * N_ACTIONS + action)             # END -> same cell
         lengths += ~ended
-        plan[t + 1] = state
+        plan[:, t + 1] = state
 
-    rows, cols = np.divmod(plan.T.reshape(batch, n_samples, horizon), width)
-    return np.stack([rows, cols], axis=-1), lengths.reshape(batch, n_samples)
+    cells = np.take(cell_table, plan, axis=0)                               # N, horizon, 2
+    return cells.reshape(batch, n_samples, horizon, 2), lengths.reshape(batch, n_samples)

@@ -19,37 +19,49 @@ Why these are the MaxEnt gradients: with the time-dependent policy and ``horizon
 ``dV_T(s_1)/dR_goal(s) = P(plan ends at s) = goal_svf(s)``, so ``-d log P(demo)/dR = svf - mu_D``
 (Eq. (3), sign for descent). ``maxent_nll`` uses exactly this.
 
-Shifting the moving mass is ``d_next[target] += flow[source]`` with the slices of ``mdp.shift_maps``.
+Shifting the moving mass is ``d_next[:, target] += flow[:, a, source]`` with the flat slabs of
+``mdp.shift_maps``; the slab's sideways-wrapping column adds exact zeros because the policy of a move
+that leaves the grid is exactly 0 (``expected_svf`` checks this).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .mdp import END, check_count, check_policy, check_start, shift_maps
+from .mdp import END, N_ACTIONS, check_count, check_policy, check_start, shift_maps
 
 
 def _expected_svf(policy, time_dependent, start, horizon):
-    """Unchecked core of ``expected_svf`` (inputs already validated)."""
+    """Unchecked core of ``expected_svf`` (inputs already validated), on the flat layout (B, H*W).
+
+    Stationary shortcut: ``pi`` does not depend on t, so ``svf = (sum_{t<horizon-1} D_t) (1 - pi(END))``
+    and ``goal_svf = (sum_{t<horizon-1} D_t) pi(END) + D_{horizon-1}``: the loop only pushes mass.
+    """
     batch, height, width = policy.shape[-4], policy.shape[-2], policy.shape[-1]
+    size = height * width
     maps = shift_maps(height, width)
-    batch_index = np.arange(batch)
-    svf = np.zeros((batch, height, width))
-    goal_svf = np.zeros((batch, height, width))
-    mass = np.zeros((batch, height, width))               # D_t
-    mass[batch_index, start[:, 0], start[:, 1]] = 1.0
-    flow = np.empty((batch, 8, height, width))            # D_t(s) pi_t(a | s) for the 8 moves
-    for t in range(horizon):
-        if t == horizon - 1:                              # the plan is full: forced END
-            goal_svf += mass
-            break
-        pi = policy[t] if time_dependent else policy      # B,9,H,W
-        np.multiply(mass[:, None], pi[:, :END], out=flow)
-        goal_svf += mass * pi[:, END]
-        svf += flow.sum(axis=1)
+    policy = policy.reshape(policy.shape[:-2] + (size,))                # [T,] B, 9, HW (a view)
+    svf = np.zeros((batch, size))
+    goal_svf = np.zeros((batch, size))
+    moving_total = np.zeros((batch, size))                              # sum_t D_t (stationary)
+    mass = np.zeros((batch, size))                                      # D_t
+    mass[np.arange(batch), start[:, 0] * width + start[:, 1]] = 1.0
+    flow = np.empty((batch, N_ACTIONS, size))                           # D_t(s) pi_t(a | s)
+    for t in range(horizon - 1):
+        pi = policy[t] if time_dependent else policy                    # B, 9, HW
+        np.multiply(mass[:, None], pi, out=flow)
+        if time_dependent:
+            goal_svf += flow[:, END]
+            svf += mass - flow[:, END]
+        else:
+            moving_total += mass
         mass.fill(0.0)
-        for a, (src, dst) in enumerate(zip(maps.source, maps.target)):   # 8 moves
-            mass[:, dst[0], dst[1]] += flow[:, a, src[0], src[1]]
-    return svf, goal_svf
+        for a, (src, dst) in enumerate(zip(maps.source, maps.target)):  # 8 moves; the wrapping
+            np.add(mass[:, dst], flow[:, a, src], out=mass[:, dst])     # column carries exact zeros
+    if not time_dependent:
+        svf = moving_total * policy[:, :END].sum(axis=1)
+        goal_svf = moving_total * policy[:, END]
+    goal_svf += mass                                                    # the plan is full: forced END
+    return svf.reshape(batch, height, width), goal_svf.reshape(batch, height, width)
 
 
 def expected_svf(policy, start, horizon):

@@ -52,25 +52,32 @@ class SoftValueIteration(NamedTuple):
 
 
 def _bellman_backup(reward, v_next, q_out, maps) -> None:
-    """Write ``Q(s, a) = R(s) + V(T(s, a))`` for the 8 moves into ``q_out`` (B, 9, H, W), in place.
+    """Write ``Q(s, a) = R(s) + V(T(s, a))`` for the 8 moves into ``q_out``, in place.
 
-    Cells whose move leaves the grid are not touched: they must hold ``-inf`` already.
+    Flat layout: reward, v_next (B, H*W); q_out (B, 9, H*W). One contiguous slab add per move, then
+    the sideways-wrapping column is reset to ``-inf`` (``mdp.ShiftMaps``); cells whose move leaves
+    through the top / bottom are outside the slab and must hold ``-inf`` already.
     """
-    for a, (src, dst) in enumerate(zip(maps.source, maps.target)):   # 8 moves
-        np.add(reward[:, src[0], src[1]], v_next[:, dst[0], dst[1]], out=q_out[:, a, src[0], src[1]])
+    for a, (src, dst, wrap) in enumerate(zip(maps.source, maps.target, maps.wrap)):   # 8 moves
+        np.add(reward[:, src], v_next[:, dst], out=q_out[:, a, src])
+        if wrap is not None:
+            q_out[:, a, wrap] = -np.inf
 
 
-def _soft_max_over_actions(q, policy_out):
-    """``V = logsumexp_a Q`` (max-shifted) and ``pi = exp(Q - V)`` written into ``policy_out``.
+def _soft_max_over_actions(q, exp_out, normalise=True):
+    """``V = logsumexp_a Q`` (max-shifted); ``exp_out`` receives ``pi = exp(Q - V)``.
 
-    q: (B, 9, H, W) with a finite END entry everywhere. Returns V (B, H, W).
+    q: (B, 9, H*W) with a finite END entry everywhere. Returns V (B, H*W). With ``normalise=False``
+    ``exp_out`` holds the unnormalised ``exp(Q - max_a Q)`` (the stationary sweeps before the last
+    need only V).
     """
-    q_max = q.max(axis=1)                                           # B,H,W (finite: END is finite)
-    np.subtract(q, q_max[:, None], out=policy_out)
-    np.exp(policy_out, out=policy_out)                              # exp(Q - max) in (0, 1], 0 for -inf
-    total = policy_out.sum(axis=1)                                  # B,H,W, >= 1
-    policy_out /= total[:, None]
-    return q_max + np.log(total)
+    q_max = q.max(axis=1, keepdims=True)                              # B,1,HW (finite: END is finite)
+    np.subtract(q, q_max, out=exp_out)
+    np.exp(exp_out, out=exp_out)                                      # exp(Q - max) in (0, 1], 0 for -inf
+    total = exp_out.sum(axis=1, keepdims=True)                        # B,1,HW, >= 1
+    if normalise:
+        exp_out /= total
+    return (q_max + np.log(total))[:, 0]
 
 
 def soft_value_iteration(reward, goal_reward, n_iters, *, time_dependent=False) -> SoftValueIteration:
@@ -96,9 +103,13 @@ def soft_value_iteration(reward, goal_reward, n_iters, *, time_dependent=False) 
     batch, height, width = reward.shape
     maps = shift_maps(height, width)
 
+    # work on the flat layout (B, [9,] H*W); reshape views are returned
+    reward = reward.reshape(batch, height * width)
+    goal_reward = goal_reward.reshape(batch, height * width)
+    shape = (batch, N_ACTIONS, height, width)
     if time_dependent:
-        q = np.full((n_iters, batch, N_ACTIONS, height, width), -np.inf)
-        v = np.empty((n_iters, batch, height, width))
+        q = np.full((n_iters, batch, N_ACTIONS, height * width), -np.inf)
+        v = np.empty((n_iters, batch, height * width))
         policy = np.empty_like(q)
         q[:, :, END] = goal_reward
         v[-1] = goal_reward                        # last decision: only END is possible
@@ -107,14 +118,15 @@ def soft_value_iteration(reward, goal_reward, n_iters, *, time_dependent=False) 
         for t in range(n_iters - 2, -1, -1):       # backwards in time: Q_t from V_{t+1}
             _bellman_backup(reward, v[t + 1], q[t], maps)
             v[t] = _soft_max_over_actions(q[t], policy[t])
-        return SoftValueIteration(q, v, policy)
+        return SoftValueIteration(q.reshape((n_iters,) + shape), v.reshape(n_iters, batch, height, width),
+                                  policy.reshape((n_iters,) + shape))
 
-    q = np.full((batch, N_ACTIONS, height, width), -np.inf)
+    q = np.full((batch, N_ACTIONS, height * width), -np.inf)
     q[:, END] = goal_reward
     policy = np.empty_like(q)
     v = None                                       # V = -inf: the first sweep leaves every move at -inf
-    for _ in range(n_iters):
+    for i in range(n_iters):
         if v is not None:
             _bellman_backup(reward, v, q, maps)
-        v = _soft_max_over_actions(q, policy)
-    return SoftValueIteration(q, v, policy)
+        v = _soft_max_over_actions(q, policy, normalise=(i == n_iters - 1))
+    return SoftValueIteration(q.reshape(shape), v.reshape(batch, height, width), policy.reshape(shape))

@@ -1,0 +1,251 @@
+"""Benchmark: the MaxEnt IRL inner loop in NumPy (goirl_ref.irl) vs the same algorithm in torch.
+
+Value iteration + expected SVF + plan sampling at the paper's sizes (Sec. 4.1): B = 16 scenarios,
+a 25 x 25 grid, n_iters = horizon = 25, L = 600 plans per scenario. The torch side is the same
+algorithm written with torch ops (CPU, float64, inference mode, torch's default thread count): the
+transition as flat slab adds into a preallocated Q (``shift_maps``), a max-shifted log-sum-exp over the
+9 actions, the forward SVF with the same slabs, inverse-CDF sampling with one uniform draw per plan and
+step (torch's own ``cumsum`` / ``index_select`` / compare-and-sum, its fastest spelling).
+Both sides run in the same process, interleaved (the order rotates every repetition), torch once with
+1 thread and once with its default thread count; the median is reported and the ratio is taken
+against the faster torch setting.
+
+    pip install -e . && python benchmarks/bench_irl.py [--reps 9] [--time-dependent]
+
+Prints the NumPy / torch time ratio per part and in total and writes benchmarks/results/bench_irl.json.
+"""
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from goirl_ref.irl import END, MOVES, expected_svf, sample_plans, shift_maps, soft_value_iteration
+
+RESULTS = Path(__file__).resolve().parent / "results" / "bench_irl.json"
+
+
+# ---------------------------------------------------------------------------------------------
+# the torch twin (same algorithm as goirl_ref.irl, written with torch ops)
+# ---------------------------------------------------------------------------------------------
+
+def make_torch_side(torch):
+    maps_cache = {}
+
+    def maps_for(height, width):
+        if (height, width) not in maps_cache:
+            maps = shift_maps(height, width)
+            maps_cache[(height, width)] = (maps.source, maps.target, maps.wrap,
+                                           torch.from_numpy(maps.next_index.copy()))
+        return maps_cache[(height, width)]
+
+    def soft_max_over_actions(q, exp_out, normalise=True):
+        q_max = q.amax(dim=1, keepdim=True)
+        torch.sub(q, q_max, out=exp_out)
+        exp_out.exp_()
+        total = exp_out.sum(dim=1, keepdim=True)
+        if normalise:
+            exp_out.div_(total)
+        return (q_max + total.log())[:, 0]
+
+    def value_iteration(reward, goal_reward, n_iters, time_dependent):
+        batch, height, width = reward.shape
+        size = height * width
+        source, target, wrap, _ = maps_for(height, width)
+        reward = reward.reshape(batch, size)
+        goal_reward = goal_reward.reshape(batch, size)
+
+        def backup(v_next, q_out):
+            for a, (src, dst, wr) in enumerate(zip(source, target, wrap)):
+                torch.add(reward[:, src], v_next[:, dst], out=q_out[:, a, src])
+                if wr is not None:
+                    q_out[:, a, wr] = -float("inf")
+
+        if time_dependent:
+            q = torch.full((n_iters, batch, 9, size), -float("inf"), dtype=torch.float64)
+            v = torch.empty((n_iters, batch, size), dtype=torch.float64)
+            policy = torch.empty_like(q)
+            q[:, :, END] = goal_reward
+            v[-1] = goal_reward
+            policy[-1] = 0.0
+            policy[-1, :, END] = 1.0
+            for t in range(n_iters - 2, -1, -1):
+                backup(v[t + 1], q[t])
+                v[t] = soft_max_over_actions(q[t], policy[t])
+            shape = (n_iters, batch, 9, height, width)
+            return q.reshape(shape), v.reshape(n_iters, batch, height, width), policy.reshape(shape)
+        q = torch.full((batch, 9, size), -float("inf"), dtype=torch.float64)
+        q[:, END] = goal_reward
+        policy = torch.empty_like(q)
+        v = None
+        for i in range(n_iters):
+            if v is not None:
+                backup(v, q)
+            v = soft_max_over_actions(q, policy, normalise=(i == n_iters - 1))
+        shape = (batch, 9, height, width)
+        return q.reshape(shape), v.reshape(batch, height, width), policy.reshape(shape)
+
+    def svf(policy, start, horizon):
+        time_dependent = policy.dim() == 5
+        batch, height, width = policy.shape[-4], policy.shape[-2], policy.shape[-1]
+        size = height * width
+        source, target, _, _ = maps_for(height, width)
+        policy = policy.reshape(policy.shape[:-2] + (size,))
+        visits = torch.zeros((batch, size), dtype=torch.float64)
+        goal_visits = torch.zeros_like(visits)
+        mass = torch.zeros_like(visits)
+        mass[torch.arange(batch), start[:, 0] * width + start[:, 1]] = 1.0
+        flow = torch.empty((batch, 8, size), dtype=torch.float64)
+        for t in range(horizon):
+            if t == horizon - 1:
+                goal_visits += mass
+                break
+            pi = policy[t] if time_dependent else policy
+            torch.mul(mass[:, None], pi[:, :END], out=flow)
+            goal_visits += mass * pi[:, END]
+            visits += flow.sum(dim=1)
+            mass.zero_()
+            for a, (src, dst) in enumerate(zip(source, target)):
+                mass[:, dst] += flow[:, a, src]
+        return visits.reshape(batch, height, width), goal_visits.reshape(batch, height, width)
+
+    def move_cdf(policy_t):
+        batch, _, height, width = policy_t.shape
+        moves = policy_t[:, :END].reshape(batch, END, height * width).transpose(1, 2)
+        return torch.cumsum(moves, dim=2).reshape(batch * height * width, END)
+
+    def sample(policy, start, horizon, n_samples, generator):
+        time_dependent = policy.dim() == 5
+        batch, height, width = policy.shape[-4], policy.shape[-2], policy.shape[-1]
+        _, _, _, next_index = maps_for(height, width)
+        n_plans = batch * n_samples
+        row_offset = torch.repeat_interleave(torch.arange(batch) * (height * width), n_samples)
+        state = torch.repeat_interleave(start[:, 0] * width + start[:, 1], n_samples)
+        plan = torch.empty((horizon, n_plans), dtype=torch.int64)
+        plan[0] = state
+        lengths = torch.ones(n_plans, dtype=torch.int64)
+        ended = torch.zeros(n_plans, dtype=torch.bool)
+        cdf = None if time_dependent else move_cdf(policy)
+        for t in range(horizon - 1):
+            if time_dependent:
+                cdf = move_cdf(policy[t])
+            u = torch.rand(n_plans, generator=generator, dtype=torch.float64)
+            action = (cdf.index_select(0, row_offset + state) <= u[:, None]).sum(dim=1)
+            action[ended] = END
+            ended |= action == END
+            state = next_index[state, action]
+            lengths += ~ended
+            plan[t + 1] = state
+        plan = plan.T.reshape(batch, n_samples, horizon)
+        return torch.stack([plan // width, plan % width], dim=-1), lengths.reshape(batch, n_samples)
+
+    return value_iteration, svf, sample
+
+
+# ---------------------------------------------------------------------------------------------
+
+def timed(fn, *args):
+    t0 = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t0
+
+
+def run(reps=9, batch=16, size=25, horizon=25, n_samples=600, time_dependent=False, seed=0):
+    """Time the three parts on both sides; returns the JSON-able result dict."""
+    import torch
+
+    rng = np.random.default_rng(seed)
+    reward = -3.0 * rng.random((batch, size, size))     # logsigmoid-style rewards (<= 0)
+    goal_reward = -1.0 * rng.random((batch, size, size))
+    start = np.full((batch, 2), size // 2, dtype=np.int64)
+    t_reward, t_goal, t_start = torch.from_numpy(reward), torch.from_numpy(goal_reward), torch.from_numpy(start)
+    t_vi, t_svf, t_sample = make_torch_side(torch)
+    generator = torch.Generator().manual_seed(seed)
+    default_threads = torch.get_num_threads()
+
+    # the two sides compute the same policy and SVF
+    with torch.inference_mode():
+        vi = soft_value_iteration(reward, goal_reward, horizon, time_dependent=time_dependent)
+        _, _, t_policy = t_vi(t_reward, t_goal, horizon, time_dependent)
+        np.testing.assert_allclose(vi.policy, t_policy.numpy(), rtol=1e-12, atol=1e-300)
+        svf = expected_svf(vi.policy, start, horizon)
+        t_svf_out = t_svf(t_policy, t_start, horizon)
+        np.testing.assert_allclose(svf[0], t_svf_out[0].numpy(), rtol=1e-10, atol=1e-14)
+
+    def numpy_side():
+        vi, a = timed(lambda: soft_value_iteration(reward, goal_reward, horizon, time_dependent=time_dependent))
+        _, b = timed(expected_svf, vi.policy, start, horizon)
+        _, c = timed(sample_plans, vi.policy, start, horizon, n_samples, rng)
+        return a, b, c
+
+    def torch_side(threads):
+        def side():
+            torch.set_num_threads(threads)
+            (_, _, policy), a = timed(t_vi, t_reward, t_goal, horizon, time_dependent)
+            _, b = timed(t_svf, policy, t_start, horizon)
+            _, c = timed(t_sample, policy, t_start, horizon, n_samples, generator)
+            return a, b, c
+        return side
+
+    sides = {"numpy": numpy_side, "torch_1_thread": torch_side(1)}
+    if default_threads > 1:
+        sides[f"torch_{default_threads}_threads"] = torch_side(default_threads)
+    parts = ("value_iteration", "svf", "sampling")
+    times = {name: [] for name in sides}
+    with torch.inference_mode():
+        for rep in range(reps + 1):                      # the first repetition is a warm-up
+            names = list(sides)
+            for name in names[rep % len(names):] + names[:rep % len(names)]:   # rotate the order
+                times[name].append(sides[name]())
+    torch.set_num_threads(default_threads)
+
+    result = {"setting": {"batch": batch, "grid": [size, size], "n_iters": horizon, "horizon": horizon,
+                          "n_samples": n_samples, "time_dependent": time_dependent, "reps": reps,
+                          "dtype": "float64", "statistic": "median wall time over reps (after 1 warm-up)"},
+              "machine": {"python": platform.python_version(), "numpy": np.__version__,
+                          "torch": torch.__version__, "torch_default_threads": default_threads,
+                          "cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+                          "load_average_1min": os.getloadavg()[0]},
+              "median_ms": {}}
+    for name, rows in times.items():
+        rows = np.array(rows[1:]) * 1e3                                     # reps, 3 parts
+        result["median_ms"][name] = {**{p: float(np.median(rows[:, i])) for i, p in enumerate(parts)},
+                                     "total": float(np.median(rows.sum(axis=1)))}
+    # the ratio is taken against the faster torch configuration (by total)
+    torch_names = [n for n in times if n != "numpy"]
+    best = min(torch_names, key=lambda n: result["median_ms"][n]["total"])
+    result["torch_reference"] = best
+    result["ratio_numpy_over_torch"] = {p: result["median_ms"]["numpy"][p] / result["median_ms"][best][p]
+                                        for p in parts + ("total",)}
+    return result
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reps", type=int, default=9)
+    parser.add_argument("--time-dependent", action="store_true", help="also time the exact finite-horizon variant")
+    args = parser.parse_args()
+    results = {"stationary": run(reps=args.reps)}
+    if args.time_dependent:
+        results["time_dependent"] = run(reps=args.reps, time_dependent=True)
+    for name, result in results.items():
+        setting = result["setting"]
+        print(f"{name}: B={setting['batch']}, {setting['grid'][0]}x{setting['grid'][1]}, "
+              f"n_iters = horizon = {setting['horizon']}, L={setting['n_samples']}, median of {setting['reps']}")
+        sides = list(result["median_ms"])
+        print("  " + f"{'part':16s}" + "".join(f"{s + ' ms':>22s}" for s in sides)
+              + f"{'numpy/torch':>14s}")
+        for p, ratio in result["ratio_numpy_over_torch"].items():
+            print("  " + f"{p:16s}" + "".join(f"{result['median_ms'][s][p]:22.2f}" for s in sides)
+                  + f"{ratio:14.2f}")
+        print(f"  ratio against {result['torch_reference']} (the faster torch setting)")
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
