@@ -41,7 +41,6 @@ from goirl_ref import viz
 from goirl_ref.scene import synthetic
 from goirl_ref.scene.preprocess import PreprocessConfig, benchmark_preprocess, preprocess
 from goirl_ref.scene.scenario import block
-from goirl_ref.scene.traffic import scenarios_on_map
 
 FAST = os.environ.get("GOIRL_FAST") == "1"
 plt.rcParams["figure.dpi"] = 72          # keeps the committed notebook small
@@ -52,20 +51,12 @@ rng = np.random.default_rng(2)
 #
 # Every family has randomised geometry (lane counts, widths, arm angles, curvature), a lane graph in
 # the Argoverse 2 vocabulary and drivable-area polygons (`synthetic.make_map`). The traffic model
-# (`traffic.scenarios_on_map`) then drives on it and one vehicle becomes the focal agent: orange-red its 2 s history, magenta its 3 s ground truth, blue-grey the
-# other agents.
+# (`scene/traffic.py`) then drives on it and one vehicle becomes the focal agent;
+# `synthetic.make_scenario(rng, layout=...)` does both. Orange-red: the focal agent's 2 s history,
+# magenta: its 3 s ground truth, blue-grey: the other agents.
 
 # %%
-def synthetic_scene(layout, rng, tries=5):
-    """A map of family ``layout`` with simulated traffic, recorded around one focal vehicle."""
-    for _ in range(tries):            # a run can end with no vehicle that qualifies as focal
-        found = scenarios_on_map(synthetic.make_map(rng, layout), rng, n_observed=20, n_future=30)
-        if found:
-            return found[0]
-    raise RuntimeError(f"no focal vehicle in {tries} runs on {layout}")
-
-
-scenes = {layout: synthetic_scene(layout, rng) for layout in synthetic.LAYOUTS}
+scenes = {layout: synthetic.make_scenario(rng, layout=layout) for layout in synthetic.LAYOUTS}
 fig, axes = plt.subplots(2, 3, figsize=(15, 10))
 for ax, (layout, scenario) in zip(axes.ravel(), scenes.items()):
     viz.plot_scenario(scenario, ax=ax, title=f"{layout}: {len(scenario.map.lanes)} lanes, "
@@ -78,12 +69,16 @@ for layout, scenario in scenes.items():
 # %% [markdown]
 # ## 2. The traffic model at work
 #
-# The same crossing at a few time steps: vehicles follow lane-graph routes (route choice at the
-# junction), keep their distance (IDM), slow down for curves and change lanes. The line behind each
-# agent is its track so far.
+# A crossing at a few time steps, recorded around a focal vehicle that turns at the junction:
+# vehicles follow lane-graph routes (route choice at the junction), keep their distance (IDM), slow
+# down for curves and change lanes. Agents appear and disappear as they enter and leave the view
+# radius around the focal agent. The line behind each agent is its track so far.
 
 # %%
-crossing = scenes["crossing"]
+candidates = synthetic.make_scenarios(rng, 8, layout="crossing", with_info=True)
+crossing, info = next(((s, i) for s, i in candidates if i.junction and i.maneuver in ("left", "right")),
+                      candidates[0])
+print("focal manoeuvre:", info.maneuver, "| enters the junction:", info.junction)
 steps = np.linspace(0, crossing.n_steps - 1, 4).astype(int)
 fig, axes = plt.subplots(1, 4, figsize=(20, 5))
 for ax, step in zip(axes, steps):
@@ -120,17 +115,18 @@ else:
 # ## 4. A barricade (paper Fig. 1)
 #
 # `block(scenario, polygon)` returns a new scenario with the polygon marked undrivable. We put a
-# 6 m x 8 m barricade across the focal agent's ground-truth path, 12 m ahead of it: preprocessing
-# drops the DA nodes inside, so a model that reads the drivable area has to route around it.
+# 6 m x 8 m barricade across the turning focal agent's ground-truth path, 60 % of the way along it:
+# preprocessing drops the DA nodes inside, so a model that reads the drivable area has to route
+# around it.
 # (`goirl_ref.scene.barricade.arm_barricade` instead blocks the whole junction arm the ground truth
 # enters, when it has one.)
 
 # %%
-scenario = scenes["crossing"]
+scenario = crossing
 f, present = scenario.focal_index, scenario.n_observed - 1
 future = scenario.positions[f, present:][scenario.valid[f, present:]]
 ahead = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(future, axis=0).T))])
-i = min(int(np.searchsorted(ahead, 12.0)), len(future) - 2)
+i = min(int(np.searchsorted(ahead, 0.6 * ahead[-1])), len(future) - 2)
 centre = future[i]
 direction = (future[i + 1] - future[max(i - 1, 0)]) / np.hypot(*(future[i + 1] - future[max(i - 1, 0)]))
 normal = np.array([-direction[1], direction[0]])
