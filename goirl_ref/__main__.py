@@ -31,7 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train stage 1 (encoders + reward, MaxEnt) or stage 2 (decoder)")
     _add_data_args(p)
-    p.add_argument("--stage", type=int, choices=(1, 2), required=True)
+    p.add_argument("--stage", choices=("1", "2", "bc"), required=True,
+                   help="1: encoders + reward head (MaxEnt); 2: decoder on the frozen stage 1; bc: the "
+                        "behaviour-cloning baseline (same encoder, regression head)")
     p.add_argument("--run", default="runs/default", help="run folder (checkpoints, logs); resumes if present")
     p.add_argument("--config", default="small", choices=("small", "paper"))
     p.add_argument("--steps", type=int, default=None)
@@ -40,6 +42,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ablation", default="full",
                    choices=("full", "no_refine", "no_bezier", "no_recurrent", "no_p_mcmc"),
                    help="stage 2 only: the switches of the paper's Table 4")
+
+    p = sub.add_parser("run", help="the scaled-down dataset run: stage 1, stage 2 for every ablation of "
+                                   "Table 4, BC, evaluation on test, the barricade experiment")
+    _add_data_args(p)
+    p.add_argument("--run", default="runs/dataset")
+    p.add_argument("--config", default="small", choices=("small", "paper"))
+    p.add_argument("--steps", type=int, default=None, help="steps of every training (default: RunSettings)")
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
 
     p = sub.add_parser("evaluate", help="metrics of GoIRL and the baselines: JSON + markdown + figures")
     _add_data_args(p)
@@ -58,15 +69,9 @@ def main(argv=None) -> int:
     if args.command == "generate":
         from goirl_ref.scene.dataset import generate_main
         return generate_main(args) or 0
-    if args.command == "train":
-        from goirl_ref.experiments import train_main
-        return train_main(args) or 0
-    if args.command == "evaluate":
-        from goirl_ref.experiments import evaluate_main
-        return evaluate_main(args) or 0
-    if args.command == "demo":
-        from goirl_ref.experiments import demo_main
-        return demo_main(args) or 0
+    if args.command in ("train", "evaluate", "demo", "run"):
+        from goirl_ref import commands
+        return getattr(commands, f"{args.command}_main")(args) or 0
     if args.command == "benchmark":
         import runpy
         from pathlib import Path

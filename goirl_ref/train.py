@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from goirl_ref.nn import load_npz, save_npz
+
 try:  # tqdm is a runtime dependency; keep the module importable without it for minimal installs
     from tqdm.auto import tqdm
 except ImportError:  # pragma: no cover
@@ -45,18 +47,6 @@ def epoch_order(n_items: int, step: int, batch_size: int, seed: int) -> np.ndarr
     return perm[slot * batch_size:(slot + 1) * batch_size]
 
 
-def _atomic_savez(path: Path, arrays: dict):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
 def _atomic_write_text(path: Path, text: str):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
@@ -70,7 +60,8 @@ def save_checkpoint(path, params: dict, optimizer, step: int, losses) -> None:
     arrays.update({f"optim.{k}": v for k, v in optimizer.state_dict().items()})
     arrays["step"] = np.asarray(step, dtype=np.int64)
     arrays["losses"] = np.asarray(losses, dtype=np.float64)
-    _atomic_savez(Path(path), arrays)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    save_npz(path, arrays)             # atomic: temp file + rename
 
 
 def load_checkpoint(path, params: dict, optimizer):
@@ -80,9 +71,8 @@ def load_checkpoint(path, params: dict, optimizer):
     match the parameters (missing key, wrong shape)."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
-            stored = {k: data[k] for k in data.files}
-    except Exception as exc:  # zipfile.BadZipFile, OSError, ValueError ...
+        stored = load_npz(path)
+    except ValueError as exc:
         raise ValueError(f"{path}: not a readable checkpoint ({exc})") from exc
     for key in ("step", "losses"):
         if key not in stored:

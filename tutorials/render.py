@@ -32,7 +32,9 @@ def execute(path: Path, timeout: int = CELL_TIMEOUT) -> nbformat.NotebookNode:
     """Read a py:percent tutorial, execute it with the ``python3`` kernel in its folder, return the notebook."""
     nb = jupytext.read(path)
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-    os.environ.setdefault("MPLBACKEND", "Agg")
+    # the kernel's default backend (inline) embeds the figures in the notebook; an inherited
+    # MPLBACKEND=Agg (as CI sets for the test run) would silently drop them
+    os.environ.pop("MPLBACKEND", None)
     # the kernel imports goirl_ref from this checkout even when it is not pip-installed
     root = str(HERE.parent)
     paths = os.environ.get("PYTHONPATH", "").split(os.pathsep)

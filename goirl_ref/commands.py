@@ -1,0 +1,145 @@
+"""What the command line runs: ``demo``, ``train``, ``evaluate`` and ``run`` (the dataset run).
+
+Each reads / writes a run folder (see ``experiments``) and prints where its files went. Training
+and evaluation pin BLAS to one thread: on this project's 2-core machines the small matrices of a
+NumPy reference run slower with more threads (measured: a GRU cell 0.46 ms single-threaded vs 6 ms
+with threads contending).
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from goirl_ref import experiments as ex
+from goirl_ref.model import ABLATIONS, GoIRLConfig
+
+DEMO_SETTINGS = ex.RunSettings(stage1_steps=40, stage2_steps=60, bc_steps=40, batch_size=4, validate_every=20,
+                               n_val=16, ablations=("full",))
+
+
+def _config_for(run_dir: Path, name: str = "small") -> GoIRLConfig:
+    """The run's config: read from ``<run>/config.json`` if present (resuming), else written there."""
+    path = run_dir / "config.json"
+    if path.exists():
+        return GoIRLConfig.from_json(path.read_text())
+    config = GoIRLConfig.named(name)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(config.to_json())
+    return config
+
+
+def _splits(args, config, names=("train", "val", "test"), limits=None):
+    out = {}
+    for split in names:
+        limit = None if limits is None else limits.get(split)
+        scenarios = ex.load_split(getattr(args, "data", None), split, getattr(args, "av2_dir", None), limit=limit)
+        scenes, kept, skipped = ex.prepare(scenarios, config)
+        if not scenes:
+            raise ValueError(f"split {split}: no usable scene (skipped: {skipped})")
+        if skipped:
+            print(f"{split}: kept {len(scenes)} of {len(scenarios)} scenes; skipped {skipped}")
+        out[split] = (scenes, kept)
+    return out
+
+
+def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
+    changes = {}
+    if getattr(args, "steps", None):
+        changes.update(stage1_steps=args.steps, stage2_steps=args.steps, bc_steps=args.steps)
+    if getattr(args, "batch_size", None):
+        changes["batch_size"] = args.batch_size
+    if getattr(args, "seed", None) is not None:
+        changes["seed"] = args.seed
+    return replace(base, **changes)
+
+
+def train_main(args) -> int:
+    run_dir = Path(args.run)
+    config = _config_for(run_dir, args.config)
+    settings = _settings(args, ex.RunSettings())
+    data = _splits(args, config, ("train", "val"))
+    (train, _), (val, _) = data["train"], data["val"]
+    with threadpool_limits(1):
+        if args.stage == "1":
+            ex.train_stage1(train, val, config, run_dir, settings)
+        elif args.stage == "2":
+            params1 = ex.load_best(run_dir / "stage1")
+            ex.train_stage2(params1, train, val, config, run_dir, settings, ablation=args.ablation)
+        else:
+            ex.train_bc(train, val, config, run_dir, settings)
+    print(f"trained stage {args.stage}: {run_dir}")
+    return 0
+
+
+def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True):
+    (train, _), (test, test_scenarios) = data["train"], data["test"]
+    t0 = time.time()
+    rows, preds = ex.evaluate_all(run_dir, config, train, test, settings, progress=progress)
+    barricade, examples = ex.barricade_experiment(run_dir, config, test_scenarios, test, settings)
+    meta = {"command": command, "n_train": len(train), "n_test": len(test), "seed": settings.seed,
+            "seconds": round(time.time() - t0, 1), "n_plans_eval": config.stage2.n_plans_eval}
+    result = ex.write_results(out_dir, rows, barricade, meta)
+    figures = ex.write_figures(out_dir, test, preds, examples)
+    print((Path(out_dir) / "results.md").read_text())
+    print("figures:", ", ".join(str(f) for f in figures))
+    return result
+
+
+def evaluate_main(args) -> int:
+    run_dir = Path(args.run)
+    config = _config_for(run_dir)
+    settings = _settings(args, ex.RunSettings())
+    data = _splits(args, config, ("train", args.split))
+    data["test"] = data[args.split]
+    with threadpool_limits(1):
+        _evaluate(run_dir, config, settings, data, args.out or run_dir / "results", " ".join(sys.argv))
+    return 0
+
+
+def run_main(args) -> int:
+    """The scaled-down dataset run: stage 1, stage 2 for every ablation, BC, evaluation, barricade."""
+    run_dir = Path(args.run)
+    config = _config_for(run_dir, args.config)
+    settings = _settings(args, ex.RunSettings())
+    t0 = time.time()
+    data = _splits(args, config)
+    (train, _), (val, _) = data["train"], data["val"]
+    print(f"preprocessed {sum(len(v[0]) for v in data.values())} scenes in {time.time() - t0:.0f} s")
+    with threadpool_limits(1):
+        params1 = ex.train_stage1(train, val, config, run_dir, settings)
+        cache = ex.stage1_cache(params1, train, config, progress=True)
+        val_cache = ex.stage1_cache(params1, val[:settings.n_val], config)
+        for ablation in settings.ablations:
+            ex.train_stage2(params1, train, val, config, run_dir, settings, ablation, cache, val_cache)
+        del cache
+        ex.train_bc(train, val, config, run_dir, settings)
+        _evaluate(run_dir, config, settings, data, run_dir / "results", " ".join(sys.argv))
+    print(f"dataset run finished in {(time.time() - t0) / 60:.1f} min: {run_dir}")
+    return 0
+
+
+def demo_main(args) -> int:
+    """Generate a small synthetic set, train both stages and BC briefly, evaluate, write figures."""
+    from goirl_ref.scene.dataset import generate_dataset
+    out = Path(args.out)
+    t0 = time.time()
+    data_dir = out / "data"
+    generate_dataset(data_dir, n_train=96, n_val=16, n_test=32, seed=args.seed, progress=False)
+    args.data, args.av2_dir = str(data_dir), None
+    config = _config_for(out, "small")
+    settings = replace(DEMO_SETTINGS, seed=args.seed)
+    data = _splits(args, config)
+    (train, _), (val, _) = data["train"], data["val"]
+    with threadpool_limits(1):
+        params1 = ex.train_stage1(train, val, config, out, settings)
+        ex.train_stage2(params1, train, val, config, out, settings, "full")
+        ex.train_bc(train, val, config, out, settings)
+        _evaluate(out, config, settings, data, out / "results", "python -m goirl_ref demo", progress=False)
+    print(f"demo finished in {time.time() - t0:.0f} s; results in {out / 'results'}")
+    return 0

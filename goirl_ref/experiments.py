@@ -1,0 +1,406 @@
+"""The paper's experiments in miniature: training both stages, baselines, ablations, the barricade.
+
+Everything a command of ``python -m goirl_ref`` runs lives here; ``model.py`` holds the maths.
+
+Run folder layout (all resumable: a rerun skips or continues what is there)::
+
+    <run>/config.json                 GoIRLConfig + run settings
+    <run>/stage1/                     checkpoint.npz, log.json, best.npz (picked by validation NLL)
+    <run>/stage2_<ablation>/          the same for each decoder variant (Table 4), best by val brier-minFDE6
+    <run>/bc/                         behaviour cloning, best by val brier-minFDE6
+    <run>/results/                    results.json, results.md, figures/*.png
+
+"Picked by validation": every ``validate_every`` steps the model is scored on the validation split and
+the best parameters so far are kept in ``best.npz``; the test split is only read by ``evaluate``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from goirl_ref import model, nn
+from goirl_ref.baselines import NearestNeighbour, constant_velocity, constant_velocity_multimodal
+from goirl_ref.encoder.stage1 import collate, stage1_loss, stage1_validation
+from goirl_ref.metrics import forecasting_metrics, metric_table, summarize
+from goirl_ref.scene.barricade import arm_barricade, mass_entering
+from goirl_ref.scene.preprocess import preprocess
+from goirl_ref.scene.scenario import block, load_scenario_npz
+from goirl_ref.train import epoch_order, train_loop
+
+try:
+    from tqdm.auto import tqdm
+except ImportError:  # pragma: no cover
+    def tqdm(x, **_):
+        return x
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """Sizes of a training run (the numbers the CLI's flags set)."""
+    stage1_steps: int = 250
+    stage2_steps: int = 300
+    bc_steps: int = 250
+    batch_size: int = 4
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    validate_every: int = 50
+    n_val: int = 64             # validation scenes used for model picking
+    seed: int = 0
+    ablations: tuple = tuple(model.ABLATIONS)
+
+
+# ------------------------------------------------------------------------------------------- data
+
+def load_split(data_dir=None, split="train", av2_dir=None, limit=None) -> list:
+    """Scenarios of one split: ``<data_dir>/<split>/*.npz`` (generated) or ``<av2_dir>/<split>/*/``
+    (real Argoverse 2 scenario folders). Raises ValueError when the folder is missing or empty."""
+    if av2_dir is not None:
+        from goirl_ref.scene.av2 import load_scenario
+        folder = Path(av2_dir) / split
+        items = sorted(p for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
+        reader = load_scenario
+    else:
+        folder = Path(data_dir) / split
+        items = sorted(folder.glob("*.npz")) if folder.is_dir() else []
+        reader = load_scenario_npz
+    if not items:
+        raise ValueError(f"load_split: no scenarios in {folder} (generate them with `python -m goirl_ref "
+                         f"generate --out {data_dir}` or pass --av2-dir)")
+    return [reader(p) for p in items[:limit]]
+
+
+def prepare(scenarios, config: model.GoIRLConfig):
+    """Preprocess scenarios; keep those with a fully observed future of t_f steps whose focal agent
+    is on the grid. Returns (scenes, kept scenarios, skipped: dict reason -> count)."""
+    scenes, kept, skipped = [], [], {}
+    t_f = config.stage2.t_f
+    for scenario in scenarios:
+        try:
+            scene = preprocess(scenario, config.preprocess)
+        except ValueError as exc:
+            reason = str(exc).split(":")[0][:60]
+            skipped[reason] = skipped.get(reason, 0) + 1
+            continue
+        if len(scene.focal_future_valid) < t_f or not np.all(scene.focal_future_valid[:t_f]):
+            skipped["future not fully observed"] = skipped.get("future not fully observed", 0) + 1
+            continue
+        scenes.append(scene)
+        kept.append(scenario)
+    return scenes, kept, skipped
+
+
+def _grids(scenes):
+    return scenes[0].coarse_grid, scenes[0].fine_grid
+
+
+def stage1_cache(params1, scenes, config, batch_size=8, progress=False) -> dict:
+    """Frozen stage-1 outputs for every scene, stacked: {key: (N, ...)} (``model.stage1_outputs``)."""
+    parts = []
+    for i in tqdm(range(0, len(scenes), batch_size), desc="stage-1 outputs", disable=not progress):
+        parts.append(model.stage1_outputs(params1, scenes[i:i + batch_size], config))
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _rows(cache: dict, idx) -> dict:
+    return {k: v[idx] for k, v in cache.items()}
+
+
+# --------------------------------------------------------------------------------------- training
+
+def _keep_best(run_dir: Path, params: dict, score: float, step: int) -> dict:
+    """Save ``params`` to best.npz when ``score`` beats the stored best (lower is better)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    meta_path = run_dir / "best.json"
+    best = json.loads(meta_path.read_text()) if meta_path.exists() else None
+    if best is None or score < best["score"]:
+        nn.save_npz(run_dir / "best.npz", params)
+        meta_path.write_text(json.dumps({"score": score, "step": step}))
+        return {"best": True}
+    return {"best": False}
+
+
+def load_best(run_dir) -> dict:
+    run_dir = Path(run_dir)
+    path = run_dir / "best.npz" if (run_dir / "best.npz").exists() else None
+    if path is None:
+        raise ValueError(f"{run_dir}: no best.npz (train this stage first)")
+    return nn.load_npz(path)
+
+
+def _optimizer(params, settings):
+    return nn.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
+
+
+def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, progress=True) -> dict:
+    run_dir = Path(run_dir) / "stage1"
+    params = model.init_goirl(np.random.default_rng([settings.seed, 1]), config)[0]
+    val_batches = [collate(val_scenes[i:i + 8]) for i in range(0, min(len(val_scenes), settings.n_val), 8)]
+    counter = {"step": len(log_steps(run_dir))}
+
+    def loss_and_grads(p, idx):
+        counter["step"] += 1
+        loss, grads, _ = stage1_loss(p, collate([scenes[i] for i in idx]), config.stage1)
+        return loss, grads
+
+    def validate(p):
+        report = stage1_validation(p, val_batches, config.stage1)
+        return {**report, **_keep_best(run_dir, p, report["nll"], counter["step"])}
+
+    train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed),
+               params, _optimizer(params, settings), settings.stage1_steps, run_dir,
+               validate=validate, validate_every=settings.validate_every, checkpoint_every=25,
+               config={"stage": 1, **asdict(settings)}, progress=progress, desc="stage 1")
+    return load_best(run_dir)
+
+
+def log_steps(run_dir: Path) -> list:
+    path = Path(run_dir) / "log.json"
+    return json.loads(path.read_text()).get("losses", []) if path.exists() else []
+
+
+def _val_metrics(pred, prob, gt) -> float:
+    return summarize(forecasting_metrics(pred, prob, gt, k=6))["brier_min_fde"]
+
+
+def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSettings, ablation="full",
+                 cache=None, val_cache=None, progress=True) -> dict:
+    cfg = config.with_ablation(ablation)
+    run_dir = Path(run_dir) / f"stage2_{ablation}"
+    params = model.init_goirl(np.random.default_rng([settings.seed, 2]), cfg)[1]
+    cache = stage1_cache(params1, scenes, cfg) if cache is None else cache
+    val_scenes = val_scenes[:settings.n_val]
+    val_cache = stage1_cache(params1, val_scenes, cfg) if val_cache is None else val_cache
+    gt, _ = model.focal_future(scenes, cfg.stage2.t_f)
+    val_gt, _ = model.focal_future(val_scenes, cfg.stage2.t_f)
+    grids = _grids(scenes)
+    counter = {"step": len(log_steps(run_dir))}
+
+    def loss_and_grads(p, idx):
+        rng = np.random.default_rng([settings.seed, 20, counter["step"]])    # plans depend on the step only
+        counter["step"] += 1
+        loss, _, grads = model.stage2_loss_and_grads(p, _rows(cache, idx), gt[idx], grids, cfg, rng)
+        return loss, grads
+
+    def validate(p):
+        pred, prob, _ = model.predict_from_stage1(p, val_cache, grids, cfg, np.random.default_rng(7),
+                                                  n_plans=min(cfg.stage2.n_plans_eval, 200))
+        score = _val_metrics(pred, prob, val_gt)
+        return {"brier_min_fde6": score, **_keep_best(run_dir, p, score, counter["step"])}
+
+    train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed + 2),
+               params, _optimizer(params, settings), settings.stage2_steps, run_dir,
+               validate=validate, validate_every=settings.validate_every, checkpoint_every=25,
+               config={"stage": 2, "ablation": ablation, **asdict(settings)}, progress=progress,
+               desc=f"stage 2 ({ablation})")
+    return load_best(run_dir)
+
+
+def train_bc(scenes, val_scenes, config, run_dir, settings: RunSettings, progress=True) -> dict:
+    run_dir = Path(run_dir) / "bc"
+    params = model.init_bc(np.random.default_rng([settings.seed, 3]), config)
+    val_scenes = val_scenes[:settings.n_val]
+    val_gt, _ = model.focal_future(val_scenes, config.stage2.t_f)
+    counter = {"step": len(log_steps(run_dir))}
+
+    def loss_and_grads(p, idx):
+        counter["step"] += 1
+        loss, _, grads = model.bc_loss_and_grads(p, [scenes[i] for i in idx], config)
+        return loss, grads
+
+    def validate(p):
+        pred, prob = bc_predict_all(p, val_scenes, config)
+        score = _val_metrics(pred, prob, val_gt)
+        return {"brier_min_fde6": score, **_keep_best(run_dir, p, score, counter["step"])}
+
+    train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed + 3),
+               params, _optimizer(params, settings), settings.bc_steps, run_dir,
+               validate=validate, validate_every=settings.validate_every, checkpoint_every=25,
+               config={"stage": "bc", **asdict(settings)}, progress=progress, desc="BC")
+    return load_best(run_dir)
+
+
+def bc_predict_all(params, scenes, config, batch_size=8):
+    out = [model.bc_predict(params, scenes[i:i + batch_size], config) for i in range(0, len(scenes), batch_size)]
+    return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
+
+
+def goirl_predict_all(params2, cache, scenes, config, seed=0, batch_size=8, n_plans=None, progress=False):
+    preds, probs = [], []
+    for i in tqdm(range(0, len(scenes), batch_size), desc="GoIRL predict", disable=not progress):
+        rng = np.random.default_rng([seed, i])
+        pred, prob, _ = model.predict_from_stage1(params2, _rows(cache, slice(i, i + batch_size)), _grids(scenes),
+                                                  config, rng, n_plans)
+        preds.append(pred)
+        probs.append(prob)
+    return np.concatenate(preds), np.concatenate(probs)
+
+
+# ------------------------------------------------------------------------------------- evaluation
+
+def _both_k(pred, prob, gt) -> dict:
+    return {"k6": summarize(forecasting_metrics(pred, prob, gt, k=6)),
+            "k1": summarize(forecasting_metrics(pred, prob, gt, k=1))}
+
+
+def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettings, progress=True):
+    """Metrics of every trained GoIRL variant, BC, nearest neighbour and constant velocity on the
+    test scenes. Returns (rows {method: {"k6": ..., "k1": ...}}, predictions {method: (pred, prob)})."""
+    run_dir = Path(run_dir)
+    t_f = config.stage2.t_f
+    gt, _ = model.focal_future(test_scenes, t_f)
+    hist = model.focal_history(test_scenes)
+    hist_valid = np.stack([s.agent_history_valid[0] for s in test_scenes])
+    rows, preds = {}, {}
+    params1 = load_best(run_dir / "stage1")
+    cache = stage1_cache(params1, test_scenes, config, progress=progress)
+    for ablation in settings.ablations:
+        folder = run_dir / f"stage2_{ablation}"
+        if not (folder / "best.npz").exists():
+            continue
+        cfg = config.with_ablation(ablation)
+        pred, prob = goirl_predict_all(load_best(folder), cache, test_scenes, cfg, seed=settings.seed,
+                                       progress=progress)
+        name = "GoIRL" if ablation == "full" else f"GoIRL ({ablation.replace('_', ' ')})"
+        rows[name], preds[name] = _both_k(pred, prob, gt), (pred, prob)
+    if (run_dir / "bc" / "best.npz").exists():
+        pred, prob = bc_predict_all(load_best(run_dir / "bc"), test_scenes, config)
+        rows["BC (same encoder)"], preds["BC (same encoder)"] = _both_k(pred, prob, gt), (pred, prob)
+    train_hist = model.focal_history(train_scenes)
+    train_valid = np.stack([s.agent_history_valid[0] for s in train_scenes])
+    train_fut, _ = model.focal_future(train_scenes, t_f)
+    knn = NearestNeighbour().fit(train_hist, train_fut, valid=train_valid)
+    pred, prob = knn.predict(hist, t_f, k=6, valid=hist_valid)
+    rows["nearest neighbour"], preds["nearest neighbour"] = _both_k(pred, prob, gt), (pred, prob)
+    pred, prob = constant_velocity_multimodal(hist, t_f, valid=hist_valid)
+    rows["constant velocity (K=6: speed x yaw rate)"] = _both_k(pred, prob, gt)
+    preds["constant velocity (K=6: speed x yaw rate)"] = (pred, prob)
+    pred, prob = constant_velocity(hist, t_f, valid=hist_valid)
+    rows["constant velocity (K=1)"], preds["constant velocity (K=1)"] = _both_k(pred, prob, gt), (pred, prob)
+    return rows, preds
+
+
+def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings: RunSettings, limit=60):
+    """Paper Fig. 1/5, App. C.1: block the junction arm each test ground truth enters, at test time.
+
+    For GoIRL and BC: the probability mass of predicted trajectories entering the blocked region,
+    before (original scene) and after blocking. Returns (summary dict, examples for figures)."""
+    run_dir = Path(run_dir)
+    chosen = []
+    for scenario, scene in zip(test_scenarios, test_scenes):
+        polygon = arm_barricade(scenario)
+        if polygon is not None:
+            chosen.append((scenario, scene, polygon))
+        if len(chosen) >= limit:
+            break
+    if not chosen:
+        return {"n_scenes": 0}, []
+    before = [c[1] for c in chosen]
+    blocked_scenarios = [block(c[0], c[2]) for c in chosen]
+    after = [preprocess(s, config.preprocess) for s in blocked_scenarios]
+    regions = [scene.to_agent_frame(c[2]) for scene, c in zip(before, chosen)]
+    removed = [len(b.da_nodes) - len(a.da_nodes) for b, a in zip(before, after)]
+    params1 = load_best(run_dir / "stage1")
+    out = {"n_scenes": len(chosen), "da_nodes_removed_mean": float(np.mean(removed))}
+    examples = {"regions": regions, "before": before, "after": after}
+    methods = {}
+    if (run_dir / "stage2_full" / "best.npz").exists():
+        params2 = load_best(run_dir / "stage2_full")
+
+        def goirl(scenes):
+            return goirl_predict_all(params2, stage1_cache(params1, scenes, config), scenes, config, seed=settings.seed)
+        methods["GoIRL"] = goirl
+    if (run_dir / "bc" / "best.npz").exists():
+        params_bc = load_best(run_dir / "bc")
+        methods["BC (same encoder)"] = lambda scenes: bc_predict_all(params_bc, scenes, config)
+    for name, fn in methods.items():
+        pb, qb = fn(before)
+        pa, qa = fn(after)
+        m_before = np.array([mass_entering(p, q, r) for p, q, r in zip(pb, qb, regions)])
+        m_after = np.array([mass_entering(p, q, r) for p, q, r in zip(pa, qa, regions)])
+        out[name] = {"mass_before": float(m_before.mean()), "mass_after": float(m_after.mean()),
+                     "relative_drop": float(1 - m_after.mean() / max(m_before.mean(), 1e-12))}
+        examples[name] = (pb, qb, pa, qa)
+    return out, examples
+
+
+# ---------------------------------------------------------------------------------------- reports
+
+def barricade_table(summary: dict) -> str:
+    lines = ["| method | mass entering the blocked arm, before | after | relative drop |", "|---|---|---|---|"]
+    for name in ("GoIRL", "BC (same encoder)"):
+        if name in summary:
+            r = summary[name]
+            lines.append(f"| {name} | {r['mass_before']:.3f} | {r['mass_after']:.3f} | {r['relative_drop']:.1%} |")
+    return "\n".join(lines) + f"\n\n{summary.get('n_scenes', 0)} test scenes whose ground truth enters a junction arm; " \
+        f"the barricade removes {summary.get('da_nodes_removed_mean', 0):.0f} drivable-area nodes on average.\n"
+
+
+def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4):
+    """PNG figures: prediction examples per method, and the barricade before/after for GoIRL and BC."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from goirl_ref import viz
+    fig_dir = Path(out_dir) / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    gt, _ = model.focal_future(test_scenes, preds[next(iter(preds))][0].shape[2])
+    methods = [m for m in preds if "K=1" not in m][:4]
+    fig, axes = plt.subplots(len(methods), n_examples, figsize=(3.2 * n_examples, 3.2 * len(methods)), squeeze=False)
+    for r, name in enumerate(methods):
+        pred, prob = preds[name]
+        for c in range(min(n_examples, len(test_scenes))):
+            ax = axes[r, c]
+            viz.plot_scene_inputs(test_scenes[c], ax=ax, show_agents=False, show_lanes=False)
+            viz.plot_predictions(pred[c], prob[c], ax=ax, history=test_scenes[c].agent_history[0],
+                                 ground_truth=gt[c], annotate=False, title=name if c == 0 else None)
+            ax.set_xlim(-30, 50)
+            ax.set_ylim(-40, 40)
+    fig.tight_layout()
+    path = fig_dir / "predictions.png"
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    written.append(path)
+    if barricade_examples and "GoIRL" in barricade_examples:
+        names = [n for n in ("GoIRL", "BC (same encoder)") if n in barricade_examples]
+        k = min(3, len(barricade_examples["regions"]))
+        fig, axes = plt.subplots(len(names), 2 * k, figsize=(3.0 * 2 * k, 3.2 * len(names)), squeeze=False)
+        for r, name in enumerate(names):
+            pb, qb, pa, qa = barricade_examples[name]
+            for j in range(k):
+                for col, (scene, p, q, tag) in enumerate(((barricade_examples["before"][j], pb[j], qb[j], "before"),
+                                                          (barricade_examples["after"][j], pa[j], qa[j], "blocked"))):
+                    ax = axes[r, 2 * j + col]
+                    viz.plot_scene_inputs(scene, ax=ax, show_agents=False, show_lanes=False)
+                    region = barricade_examples["regions"][j]
+                    ax.fill(*region.T, facecolor="none", edgecolor="red", hatch="//", lw=1.5, zorder=4)
+                    viz.plot_predictions(p, q, ax=ax, history=scene.agent_history[0], annotate=False,
+                                         title=f"{name}: {tag}")
+                    ax.set_xlim(-30, 50)
+                    ax.set_ylim(-40, 40)
+        fig.tight_layout()
+        path = fig_dir / "barricade.png"
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def write_results(out_dir, rows, barricade, meta) -> dict:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result = {"meta": meta, "metrics": rows, "barricade": barricade}
+    (out_dir / "results.json").write_text(json.dumps(result, indent=1))
+    md = ["# goirl-ref results", "", f"Command: `{meta.get('command', '')}`", "",
+          f"Test scenes: {meta.get('n_test')}; train scenes: {meta.get('n_train')}; seed {meta.get('seed')}.", "",
+          metric_table(rows), "## Barricade (drivable-area change)", "", barricade_table(barricade)]
+    (out_dir / "results.md").write_text("\n".join(md))
+    return result
+
