@@ -44,15 +44,20 @@ def _left_turn_scene(future_turns=True):
                     ["f"], ["vehicle"], np.array([3]), 0, 20, t, MapData(lanes, [SQUARE]))
 
 
-def test_arm_barricade_sits_across_the_arm_beyond_the_exit():
-    poly = arm_barricade(_left_turn_scene())
-    assert poly.shape == (4, 2)
-    centre = poly.mean(0)
-    assert abs(centre[0] - 10.0) < 1.0                # across the arm (x = 10)
-    assert 10.0 <= centre[1] <= 20.0                  # just beyond the exit at y = 10
+def test_arm_barricade_covers_the_later_ground_truth_and_spares_the_approach():
     from matplotlib.path import Path
-    fut = _left_turn_scene().positions[0, 20:]
-    assert Path(poly).contains_points(fut).any()      # the ground truth enters it
+    scene = _left_turn_scene()
+    poly = arm_barricade(scene)
+    assert poly.ndim == 2 and poly.shape[1] == 2 and len(poly) >= 6
+    fut = scene.positions[0, 20:]
+    inside = Path(poly).contains_points(fut)
+    # future arc length 29 m from s = 40 (junction entry at s = 40): the corridor starts at half of it
+    np.testing.assert_array_equal(inside, np.arange(30) >= 15)
+    assert not Path(poly).contains_points(scene.positions[0, :20]).any()     # history stays free
+    # about one lane wide: a point 2.5 m to the side of the arm is inside, one 3.5 m away is not
+    end = fut[-1]
+    assert Path(poly).contains_points([end + [2.5, 0.0]])[0]
+    assert not Path(poly).contains_points([end + [3.5, 0.0]])[0]
 
 
 def test_no_barricade_when_the_truth_never_leaves_the_approach():

@@ -2,10 +2,9 @@
 
 The paper turns a previously free region of a scene into an undrivable one at test time and asks
 whether the predictor adapts. Here the region is chosen from the scene itself: the junction *arm*
-that the focal agent's ground truth drives into. ``arm_barricade`` finds where the ground-truth
-future leaves the junction (its points stop being nearest to intersection lanes) and returns a
-rectangle across the road just beyond that exit; ``scenario.block(scene, polygon)`` then marks it
-undrivable, and preprocessing drops the drivable-area nodes inside it.
+that the focal agent's ground truth drives into. ``arm_barricade`` returns a corridor over the
+later part of the ground-truth path through the junction; ``scenario.block(scene, polygon)`` then
+marks it undrivable, and preprocessing drops the drivable-area nodes inside it.
 
 ``mass_entering(pred, prob, polygon)`` is the experiment's measure: the probability mass of the
 predicted trajectories that have at least one point inside the region.
@@ -28,47 +27,46 @@ def _lane_points(scenario: Scenario):
     return points, flags
 
 
-def arm_barricade(scenario: Scenario, length: float = 10.0, half_width: float = 7.0,
-                  min_after_exit: float = 5.0):
-    """The (4, 2) rectangle blocking the junction arm the focal's ground truth enters, or None.
+def arm_barricade(scenario: Scenario, half_width: float = 3.0, start_fraction: float = 0.5,
+                  extend: float = 4.0):
+    """A corridor polygon over the junction arm the focal's ground truth drives into, or None.
 
-    Inputs: ``length`` along the arm (metres, starting 1 m before the exit point), ``half_width``
-    across it (covers up to two lanes per direction), ``min_after_exit``: the ground truth must go
-    on for at least this far past the exit, otherwise the scene has no arm to block (None).
-    Returns the polygon in the scenario's world frame, or None when the ground truth never passes
-    from an intersection lane onto a non-intersection lane.
+    The ground-truth future must touch the junction (some of its points are nearest to intersection
+    lanes), otherwise the scene has no arm to block and the answer is None. The corridor follows the
+    ground truth from the later of (where it enters the junction, ``start_fraction`` of its length)
+    to its end, extended ``extend`` metres straight on, ``half_width`` metres to each side (about
+    one lane): it blocks the manoeuvre that was taken while leaving the alternatives (which have
+    diverged from it by then) drivable. With a 3-s horizon the future often ends inside a large
+    junction, so the corridor, not the road beyond the junction exit, is what is blocked.
+
+    Returns a (P, 2) polygon in the scenario's world frame, or None.
     """
     points, flags = _lane_points(scenario)
     if points is None:
         return None
     f, t0 = scenario.focal_index, scenario.n_observed
-    valid = scenario.valid[f, t0:]
-    future = scenario.positions[f, t0:][valid]
+    future = scenario.positions[f, t0:][scenario.valid[f, t0:]]
     if len(future) < 3:
         return None
     _, nearest = cKDTree(points).query(future)
-    on_junction = flags[nearest]
-    entered = np.flatnonzero(on_junction)
-    if entered.size == 0:
+    on_junction = np.flatnonzero(flags[nearest])
+    if on_junction.size == 0:
         return None
-    after = np.flatnonzero(~on_junction[entered[0]:]) + entered[0]
-    if after.size == 0:
+    arclen = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(future, axis=0), axis=1))])
+    if arclen[-1] < 2.0:                                   # (nearly) standing: nothing to block
         return None
-    exit_idx = after[0]
-    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(future[exit_idx:], axis=0), axis=1))])
-    if travelled[-1] < min_after_exit:
-        return None
-    ahead = exit_idx + int(np.searchsorted(travelled, min(3.0, travelled[-1])))
-    direction = future[min(ahead, len(future) - 1)] - future[max(exit_idx - 1, 0)]
-    norm = np.hypot(*direction)
-    if norm < 1e-6:
-        return None
-    d = direction / norm
-    n = np.array([-d[1], d[0]])
-    start = future[exit_idx] - 1.0 * d
-    end = start + length * d
-    return np.array([start + half_width * n, end + half_width * n, end - half_width * n,
-                     start - half_width * n], dtype=np.float64)
+    s0 = max(arclen[on_junction[0]], start_fraction * arclen[-1])
+    path = future[arclen >= s0]
+    if len(path) < 2:
+        path = future[-2:]
+    direction = path[-1] - path[-2]
+    direction = direction / max(np.hypot(*direction), 1e-9)
+    path = np.concatenate([path, path[-1:] + extend * direction[None]])
+    tangent = np.gradient(path, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+    left, right = path + half_width * normal, path - half_width * normal
+    return np.concatenate([left, right[::-1]]).astype(np.float64)
 
 
 def mass_entering(pred, prob, polygon) -> np.ndarray:
