@@ -25,10 +25,12 @@ def lattice(rng, n_side=4, dilations=(1, 2), drop=2):
     return positions, np.stack([src, dst])
 
 
-def test_pointda_vs_torch(torch, rng):
+@pytest.mark.parametrize("edge_norm", [False, True])
+def test_pointda_vs_torch(torch, rng, edge_norm):
     pos, edges = lattice(rng)
     f = rng.standard_normal((len(pos), 5))
-    params = init_pointda(rng, 5)
+    params = init_pointda(rng, 5, edge_norm)
+    assert ("neighbor.norm.weight" in params) == edge_norm
     out, cache = pointda_forward(readonly(f), pos, edges[0], edges[1], params)
     d = rng.standard_normal(out.shape)
     df, grads = pointda_backward(readonly(d), cache)
@@ -42,10 +44,11 @@ def test_pointda_vs_torch(torch, rng):
         assert_close(grads[k], t_grads[k], name=k)
 
 
-def test_pointda_finite_differences(rng):
+@pytest.mark.parametrize("edge_norm", [False, True])
+def test_pointda_finite_differences(rng, edge_norm):
     pos, edges = lattice(rng, n_side=3, drop=1)
     f = rng.standard_normal((len(pos), 3))
-    params = init_pointda(rng, 3)
+    params = init_pointda(rng, 3, edge_norm)
     out, cache = pointda_forward(f, pos, edges[0], edges[1], params)
     d = rng.standard_normal(out.shape)
     df, grads = pointda_backward(d, cache)

@@ -46,7 +46,9 @@ def test_collate_offsets(rng):
     off_d, off_l = np.cumsum(n_d) - n_d, np.cumsum(n_l) - n_l
     b = 2
     edges = batch.da_edges[:, batch.da_batch[batch.da_edges[0]] == b] - off_d[b]
-    assert np.array_equal(edges, scenes[b].da_edges)
+    want = scenes[b].da_edges
+    assert np.all(np.diff(batch.da_edges[1]) >= 0)                           # sorted by destination
+    assert np.array_equal(edges, want[:, np.lexsort((want[0], want[1]))])
     assert np.all(batch.da_batch[batch.da_edges[0]] == batch.da_batch[batch.da_edges[1]])
     index = batch.adaptor_index[b].reshape(-1)
     want = scenes[b].adaptor_index

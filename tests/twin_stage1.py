@@ -36,7 +36,9 @@ def n_indexed(P, prefix):
 def mlp(x, P, torch):
     F = torch.nn.functional
     h = F.linear(x, P["0.weight"], P["0.bias"])
-    h = F.relu(F.layer_norm(h, (h.shape[-1],), P["norm.weight"], P["norm.bias"], eps=1e-5))
+    if "norm.weight" in P:
+        h = F.layer_norm(h, (h.shape[-1],), P["norm.weight"], P["norm.bias"], eps=1e-5)
+    h = F.relu(h)
     return F.linear(h, P["1.weight"], P["1.bias"])
 
 
@@ -170,8 +172,12 @@ def relations_of(batch):
             + [("left", batch.lane_left), ("right", batch.lane_right)])
 
 
-def stage1_forward(P, batch, config, torch):
-    """Outputs dict with the keys of ``goirl_ref.encoder.stage1_forward``."""
+def stage1_forward(P, batch, config, torch, edges=None):
+    """Outputs dict with the keys of ``goirl_ref.encoder.stage1_forward``.
+
+    ``edges``: optional dict step -> (src, dst) int arrays for a2l, d2l, l2d, l2a, a2a (the benchmark
+    passes the cKDTree edges so both sides pay the same graph construction); default: ``torch.cdist``.
+    """
     F = torch.nn.functional
     T = lambda a: torch.tensor(np.asarray(a), dtype=torch.float64)   # noqa: E731
     rel = relations_of(batch)
@@ -186,7 +192,10 @@ def stage1_forward(P, batch, config, torch):
     E = {}
     for step in ("a2l", "d2l", "l2d", "l2a", "a2a"):
         (sp, sb), (tp, tb) = sets[step[0]], sets[step[2]]
-        E[step] = cdist_edges(tp, tb, sp, sb, config.radii[step], torch)
+        if edges is None:
+            E[step] = cdist_edges(tp, tb, sp, sb, config.radii[step], torch)
+        else:
+            E[step] = tuple(torch.from_numpy(np.asarray(e, dtype=np.int64)) for e in edges[step])
     fu = sub(P, "fusion")
     L = attention_stack(L, pl, A, pa, E["a2l"], sub(fu, "a2l"), torch)
     L = laneconv_stack(L, rel, sub(fu, "l2l"), torch)
@@ -269,9 +278,9 @@ def maxent_nll(reward, goal, cells, lengths, config, torch):
     return total
 
 
-def stage1_loss(P, batch, config, torch):
+def stage1_loss(P, batch, config, torch, edges=None):
     """(mean nll tensor, outputs dict)."""
-    out = stage1_forward(P, batch, config, torch)
+    out = stage1_forward(P, batch, config, torch, edges)
     nll = maxent_nll(out["reward"], out["goal_reward"], batch.demo_cells, batch.demo_lengths, config, torch)
     return nll.mean(), out
 

@@ -9,8 +9,10 @@ incoming edges j -> i:
     g_i  = max_{j -> i} m_ij                     max-pooling over the incoming edges (segment_max)
     f_i' = relu(f_i + rho([f_i, g_i]))           concat with the node's own feature, MLP, residual
 
-``phi`` and ``rho`` are ``nn.mlp_forward`` blocks (Linear, LayerNorm, ReLU, Linear), so ``m_ij`` is
-the linear output without a final ReLU (ties in the max have probability zero). A node with no
+``rho`` is an ``nn.mlp`` block (Linear, LayerNorm, ReLU, Linear); ``phi`` is the same without the
+LayerNorm by default (``edge_norm=False``): it runs on every edge (E ~ 25 N_d rows on the dilated
+lattice), where a norm would be the most expensive op of stage 1 (NumPy time doubles) while ``rho`` keeps
+one per node. ``m_ij`` is the linear output without a final ReLU (ties in the max have probability zero). A node with no
 incoming edge gets ``g_i = 0`` (``segment_max`` of an empty segment). The encoder first lifts the
 node positions, ``f_i = psi(x_i)`` (2 -> F_d -> F_d MLP; the paper names no other DA attribute), then
 applies ``blocks.0 .. blocks.{B-1}``. The same block is the D2D step of the fusion (Fig. 6).
@@ -28,7 +30,8 @@ import numpy as np
 
 from goirl_ref.nn import (
     DTYPE, gather_forward, gather_backward, segment_max_forward, segment_max_backward, mlp_forward,
-    mlp_backward, relu_forward, relu_backward, init_mlp, subparams, accumulate,
+    mlp_backward, linear_forward, linear_backward, layer_norm_forward, layer_norm_backward, relu_forward,
+    relu_backward, init_mlp, subparams, accumulate,
 )
 
 
@@ -46,18 +49,22 @@ def check_edges(edges, n_nodes, name="da_edges"):
 
 
 class PointDACache(NamedTuple):
-    gather: tuple
-    neighbor: tuple
+    node_linear: tuple    # W_f f (node level)
+    gather: tuple         # (W_f f)[src]
+    offset_linear: tuple  # W_r (x_j - x_i) + b
+    neighbor_norm: tuple
+    neighbor_relu: tuple
+    neighbor_out: tuple   # phi's second Linear
     pool: tuple
     fuse: tuple
     relu_out: tuple
     n_feat: int
 
 
-def init_pointda(rng, f):
-    """One PointDA block on F-dim node features."""
+def init_pointda(rng, f, edge_norm=False):
+    """One PointDA block on F-dim node features (``edge_norm``: LayerNorm inside phi)."""
     params = {}
-    accumulate(params, init_mlp(rng, 2 + f, f, f), "neighbor")
+    accumulate(params, init_mlp(rng, 2 + f, f, f, norm="layer" if edge_norm else None), "neighbor")
     accumulate(params, init_mlp(rng, 2 * f, f, f), "fuse")
     return params
 
@@ -65,35 +72,56 @@ def init_pointda(rng, f):
 def pointda_forward(f, positions, src, dst, params):
     """One PointDA block: ``f_i' = relu(f_i + rho([f_i, max_{j->i} phi([x_j - x_i, f_j])]))``.
 
+    ``phi``'s first Linear runs in two parts, ``W [x_j - x_i; f_j] + b = W_r (x_j - x_i) + b + (W_f f)_j``
+    with ``W = [W_r | W_f]`` (the ``neighbor.0.weight`` columns): the feature part at node level before
+    the gather (N_d rows, not E ~ 25 N_d). Same numbers as the concatenated input, fewer flops.
+
     Backward: ``pointda_backward``.
 
-    Inputs: f (N_d, F) node features; positions (N_d, 2); src, dst (E,) int edges j -> i;
-            params (``init_pointda`` keys).
+    Inputs: f (N_d, F) node features; positions (N_d, 2); src, dst (E,) int edges j -> i (sorted by dst
+            runs faster); params (``init_pointda`` keys).
     Returns: f' (N_d, F), PointDACache.
     """
     f = np.asarray(f, dtype=DTYPE)
     n_nodes, n_feat = f.shape
-    offset = positions[src] - positions[dst]                                  # E, 2  (data)
-    f_src, gather = gather_forward(f, src)                                     # E, F
-    m, neighbor = mlp_forward(np.concatenate([offset, f_src], axis=1), subparams(params, "neighbor"))
+    phi = subparams(params, "neighbor")
+    w = phi["0.weight"]                                                        # F, 2 + F
+    node_part, node_linear = linear_forward(f, {"weight": w[:, 2:]})            # N, F
+    edge_part, gather = gather_forward(node_part, src)                         # E, F
+    offset = positions[src] - positions[dst]                                   # E, 2  (data)
+    offset_part, offset_linear = linear_forward(offset, {"weight": w[:, :2], "bias": phi["0.bias"]})
+    h, neighbor_norm = offset_part + edge_part, None
+    if "norm.weight" in phi:
+        h, neighbor_norm = layer_norm_forward(h, subparams(phi, "norm"))
+    h, neighbor_relu = relu_forward(h)
+    m, neighbor_out = linear_forward(h, subparams(phi, "1"))                   # E, F
     pooled, pool = segment_max_forward(m, dst, n_nodes)                        # N, F
     o, fuse = mlp_forward(np.concatenate([f, pooled], axis=1), subparams(params, "fuse"))
     out, relu_out = relu_forward(f + o)
-    return out, PointDACache(gather, neighbor, pool, fuse, relu_out, n_feat)
+    return out, PointDACache(node_linear, gather, offset_linear, neighbor_norm, neighbor_relu, neighbor_out,
+                             pool, fuse, relu_out, n_feat)
 
 
 def pointda_backward(dout, cache):
     """dout (N_d, F) -> (df (N_d, F), grads)."""
-    grads = {}
-    d = relu_backward(dout, cache.relu_out)
-    dy, g = mlp_backward(d, cache.fuse)
+    c, grads = cache, {}
+    d = relu_backward(dout, c.relu_out)
+    dy, g = mlp_backward(d, c.fuse)
     accumulate(grads, g, "fuse")
-    f = cache.n_feat
-    dm = segment_max_backward(dy[:, f:], cache.pool)
-    dz, g = mlp_backward(dm, cache.neighbor)
-    accumulate(grads, g, "neighbor")
-    df = d + dy[:, :f] + gather_backward(dz[:, 2:], cache.gather)
-    return df, grads
+    f = c.n_feat
+    dm = segment_max_backward(dy[:, f:], c.pool)                               # E, F
+    dh, g = linear_backward(dm, c.neighbor_out)
+    accumulate(grads, g, "neighbor.1")
+    dh = relu_backward(dh, c.neighbor_relu)
+    dpre = dh
+    if c.neighbor_norm is not None:
+        dpre, g = layer_norm_backward(dh, c.neighbor_norm)
+        accumulate(grads, g, "neighbor.norm")
+    _, g_offset = linear_backward(dpre, c.offset_linear)
+    dnode, g_node = linear_backward(gather_backward(dpre, c.gather), c.node_linear)
+    grads["neighbor.0.weight"] = np.concatenate([g_offset["weight"], g_node["weight"]], axis=1)
+    grads["neighbor.0.bias"] = g_offset["bias"]
+    return d + dy[:, :f] + dnode, grads
 
 
 def _n_blocks(params, prefix="blocks"):
@@ -120,10 +148,10 @@ def pointda_stack_backward(dout, caches):
     return df, grads
 
 
-def init_pointda_stack(rng, f, n_blocks):
+def init_pointda_stack(rng, f, n_blocks, edge_norm=False):
     params = {}
     for b in range(n_blocks):
-        accumulate(params, init_pointda(rng, f), f"blocks.{b}")
+        accumulate(params, init_pointda(rng, f, edge_norm), f"blocks.{b}")
     return params
 
 
@@ -134,11 +162,11 @@ class DAEncoderCache(NamedTuple):
     blocks: list
 
 
-def init_da_encoder(rng, f, n_blocks):
+def init_da_encoder(rng, f, n_blocks, edge_norm=False):
     """``input`` (2 -> F_d -> F_d MLP on the node position) and ``blocks.{b}`` PointDA blocks."""
     params = {}
     accumulate(params, init_mlp(rng, 2, f, f), "input")
-    params.update(init_pointda_stack(rng, f, n_blocks))
+    params.update(init_pointda_stack(rng, f, n_blocks, edge_norm))
     return params
 
 

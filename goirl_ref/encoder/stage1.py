@@ -52,6 +52,7 @@ class Stage1Config:
     att_layers: int = 1                # attention layers per fusion step (LaneGCN: 2)
     l2l_layers: int = 1                # LaneConv layers of L2L (LaneGCN M2M: 4)
     d2d_blocks: int = 1                # PointDA blocks of D2D
+    da_edge_norm: bool = False         # LayerNorm in PointDA's per-edge MLP (drivable.py docstring)
     radius_a2l: float = 7.0            # distance thresholds (m) of the attention edges
     radius_d2l: float = 2.0            #   (LaneGCN: A2M 7, M2A 6, A2A 100; D2L / L2D chosen here so
     radius_l2d: float = 3.0            #    every DA node on a road reaches a lane node)
@@ -106,9 +107,9 @@ def init_stage1(rng, config: Stage1Config = SMALL) -> dict:
     accumulate(params, init_agent_encoder(rng, config.agent_in, config.agent_channels, F, config.agent_blocks),
                "agent")
     accumulate(params, init_lane_encoder(rng, F, len(config.lane_dilations), config.lane_layers), "lane")
-    accumulate(params, init_da_encoder(rng, F_d, config.da_blocks), "drivable")
+    accumulate(params, init_da_encoder(rng, F_d, config.da_blocks, config.da_edge_norm), "drivable")
     accumulate(params, init_fusion(rng, F, F_d, F, len(config.lane_dilations), config.att_layers,
-                                   config.l2l_layers, config.d2d_blocks), "fusion")
+                                   config.l2l_layers, config.d2d_blocks, config.da_edge_norm), "fusion")
     accumulate(params, init_reward_head(rng, F_d, config.reward_channels,
                                         n_downsamples(config.fine_size, config.coarse_size),
                                         config.reward_groups), "reward")
@@ -137,7 +138,7 @@ class Stage1Batch(NamedTuple):
     lane_right: sparse.csr_matrix
     da_nodes: np.ndarray          # (N_d, 2)
     da_batch: np.ndarray          # (N_d,)
-    da_edges: np.ndarray          # (2, E) int, source / destination rows into da_nodes
+    da_edges: np.ndarray          # (2, E) int, source / destination rows into da_nodes, sorted by dst
     adaptor_index: np.ndarray     # (B, H, W) int into da_nodes, -1 = no DA node within 1 m
     demo_cells: np.ndarray        # (B, horizon, 2) int coarse cells
     demo_lengths: np.ndarray      # (B,) int
@@ -178,6 +179,7 @@ def collate(scenes) -> Stage1Batch:
     edges = [np.asarray(e).reshape(2, -1) for e in get("da_edges")]
     da_offset = np.cumsum(n_da) - n_da
     da_edges = np.concatenate(edges, axis=1).astype(np.int64) + np.repeat(da_offset, [e.shape[1] for e in edges])
+    da_edges = da_edges[:, np.lexsort((da_edges[0], da_edges[1]))]      # by destination: segment_max runs
     grids = {(g.height, g.width) for g in get("fine_grid")}
     if len(grids) != 1:
         raise ValueError(f"collate: scenes have different fine grids: {sorted(grids)}")
