@@ -33,8 +33,8 @@ from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
 from goirl_ref.scene.traffic import TrafficConfig, scenarios_on_maps
 
 LAYOUTS = ("straight", "t_junction", "crossing", "curved", "merge", "y_split")
-# how often ``make_scenarios`` draws each family: junctions more often, since they hold the decisions
-LAYOUT_WEIGHTS = dict(straight=0.12, t_junction=0.22, crossing=0.26, curved=0.12, merge=0.12, y_split=0.16)
+# how often ``make_scenarios`` draws each family for a run (scenes per family then depend on the decisions)
+LAYOUT_WEIGHTS = dict(straight=1 / 6, t_junction=1 / 6, crossing=1 / 6, curved=1 / 6, merge=1 / 6, y_split=1 / 6)
 SPACING = 1.0          # m, centerline / boundary sampling
 MARGIN = 0.5           # m, drivable area beyond the outermost lane boundary
 TURN_ANGLE = np.deg2rad(40.0)    # |heading change| above which a junction move is a turn
@@ -193,7 +193,7 @@ def _junction(b: _MapBuilder, rng, angles, lanes_in=None, lanes_out=None, forbid
     gaps = np.mod(np.diff(np.asarray(angles)[order], append=angles[order[0]] + 2 * np.pi), 2 * np.pi)
     pair_half = np.maximum(half[order], np.roll(half[order], -1))
     need = np.where(gaps < np.pi - 1e-6, pair_half / np.tan(np.minimum(gaps, np.pi - 1e-6) / 2), 0.0)
-    r0 = max(half.max(), need.max()) + 1.5 + rng.uniform(0.0, 3.0)
+    r0 = max(half.max(), need.max()) + rng.uniform(4.0, 9.0)     # corner radii of right turns >~ 6 m
     arms = []
     for i, angle in enumerate(angles):
         u = _direction(angle)
@@ -265,13 +265,13 @@ def _merge(b, rng):
     x_t = x_m + rng.uniform(25.0, 35.0)           # taper joins the rightmost main lane
     fwd, _ = _road(b, np.array([[0.0, 0.0], [length, 0.0]]), n_main, n_bwd, width,
                    cuts=[x_a / length, x_m / length, x_t / length])
-    y_acc = -(n_main + 0.5) * width
+    right = [b.lanes[fwd[p][-1]].centerline[0] for p in (1, 2, 3)]     # rightmost lane at x_a, x_m, x_t
+    p_a, p_m = right[0] - [0.0, width], right[1] - [0.0, width]         # the acceleration lane beside it
     alpha = rng.uniform(np.deg2rad(10), np.deg2rad(25))
-    start = np.array([x_a - 60.0 * np.cos(alpha), y_acc - 60.0 * np.sin(alpha)])
-    approach = bezier(start, _direction(alpha), np.array([x_a, y_acc]), np.array([1.0, 0.0]), k=0.3)
-    accel = np.array([[x_a, y_acc], [x_m, y_acc]])
-    taper = bezier(np.array([x_m, y_acc]), np.array([1.0, 0.0]), np.array([x_t, y_acc + width]),
-                   np.array([1.0, 0.0]), k=0.45)
+    start = p_a - 60.0 * _direction(alpha)
+    approach = bezier(start, _direction(alpha), p_a, np.array([1.0, 0.0]), k=0.3)
+    accel = np.stack([p_a, p_m])
+    taper = bezier(p_m, np.array([1.0, 0.0]), right[2], np.array([1.0, 0.0]), k=0.45)
     ids = [b.lane(line, width) for line in (approach, accel, taper)]
     b.link(ids[0], ids[1])
     b.link(ids[1], ids[2])

@@ -18,7 +18,8 @@ its arclength ``s`` along it. One Python loop over time steps; every step is vec
 * every ``lc_every`` steps a MOBIL-lite lane change (Kesting, Treiber & Helbing 2007) to a left / right
   neighbour: safe if both new gaps exceed s0 and the new follower brakes less than ``b_safe``; taken if
   ``a_new - a_old + p (a_f_new - a_f_old) > lc_threshold``, or at random (``lc_discretionary``) when
-  safe. The lateral move is a smoothstep over ``lc_duration``;
+  safe. The lateral move is a smoothstep over the distance driven in ``lc_duration`` at the current
+  or desired speed (at least 20 m), so a car that stops mid-change stops moving sideways too;
 * vehicles enter at lanes without predecessors (``spawn_rate``) and leave where their route ends.
 
 ``simulate_traffic_batch`` runs several maps at once (their lane graphs side by side), which is how the
@@ -36,6 +37,9 @@ from goirl_ref.scene.scenario import Scenario
 
 V_CAP = 30.0       # m/s, speed limit where a lane is straight
 K_AHEAD = 4        # route lanes searched for a leader (current + 3)
+GRAPH_SPACING = 0.5   # m, centerline resampling of the lane graph
+SMOOTH_HALF = 5       # points either side in the centerline moving average (2.5 m)
+CURVATURE_HALF = 2    # segments either side in the heading difference of the curvature
 B_CURVE = 2.0      # m/s^2, comfortable braking used for the curve speed profile
 
 
@@ -61,6 +65,7 @@ class TrafficConfig:
     b_safe: float = 4.0                    # m/s^2, the most a lane change may make the new follower brake
     route_length: float = 250.0            # m of lanes chosen ahead at spawn / lane change
     lookahead: float = 100.0               # m, farther leaders are ignored
+    merge_distance: float = 30.0           # m, a vehicle about to enter a's lane counts within this distance
     lane_types: tuple = ("VEHICLE", "BUS")
     # scene recording (used by ``scenarios_on_maps``)
     warmup: int = 10                       # steps simulated before the earliest scene window
@@ -72,8 +77,9 @@ class TrafficConfig:
     velocity_noise: float = 0.1            # m/s
     heading_noise: float = 0.02            # rad
     min_focal_speed: float = 2.0           # m/s at the present step
-    junction_share: float = 0.75           # chance to pick a focal that passes a junction decision
-    turn_share: float = 0.5                # among those, chance to pick one that turns
+    junction_share: float = 0.85           # chance to pick a focal that passes a junction decision
+    turn_share: float = 0.5                # among those, the share of turning ones
+    plain_scenes_per_run: int = 2          # at most this many scenes from a run without junction decisions
 
     @classmethod
     def from_options(cls, **options) -> "TrafficConfig":
@@ -112,10 +118,13 @@ def _padded(rows: list, fill, dtype) -> np.ndarray:
 def build_lane_graph(map_data, config: TrafficConfig = TrafficConfig(), b_comf: float = B_CURVE) -> LaneGraph:
     """Arrays of the drivable lanes (``lane_type`` in ``config.lane_types``, length > 0.1 m).
 
-    Curvature per point ``kappa = |wrap(psi_{i+1} - psi_{i-2})| / (3 h)`` from segment headings psi;
-    ``v_lim = min(sqrt(a_lat_max / kappa), V_CAP)``; ``v_allow_i = sqrt(min_{j >= i} (v_lim_j^2 + 2 b s_j)
-    - 2 b s_i)`` within the lane (a reverse cumulative minimum). Unknown neighbour / successor ids and
-    neighbours driving the other way are dropped.
+    Centerlines are resampled every <= ``GRAPH_SPACING`` m and smoothed by a centred moving average of
+    up to ``2 SMOOTH_HALF + 1`` points (shrinking towards the fixed lane ends), so vehicles follow
+    smooth paths even on coarse real polylines. Curvature ``kappa_i = |wrap(psi_{i+c} - psi_{i-c})| /
+    (2 c h)`` from segment headings psi (c = ``CURVATURE_HALF``); ``v_lim = min(sqrt(a_lat_max / kappa),
+    V_CAP)``; ``v_allow_i = sqrt(min_{j >= i} (v_lim_j^2 + 2 b s_j) - 2 b s_i)`` within the lane (a reverse
+    cumulative minimum). Unknown neighbour / successor ids and neighbours driving the other way are
+    dropped.
     """
     lanes = [l for l in map_data.lanes.values() if l.lane_type in config.lane_types]
     raw = [np.asarray(l.centerline, dtype=np.float64).reshape(-1, 2) for l in lanes]
@@ -136,19 +145,23 @@ def build_lane_graph(map_data, config: TrafficConfig = TrafficConfig(), b_comf: 
     arc = np.concatenate([[0.0], np.cumsum(seg)]) + 1e-9 * np.arange(len(cat))
     start = arc[np.cumsum(counts) - counts]
     length = arc[np.cumsum(counts) - 1] - start
-    n_seg = np.maximum(np.ceil(length / 1.0), 1).astype(np.int64)
+    n_seg = np.maximum(np.ceil(length / GRAPH_SPACING), 1).astype(np.int64)
     first = np.cumsum(n_seg + 1) - (n_seg + 1)
     lane_of = np.repeat(np.arange(n_lanes), n_seg + 1)
     local = np.arange(lane_of.size) - first[lane_of]
     step = length / n_seg
     query = start[lane_of] + local * step[lane_of]
     points = np.stack([np.interp(query, arc, cat[:, 0]), np.interp(query, arc, cat[:, 1])], axis=1)
+    half = np.minimum(np.minimum(local, n_seg[lane_of] - local), SMOOTH_HALF)       # window never leaves the lane
+    window_sum = np.concatenate([np.zeros((1, 2)), np.cumsum(points, axis=0)])
+    points = (window_sum[np.arange(len(points)) + half + 1] - window_sum[np.arange(len(points)) - half]) \
+        / (2 * half + 1)[:, None]
 
     # curvature and the comfortable speed profile
     d = np.diff(points, axis=0, append=points[-1:])
     psi = np.arctan2(d[:, 1], d[:, 0])                              # heading of segment i -> i+1
-    lo = first[lane_of] + np.maximum(local - 2, 0)
-    hi = first[lane_of] + np.minimum(local + 1, n_seg[lane_of] - 1)
+    lo = first[lane_of] + np.maximum(local - CURVATURE_HALF, 0)
+    hi = first[lane_of] + np.minimum(local + CURVATURE_HALF - 1, n_seg[lane_of] - 1)
     turn = np.abs(np.pi - np.mod(np.pi - (psi[hi] - psi[lo]), 2 * np.pi))
     kappa = np.where(hi > lo, turn / np.maximum(hi - lo, 1) / step[lane_of], 0.0)
     v_lim = np.minimum(np.sqrt(config.a_lat_max / np.maximum(kappa, 1e-9)), V_CAP)
@@ -212,7 +225,8 @@ def locate(graph: LaneGraph, lane, s_lane):
     j = graph.first[lane] + k
     frac = np.minimum(np.maximum(s_lane / h - k, 0.0), 1.0)[:, None]
     chord = graph.points[j + 1] - graph.points[j]
-    return graph.points[j] + frac * chord, chord / h[:, None], graph.v_allow[j + 1]
+    tangent = chord / np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-9)[:, None]
+    return graph.points[j] + frac * chord, tangent, graph.v_allow[j + 1]
 
 
 def sample_routes(graph: LaneGraph, start_lane, rng, config: TrafficConfig):
@@ -278,7 +292,8 @@ class _Fleet:
         self.active = np.zeros(a, dtype=bool)
         self.route = np.full((a, K_AHEAD), -1, dtype=np.int64)    # (A, W) lanes, >= K_AHEAD spare -1 columns
         self.offset = np.full((a, K_AHEAD + 1), np.inf)            # (A, W + 1) where each route lane starts
-        self.s, self.v, self.d0, self.lc_t = np.zeros(a), np.zeros(a), np.zeros(a), np.full(a, np.inf)
+        self.s, self.v, self.d0 = np.zeros(a), np.zeros(a), np.zeros(a)
+        self.lc_x, self.lc_len = np.ones(a), np.full(a, 20.0)     # lane-change progress 0..1 over lc_len m
         self.lc_cool = np.zeros(a)
         self.stop_at, self.stop_wait, self.s_stop = np.full(a, -1), np.zeros(a), np.full(a, np.inf)
         self.stop_steps = set()
@@ -351,19 +366,24 @@ def _nearest_ahead(sorted_keys, owners, query, valid, bound, side="right"):
     return np.where(hit, sorted_keys[at], np.inf) - np.where(hit, query, 0.0), owners[at]
 
 
-def _lane_changes(f: _Fleet, g: LaneGraph, lane, s_lane, v_des, acc, span) -> None:
-    """MOBIL-lite decisions for every candidate vehicle at once; at most one vehicle enters a given lane."""
+def _lane_changes(f: _Fleet, g: LaneGraph, lane, s_lane, v_des, acc, span, key) -> None:
+    """MOBIL-lite decisions for every candidate vehicle at once; at most one vehicle enters a given lane.
+
+    New leader / follower on the target lane come from all entries of the leader search (``key``: (A, K),
+    current and next two lanes), so vehicles about to enter the target lane count as followers.
+    """
     cfg = f.cfg
     safe_lane = np.maximum(lane, 0)
-    ready = (f.active & (f.lc_cool <= 0) & ((g.left[safe_lane] >= 0) | (g.right[safe_lane] >= 0))
+    ready = (f.active & (f.lc_cool <= 0) & (f.lc_x >= 1.0) & ((g.left[safe_lane] >= 0) | (g.right[safe_lane] >= 0))
              & ~g.is_intersection[safe_lane] & (s_lane > 3.0) & (g.length[safe_lane] - s_lane > 15.0)
              & ~np.isfinite(f.s_stop))
     c = np.flatnonzero(ready)                                   # C candidates
     if c.size == 0:
         return
-    key = np.where(f.active, lane * span + s_lane, np.inf)     # everybody on its current lane
-    order = np.argsort(key)
-    sorted_keys, rev_keys, rev_order = key[order], -key[order][::-1], order[::-1]
+    entries = key[:, :3].ravel()
+    order = np.argsort(entries)
+    sorted_keys, owners = entries[order], order // 3
+    rev_keys, rev_order = -sorted_keys[::-1], owners[::-1]
     chance = f.rng.random(c.size) < cfg.lc_discretionary
     best_gain, best_target, best_s = np.full(c.size, -np.inf), np.full(c.size, -1), np.zeros(c.size)
     v, length = f.v[c], f.length[c]
@@ -372,7 +392,7 @@ def _lane_changes(f: _Fleet, g: LaneGraph, lane, s_lane, v_des, acc, span) -> No
         s_target = s_lane[c] * g.length[np.maximum(target, 0)] / g.length[safe_lane[c]]
         q = target * span + s_target
         ok = target >= 0
-        d_front, lead = _nearest_ahead(sorted_keys, order, q, ok, (target + 0.5) * span, side="left")
+        d_front, lead = _nearest_ahead(sorted_keys, owners, q, ok, (target + 0.5) * span, side="left")
         d_back, nf = _nearest_ahead(rev_keys, rev_order, -q, ok, (0.5 - target) * span)   # nearest behind
         gap_front = d_front - 0.5 * (length + f.length[lead])
         gap_back = d_back - 0.5 * (length + f.length[nf])
@@ -392,13 +412,13 @@ def _lane_changes(f: _Fleet, g: LaneGraph, lane, s_lane, v_des, acc, span) -> No
     _, first = np.unique(best_target[pick], return_index=True)
     pick = pick[np.sort(first)]
     movers, target, s_new = c[pick], best_target[pick], best_s[pick]
-    xy, _, _ = locate(g, lane[movers], s_lane[movers])    # on the lane centre: lc_cool <= 0 => no offset
+    xy, _, _ = locate(g, lane[movers], s_lane[movers])    # on the lane centre: lc_x == 1 => no offset
     f.set_routes(movers, target)
     f.s[movers] = s_new
     point, tangent, _ = locate(g, target, s_new)
     normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
     f.d0[movers] = np.sum((xy - point) * normal, axis=1)        # start where the car is, glide to 0
-    f.lc_t[movers] = 0.0
+    f.lc_x[movers], f.lc_len[movers] = 0.0, np.maximum(np.maximum(f.v, v_des)[movers] * cfg.lc_duration, 20.0)
     f.lc_cool[movers] = cfg.lc_duration + 2.0
 
 
@@ -426,13 +446,13 @@ def simulate_traffic_batch(maps: list, rng: np.random.Generator, n_steps: int,
     graphs = [build_lane_graph(m, cfg) for m in maps] if graphs is None else list(graphs)
     g, lane_off = merge_graphs(graphs)
     map_of_lane = np.repeat(np.arange(len(graphs)), [len(gr.ids) for gr in graphs])
-    span = 4.0 * g.length.max() + 10.0                  # lane key spacing: |u| < 2 max length
+    span = 2.0 * K_AHEAD * g.length.max() + 10.0       # lane key spacing: |u| < (K_AHEAD - 1) max length
     lane0, s0, cap0 = _initial_positions(g, rng, cfg, rng.uniform(*cfg.density, size=len(graphs))[map_of_lane])
     capacity = len(lane0) + int(2 * len(g.sources) * cfg.spawn_rate * n_steps * cfg.dt) + 8
     f = _Fleet(g, capacity, cfg, rng)
     f.spawn(lane0, s0, 0, n_steps, cap0)
     v_entry = g.v_allow[g.first]
-    rec = {k: np.zeros((n_steps, capacity)) for k in ("s_lane", "speed", "d0", "lc_t")}
+    rec = {k: np.zeros((n_steps, capacity)) for k in ("s_lane", "speed", "lateral", "lateral_rate")}
     rec["lane"] = np.full((n_steps, capacity), -1, dtype=np.int64)
     ar, cols = np.arange(capacity), np.arange(K_AHEAD)
     stopping = False
@@ -445,21 +465,38 @@ def simulate_traffic_batch(maps: list, rng: np.random.Generator, n_steps: int,
         u = f.s[:, None] - f.offset[ar[:, None], r[:, None] + cols]       # A, K position relative to lane starts
         lane = ahead[:, 0]
         s_lane = np.where(f.active, u[:, 0], 0.0)
-        rec["lane"][t], rec["s_lane"][t], rec["speed"][t], rec["d0"][t], rec["lc_t"][t] = lane, s_lane, f.v, f.d0, f.lc_t
-        if t == n_steps - 1:
-            break
-
-        # --- leader: nearest entry (vehicle on its current or next two lanes) ahead on the next K lanes
-        key = np.where(ahead >= 0, ahead * span + u, np.inf)              # A, K
-        entries = key[:, :3].ravel()
-        order = np.argsort(entries)
-        dist, owner = _nearest_ahead(entries[order], order // 3, key, ahead >= 0, (ahead + 0.5) * span)
-        # (a's own entries equal its query keys and are skipped by side="right")
+        # --- leader: the nearest vehicle ahead on a's next K lanes, either on that lane now ("real") or
+        #     about to enter it within its next two lanes ("virtual", counted within merge_distance)
+        key = np.where(ahead >= 0, ahead * span + u, np.inf)              # A, K; entries = queries
+        bound, to_start = (ahead + 0.5) * span, -u                        # A, K: end of key range; way to lane
+        real_order = np.argsort(key[:, 0])
+        d_real, own_real = _nearest_ahead(key[real_order, 0], real_order, key, ahead >= 0, bound)
+        virtual = key[:, 1:3].ravel()
+        virtual_order = np.argsort(virtual)
+        d_virtual, own_virtual = _nearest_ahead(virtual[virtual_order], virtual_order // 2, key,
+                                                (ahead >= 0) & (to_start < cfg.merge_distance), bound)
+        # (a's own entries equal its query keys and are skipped: side="right")
+        is_real = d_real <= d_virtual
+        dist = np.where(is_real, d_real, d_virtual)
         k_best = np.argmin(dist, axis=1)
-        lead = owner[ar, k_best]
+        lead = np.where(is_real, own_real, own_virtual)[ar, k_best]
         gap = dist[ar, k_best] - 0.5 * (f.length + f.length[lead])
         gap[gap > cfg.lookahead] = np.inf
-        hard_gap, v_lead = gap, f.v[lead]
+        v_lead = f.v[lead]
+        # hard limit: real leaders, and virtual ones in the last 5 m before the merge (a yield line)
+        hard = np.where(is_real | (to_start < 5.0), dist, np.inf)
+        k_hard = np.argmin(hard, axis=1)
+        hard_lead = np.where(is_real, own_real, own_virtual)[ar, k_hard]
+        hard_gap = hard[ar, k_hard] - 0.5 * (f.length + f.length[hard_lead])
+        if t == 0:               # initial placement checked spacing within lanes only: drop overlaps
+            f.active &= ~(gap < 1.0)
+            lane, s_lane = np.where(f.active, lane, -1), np.where(f.active, s_lane, 0.0)
+        x = f.lc_x
+        rec["lateral"][t] = f.d0 * (1.0 - x * x * (3.0 - 2.0 * x))             # smoothstep from d0 to 0
+        rec["lateral_rate"][t] = -f.d0 * 6.0 * x * (1.0 - x) * f.v / f.lc_len
+        rec["lane"][t], rec["s_lane"][t], rec["speed"][t] = lane, s_lane, f.v
+        if t == n_steps - 1:
+            break
         # --- stop-and-go: a virtual obstacle ahead of vehicles whose stop time has come
         if t in f.stop_steps:
             trigger = f.active & (f.stop_at == t)
@@ -483,15 +520,16 @@ def simulate_traffic_batch(maps: list, rng: np.random.Generator, n_steps: int,
         v_des = np.minimum(f.v0, v_allow)
         acc = idm_acceleration(f.v, v_des, gap, f.v - v_lead, f.a_max, f.b_comf, f.headway, f.s0)
         if t % cfg.lc_every == 0:
-            _lane_changes(f, g, lane, s_lane, v_des, acc, span)
+            _lane_changes(f, g, lane, s_lane, v_des, acc, span, key)
 
         # --- integrate (ballistic); never closer than 0.2 m to the leader, never faster than the curve
         v_new = np.minimum(np.maximum(f.v + acc * cfg.dt, 0.0), v_allow)
         ds_free = 0.5 * (f.v + v_new) * cfg.dt
         ds = np.minimum(ds_free, np.maximum(hard_gap - 0.2, 0.0))
-        f.v = np.where(ds < ds_free, np.minimum(v_new, v_lead), v_new) * f.active
+        clamped = np.minimum(v_new, np.maximum(2.0 * ds / cfg.dt - f.v, 0.0))    # consistent with ds
+        f.v = np.where(ds < ds_free, clamped, v_new) * f.active
         f.s = f.s + ds * f.active
-        f.lc_t += cfg.dt
+        f.lc_x = np.minimum(f.lc_x + ds / f.lc_len, 1.0)
         f.lc_cool -= cfg.dt
 
         # --- vehicles entering at lanes without predecessors, when the entry is clear
@@ -511,10 +549,7 @@ def _split_runs(f: _Fleet, g: LaneGraph, graphs: list, lane_off, map_of_lane, re
     lane, s_lane = rec["lane"][:, :n].T, rec["s_lane"][:, :n].T                     # A, T
     active = lane >= 0
     point, tangent, _ = locate(g, np.maximum(lane, 0).ravel(), s_lane.ravel())
-    x = np.clip(rec["lc_t"][:, :n].T / f.cfg.lc_duration, 0.0, 1.0)
-    d0 = rec["d0"][:, :n].T
-    lateral = (d0 * (1.0 - x * x * (3.0 - 2.0 * x))).ravel()
-    lateral_rate = (-d0 * 6.0 * x * (1.0 - x) / f.cfg.lc_duration).ravel()
+    lateral, lateral_rate = rec["lateral"][:, :n].T.ravel(), rec["lateral_rate"][:, :n].T.ravel()
     speed = rec["speed"][:, :n].T
     normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
     shape = lane.shape
@@ -526,7 +561,7 @@ def _split_runs(f: _Fleet, g: LaneGraph, graphs: list, lane_off, map_of_lane, re
     vehicle_map = map_of_lane[np.maximum(first_lane, 0)]
     out = []
     for b, graph in enumerate(graphs):                  # loop over the runs of the batch
-        rows = np.flatnonzero(vehicle_map == b)
+        rows = np.flatnonzero((vehicle_map == b) & active.any(axis=1))
         act = active[rows]
         out.append(TrafficResult(
             positions=np.where(act[..., None], positions[rows], 0.0), headings=np.where(act, headings[rows], 0.0),
@@ -609,28 +644,33 @@ def focal_candidates(result: TrafficResult, start: int, n_observed: int, n_futur
 
 
 def _pick_focals(candidates: list, n: int, rng, config: TrafficConfig, balance: dict) -> list:
-    """Up to ``n`` focals, one scene per vehicle.
+    """Up to ``n`` focals, one scene per vehicle (``plain_scenes_per_run`` if the run has no junction
+    decision).
 
     A pick is a junction decision with chance ``junction_share`` (when the run has any), else another
     candidate. Among junction decisions the kind (turn / straight) is the one behind its share
-    ``turn_share`` in the running counts ``balance`` (updated; shared across runs by the caller); when
-    that kind is used up in this run, the run gives no more scenes, so straight decisions do not crowd
-    out the rarer turns (the caller simulates more runs instead).
+    ``turn_share`` in the running counts ``balance`` (updated; shared across runs by the caller). If the
+    run never offered that kind, the pick is another candidate; if it offered it but it is used up, the
+    run gives no more scenes, so straight decisions do not crowd out the rarer turns (the caller
+    simulates more runs instead).
     """
     pools = {"turn": [], "straight": [], "other": []}
     for c in candidates:
         key = "other" if not c.junction else ("turn" if c.maneuver in ("left", "right") else "straight")
         pools[key].append(c)
     has_junction = bool(pools["turn"] or pools["straight"])
+    had = {key: bool(pool) for key, pool in pools.items()}
     chosen, used = [], set()
+    n = n if has_junction else min(n, config.plain_scenes_per_run)
     while len(chosen) < n:
         for key in pools:
             pools[key] = [c for c in pools[key] if c.track not in used]
+        key = "other"
         if has_junction and (rng.random() < config.junction_share or not pools["other"]):
             junctions = balance["turn"] + balance["straight"] + 1
             key = "turn" if balance["turn"] < config.turn_share * junctions else "straight"
-        else:
-            key = "other"
+            if not pools[key] and not had[key]:     # this run never offered that kind: no decision scene
+                key = "other"
         if not pools[key]:
             break
         chosen.append(pools[key][int(rng.integers(len(pools[key])))])
