@@ -34,7 +34,7 @@ def _rect(x0, x1, y0, y1):
     return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)
 
 
-def tiny_scenario(rng, with_lanes=True, n_others=3, scenario_id="tiny"):
+def tiny_scenario(rng, with_lanes=True, with_drivable=True, n_others=3, scenario_id="tiny"):
     """A random two-lane road scene (world frame = random rotation + shift of the road frame)."""
     width = 3.5
     y_lanes = np.array([0.0, width]) + rng.uniform(-0.3, 0.3, size=2)
@@ -49,7 +49,7 @@ def tiny_scenario(rng, with_lanes=True, n_others=3, scenario_id="tiny"):
                     id=lid, centerline=c, left_boundary=c + [0, width / 2], right_boundary=c - [0, width / 2],
                     predecessors=[lid - 1] if j == 1 else [], successors=[lid + 1] if j == 0 else [],
                     left_neighbor=(lid + 10) if k == 0 else None, right_neighbor=(lid - 10) if k == 1 else None)
-    drivable = [_rect(-22.0, 22.0, -width / 2 - 0.5, width * 1.5 + 0.5)]
+    drivable = [_rect(-22.0, 22.0, -width / 2 - 0.5, width * 1.5 + 0.5)] if with_drivable else []
 
     T = N_OBSERVED + N_FUTURE
     dt = 0.5

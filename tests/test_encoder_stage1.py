@@ -179,6 +179,18 @@ def test_scene_without_lanes_alone(torch, rng, config):
         assert_close(grads[k], tgrad(P, k), rtol=RTOL, name=k)
 
 
+def test_scene_without_lanes_or_drivable_area(rng, config):
+    """No lanes and no DA nodes: C_fine is all zeros, the reward map flat, the loss still finite."""
+    scenes = tiny_scenes(rng, 1, with_lanes=False, with_drivable=False) + tiny_scenes(rng, 1)
+    batch = collate(scenes)
+    assert len(scenes[0].da_nodes) == 0 and np.all(batch.adaptor_index[0] == -1)
+    params = init_stage1(rng, config)
+    loss, grads, outputs = stage1_loss(params, batch, config)
+    assert np.isfinite(loss) and np.all(outputs["C_fine"][0] == 0)
+    # zero input: the reward varies only through the convs' zero padding at the low borders
+    assert np.ptp(outputs["reward"][0][1:, 1:]) == 0 and np.ptp(outputs["reward"][1][1:, 1:]) > 0
+
+
 def test_agent_at_the_grid_border(torch, rng, config):
     """The grid centred 7 m ahead: the focal's cell is in column 0; moves off the grid have pi = 0."""
     pre = tiny_preprocess_config(grid_center=(7.0, 0.0))

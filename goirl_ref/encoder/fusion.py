@@ -5,14 +5,15 @@ target nodes i (features h_i, position p_i) and source nodes j (features g_j, po
 edges j -> i of the same scene within a distance threshold:
 
     e_ij = delta(p_j - p_i)                      relative-position MLP (2 -> D -> D)
-    q_i = W_q h_i + b_q,   k_ij = W_k g_j + b_k + e_ij,   v_ij = W_v g_j + b_v + e_ij
+    q_i = W_q h_i + b_q,   k_ij = W_k g_j + e_ij,   v_ij = W_v g_j + b_v + e_ij
     s_ij = q_i . k_ij / sqrt(D),   alpha_ij = exp(s_ij) / sum_{j' -> i} exp(s_ij')   (segment softmax,
                                                                                    max-shifted)
     m_i = sum_{j -> i} alpha_ij v_ij                                            (scatter_add)
     h_i' = relu( LN_2( relu(LN_1(W_s h_i + W_m m_i)) W_2 ) + h_i )             (LaneGCN Att wrapper)
 
 A target without incoming edges gets ``m_i = 0`` (only its own ``W_s h_i`` path). One head, D = the
-config's attention width (the paper: "all attention layers are set to 128 feature channels").
+config's attention width (the paper: "all attention layers are set to 128 feature channels"). The key
+has no bias: ``q_i . b_k`` is the same for all edges into i and cancels in the softmax.
 
 Backward: with ``dm`` from the wrapper, ``d(alpha v)_ij = dm_i``; ``dalpha_ij = dm_i . v_ij``,
 ``dv_ij = alpha_ij dm_i``; the segment-softmax Jacobian gives ``ds``; ``dq_i = sum_j ds_ij k_ij / sqrt D``,
@@ -24,8 +25,8 @@ whole mini-batch at once: every scene is shifted along x by more than its extent
 query can never pair nodes of different scenes. L2L reuses ``lane.laneconv_stack_forward``, D2D reuses
 ``drivable.pointda_stack_forward``.
 
-Parameter keys of an attention layer: ``dist.*`` (nn.mlp keys), ``query``, ``key``, ``value``
-(weight, bias), ``skip.weight``, ``message.weight``, ``norm.*``, ``linear.weight``, ``linear_norm.*``.
+Parameter keys of an attention layer: ``dist.*`` (nn.mlp keys), ``query.{weight,bias}``, ``key.weight``,
+``value.{weight,bias}``, ``skip.weight``, ``message.weight``, ``norm.*``, ``linear.weight``, ``linear_norm.*``.
 """
 from typing import NamedTuple
 

@@ -20,7 +20,7 @@ Parameters: one flat dict with dotted keys, torch ``state_dict`` style, prefixes
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -343,7 +343,3 @@ def stage1_validation(params, batches, config: Stage1Config = SMALL) -> dict:
     nll, mass = np.concatenate(nll_all), np.concatenate(mass_all)
     return {"nll": float(nll.mean()), "goal_mass_within_1": float(mass.mean()), "n_scenes": int(nll.size)}
 
-
-def with_grid(config: Stage1Config, fine_size: int, coarse_size: int, horizon: int) -> Stage1Config:
-    """A copy of ``config`` for another grid / horizon (tests and small tutorials)."""
-    return replace(config, fine_size=fine_size, coarse_size=coarse_size, horizon=horizon, n_iters=horizon)
