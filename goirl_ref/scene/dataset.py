@@ -37,9 +37,15 @@ def scene_path(out_dir, split: str, index: int) -> Path:
     return Path(out_dir) / split / f"scene_{index:06d}.npz"
 
 
+def _runs_per_batch(chunk_size: int) -> int:
+    """Traffic runs simulated together for one chunk (about 3 scenes come from a run)."""
+    return min(16, -(-int(chunk_size) // 3))
+
+
 def _settings(seed, chunk_size, n_observed, n_future, options) -> dict:
     config = TrafficConfig.from_options(**options)
-    return dict(format=GENERATOR_VERSION, seed=int(seed), chunk_size=int(chunk_size), n_observed=int(n_observed),
+    return dict(format=GENERATOR_VERSION, seed=int(seed), chunk_size=int(chunk_size),
+                runs_per_batch=_runs_per_batch(chunk_size), n_observed=int(n_observed),
                 n_future=int(n_future), layouts=list(LAYOUTS), layout_weights=LAYOUT_WEIGHTS,
                 traffic=json.loads(json.dumps(asdict(config))))
 
@@ -53,7 +59,7 @@ def _loads(path: Path) -> bool:
 
 
 def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int = DEFAULT_SIZES["val"],
-                     n_test: int = DEFAULT_SIZES["test"], seed: int = 0, progress: bool = True, chunk_size: int = 32,
+                     n_test: int = DEFAULT_SIZES["test"], seed: int = 0, progress: bool = True, chunk_size: int = 48,
                      n_observed: int = 20, n_future: int = 30, report: bool = True, **options) -> dict:
     """Write the three splits into ``out_dir`` (resumable) and return the manifest.
 
@@ -88,7 +94,8 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
                     bar.update(len(paths))
                     continue
                 rng = np.random.default_rng([int(seed), SPLIT_CODES[split], chunk])
-                scenes = make_scenarios(rng, chunk_size, n_observed=n_observed, n_future=n_future, **options)
+                scenes = make_scenarios(rng, chunk_size, n_observed=n_observed, n_future=n_future,
+                                        runs_per_batch=_runs_per_batch(chunk_size), **options)
                 for path, scenario in zip(paths, scenes):
                     tmp = path.with_name(path.name + ".tmp")
                     save_scenario_npz(scenario, tmp)

@@ -97,9 +97,16 @@ def _direction(angle) -> np.ndarray:
     return np.array([np.cos(angle), np.sin(angle)])
 
 
-def _strip(centerline, half_width) -> np.ndarray:
-    """Polygon of the band ``half_width`` either side of a polyline."""
-    return np.concatenate([offset_polyline(centerline, -half_width), offset_polyline(centerline, half_width)[::-1]])
+def _extend(line, before: float, after: float) -> np.ndarray:
+    """The polyline prolonged straight by ``before`` / ``after`` metres at its ends."""
+    t0, t1 = line[1] - line[0], line[-1] - line[-2]
+    return np.concatenate([[line[0] - before * t0 / np.hypot(*t0)], line, [line[-1] + after * t1 / np.hypot(*t1)]])
+
+
+def _strip(centerline, half_width, extend: float = 0.5) -> np.ndarray:
+    """Polygon of the band ``half_width`` either side of a polyline, ``extend`` metres past its ends."""
+    line = _extend(centerline, extend, extend)
+    return np.concatenate([offset_polyline(line, -half_width), offset_polyline(line, half_width)[::-1]])
 
 
 class _MapBuilder:
@@ -165,9 +172,7 @@ def _road(b: _MapBuilder, ref, n_fwd: int, n_bwd: int, width: float, cuts=(), ex
     for lanes in fwd + bwd:
         for left, right in zip(lanes[:-1], lanes[1:]):
             b.neighbours(left, right)
-    t0, t1 = (ref[1] - ref[0]), (ref[-1] - ref[-2])
-    long_ref = np.concatenate([[ref[0] - extend[0] * t0 / np.linalg.norm(t0)], ref,
-                               [ref[-1] + extend[1] * t1 / np.linalg.norm(t1)]])
+    long_ref = _extend(ref, *extend)
     b.areas.append(np.concatenate([offset_polyline(long_ref, -(n_fwd * width + MARGIN)),
                                    offset_polyline(long_ref, n_bwd * width + MARGIN)[::-1]]))
     return fwd, bwd
