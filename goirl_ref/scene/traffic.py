@@ -33,7 +33,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.signal import lfilter
 
-from goirl_ref.scene.scenario import Scenario
+from goirl_ref.scene.scenario import FOCAL_TRACK, SCORED_TRACK, TRACK_FRAGMENT, UNSCORED_TRACK, Scenario
 
 V_CAP = 30.0       # m/s, speed limit where a lane is straight
 K_AHEAD = 4        # route lanes searched for a leader (current + 3)
@@ -93,7 +93,7 @@ class TrafficConfig:
 class LaneGraph(NamedTuple):
     """A ``MapData`` lane graph as arrays (L drivable lanes, P resampled centerline points)."""
     ids: np.ndarray            # (L,) map lane ids
-    points: np.ndarray         # (P, 2) centerlines, each lane resampled every <= 1 m
+    points: np.ndarray         # (P, 2) smoothed centerlines, each lane resampled every <= GRAPH_SPACING
     first: np.ndarray          # (L,) index of a lane's first point
     n_points: np.ndarray       # (L,)
     step: np.ndarray           # (L,) spacing of a lane's points
@@ -484,9 +484,10 @@ def simulate_traffic_batch(maps: list, rng: np.random.Generator, n_steps: int,
         gap[gap > cfg.lookahead] = np.inf
         v_lead = f.v[lead]
         # hard limit: real leaders, and virtual ones in the last 5 m before the merge (a yield line)
-        hard = np.where(is_real | (to_start < 5.0), dist, np.inf)
+        d_yield = np.where(to_start < 5.0, d_virtual, np.inf)
+        hard = np.minimum(d_real, d_yield)
         k_hard = np.argmin(hard, axis=1)
-        hard_lead = np.where(is_real, own_real, own_virtual)[ar, k_hard]
+        hard_lead = np.where(d_real <= d_yield, own_real, own_virtual)[ar, k_hard]
         hard_gap = hard[ar, k_hard] - 0.5 * (f.length + f.length[hard_lead])
         if t == 0:               # initial placement checked spacing within lanes only: drop overlaps
             f.active &= ~(gap < 1.0)
@@ -722,6 +723,7 @@ def scenarios_on_maps(maps: list, rng: np.random.Generator, n_observed: int = 20
 
 
 def _record(map_data, result, chosen, rng, n_observed, t, config, prefix, city, with_info) -> list:
+    """The ``Scenario`` of each chosen focal: noisy tracks of the vehicles in view, in its window."""
     if not chosen:
         return []
     n_agents, n_steps = result.active.shape
@@ -739,8 +741,9 @@ def _record(map_data, result, chosen, rng, n_observed, t, config, prefix, city, 
         keep = np.flatnonzero(valid.any(axis=1))
         v = valid[keep]
         focal = int(np.flatnonzero(keep == f)[0])
-        categories = np.where(v.all(axis=1), 2, np.where(v[:, n_observed - 1], 1, 0)).astype(np.int64)
-        categories[focal] = 3
+        categories = np.where(v.all(axis=1), SCORED_TRACK,
+                              np.where(v[:, n_observed - 1], UNSCORED_TRACK, TRACK_FRAGMENT)).astype(np.int64)
+        categories[focal] = FOCAL_TRACK
         scenario = Scenario(
             scenario_id=f"{prefix}-{run_id}-{f:03d}", positions=np.where(v[..., None], noisy_xy[keep, win], 0.0),
             valid=v, headings=np.where(v, headings[keep, win], 0.0),
