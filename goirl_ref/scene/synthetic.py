@@ -17,10 +17,12 @@ Junction connectors (``is_intersection=True``) are cubic Bezier curves from the 
 the outgoing lane's start, tangent to both: left turns leave from the leftmost lane into the leftmost
 lane, right turns from the rightmost into the rightmost, through moves from every lane (at a fork the
 left branch from the left lanes, the right branch from the right lanes, the middle lane, or with two
-lanes both, serving both). Drivable areas
-are a list of polygons whose union covers every lane: one strip per road piece (reaching 1 m into the
-junction) and the convex hull of each junction box. Geometry is finally rotated and shifted at random.
-Everything is drawn from the ``np.random.Generator`` passed in, so a seed fixes the map.
+lanes both, serving both). Drivable areas are a list of polygons whose union covers every lane: one
+strip per road (reaching 1 m into the junction) and the convex hull of each junction box. Geometry is
+finally rotated and shifted at random. Everything is drawn from the ``np.random.Generator`` passed in,
+so a seed fixes the map.
+
+``make_scenario`` / ``make_scenarios`` put traffic on the maps (``scene/traffic.py``) and record scenes.
 """
 from __future__ import annotations
 

@@ -41,6 +41,7 @@ GRAPH_SPACING = 0.5   # m, centerline resampling of the lane graph
 SMOOTH_HALF = 5       # points either side in the centerline moving average (2.5 m)
 CURVATURE_HALF = 2    # segments either side in the heading difference of the curvature
 B_CURVE = 2.0      # m/s^2, comfortable braking used for the curve speed profile
+SPAWN_EVERY = 5    # steps between checks for entering vehicles
 
 
 @dataclass(frozen=True)
@@ -533,12 +534,14 @@ def simulate_traffic_batch(maps: list, rng: np.random.Generator, n_steps: int,
         f.lc_x = np.minimum(f.lc_x + ds / f.lc_len, 1.0)
         f.lc_cool -= cfg.dt
 
-        # --- vehicles entering at lanes without predecessors, when the entry is clear
-        draw = rng.random(len(g.sources)) < cfg.spawn_rate * cfg.dt
-        if draw.any():
+        # --- vehicles entering at lanes without predecessors, when the entry is clear (checked every 0.5 s)
+        draw = rng.random(len(g.sources)) < cfg.spawn_rate * cfg.dt * SPAWN_EVERY if t % SPAWN_EVERY == 0 else [False]
+        if np.any(draw):
             src = g.sources[draw]
-            cur = np.sort(key[:, 0])
-            first_s, _ = _nearest_ahead(cur, ar, src * span - 1e-9, True, (src + 0.5) * span)
+            r = np.argmax(f.offset[:, 1:] > f.s[:, None], axis=1)                  # after this step's moves
+            now = np.where(f.active, f.route[ar, r], -1)
+            occupied = np.sort(np.where(now >= 0, now * span + f.s - f.offset[ar, r], np.inf))
+            first_s, _ = _nearest_ahead(occupied, ar, src * span - 1e-9, True, (src + 0.5) * span)
             clear = first_s > 15.0
             f.spawn(src[clear], np.zeros(clear.sum()), t + 1, n_steps, np.maximum((first_s[clear] - 10.0) / 1.5, 0.0))
     return _split_runs(f, g, graphs, lane_off, map_of_lane, rec)
