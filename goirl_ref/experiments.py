@@ -47,9 +47,10 @@ class RunSettings:
     stage2_steps: int = 300
     bc_steps: int = 250
     batch_size: int = 4
-    lr: float = 1e-3
+    lr: float = 2e-3
     weight_decay: float = 1e-4
     validate_every: int = 50
+    checkpoint_every: int = 25
     n_val: int = 64             # validation scenes used for model picking
     seed: int = 0
     ablations: tuple = tuple(model.ABLATIONS)
@@ -154,7 +155,7 @@ def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, pro
 
     train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed),
                params, _optimizer(params, settings), settings.stage1_steps, run_dir,
-               validate=validate, validate_every=settings.validate_every, checkpoint_every=25,
+               validate=validate, validate_every=settings.validate_every, checkpoint_every=settings.checkpoint_every,
                config={"stage": 1, **asdict(settings)}, progress=progress, desc="stage 1")
     return load_best(run_dir)
 
@@ -195,7 +196,7 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
 
     train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed + 2),
                params, _optimizer(params, settings), settings.stage2_steps, run_dir,
-               validate=validate, validate_every=settings.validate_every, checkpoint_every=25,
+               validate=validate, validate_every=settings.validate_every, checkpoint_every=settings.checkpoint_every,
                config={"stage": 2, "ablation": ablation, **asdict(settings)}, progress=progress,
                desc=f"stage 2 ({ablation})")
     return load_best(run_dir)
@@ -220,7 +221,7 @@ def train_bc(scenes, val_scenes, config, run_dir, settings: RunSettings, progres
 
     train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed + 3),
                params, _optimizer(params, settings), settings.bc_steps, run_dir,
-               validate=validate, validate_every=settings.validate_every, checkpoint_every=25,
+               validate=validate, validate_every=settings.validate_every, checkpoint_every=settings.checkpoint_every,
                config={"stage": "bc", **asdict(settings)}, progress=progress, desc="BC")
     return load_best(run_dir)
 

@@ -1,0 +1,99 @@
+"""The experiment runner end to end on a tiny generated dataset, the CLI, and resuming after a crash."""
+import argparse
+from dataclasses import replace
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from goirl_ref import commands, experiments as ex, nn
+from goirl_ref.model import GoIRLConfig
+from goirl_ref.scene.dataset import generate_dataset
+from goirl_ref.scene.preprocess import PreprocessConfig
+
+# a 40 x 40 m grid (10 x 10 MDP, horizon 10) and 50 evaluation plans keep these runs to seconds
+BASE = GoIRLConfig()
+TINY = replace(BASE, preprocess=PreprocessConfig(grid_size=40, horizon=10),
+               stage1=replace(BASE.stage1, fine_size=40, coarse_size=10, horizon=10, n_iters=10), stage2=replace(BASE.stage2, n_plans_eval=50))
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data")
+    generate_dataset(out, n_train=8, n_val=4, n_test=6, seed=5, progress=False, report=False)
+    return out
+
+
+def test_cli_help_for_every_command():
+    for cmd in ([], ["demo"], ["generate"], ["train"], ["run"], ["evaluate"], ["benchmark"]):
+        res = subprocess.run([sys.executable, "-m", "goirl_ref", *cmd, "--help"], capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        assert "usage: python -m goirl_ref" in res.stdout
+
+
+def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
+    settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, bc_steps=2, batch_size=2, validate_every=2,
+                              n_val=2, ablations=("full", "no_refine"), lr=2e-3)
+    monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
+    args = argparse.Namespace(data=str(tiny_data), av2_dir=None, run=str(tmp_path / "run"), config="small",
+                              steps=None, batch_size=None, seed=None)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.json").write_text(TINY.to_json())      # the run reads its config from here
+    assert commands.run_main(args) == 0
+    result = json.loads((tmp_path / "run" / "results" / "results.json").read_text())
+    rows = result["metrics"]
+    expected = {"GoIRL", "GoIRL (no refine)", "BC (same encoder)", "nearest neighbour",
+                "constant velocity (K=6: speed x yaw rate)", "constant velocity (K=1)"}
+    assert set(rows) == expected
+    for name, row in rows.items():
+        for k in ("k6", "k1"):
+            values = np.array(list(row[k].values()))
+            assert np.all(np.isfinite(values)) and np.all(values >= 0), name
+        assert row["k6"]["min_fde"] <= row["k1"]["min_fde"] + 1e-9, name     # more modes never hurt minFDE
+    cv1 = rows["constant velocity (K=1)"]
+    assert cv1["k6"]["brier"] == 0.0 and cv1["k6"]["min_fde"] == cv1["k1"]["min_fde"]
+    table = (tmp_path / "run" / "results" / "results.md").read_text()
+    assert all(f"| {name} |" in table for name in expected)
+    assert (tmp_path / "run" / "results" / "figures" / "predictions.png").stat().st_size > 1000
+    # every stage kept its best parameters and a log with a validation entry
+    for stage in ("stage1", "stage2_full", "stage2_no_refine", "bc"):
+        log = json.loads((tmp_path / "run" / stage / "log.json").read_text())
+        assert log["validation"] and log["step"] > 0
+        assert (tmp_path / "run" / stage / "best.npz").exists()
+
+
+def test_stage1_training_resumes_after_a_crash_exactly(tiny_data, tmp_path, monkeypatch):
+    config = TINY
+    scenes, _, _ = ex.prepare(ex.load_split(tiny_data, "train"), config)
+    val, _, _ = ex.prepare(ex.load_split(tiny_data, "val"), config)
+    settings = ex.RunSettings(stage1_steps=3, batch_size=2, validate_every=0, checkpoint_every=1, n_val=2)
+    ex.train_stage1(scenes, val, config, tmp_path / "straight", settings, progress=False)
+
+    real = ex.stage1_loss
+    calls = {"n": 0}
+
+    def crash_on_second(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("simulated crash")
+        return real(*a, **k)
+
+    monkeypatch.setattr(ex, "stage1_loss", crash_on_second)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        ex.train_stage1(scenes, val, config, tmp_path / "crashed", settings, progress=False)
+    monkeypatch.setattr(ex, "stage1_loss", real)
+    saved = nn.load_npz(tmp_path / "crashed" / "stage1" / "checkpoint.npz")
+    assert int(saved["step"]) == 1                                  # nothing checkpointed was lost
+    ex.train_stage1(scenes, val, config, tmp_path / "crashed", settings, progress=False)
+    a = nn.load_npz(tmp_path / "straight" / "stage1" / "checkpoint.npz")
+    b = nn.load_npz(tmp_path / "crashed" / "stage1" / "checkpoint.npz")
+    assert set(a) == set(b)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)   # bit-identical continuation
+
+
+def test_missing_split_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="no scenarios in"):
+        ex.load_split(tmp_path, "train")
