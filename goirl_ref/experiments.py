@@ -165,8 +165,11 @@ def log_steps(run_dir: Path) -> list:
     return json.loads(path.read_text()).get("losses", []) if path.exists() else []
 
 
-def _val_metrics(pred, prob, gt) -> float:
-    return summarize(forecasting_metrics(pred, prob, gt, k=6))["brier_min_fde"]
+def _val_metrics(pred, prob, gt) -> dict:
+    """K = 6 validation metrics (``min_ade6``, ``min_fde6``, ``mr6``, ``brier_min_fde6``)."""
+    s = summarize(forecasting_metrics(pred, prob, gt, k=6))
+    return {"min_ade6": s["min_ade"], "min_fde6": s["min_fde"], "mr6": s["miss"],
+            "brier_min_fde6": s["brier_min_fde"]}
 
 
 def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSettings, ablation="full",
@@ -191,8 +194,8 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
     def validate(p):
         pred, prob, _ = model.predict_from_stage1(p, val_cache, grids, cfg, np.random.default_rng(7),
                                                   n_plans=min(cfg.stage2.n_plans_eval, 200))
-        score = _val_metrics(pred, prob, val_gt)
-        return {"brier_min_fde6": score, **_keep_best(run_dir, p, score, counter["step"])}
+        report = _val_metrics(pred, prob, val_gt)
+        return {**report, **_keep_best(run_dir, p, report["brier_min_fde6"], counter["step"])}
 
     train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed + 2),
                params, _optimizer(params, settings), settings.stage2_steps, run_dir,
@@ -216,8 +219,8 @@ def train_bc(scenes, val_scenes, config, run_dir, settings: RunSettings, progres
 
     def validate(p):
         pred, prob = bc_predict_all(p, val_scenes, config)
-        score = _val_metrics(pred, prob, val_gt)
-        return {"brier_min_fde6": score, **_keep_best(run_dir, p, score, counter["step"])}
+        report = _val_metrics(pred, prob, val_gt)
+        return {**report, **_keep_best(run_dir, p, report["brier_min_fde6"], counter["step"])}
 
     train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed + 3),
                params, _optimizer(params, settings), settings.bc_steps, run_dir,

@@ -62,6 +62,9 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
         log = json.loads((tmp_path / "run" / stage / "log.json").read_text())
         assert log["validation"] and log["step"] > 0
         assert (tmp_path / "run" / stage / "best.npz").exists()
+        keys = ("nll", "goal_mass_within_1") if stage == "stage1" else ("min_ade6", "min_fde6", "mr6", "brier_min_fde6")
+        for entry in log["validation"]:
+            assert all(np.isfinite(entry[k]) for k in keys), (stage, entry)
 
 
 def test_stage1_training_resumes_after_a_crash_exactly(tiny_data, tmp_path, monkeypatch):
