@@ -3,16 +3,19 @@
 Value iteration + expected SVF + plan sampling at the paper's sizes (Sec. 4.1): B = 16 scenarios,
 a 25 x 25 grid, n_iters = horizon = 25, L = 600 plans per scenario. The torch side is the same
 algorithm written with torch ops (CPU, float64, inference mode, torch's default thread count): the
-transition as flat slab adds into a preallocated Q (``shift_maps``), a max-shifted log-sum-exp over the
-9 actions, the forward SVF with the same slabs, inverse-CDF sampling with one uniform draw per plan and
-step (torch's own ``cumsum`` / ``index_select`` / compare-and-sum, its fastest spelling).
+action-major flat layout (``goirl_ref.irl.mdp``), the transition as slab adds into a preallocated Q, a
+max-shifted log-sum-exp over the 9 actions, the forward SVF with the same slabs, inverse-CDF sampling
+with one uniform draw per plan and step (torch's own ``cumsum`` / ``index_select`` / compare-and-sum,
+its fastest spelling).
 Both sides run in the same process, interleaved (the order rotates every repetition), torch once with
 1 thread and once with its default thread count; the median is reported and the ratio is taken
 against the faster torch setting.
 
     pip install -e . && python benchmarks/bench_irl.py [--reps 9] [--time-dependent]
 
-Prints the NumPy / torch time ratio per part and in total and writes benchmarks/results/bench_irl.json.
+Prints the NumPy / torch time ratio per part and in total (wall time against the faster torch setting,
+and CPU time of the calling thread against single-threaded torch, which is the stable figure on a
+loaded machine) and writes benchmarks/results/bench_irl.json.
 """
 import argparse
 import json
@@ -23,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from goirl_ref.irl import END, MOVES, expected_svf, sample_plans, shift_maps, soft_value_iteration
+from goirl_ref.irl import END, expected_svf, sample_plans, shift_maps, soft_value_iteration
+from goirl_ref.irl.mdp import flat_shift
 
 RESULTS = Path(__file__).resolve().parent / "results" / "bench_irl.json"
 
@@ -33,114 +37,121 @@ RESULTS = Path(__file__).resolve().parent / "results" / "bench_irl.json"
 # ---------------------------------------------------------------------------------------------
 
 def make_torch_side(torch):
-    maps_cache = {}
+    """The torch twin: value_iteration, svf, sample with the same algorithm and the same action-major
+    flat layout as goirl_ref.irl (``mdp`` docstring), written with torch ops."""
 
-    def maps_for(height, width):
-        if (height, width) not in maps_cache:
-            maps = shift_maps(height, width)
-            maps_cache[(height, width)] = (maps.source, maps.target, maps.wrap,
-                                           torch.from_numpy(maps.next_index.copy()))
-        return maps_cache[(height, width)]
+    def slabs_for(batch, height, width):
+        maps = shift_maps(height, width)
+        size = batch * height * width
+        return [flat_shift(o, size) + (r, c) for o, r, c in zip(maps.offset, maps.edge_row, maps.edge_col)]
 
     def soft_max_over_actions(q, exp_out, normalise=True):
-        q_max = q.amax(dim=1, keepdim=True)
+        q_max = q.amax(dim=0)
         torch.sub(q, q_max, out=exp_out)
         exp_out.exp_()
-        total = exp_out.sum(dim=1, keepdim=True)
+        total = exp_out.sum(dim=0)
         if normalise:
             exp_out.div_(total)
-        return (q_max + total.log())[:, 0]
+        return q_max + total.log()
 
     def value_iteration(reward, goal_reward, n_iters, time_dependent):
         batch, height, width = reward.shape
-        size = height * width
-        source, target, wrap, _ = maps_for(height, width)
-        reward = reward.reshape(batch, size)
-        goal_reward = goal_reward.reshape(batch, size)
+        slabs = slabs_for(batch, height, width)
+        reward = reward.reshape(-1)
+        goal_reward = goal_reward.reshape(-1)
+        size = reward.numel()
 
         def backup(v_next, q_out):
-            for a, (src, dst, wr) in enumerate(zip(source, target, wrap)):
-                torch.add(reward[:, src], v_next[:, dst], out=q_out[:, a, src])
-                if wr is not None:
-                    q_out[:, a, wr] = -float("inf")
+            for a, (src, dst, row, col) in enumerate(slabs):
+                torch.add(reward[src], v_next[dst], out=q_out[a, src])
+                plane = q_out[a].view(batch, height, width)
+                if row is not None:
+                    plane[:, row, :] = -float("inf")
+                if col is not None:
+                    plane[:, :, col] = -float("inf")
 
         if time_dependent:
-            q = torch.full((n_iters, batch, 9, size), -float("inf"), dtype=torch.float64)
-            v = torch.empty((n_iters, batch, size), dtype=torch.float64)
+            q = torch.full((n_iters, 9, size), -float("inf"), dtype=torch.float64)
+            v = torch.empty((n_iters, size), dtype=torch.float64)
             policy = torch.empty_like(q)
-            q[:, :, END] = goal_reward
+            q[:, END] = goal_reward
             v[-1] = goal_reward
             policy[-1] = 0.0
-            policy[-1, :, END] = 1.0
+            policy[-1, END] = 1.0
             for t in range(n_iters - 2, -1, -1):
                 backup(v[t + 1], q[t])
                 v[t] = soft_max_over_actions(q[t], policy[t])
-            shape = (n_iters, batch, 9, height, width)
-            return q.reshape(shape), v.reshape(n_iters, batch, height, width), policy.reshape(shape)
-        q = torch.full((batch, 9, size), -float("inf"), dtype=torch.float64)
-        q[:, END] = goal_reward
+            grids = (n_iters, 9, batch, height, width)
+            return q.view(grids).movedim(1, 2), v.view(n_iters, batch, height, width), policy.view(grids).movedim(1, 2)
+        q = torch.full((9, size), -float("inf"), dtype=torch.float64)
+        q[END] = goal_reward
         policy = torch.empty_like(q)
         v = None
         for i in range(n_iters):
             if v is not None:
                 backup(v, q)
             v = soft_max_over_actions(q, policy, normalise=(i == n_iters - 1))
-        shape = (batch, 9, height, width)
-        return q.reshape(shape), v.reshape(batch, height, width), policy.reshape(shape)
+        grids = (9, batch, height, width)
+        return q.view(grids).movedim(0, 1), v.view(batch, height, width), policy.view(grids).movedim(0, 1)
+
+    def flat(policy):
+        moved = policy.movedim(-3, -4).contiguous()                       # no copy for our own views
+        return moved.reshape(moved.shape[:-3] + (-1,))
 
     def svf(policy, start, horizon):
         time_dependent = policy.dim() == 5
         batch, height, width = policy.shape[-4], policy.shape[-2], policy.shape[-1]
-        size = height * width
-        source, target, _, _ = maps_for(height, width)
-        policy = policy.reshape(policy.shape[:-2] + (size,))
-        visits = torch.zeros((batch, size), dtype=torch.float64)
+        size = batch * height * width
+        slabs = slabs_for(batch, height, width)
+        flat_policy = flat(policy)
+        visits = torch.zeros(size, dtype=torch.float64)
         goal_visits = torch.zeros_like(visits)
+        moving_total = torch.zeros_like(visits)
         mass = torch.zeros_like(visits)
-        mass[torch.arange(batch), start[:, 0] * width + start[:, 1]] = 1.0
-        flow = torch.empty((batch, 8, size), dtype=torch.float64)
-        for t in range(horizon):
-            if t == horizon - 1:
-                goal_visits += mass
-                break
-            pi = policy[t] if time_dependent else policy
-            torch.mul(mass[:, None], pi[:, :END], out=flow)
-            goal_visits += mass * pi[:, END]
-            visits += flow.sum(dim=1)
+        mass[(torch.arange(batch) * height + start[:, 0]) * width + start[:, 1]] = 1.0
+        flow = torch.empty((9, size), dtype=torch.float64)
+        for t in range(horizon - 1):
+            pi = flat_policy[t] if time_dependent else flat_policy
+            torch.mul(pi, mass, out=flow)
+            if time_dependent:
+                goal_visits += flow[END]
+                visits += mass - flow[END]
+            else:
+                moving_total += mass
             mass.zero_()
-            for a, (src, dst) in enumerate(zip(source, target)):
-                mass[:, dst] += flow[:, a, src]
-        return visits.reshape(batch, height, width), goal_visits.reshape(batch, height, width)
-
-    def move_cdf(policy_t):
-        batch, _, height, width = policy_t.shape
-        moves = policy_t[:, :END].reshape(batch, END, height * width).transpose(1, 2)
-        return torch.cumsum(moves, dim=2).reshape(batch * height * width, END)
+            for a, (src, dst, _, _) in enumerate(slabs):
+                mass[dst] += flow[a, src]
+        if not time_dependent:
+            visits = moving_total * flat_policy[:END].sum(dim=0)
+            goal_visits = moving_total * flat_policy[END]
+        goal_visits += mass
+        return visits.view(batch, height, width), goal_visits.view(batch, height, width)
 
     def sample(policy, start, horizon, n_samples, generator):
         time_dependent = policy.dim() == 5
         batch, height, width = policy.shape[-4], policy.shape[-2], policy.shape[-1]
-        _, _, _, next_index = maps_for(height, width)
+        next_index = torch.from_numpy(shift_maps(height, width).next_index.copy())
+        flat_policy = flat(policy)
         n_plans = batch * n_samples
         row_offset = torch.repeat_interleave(torch.arange(batch) * (height * width), n_samples)
         state = torch.repeat_interleave(start[:, 0] * width + start[:, 1], n_samples)
-        plan = torch.empty((horizon, n_plans), dtype=torch.int64)
-        plan[0] = state
+        plan = torch.empty((n_plans, horizon), dtype=torch.int64)
+        plan[:, 0] = state
         lengths = torch.ones(n_plans, dtype=torch.int64)
         ended = torch.zeros(n_plans, dtype=torch.bool)
-        cdf = None if time_dependent else move_cdf(policy)
+        cdf = None if time_dependent else torch.cumsum(flat_policy[:END].T, dim=1)
         for t in range(horizon - 1):
             if time_dependent:
-                cdf = move_cdf(policy[t])
+                cdf = torch.cumsum(flat_policy[t, :END].T, dim=1)
             u = torch.rand(n_plans, generator=generator, dtype=torch.float64)
             action = (cdf.index_select(0, row_offset + state) <= u[:, None]).sum(dim=1)
-            action[ended] = END
+            action = torch.where(ended, END, action)
             ended |= action == END
             state = next_index[state, action]
             lengths += ~ended
-            plan[t + 1] = state
-        plan = plan.T.reshape(batch, n_samples, horizon)
-        return torch.stack([plan // width, plan % width], dim=-1), lengths.reshape(batch, n_samples)
+            plan[:, t + 1] = state
+        plan = plan.view(batch, n_samples, horizon)
+        return torch.stack([plan // width, plan % width], dim=-1), lengths.view(batch, n_samples)
 
     return value_iteration, svf, sample
 
@@ -148,9 +159,11 @@ def make_torch_side(torch):
 # ---------------------------------------------------------------------------------------------
 
 def timed(fn, *args):
-    t0 = time.perf_counter()
+    """(output, (wall seconds, CPU seconds of this thread)). On a shared machine the thread's CPU time
+    is the robust figure: it does not count time the process waited for a core."""
+    wall, cpu = time.perf_counter(), time.thread_time()
     out = fn(*args)
-    return out, time.perf_counter() - t0
+    return out, (time.perf_counter() - wall, time.thread_time() - cpu)
 
 
 def run(reps=9, batch=16, size=25, horizon=25, n_samples=600, time_dependent=False, seed=0):
@@ -204,22 +217,30 @@ def run(reps=9, batch=16, size=25, horizon=25, n_samples=600, time_dependent=Fal
 
     result = {"setting": {"batch": batch, "grid": [size, size], "n_iters": horizon, "horizon": horizon,
                           "n_samples": n_samples, "time_dependent": time_dependent, "reps": reps,
-                          "dtype": "float64", "statistic": "median wall time over reps (after 1 warm-up)"},
+                          "dtype": "float64",
+                          "statistic": "median over reps (after 1 warm-up) of wall time and of the "
+                                       "calling thread's CPU time"},
               "machine": {"python": platform.python_version(), "numpy": np.__version__,
                           "torch": torch.__version__, "torch_default_threads": default_threads,
                           "cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                           "load_average_1min": os.getloadavg()[0]},
-              "median_ms": {}}
+              "median_ms": {}, "median_cpu_ms": {}}
     for name, rows in times.items():
-        rows = np.array(rows[1:]) * 1e3                                     # reps, 3 parts
-        result["median_ms"][name] = {**{p: float(np.median(rows[:, i])) for i, p in enumerate(parts)},
-                                     "total": float(np.median(rows.sum(axis=1)))}
-    # the ratio is taken against the faster torch configuration (by total)
+        rows = np.array(rows[1:]) * 1e3                                     # reps, 3 parts, (wall, cpu)
+        for key, k in (("median_ms", 0), ("median_cpu_ms", 1)):
+            if k == 1 and name.startswith("torch_") and not name.startswith("torch_1_"):
+                continue                                    # worker threads' CPU is not in thread_time
+            result[key][name] = {**{p: float(np.median(rows[:, i, k])) for i, p in enumerate(parts)},
+                                 "total": float(np.median(rows[:, :, k].sum(axis=1)))}
+    # the ratio is taken against the faster torch configuration (by total wall time)
     torch_names = [n for n in times if n != "numpy"]
     best = min(torch_names, key=lambda n: result["median_ms"][n]["total"])
     result["torch_reference"] = best
     result["ratio_numpy_over_torch"] = {p: result["median_ms"]["numpy"][p] / result["median_ms"][best][p]
                                         for p in parts + ("total",)}
+    result["cpu_ratio_numpy_over_torch_1_thread"] = {
+        p: result["median_cpu_ms"]["numpy"][p] / result["median_cpu_ms"]["torch_1_thread"][p]
+        for p in parts + ("total",)}
     return result
 
 
@@ -234,14 +255,17 @@ def main():
     for name, result in results.items():
         setting = result["setting"]
         print(f"{name}: B={setting['batch']}, {setting['grid'][0]}x{setting['grid'][1]}, "
-              f"n_iters = horizon = {setting['horizon']}, L={setting['n_samples']}, median of {setting['reps']}")
+              f"n_iters = horizon = {setting['horizon']}, L={setting['n_samples']}, median of {setting['reps']}, "
+              f"load average {result['machine']['load_average_1min']:.1f} on {result['machine']['cpu_count']} cores")
         sides = list(result["median_ms"])
-        print("  " + f"{'part':16s}" + "".join(f"{s + ' ms':>22s}" for s in sides)
-              + f"{'numpy/torch':>14s}")
+        print("  " + f"{'wall ms':16s}" + "".join(f"{s:>20s}" for s in sides) + f"{'numpy/torch':>14s}"
+              + f"{'| CPU ms: numpy':>16s}{'torch_1_thread':>16s}{'ratio':>8s}")
         for p, ratio in result["ratio_numpy_over_torch"].items():
-            print("  " + f"{p:16s}" + "".join(f"{result['median_ms'][s][p]:22.2f}" for s in sides)
-                  + f"{ratio:14.2f}")
-        print(f"  ratio against {result['torch_reference']} (the faster torch setting)")
+            cpu = result["median_cpu_ms"]
+            print("  " + f"{p:16s}" + "".join(f"{result['median_ms'][s][p]:20.2f}" for s in sides)
+                  + f"{ratio:14.2f}" + f"{cpu['numpy'][p]:16.2f}{cpu['torch_1_thread'][p]:16.2f}"
+                  + f"{result['cpu_ratio_numpy_over_torch_1_thread'][p]:8.2f}")
+        print(f"  wall-time ratio against {result['torch_reference']} (the faster torch setting)")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {RESULTS}")

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from goirl_ref.irl import END, MOVES, N_ACTIONS, action_of_step, shift_maps
-from goirl_ref.irl.mdp import check_policy, check_reward_maps, check_start
+from goirl_ref.irl.mdp import action_major, check_policy, check_reward_maps, check_start, flat_shift
 
 
 def test_action_set_is_the_documented_one():
@@ -21,28 +21,49 @@ def test_shift_maps_match_moves(shape):
     height, width = shape
     maps = shift_maps(height, width)
     rows, cols = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
-    flat = np.arange(height * width)
+    batch = 3
+    size = batch * height * width
     for a, (dr, dc) in enumerate(MOVES):
         nr, nc = rows + dr, cols + dc
         inside = (nr >= 0) & (nr < height) & (nc >= 0) & (nc < width)
         np.testing.assert_array_equal(maps.valid[a], inside)
-        # the flat slab: source + offset == target, and it covers every valid cell
-        src, dst = flat[maps.source[a]], flat[maps.target[a]]
-        assert len(src) == len(dst)
-        np.testing.assert_array_equal(dst - src, dr * width + dc)
-        in_slab = np.zeros(height * width, dtype=bool)
+        assert maps.offset[a] == dr * width + dc
+        # a move is invalid exactly on its edge row / edge column
+        on_edge = np.zeros(shape, dtype=bool)
+        if maps.edge_row[a] is not None:
+            on_edge[maps.edge_row[a], :] = True
+        if maps.edge_col[a] is not None:
+            on_edge[:, maps.edge_col[a]] = True
+        np.testing.assert_array_equal(on_edge, ~inside)
+        # on the batch-flat index, every valid move of every grid lies in the slab, shifted by the offset
+        src, dst = flat_shift(maps.offset[a], size)
+        flat = np.arange(size)
+        assert len(flat[src]) == len(flat[dst])
+        np.testing.assert_array_equal(flat[dst] - flat[src], maps.offset[a])
+        b, r, c = np.nonzero(np.broadcast_to(inside, (batch,) + shape))
+        source_cells = (b * height + r) * width + c
+        target_cells = (b * height + r + dr) * width + c + dc
+        in_slab = np.zeros(size, dtype=bool)
         in_slab[src] = True
-        assert in_slab[inside.ravel()].all()
-        # the slab cells that are invalid are exactly the wrapping column
-        wrapped = np.zeros(height * width, dtype=bool)
-        if maps.wrap[a] is not None:
-            wrapped[flat[maps.wrap[a]]] = True
-        np.testing.assert_array_equal(in_slab & ~inside.ravel(), in_slab & wrapped)
-        assert not (wrapped & inside.ravel()).any()
+        assert in_slab[source_cells].all()
+        np.testing.assert_array_equal(source_cells + maps.offset[a], target_cells)
         flat_next = (nr * width + nc)[inside]
         np.testing.assert_array_equal(maps.next_index[:, a].reshape(height, width)[inside], flat_next)
     assert maps.valid[END].all()
     np.testing.assert_array_equal(maps.next_index[:, END], np.arange(height * width))
+
+
+def test_action_major_layout(rng):
+    from goirl_ref.irl import soft_value_iteration
+
+    vi = soft_value_iteration(-rng.random((2, 3, 4)), -rng.random((2, 3, 4)), 3)
+    flat = action_major(vi.policy)
+    assert flat.shape == (9, 24) and np.shares_memory(flat, vi.policy)      # no copy
+    np.testing.assert_array_equal(flat.reshape(9, 2, 3, 4), vi.policy.transpose(1, 0, 2, 3))
+    contiguous = np.ascontiguousarray(vi.policy)
+    np.testing.assert_array_equal(action_major(contiguous), flat)
+    td = soft_value_iteration(-rng.random((2, 3, 4)), -rng.random((2, 3, 4)), 3, time_dependent=True)
+    assert action_major(td.policy).shape == (3, 9, 24) and np.shares_memory(action_major(td.policy), td.policy)
 
 
 def test_checks_raise_clear_errors():
@@ -74,5 +95,5 @@ def test_checks_raise_clear_errors():
         check_policy(np.ones((2, 8, 3, 4)), "f", 5)
     leaving = policy.copy()
     leaving[1, END, 0, 3], leaving[1, 4, 0, 3] = 0.5, 0.5          # move right from the last column
-    with pytest.raises(ValueError, match="moves that leave the grid"):
+    with pytest.raises(ValueError, match=r"move 4 \(0, 1\) where it leaves the grid"):
         check_policy(leaving, "f", 5)

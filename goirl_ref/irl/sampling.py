@@ -19,20 +19,18 @@ import numpy as np
 from .mdp import END, N_ACTIONS, check_count, check_policy, check_start, shift_maps
 
 
-def _move_cdf(policy_t) -> np.ndarray:
-    """(B, 9, H, W) policy -> (B * H * W, 8) cumulative probabilities of the 8 moves, row = b*H*W + cell.
+def _move_cdf(flat_policy_t) -> np.ndarray:
+    """(9, B*H*W) action-major policy -> (B*H*W, 8) cumulative probabilities of the 8 moves, one row
+    per cell (the layout the per-step gather reads).
 
-    Accumulated move by move (``F_k = F_{k-1} + pi(k | s)``, exact: a zero-probability move gives
-    ``F_k == F_{k-1}``) straight into the row-major layout the per-step gather reads; this is several
-    times faster than ``np.cumsum`` over a short axis.
+    Accumulated move by move on contiguous rows (``F_k = F_{k-1} + pi(k | s)``, exact: a
+    zero-probability move gives ``F_k == F_{k-1}``), then transposed once.
     """
-    batch, _, height, width = policy_t.shape
-    moves = policy_t.reshape(batch, N_ACTIONS, height * width)
-    cdf = np.empty((batch, height * width, END))
-    cdf[:, :, 0] = moves[:, 0]
+    cdf = np.empty((END, flat_policy_t.shape[1]))
+    cdf[0] = flat_policy_t[0]
     for k in range(1, END):                                                 # the 8 moves, not cells
-        np.add(cdf[:, :, k - 1], moves[:, k], out=cdf[:, :, k])
-    return cdf.reshape(batch * height * width, END)
+        np.add(cdf[k - 1], flat_policy_t[k], out=cdf[k])
+    return np.ascontiguousarray(cdf.T)
 
 
 def _count_true_per_row(flags) -> np.ndarray:
@@ -66,8 +64,8 @@ def sample_plans(policy, start, horizon, n_samples, rng):
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"{where}: rng must be a np.random.Generator (np.random.default_rng(seed)), "
                          f"got {type(rng).__name__}")
-    policy, time_dependent = check_policy(policy, where, horizon)
-    batch, height, width = policy.shape[-4], policy.shape[-2], policy.shape[-1]
+    flat_policy, time_dependent = check_policy(policy, where, horizon)   # [T,] 9, B*H*W
+    batch, height, width = np.shape(policy)[-4], np.shape(policy)[-2], np.shape(policy)[-1]
     start = check_start(start, batch, (height, width), where)
     next_index = shift_maps(height, width).next_index.ravel()              # HW*9: [s * 9 + a] -> T(s, a)
     cell_table = np.stack(np.divmod(np.arange(height * width), width), axis=1)   # HW, 2: flat -> (row, col)
@@ -79,10 +77,10 @@ def sample_plans(policy, start, horizon, n_samples, rng):
     plan[:, 0] = state
     lengths = np.ones(n_plans, dtype=np.int64)
     ended = np.zeros(n_plans, dtype=bool)
-    cdf = None if time_dependent else _move_cdf(policy)
+    cdf = None if time_dependent else _move_cdf(flat_policy)
     for t in range(horizon - 1):                                            # the last state: forced END
         if time_dependent:
-            cdf = _move_cdf(policy[t])
+            cdf = _move_cdf(flat_policy[t])
         u = rng.random((batch, n_samples)).reshape(n_plans)
         rows = np.take(cdf, row_offset + state, axis=0)                     # N, 8: F_k at each plan's state
         action = _count_true_per_row(rows <= u[:, None])                    # N in [0, 8]; 8 = END

@@ -19,49 +19,50 @@ Why these are the MaxEnt gradients: with the time-dependent policy and ``horizon
 ``dV_T(s_1)/dR_goal(s) = P(plan ends at s) = goal_svf(s)``, so ``-d log P(demo)/dR = svf - mu_D``
 (Eq. (3), sign for descent). ``maxent_nll`` uses exactly this.
 
-Shifting the moving mass is ``d_next[:, target] += flow[:, a, source]`` with the flat slabs of
-``mdp.shift_maps``; the slab's sideways-wrapping column adds exact zeros because the policy of a move
-that leaves the grid is exactly 0 (``expected_svf`` checks this).
+Shifting the moving mass is one contiguous slab add per move on the action-major flat layout,
+``d_next[source + o_a] += flow[a, source]`` (``mdp`` docstring); the cells of a slab whose move leaves
+the grid add exact zeros because the policy there is exactly 0 (``expected_svf`` checks this).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .mdp import END, N_ACTIONS, check_count, check_policy, check_start, shift_maps
+from .mdp import END, N_ACTIONS, check_count, check_policy, check_start, flat_shift, shift_maps
 
 
-def _expected_svf(policy, time_dependent, start, horizon):
-    """Unchecked core of ``expected_svf`` (inputs already validated), on the flat layout (B, H*W).
+def _expected_svf(flat_policy, time_dependent, start, horizon, grid_shape):
+    """Unchecked core of ``expected_svf`` on the action-major flat layout (``mdp`` docstring).
 
+    flat_policy: (9, B*H*W) or (T, 9, B*H*W) (``mdp.action_major``); grid_shape (B, H, W).
     Stationary shortcut: ``pi`` does not depend on t, so ``svf = (sum_{t<horizon-1} D_t) (1 - pi(END))``
     and ``goal_svf = (sum_{t<horizon-1} D_t) pi(END) + D_{horizon-1}``: the loop only pushes mass.
     """
-    batch, height, width = policy.shape[-4], policy.shape[-2], policy.shape[-1]
-    size = height * width
+    batch, height, width = grid_shape
+    size = batch * height * width
     maps = shift_maps(height, width)
-    policy = policy.reshape(policy.shape[:-2] + (size,))                # [T,] B, 9, HW (a view)
-    svf = np.zeros((batch, size))
-    goal_svf = np.zeros((batch, size))
-    moving_total = np.zeros((batch, size))                              # sum_t D_t (stationary)
-    mass = np.zeros((batch, size))                                      # D_t
-    mass[np.arange(batch), start[:, 0] * width + start[:, 1]] = 1.0
-    flow = np.empty((batch, N_ACTIONS, size))                           # D_t(s) pi_t(a | s)
+    slabs = [flat_shift(offset, size) for offset in maps.offset]
+    svf = np.zeros(size)
+    goal_svf = np.zeros(size)
+    moving_total = np.zeros(size)                                       # sum_t D_t (stationary)
+    mass = np.zeros(size)                                               # D_t over all B grids
+    mass[(np.arange(batch) * height + start[:, 0]) * width + start[:, 1]] = 1.0
+    flow = np.empty((N_ACTIONS, size))                                  # D_t(s) pi_t(a | s)
     for t in range(horizon - 1):
-        pi = policy[t] if time_dependent else policy                    # B, 9, HW
-        np.multiply(mass[:, None], pi, out=flow)
+        pi = flat_policy[t] if time_dependent else flat_policy          # 9, B*H*W
+        np.multiply(pi, mass, out=flow)
         if time_dependent:
-            goal_svf += flow[:, END]
-            svf += mass - flow[:, END]
+            goal_svf += flow[END]
+            svf += mass - flow[END]
         else:
             moving_total += mass
         mass.fill(0.0)
-        for a, (src, dst) in enumerate(zip(maps.source, maps.target)):  # 8 moves; the wrapping
-            np.add(mass[:, dst], flow[:, a, src], out=mass[:, dst])     # column carries exact zeros
+        for a, (src, dst) in enumerate(slabs):                          # 8 moves; cells where a move
+            np.add(mass[dst], flow[a, src], out=mass[dst])              # leaves the grid add exact 0
     if not time_dependent:
-        svf = moving_total * policy[:, :END].sum(axis=1)
-        goal_svf = moving_total * policy[:, END]
+        svf = moving_total * flat_policy[:END].sum(axis=0)
+        goal_svf = moving_total * flat_policy[END]
     goal_svf += mass                                                    # the plan is full: forced END
-    return svf.reshape(batch, height, width), goal_svf.reshape(batch, height, width)
+    return svf.reshape(grid_shape), goal_svf.reshape(grid_shape)
 
 
 def expected_svf(policy, start, horizon):
@@ -83,6 +84,7 @@ def expected_svf(policy, start, horizon):
     """
     where = "expected_svf"
     horizon = check_count(horizon, "horizon", where)
-    policy, time_dependent = check_policy(policy, where, horizon)
-    start = check_start(start, policy.shape[-4], policy.shape[-2:], where)
-    return _expected_svf(policy, time_dependent, start, horizon)
+    flat_policy, time_dependent = check_policy(policy, where, horizon)
+    grid_shape = np.shape(policy)[-4:-3] + np.shape(policy)[-2:]                 # B, H, W
+    start = check_start(start, grid_shape[0], grid_shape[1:], where)
+    return _expected_svf(flat_policy, time_dependent, start, horizon, grid_shape)

@@ -35,7 +35,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .mdp import END, N_ACTIONS, check_count, check_reward_maps, shift_maps
+from .mdp import END, N_ACTIONS, check_count, check_reward_maps, flat_shift, shift_maps
 
 
 class SoftValueIteration(NamedTuple):
@@ -51,33 +51,42 @@ class SoftValueIteration(NamedTuple):
     policy: np.ndarray
 
 
-def _bellman_backup(reward, v_next, q_out, maps) -> None:
+def _move_slabs(maps, batch, height, width):
+    """Per move: (source, target) flat slices over all B*H*W cells, and the edge row / column to reset."""
+    size = batch * height * width
+    return [flat_shift(offset, size) + (row, col)
+            for offset, row, col in zip(maps.offset, maps.edge_row, maps.edge_col)]
+
+
+def _bellman_backup(reward, v_next, q_out, slabs, grid_shape) -> None:
     """Write ``Q(s, a) = R(s) + V(T(s, a))`` for the 8 moves into ``q_out``, in place.
 
-    Flat layout: reward, v_next (B, H*W); q_out (B, 9, H*W). One contiguous slab add per move, then
-    the sideways-wrapping column is reset to ``-inf`` (``mdp.ShiftMaps``); cells whose move leaves
-    through the top / bottom are outside the slab and must hold ``-inf`` already.
+    Action-major flat layout (``mdp`` docstring): reward, v_next (B*H*W,); q_out (9, B*H*W). One
+    contiguous slab add per move, then the move's edge row / column (where it leaves the grid and the
+    flat index wraps) is reset to ``-inf``.
     """
-    for a, (src, dst, wrap) in enumerate(zip(maps.source, maps.target, maps.wrap)):   # 8 moves
-        np.add(reward[:, src], v_next[:, dst], out=q_out[:, a, src])
-        if wrap is not None:
-            q_out[:, a, wrap] = -np.inf
+    for a, (src, dst, row, col) in enumerate(slabs):                 # 8 moves
+        np.add(reward[src], v_next[dst], out=q_out[a, src])
+        plane = q_out[a].reshape(grid_shape)                          # B, H, W view
+        if row is not None:
+            plane[:, row, :] = -np.inf
+        if col is not None:
+            plane[:, :, col] = -np.inf
 
 
 def _soft_max_over_actions(q, exp_out, normalise=True):
     """``V = logsumexp_a Q`` (max-shifted); ``exp_out`` receives ``pi = exp(Q - V)``.
 
-    q: (B, 9, H*W) with a finite END entry everywhere. Returns V (B, H*W). With ``normalise=False``
-    ``exp_out`` holds the unnormalised ``exp(Q - max_a Q)`` (the stationary sweeps before the last
-    need only V).
+    q: (9, N) with a finite END row. Returns V (N,). With ``normalise=False`` ``exp_out`` holds the
+    unnormalised ``exp(Q - max_a Q)`` (the stationary sweeps before the last need only V).
     """
-    q_max = q.max(axis=1, keepdims=True)                              # B,1,HW (finite: END is finite)
+    q_max = q.max(axis=0)                                             # N (finite: END is finite)
     np.subtract(q, q_max, out=exp_out)
     np.exp(exp_out, out=exp_out)                                      # exp(Q - max) in (0, 1], 0 for -inf
-    total = exp_out.sum(axis=1, keepdims=True)                        # B,1,HW, >= 1
+    total = exp_out.sum(axis=0)                                       # N, >= 1
     if normalise:
         exp_out /= total
-    return (q_max + np.log(total))[:, 0]
+    return q_max + np.log(total)
 
 
 def soft_value_iteration(reward, goal_reward, n_iters, *, time_dependent=False) -> SoftValueIteration:
@@ -94,39 +103,42 @@ def soft_value_iteration(reward, goal_reward, n_iters, *, time_dependent=False) 
         time_dependent: False -> the paper's stationary policy; True -> exact per-step policies.
     Returns:
         SoftValueIteration(q, v, policy): stationary (B, 9, H, W), (B, H, W), (B, 9, H, W);
-        time-dependent (T, B, 9, H, W), (T, B, H, W), (T, B, 9, H, W).
+        time-dependent (T, B, 9, H, W), (T, B, H, W), (T, B, 9, H, W). ``q`` and ``policy`` are views
+        of action-major memory (``mdp`` docstring); ``np.ascontiguousarray`` gives a (B, 9, H, W) copy.
     Raises ValueError on wrong shapes, NaN / inf rewards or a non-positive ``n_iters``.
     """
     where = "soft_value_iteration"
     reward, goal_reward = check_reward_maps(reward, goal_reward, where)
     n_iters = check_count(n_iters, "n_iters", where)
     batch, height, width = reward.shape
-    maps = shift_maps(height, width)
+    slabs = _move_slabs(shift_maps(height, width), batch, height, width)
+    reward = reward.reshape(-1)                                       # B*H*W, the flat layout
+    goal_reward = goal_reward.reshape(-1)
+    size = reward.size
 
-    # work on the flat layout (B, [9,] H*W); reshape views are returned
-    reward = reward.reshape(batch, height * width)
-    goal_reward = goal_reward.reshape(batch, height * width)
-    shape = (batch, N_ACTIONS, height, width)
     if time_dependent:
-        q = np.full((n_iters, batch, N_ACTIONS, height * width), -np.inf)
-        v = np.empty((n_iters, batch, height * width))
+        q = np.full((n_iters, N_ACTIONS, size), -np.inf)
+        v = np.empty((n_iters, size))
         policy = np.empty_like(q)
-        q[:, :, END] = goal_reward
+        q[:, END] = goal_reward
         v[-1] = goal_reward                        # last decision: only END is possible
         policy[-1] = 0.0
-        policy[-1, :, END] = 1.0
+        policy[-1, END] = 1.0
         for t in range(n_iters - 2, -1, -1):       # backwards in time: Q_t from V_{t+1}
-            _bellman_backup(reward, v[t + 1], q[t], maps)
+            _bellman_backup(reward, v[t + 1], q[t], slabs, (batch, height, width))
             v[t] = _soft_max_over_actions(q[t], policy[t])
-        return SoftValueIteration(q.reshape((n_iters,) + shape), v.reshape(n_iters, batch, height, width),
-                                  policy.reshape((n_iters,) + shape))
+        grids = (n_iters, N_ACTIONS, batch, height, width)
+        return SoftValueIteration(np.moveaxis(q.reshape(grids), 1, 2), v.reshape(n_iters, batch, height, width),
+                                  np.moveaxis(policy.reshape(grids), 1, 2))
 
-    q = np.full((batch, N_ACTIONS, height * width), -np.inf)
-    q[:, END] = goal_reward
+    q = np.full((N_ACTIONS, size), -np.inf)
+    q[END] = goal_reward
     policy = np.empty_like(q)
     v = None                                       # V = -inf: the first sweep leaves every move at -inf
     for i in range(n_iters):
         if v is not None:
-            _bellman_backup(reward, v, q, maps)
+            _bellman_backup(reward, v, q, slabs, (batch, height, width))
         v = _soft_max_over_actions(q, policy, normalise=(i == n_iters - 1))
-    return SoftValueIteration(q.reshape(shape), v.reshape(batch, height, width), policy.reshape(shape))
+    grids = (N_ACTIONS, batch, height, width)
+    return SoftValueIteration(np.moveaxis(q.reshape(grids), 0, 1), v.reshape(batch, height, width),
+                              np.moveaxis(policy.reshape(grids), 0, 1))
