@@ -328,7 +328,8 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
         m_before = np.array([mass_entering(p, q, r) for p, q, r in zip(pb, qb, regions)])
         m_after = np.array([mass_entering(p, q, r) for p, q, r in zip(pa, qa, regions)])
         out[name] = {"mass_before": float(m_before.mean()), "mass_after": float(m_after.mean()),
-                     "relative_drop": float(1 - m_after.mean() / max(m_before.mean(), 1e-12))}
+                     # no mass entered before: nothing to drop (not a 100 % drop)
+                     "relative_drop": float(1 - m_after.mean() / m_before.mean()) if m_before.mean() > 0 else 0.0}
         examples[name] = (pb, qb, pa, qa)
     return out, examples
 
@@ -362,7 +363,7 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4)
         pred, prob = preds[name]
         for c in range(min(n_examples, len(test_scenes))):
             ax = axes[r, c]
-            viz.plot_scene_inputs(test_scenes[c], ax=ax, show_agents=False, show_lanes=False)
+            viz.plot_scene_inputs(test_scenes[c], ax=ax, show_agents=False, show_lanes=False, title="")
             viz.plot_predictions(pred[c], prob[c], ax=ax, history=test_scenes[c].agent_history[0],
                                  ground_truth=gt[c], annotate=False, title=name if c == 0 else None)
             ax.set_xlim(-30, 50)
