@@ -113,7 +113,7 @@ def run_main(args) -> int:
     print(f"preprocessed {sum(len(v[0]) for v in data.values())} scenes in {time.time() - t0:.0f} s")
     with threadpool_limits(1):
         params1 = ex.train_stage1(train, val, config, run_dir, settings)
-        cache = ex.stage1_cache(params1, train, config, progress=True)
+        cache = ex.Stage1Memo(params1, train, config)     # shared by every ablation
         val_cache = ex.stage1_cache(params1, val[:settings.n_val], config)
         for ablation in settings.ablations:
             ex.train_stage2(params1, train, val, config, run_dir, settings, ablation, cache, val_cache)

@@ -112,6 +112,25 @@ def _rows(cache: dict, idx) -> dict:
     return {k: v[idx] for k, v in cache.items()}
 
 
+class Stage1Memo:
+    """Stage-1 outputs computed on first use and kept: ``rows(idx)`` -> the dict ``_rows`` gives.
+
+    Stage 1 is frozen during stage 2, and every ablation visits the scenes in the same order, so
+    a long split is only encoded for the scenes the steps actually draw (each at most once)."""
+
+    def __init__(self, params1, scenes, config):
+        self.params1, self.scenes, self.config, self.done = params1, scenes, config, {}
+
+    def rows(self, idx) -> dict:
+        idx = np.atleast_1d(np.arange(len(self.scenes))[idx])
+        missing = [int(i) for i in dict.fromkeys(idx.tolist()) if int(i) not in self.done]
+        if missing:
+            out = model.stage1_outputs(self.params1, [self.scenes[i] for i in missing], self.config)
+            for j, i in enumerate(missing):
+                self.done[i] = {k: v[j] for k, v in out.items()}
+        return {k: np.stack([self.done[int(i)][k] for i in idx]) for k in self.done[int(idx[0])]}
+
+
 # --------------------------------------------------------------------------------------- training
 
 def _keep_best(run_dir: Path, params: dict, score: float, step: int) -> dict:
@@ -177,7 +196,8 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
     cfg = config.with_ablation(ablation)
     run_dir = Path(run_dir) / f"stage2_{ablation}"
     params = model.init_goirl(np.random.default_rng([settings.seed, 2]), cfg)[1]
-    cache = stage1_cache(params1, scenes, cfg) if cache is None else cache
+    cache = Stage1Memo(params1, scenes, cfg) if cache is None else cache
+    rows = cache.rows if isinstance(cache, Stage1Memo) else (lambda idx: _rows(cache, idx))
     val_scenes = val_scenes[:settings.n_val]
     val_cache = stage1_cache(params1, val_scenes, cfg) if val_cache is None else val_cache
     gt, _ = model.focal_future(scenes, cfg.stage2.t_f)
@@ -188,7 +208,7 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
     def loss_and_grads(p, idx):
         rng = np.random.default_rng([settings.seed, 20, counter["step"]])    # plans depend on the step only
         counter["step"] += 1
-        loss, _, grads = model.stage2_loss_and_grads(p, _rows(cache, idx), gt[idx], grids, cfg, rng)
+        loss, _, grads = model.stage2_loss_and_grads(p, rows(idx), gt[idx], grids, cfg, rng)
         return loss, grads
 
     def validate(p):

@@ -100,3 +100,23 @@ def test_stage1_training_resumes_after_a_crash_exactly(tiny_data, tmp_path, monk
 def test_missing_split_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="no scenarios in"):
         ex.load_split(tmp_path, "train")
+
+
+def test_stage1_memo_equals_the_precomputed_cache(tiny_data):
+    config = TINY
+    scenes, _, _ = ex.prepare(ex.load_split(tiny_data, "train"), config)
+    params1 = model_init(config)
+    full = ex.stage1_cache(params1, scenes, config, batch_size=3)
+    memo = ex.Stage1Memo(params1, scenes, config)
+    for idx in ([2, 0], [0, 5, 2], slice(1, 4)):
+        got = memo.rows(idx)
+        want = ex._rows(full, idx)
+        assert set(got) == set(want)
+        for k in want:
+            np.testing.assert_allclose(got[k], want[k], rtol=1e-12, atol=1e-12, err_msg=k)
+    assert sorted(memo.done) == [0, 1, 2, 3, 5]          # each scene encoded once, only when drawn
+
+
+def model_init(config):
+    from goirl_ref.model import init_goirl
+    return init_goirl(np.random.default_rng(0), config)[0]
