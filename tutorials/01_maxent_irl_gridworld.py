@@ -222,8 +222,10 @@ plt.show()
 # "forward pass" *is* the reverse-mode derivative of soft value iteration, so no autograd is needed.
 # A plan that reaches $T$ states must end; `expected_svf` forces the remaining mass to END there.
 #
-# `maxent_nll` returns the NLL and exactly this gradient. Check it: against the enumeration-free
-# formula, then against central finite differences of the NLL (the two agree to ~1e-9 relative).
+# `maxent_nll` returns the NLL and exactly this gradient. Check it: against $\mathbb{E}[\mu] - \mu_\mathcal{D}$
+# assembled by hand from `expected_svf` and `demo_visitation`, then against central finite differences
+# of the NLL (asserted to 1e-6 relative). (The test suite also checks it against torch autograd through
+# the unrolled value iteration, at rtol 1e-10.)
 
 # %%
 def nll_and_grads(reward_table, goal_table, cells, lengths, time_dependent=True):

@@ -44,7 +44,8 @@ def _count_true_per_row(flags) -> np.ndarray:
 
 
 def sample_plans(policy, start, horizon, n_samples, rng):
-    """Draw ``n_samples`` plans per scenario from the policy, with the forcing rule of ``expected_svf``.
+    """Plans ``tau ~ pi`` (rollouts of the Eq. (4) policy, the paper's L sampled plans), forcing rule
+    of ``expected_svf``. No backward pass (sampling is not differentiated).
 
     Inputs:
         policy:    (B, 9, H, W) stationary or (T, B, 9, H, W) time-dependent (``T >= horizon``).

@@ -17,7 +17,10 @@ Why these are the MaxEnt gradients: with the time-dependent policy and ``horizon
 ``log P(tau) = sum_{t<M} R(s_t) + R_goal(s_M) - V_T(s_1)``. Differentiating
 ``V_T(s_1) = log sum_tau exp(R(tau))`` gives ``dV_T(s_1)/dR(s) = E[# moves from s] = svf(s)`` and
 ``dV_T(s_1)/dR_goal(s) = P(plan ends at s) = goal_svf(s)``, so ``-d log P(demo)/dR = svf - mu_D``
-(Eq. (3), sign for descent). ``maxent_nll`` uses exactly this.
+(Eq. (3), sign for descent). ``maxent_nll`` uses exactly this. The recursion above *is* reverse-mode
+differentiation of the value iteration: ``dV_t(s)/dQ_t(s, a) = pi_t(a|s)`` and ``Q_t(s, a) = R(s) +
+V_{t+1}(T(s, a))`` passes the adjoint on unchanged, so the adjoint of ``V`` after ``t`` decisions is
+``D_t`` and ``R(s)`` collects ``sum_t D_t(s) (1 - pi_t(END|s))``.
 
 Shifting the moving mass is one contiguous slab add per move on the action-major flat layout,
 ``d_next[source + o_a] += flow[a, source]`` (``mdp`` docstring); the cells of a slab whose move leaves
