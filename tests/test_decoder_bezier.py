@@ -1,4 +1,4 @@
-"""Bezier curve (Eq. 10-11): Bernstein basis properties, forward / backward vs torch and differences."""
+"""Bezier curve (Eq. 8-9): Bernstein basis properties, forward / backward vs torch and differences."""
 from math import comb
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Plan encoder (Eq. 7 + masked BiGRU) == the torch twin (nn.GRU with pack_padded_sequence)."""
+"""Plan encoder (Eq. 5 + masked BiGRU) == the torch twin (nn.GRU with pack_padded_sequence)."""
 import numpy as np
 import pytest
 

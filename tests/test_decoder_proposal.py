@@ -1,4 +1,4 @@
-"""Proposal decoder (Eq. 8-11): GRU cell + attention -> control points -> Bezier == torch twin, all variants."""
+"""Proposal decoder (Eq. 6-9): GRU cell + attention -> control points -> Bezier == torch twin, all variants."""
 import numpy as np
 import pytest
 

@@ -1,4 +1,4 @@
-"""Refinement (Eq. 12) and probability fusion (Eq. 13) == torch twin; finite differences."""
+"""Refinement (Eq. 10) and probability fusion (Eq. 11) == torch twin; finite differences."""
 import numpy as np
 import pytest
 
@@ -28,7 +28,7 @@ def test_forward_backward_match_torch(torch, rng):
     config = tiny_config()
     params, modes, history, fine, agent = setup(rng, config)
     (traj, offsets, p_cls), cache = run(params, modes, history, fine, agent, config)
-    np.testing.assert_allclose(traj, modes + offsets, rtol=1e-15)         # Eq. (12)
+    np.testing.assert_allclose(traj, modes + offsets, rtol=1e-15)         # Eq. (10)
     np.testing.assert_allclose(p_cls.sum(1), 1.0, rtol=1e-14)
     dtraj, dp = rng.normal(size=traj.shape), rng.normal(size=p_cls.shape)
     dmodes, grads, dhistory, dfine, dagent = refine_backward(readonly(dtraj), readonly(dp), cache)
@@ -51,7 +51,7 @@ def test_forward_backward_match_torch(torch, rng):
 
 
 def test_modes_gradient_by_finite_differences(rng):
-    """The gradient to the proposals runs through the bilinear weights, the location MLP and Eq. (12)."""
+    """The gradient to the proposals runs through the bilinear weights, the location MLP and Eq. (10)."""
     config = tiny_config(n_modes=2, t_f=3, t_obs=2)
     params, modes, history, fine, agent = setup(rng, config, b=1)
     (traj, _, p_cls), cache = run(params, modes, history, fine, agent, config)

@@ -76,7 +76,7 @@ def test_forward_and_all_gradients_match_twin(torch, rng, ablation):
         assert outputs.p_cls is None and not any(k.startswith("refine.") for k in params)
         np.testing.assert_array_equal(outputs.p, outputs.p_mcmc)
         np.testing.assert_array_equal(outputs.trajectories, outputs.modes)
-    elif config.use_p_mcmc:                                           # Eq. (13)
+    elif config.use_p_mcmc:                                           # Eq. (11)
         q = outputs.p_cls * outputs.p_mcmc
         np.testing.assert_allclose(outputs.p, q / q.sum(1, keepdims=True), rtol=1e-14)
     else:

@@ -1,4 +1,4 @@
-"""encoder.lane: Eq. 14 node features and the dilated LaneConv (Eq. 15) vs torch and finite differences."""
+"""encoder.lane: Eq. 13 node features and the dilated LaneConv (Eq. 14) vs torch and finite differences."""
 import numpy as np
 import pytest
 from scipy import sparse
@@ -41,7 +41,7 @@ def test_laneconv_vs_torch(torch, rng):
 
 
 def test_laneconv_matches_eq15_by_hand(rng):
-    """The stacked single-matmul form equals the sum of Eq. 15 written term by term."""
+    """The stacked single-matmul form equals the sum of Eq. 14 written term by term."""
     n, f = 7, 3
     relations = random_lane_graph(rng, n)
     params = init_laneconv(rng, f, 2)

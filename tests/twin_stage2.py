@@ -39,7 +39,7 @@ def residual_block(x, p, torch):
 
 
 def plan_encoder(p, cells, lengths, coarse, reward, grid, scale, torch):
-    """Eq. (7) + masked BiGRU via pack_padded_sequence -> (E (B*L, H, 2h), mask (B*L, H))."""
+    """Eq. (5) + masked BiGRU via pack_padded_sequence -> (E (B*L, H, 2h), mask (B*L, H))."""
     from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
     b_, l_, h_, _ = cells.shape
     rows = torch.tensor(cells[..., 0])
@@ -77,7 +77,7 @@ def bernstein(n, t_f, torch):
 
 
 def proposal(p, E, mask, agent, config, torch):
-    """Eq. (8)-(11) -> proposals (B, L, t_f, 2)."""
+    """Eq. (6)-(9) -> proposals (B, L, t_f, 2)."""
     c = config
     n_points = c.n_bezier + 1 if c.bezier else c.t_f
     b_ = agent.shape[0]

@@ -1,11 +1,11 @@
 """Stage 2 of GoIRL: the hierarchical multimodal trajectory decoder (Sec. 3.5-3.6).
 
-    bezier        Eq. (10)-(11) Bernstein basis, Bezier curve forward / backward
+    bezier        Eq. (8)-(9) Bernstein basis, Bezier curve forward / backward
     bilinear      bilinear sampling of a grid map at metric points (refinement gather)
-    plan_encoder  Eq. (7) state embeddings along a plan + masked BiGRU -> E(tau)
-    proposal      Eq. (8)-(9) GRU + soft attention -> control points -> proposals
+    plan_encoder  Eq. (5) state embeddings along a plan + masked BiGRU -> E(tau)
+    proposal      Eq. (6)-(7) GRU + soft attention -> control points -> proposals
     cluster       K-means over the L proposals -> K modes (cluster means), P_mcmc
-    refine        offsets + P_cls (Eq. 12), probability fusion (Eq. 13)
+    refine        offsets + P_cls (Eq. 10), probability fusion (Eq. 11)
     stage2        config, parameters, forward / backward, losses (Sec. 3.6), predict
 """
 from goirl_ref.decoder.bezier import bernstein_basis, bezier_times, bezier_forward, bezier_backward  # noqa: F401

@@ -1,4 +1,4 @@
-"""Bezier-curve trajectory parameterisation (Sec. 3.5, Eq. 10-11).
+"""Bezier-curve trajectory parameterisation (Sec. 3.5, Eq. 8-9).
 
 A proposal is not regressed point by point: the decoder emits ``n + 1`` control points
 ``p_0 .. p_n`` and the trajectory is the degree-``n`` Bezier curve through them, sampled at the
@@ -22,7 +22,7 @@ DTYPE = np.float64
 
 
 def bernstein_basis(n, t) -> np.ndarray:
-    """Eq. (10): ``b_{i,n}(t) = \\binom{n}{i} t^i (1 - t)^{n-i}``, ``i = 0 .. n``.
+    """Eq. (8): ``b_{i,n}(t) = \\binom{n}{i} t^i (1 - t)^{n-i}``, ``i = 0 .. n``.
 
     Properties (tested): the rows sum to 1 (partition of unity), ``b(0) = e_0`` and ``b(1) = e_n``
     (the curve starts at ``p_0`` and ends at ``p_n``), every entry lies in ``[0, 1]``.
@@ -48,7 +48,7 @@ def bernstein_basis(n, t) -> np.ndarray:
 
 
 def bezier_times(t_f) -> np.ndarray:
-    """Eq. (11) sampling times ``t_s / t_f`` for ``t_s = 1 .. t_f`` -> (t_f,)."""
+    """Eq. (9) sampling times ``t_s / t_f`` for ``t_s = 1 .. t_f`` -> (t_f,)."""
     if isinstance(t_f, bool) or not isinstance(t_f, (int, np.integer)) or t_f < 1:
         raise ValueError(f"bezier_times: t_f must be an int >= 1, got {t_f!r}")
     return np.arange(1, int(t_f) + 1, dtype=DTYPE) / float(t_f)
@@ -59,7 +59,7 @@ class BezierCache(NamedTuple):
 
 
 def bezier_forward(control_points, t_f):
-    """Eq. (11): ``\\hat{\\bar y}_{t_s} = \\sum_{i=0}^n b_{i,n}(t_s / t_f) p_i``.
+    """Eq. (9): ``\\hat{\\bar y}_{t_s} = \\sum_{i=0}^n b_{i,n}(t_s / t_f) p_i``.
 
     Backward: ``dp_i = \\sum_{t_s} b_{i,n}(t_s / t_f) dy_{t_s}`` (the transpose of the same matrix).
 

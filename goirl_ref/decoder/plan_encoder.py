@@ -1,9 +1,9 @@
-"""Plan encoder: state embeddings along each sampled plan and a masked BiGRU (Sec. 3.5, Eq. 7).
+"""Plan encoder: state embeddings along each sampled plan and a masked BiGRU (Sec. 3.5, Eq. 5).
 
 For every state ``s_i`` of a plan ``tau = [s_1 .. s_M]`` (a coarse-grid cell) the decoder reads the
 coarse context feature, the reward and the cell location, embeds each with its own MLP and concatenates:
 
-    Eq. (7)  e(s_i) = f_1(C_coarse(s_i)) ++ f_2(R(s_i)) ++ f_3(I(s_i))
+    Eq. (5)  e(s_i) = f_1(C_coarse(s_i)) ++ f_2(R(s_i)) ++ f_3(I(s_i))
 
 ``I(s)`` is the cell centre ``(x, y)`` in metres divided by ``position_scale`` (the grid half-width,
 50 m in the paper, so ``I`` lies in [-1, 1]). Each ``f_j`` is ``goirl_ref.nn.mlp`` (Linear -> LayerNorm
@@ -75,7 +75,7 @@ def init_plan_encoder(rng, f_coarse, d_coarse, d_reward, d_loc, hidden):
 
 
 def plan_encoder_forward(plan_cells, plan_lengths, coarse_features, reward, grid, params, position_scale):
-    """Eq. (7) state embeddings + masked BiGRU -> the plan features ``E(tau)``.
+    """Eq. (5) state embeddings + masked BiGRU -> the plan features ``E(tau)``.
 
     Inputs:
         plan_cells: (B, L, H, 2) int coarse cells (row, col), ``sample_plans`` output.

@@ -1,10 +1,10 @@
-"""Trajectory-proposal decoder: GRU + soft attention emitting Bezier control points (Sec. 3.5, Eq. 8-9).
+"""Trajectory-proposal decoder: GRU + soft attention emitting Bezier control points (Sec. 3.5, Eq. 6-7).
 
 For each plan feature ``E(tau) (H, 2h)`` a GRU cell ``G`` with additive attention recurrently
 emits the ``n + 1`` control points of a Bezier curve (``goirl_ref.decoder.bezier``):
 
-    Eq. (9)  h_{i+1} = G([Att(E(tau), h_i) ++ p_{i-1} / s], h_i),        i = 0 .. n
-    Eq. (8)  p_i = phi(h_{i+1})
+    Eq. (7)  h_{i+1} = G([Att(E(tau), h_i) ++ p_{i-1} / s], h_i),        i = 0 .. n
+    Eq. (6)  p_i = phi(h_{i+1})
 
 Choices where the paper is silent (documented here, tested against the torch twin):
 
@@ -79,7 +79,7 @@ def init_proposal(rng, f_agent, d_plan, hidden, attention, phi_hidden, n_points,
 
 def proposal_forward(plan_features, mask, agent_feature, params, *, n_points, t_f, bezier,
                      recurrent, position_scale):
-    """Eq. (8)-(11): plan features -> points -> trajectory proposals.
+    """Eq. (6)-(9): plan features -> points -> trajectory proposals.
 
     Inputs:
         plan_features: (B*L, H, D) ``E(tau)`` (scene-major rows); mask: (B*L, H) bool valid states.

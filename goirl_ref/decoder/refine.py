@@ -1,4 +1,4 @@
-"""Fine-scale refinement: offsets, classification and probability fusion (Sec. 3.5, Eq. 12-13).
+"""Fine-scale refinement: offsets, classification and probability fusion (Sec. 3.5, Eq. 10-11).
 
 For each of the K modes ``\\bar Y_k (t_f, 2)`` the complete trajectory ``Z_k = [X, \\bar Y_k]``
 (history ``X (T_obs, 2)`` then the mode, ``T = T_obs + t_f`` points, agent frame) is encoded as
@@ -8,8 +8,8 @@ For each of the K modes ``\\bar Y_k (t_f, 2)`` the complete trajectory ``Z_k = [
     z_k = ResBlocks([g_k ++ a ++ u_k])                   a = target-agent feature, LaneGCN LinearRes
     Delta Y_k = reshape(W_reg z_k + b_reg)  (t_f, 2)     regression head (metres)
     P_cls = softmax_k(w_cls . z_k + b_cls)               classification head
-    Eq. (12)  Y_k = \\bar Y_k + Delta Y_k
-    Eq. (13)  P(Y_k) = P_cls(k) P_mcmc(k) / sum_j P_cls(j) P_mcmc(j)
+    Eq. (10)  Y_k = \\bar Y_k + Delta Y_k
+    Eq. (11)  P(Y_k) = P_cls(k) P_mcmc(k) / sum_j P_cls(j) P_mcmc(j)
 
 The refinement input is not detached: ``\\bar Y_k`` reaches ``Y_k`` directly, through the bilinear
 weights of the gathered features and through the location MLP. Backward:
@@ -135,7 +135,7 @@ class FusionCache(NamedTuple):
 
 
 def fuse_probabilities_forward(p_cls, p_mcmc):
-    """Eq. (13): ``P(k) = P_cls(k) P_mcmc(k) / sum_j P_cls(j) P_mcmc(j)``; (B, K), (B, K) -> (B, K).
+    """Eq. (11): ``P(k) = P_cls(k) P_mcmc(k) / sum_j P_cls(j) P_mcmc(j)``; (B, K), (B, K) -> (B, K).
 
     ``P_mcmc > 0`` for every mode (``decoder.cluster``) and ``P_cls > 0`` (softmax), so the sum is
     positive; a zero sum (impossible from this pipeline) raises ValueError instead of dividing by 0.

@@ -1,7 +1,7 @@
 """Stage 2 of GoIRL: the hierarchical trajectory decoder, its losses and its backward (Sec. 3.5-3.6).
 
     plans (B, L, H, 2) --plan_encoder--> E(tau) --proposal--> proposals (B, L, t_f, 2)
-      --cluster (K-means)--> modes \\bar Y (B, K, t_f, 2), P_mcmc --refine--> Y, P_cls --Eq. 13--> P
+      --cluster (K-means)--> modes \\bar Y (B, K, t_f, 2), P_mcmc --refine--> Y, P_cls --Eq. 11--> P
 
 Loss (Sec. 3.6, App. A.2, DESIGN.md section 5), averaged over the B scenes:
 
@@ -114,7 +114,7 @@ class Stage2Outputs(NamedTuple):
     offsets: np.ndarray           # (B, K, t_f, 2) (zeros with refine=False)
     trajectories: np.ndarray      # (B, K, t_f, 2) Y = \bar Y + Delta Y
     p_cls: Optional[np.ndarray]   # (B, K), None with refine=False
-    p: np.ndarray                 # (B, K) fused probabilities, Eq. (13)
+    p: np.ndarray                 # (B, K) fused probabilities, Eq. (11)
 
 
 class Stage2Cache(NamedTuple):

@@ -3,7 +3,7 @@
 Data flow (each module one paper idea, each a pure ``*_forward`` / ``*_backward`` pair):
 
     agent.py     agent histories -> 1-D CNN + FPN (LaneGCN ActorNet)       -> C_A (N_a, F)
-    lane.py      u_i = psi_1(dv_i) + psi_2(v_i); dilated LaneConv (Eq. 15) -> C_L (N_l, F)
+    lane.py      u_i = psi_1(dv_i) + psi_2(v_i); dilated LaneConv (Eq. 14) -> C_L (N_l, F)
     drivable.py  DA lattice -> PointDA blocks (PointNet-like, dilated)     -> C_D (N_d, F_d)
     fusion.py    A2L, L2L, D2L, L2D, D2D, L2A, A2A graph attention (Fig. 6)
     adaptor.py   nearest DA node per fine cell, zeros beyond 1 m           -> C_fine (B, F_d, H, W)

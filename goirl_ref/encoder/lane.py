@@ -1,16 +1,16 @@
-"""Lane segment encoder (App. A.1, Eq. 14-15): node features and the dilated ``LaneConv`` of LaneGCN.
+"""Lane segment encoder (App. A.1, Eq. 13-14): node features and the dilated ``LaneConv`` of LaneGCN.
 
-Node feature (Eq. 14), ``psi_1``, ``psi_2`` MLP blocks (``nn.mlp_forward``: Linear, LayerNorm, ReLU,
+Node feature (Eq. 13), ``psi_1``, ``psi_2`` MLP blocks (``nn.mlp_forward``: Linear, LayerNorm, ReLU,
 Linear) of the step vector ``dv_i`` and of the midpoint ``v_i``:
 
     u_i = psi_1(dv_i) + psi_2(v_i)                                              U in R^{N_l x F}
 
-LaneConv (Eq. 15), one layer; ``Upsilon`` are ``scipy.sparse`` (N_l, N_l) 0/1 matrices with
+LaneConv (Eq. 14), one layer; ``Upsilon`` are ``scipy.sparse`` (N_l, N_l) 0/1 matrices with
 ``Upsilon[u, v] = 1`` iff node u receives from v (``SceneInputs.lane_pre[k]``, ``lane_suc[k]``,
 ``lane_left``, ``lane_right``):
 
     T = U Theta_0 + sum_sigma (Upsilon_pre^sigma U Theta_pre^sigma + Upsilon_suc^sigma U Theta_suc^sigma)
-        + Upsilon_left U Theta_left + Upsilon_right U Theta_right                 (Eq. 15, C_L)
+        + Upsilon_left U Theta_left + Upsilon_right U Theta_right                 (Eq. 14, C_L)
     U' = relu( LN_2( relu(LN_1(T)) Theta_2 ) + U )                               (norm + residual)
 
 The norm / residual wrapper is LaneGCN's ``MapNet`` fuse layer (GroupNorm with one group on (N, F) is
@@ -86,7 +86,7 @@ def init_laneconv(rng, f, n_dilations):
 
 
 def laneconv_forward(U, relations, params):
-    """One dilated LaneConv layer with norm and residual (Eq. 15, see the module docstring).
+    """One dilated LaneConv layer with norm and residual (Eq. 14, see the module docstring).
 
     ``U' = relu(LN_2(relu(LN_1(U Theta_0 + sum_r Y_r U Theta_r)) Theta_2) + U)``
 
@@ -190,7 +190,7 @@ def init_lane_encoder(rng, f, n_dilations, n_layers):
 
 
 def lane_encoder_forward(nodes, dv, relations, params):
-    """Lane nodes -> C_L: ``u_i = psi_1(dv_i) + psi_2(v_i)`` (Eq. 14), then LaneConv layers (Eq. 15).
+    """Lane nodes -> C_L: ``u_i = psi_1(dv_i) + psi_2(v_i)`` (Eq. 13), then LaneConv layers (Eq. 14).
 
     Backward: ``lane_encoder_backward`` (layers in reverse, then both MLPs get ``dU``).
 

@@ -46,7 +46,7 @@ class Stage1Config:
     agent_in: int = 4                  # F'_a: [dx, dy, valid, t_rel] (SceneInputs.agent_features)
     agent_channels: tuple = (16, 32)   # FPN channels per scale (LaneGCN: 32, 64, 128)
     agent_blocks: int = 1              # Res1d blocks per scale (LaneGCN: 2)
-    lane_dilations: tuple = (1, 2, 4, 8, 16, 32)   # sigma of Eq. 15 (must match the preprocessing)
+    lane_dilations: tuple = (1, 2, 4, 8, 16, 32)   # sigma of Eq. 14 (must match the preprocessing)
     lane_layers: int = 2               # LaneConv layers of the lane encoder (LaneGCN MapNet: 4)
     da_blocks: int = 2                 # PointDA blocks of the DA encoder
     att_layers: int = 1                # attention layers per fusion step (LaneGCN: 2)

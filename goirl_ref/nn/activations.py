@@ -1,7 +1,7 @@
 """Elementwise activations: ReLU, LeakyReLU, tanh, sigmoid, log-sigmoid (forward / backward pairs).
 
 Used throughout the encoders (ReLU after every Linear / LayerNorm, App. A.1), the attention score
-(tanh, Sec. 3.5 Eq. 9) and the reward head, which ends in ``logsigmoid`` so that rewards are <= 0 and
+(tanh, Sec. 3.5 Eq. 7) and the reward head, which ends in ``logsigmoid`` so that rewards are <= 0 and
 soft value iteration stays finite (DESIGN.md section 4).
 
 All ops are parameter-free and work on arrays of any shape; ``*_backward(dout, cache) -> dx`` with

@@ -1,6 +1,6 @@
 """Additive (Bahdanau) soft attention of the trajectory decoder (Sec. 3.5).
 
-The decoder reads the plan features with ``Att(E(tau), h_i)`` inside Eq. (9),
+The decoder reads the plan features with ``Att(E(tau), h_i)`` inside Eq. (7),
 ``h_{i+1} = G(Att(E(tau), h_i), h_i)``: the GRU state ``h_i`` is the query, the BiGRU outputs
 ``E(tau)`` over the plan's states are the keys (and values). The alignment model of Bahdanau et al.
 (2015), ``a(s, h) = v^T tanh(W s + U h)``, with a bias and a validity mask:

@@ -1,6 +1,6 @@
 """GRU cell, masked GRU over a sequence, and the bidirectional GRU of the plan encoder (Sec. 3.5).
 
-The decoder runs a GRU cell ``G`` recurrently, Eq. (9) ``h_{i+1} = G(Att(E(tau), h_i), h_i)``, and the
+The decoder runs a GRU cell ``G`` recurrently, Eq. (7) ``h_{i+1} = G(Att(E(tau), h_i), h_i)``, and the
 plan encoder aggregates the state embeddings ``e(s_i)`` of a plan with a BiGRU into ``E(tau)``. All
 equations, the gate order (r, z, n), the weight shapes and the parameter names are those of
 ``torch.nn.GRUCell`` / ``torch.nn.GRU``, so a ``state_dict`` copies over unchanged:
@@ -59,7 +59,7 @@ class GRUCellCache(NamedTuple):
 
 
 def gru_cell_forward(x, h, params):
-    """Eq. (9)'s ``G``: ``h' = (1 - z) * n + z * h`` with the torch.nn.GRUCell gates (module docstring).
+    """Eq. (7)'s ``G``: ``h' = (1 - z) * n + z * h`` with the torch.nn.GRUCell gates (module docstring).
 
     Backward (``a_r, a_z`` the gate pre-activations, ``a_n`` the argument of tanh, ``hn = W_hn h + b_hn``):
         dn = dh' (1 - z),   dz = dh' (h - n),   dh_direct = dh' z
