@@ -368,9 +368,7 @@ def barricade_table(summary: dict) -> str:
 
 def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4):
     """PNG figures: prediction examples per method, and the barricade before/after for GoIRL and BC."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure    # no pyplot: the caller's backend (a notebook's inline one) stays
 
     from goirl_ref import viz
     fig_dir = Path(out_dir) / "figures"
@@ -378,7 +376,8 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4)
     written = []
     gt, _ = model.focal_future(test_scenes, preds[next(iter(preds))][0].shape[2])
     methods = [m for m in preds if "K=1" not in m][:4]
-    fig, axes = plt.subplots(len(methods), n_examples, figsize=(3.2 * n_examples, 3.2 * len(methods)), squeeze=False)
+    fig = Figure(figsize=(3.2 * n_examples, 3.2 * len(methods)))
+    axes = fig.subplots(len(methods), n_examples, squeeze=False)
     for r, name in enumerate(methods):
         pred, prob = preds[name]
         for c in range(min(n_examples, len(test_scenes))):
@@ -391,12 +390,12 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4)
     fig.tight_layout()
     path = fig_dir / "predictions.png"
     fig.savefig(path, dpi=80)
-    plt.close(fig)
     written.append(path)
     if barricade_examples and "GoIRL" in barricade_examples:
         names = [n for n in ("GoIRL", "BC (same encoder)") if n in barricade_examples]
         k = min(3, len(barricade_examples["regions"]))
-        fig, axes = plt.subplots(len(names), 2 * k, figsize=(3.0 * 2 * k, 3.2 * len(names)), squeeze=False)
+        fig = Figure(figsize=(3.0 * 2 * k, 3.2 * len(names)))
+        axes = fig.subplots(len(names), 2 * k, squeeze=False)
         for r, name in enumerate(names):
             pb, qb, pa, qa = barricade_examples[name]
             for j in range(k):
@@ -413,7 +412,6 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4)
         fig.tight_layout()
         path = fig_dir / "barricade.png"
         fig.savefig(path, dpi=80)
-        plt.close(fig)
         written.append(path)
     return written
 
