@@ -4,6 +4,7 @@
     av2         Argoverse 2 reader and writer (parquet + map JSON), no av2 package needed
     synthetic   synthetic intersections (layout families with randomised geometry)
     traffic     lane-graph traffic model (IDM, route choice, lane changes) on any map
+    recording   scenes from traffic runs: focal choice, manoeuvre labels, tracking noise, view radius
     dataset     the scaled-down dataset: generated splits and their realism report
     preprocess  agent frame, lane graph, drivable-area lattice, grids, demonstrations
 """

@@ -9,7 +9,7 @@ and asking for more scenes later keeps the existing ones. Files are written to a
 renamed, so a crash never leaves a truncated scene under its final name.
 
 ``realism_report`` summarises a split: focal speed / acceleration percentiles, the manoeuvre shares of
-the ground-truth futures (``traffic.classify_futures``), the layout mix and the constant-velocity
+the ground-truth futures (``recording.classify_futures``), the layout mix and the constant-velocity
 baseline's minADE / minFDE @1 (extrapolating the last observed velocity).
 """
 from __future__ import annotations
@@ -25,7 +25,8 @@ from tqdm import tqdm
 from goirl_ref import __version__
 from goirl_ref.scene.scenario import Scenario, load_scenario_npz, save_scenario_npz
 from goirl_ref.scene.synthetic import LAYOUT_WEIGHTS, LAYOUTS, make_scenarios
-from goirl_ref.scene.traffic import MANEUVERS, TrafficConfig, classify_futures
+from goirl_ref.scene.recording import MANEUVERS, classify_futures
+from goirl_ref.scene.traffic import TrafficConfig
 
 GENERATOR_VERSION = "goirl-ref-synthetic-v1"
 SPLITS = ("train", "val", "test")

@@ -22,7 +22,8 @@ strip per road (reaching 1 m into the junction) and the convex hull of each junc
 finally rotated and shifted at random. Everything is drawn from the ``np.random.Generator`` passed in,
 so a seed fixes the map.
 
-``make_scenario`` / ``make_scenarios`` put traffic on the maps (``scene/traffic.py``) and record scenes.
+``make_scenario`` / ``make_scenarios`` put traffic on the maps (``scene/traffic.py``) and record scenes
+(``scene/recording.py``).
 """
 from __future__ import annotations
 
@@ -31,8 +32,9 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import ConvexHull
 
+from goirl_ref.scene.recording import scenarios_on_maps
 from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
-from goirl_ref.scene.traffic import TrafficConfig, scenarios_on_maps
+from goirl_ref.scene.traffic import TrafficConfig
 
 LAYOUTS = ("straight", "t_junction", "crossing", "curved", "merge", "y_split")
 # how often ``make_scenarios`` draws each family for a run (scenes per family then depend on the decisions)
@@ -334,7 +336,7 @@ def make_scenarios(rng: np.random.Generator, n: int, layout: str | None = None, 
     """``n`` synthetic scenes: batches of ``runs_per_batch`` random maps of ``layout`` (None = a family
     drawn with ``LAYOUT_WEIGHTS`` per map), traffic simulated on all of them at once, and up to
     ``scenes_per_run`` scenes per run, each around a different focal vehicle
-    (``traffic.scenarios_on_maps``). ``options`` are ``traffic.TrafficConfig`` fields.
+    (``recording.scenarios_on_maps``). ``options`` are ``traffic.TrafficConfig`` fields.
 
     Returns a list of ``Scenario`` (``(Scenario, FocalInfo)`` pairs with ``with_info``) in generation
     order; ids read ``syn-<layout>-<run>-<track>``, ``city`` is ``synthetic:<layout>``. The result is a
