@@ -34,7 +34,7 @@ from goirl_ref.scene.scenario import block, load_scenario_npz
 from goirl_ref.train import epoch_order, train_loop
 
 try:
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 except ImportError:  # pragma: no cover
     def tqdm(x, **_):
         return x

@@ -28,7 +28,7 @@ import numpy as np
 from goirl_ref.nn import load_npz, save_npz
 
 try:  # tqdm is a runtime dependency; keep the module importable without it for minimal installs
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 except ImportError:  # pragma: no cover
     tqdm = None
 
