@@ -27,9 +27,10 @@
 # | 6. $K$ predictions with probabilities | Sec. 3.5 | `model.predict_from_stage1`, `viz.plot_predictions` |
 # | 7. metrics on held-out scenes vs constant velocity | Sec. 4.1 | `metrics.forecasting_metrics`, `baselines` |
 #
-# Equations are named as in the paper; their numbers follow the library's docstrings (the plan
-# probability Eq. (2), the MaxEnt gradient Eq. (3), the policy Eq. (4), the B&eacute;zier curve
-# Eq. (10)-(11), the refined trajectory Eq. (12), the fused probability Eq. (13)).
+# Equations are cited by name and by their number in the paper: the plan probability Eq. (2), the
+# MaxEnt gradient Eq. (3), the policy Eq. (4), the state embedding Eq. (5), the control-point GRU
+# decoder Eq. (6)-(7), the Bézier curve Eq. (8)-(9), the refined trajectory Eq. (10), the fused
+# probability Eq. (11) and the stage-2 loss Eq. (12).
 #
 # Everything is small: a few dozen scenes and a few dozen optimizer steps (the paper trains on
 # 206k scenes on eight GPUs). The point is to see each piece work and to check its invariants;
@@ -183,8 +184,9 @@ print("expected moves per plan E[sum mu]:", svf.sum(axis=(1, 2)).round(2),
 #
 # `experiments.train_stage1` repeats that step with AdamW on shuffled mini-batches of 4, writes a
 # resumable checkpoint and a log into the run folder, scores the validation NLL every few steps
-# and returns the best parameters ("picked by validation"). The learning rate 3e-3 (instead of the
-# command line's 1e-3) trains faster in this handful of steps.
+# and returns the best parameters ("picked by validation"). The learning rate 3e-3, higher than the
+# command line's default (`RunSettings().lr`, meant for runs of hundreds of steps), trains faster in
+# this handful of steps.
 
 # %%
 settings1 = ex.RunSettings(stage1_steps=STAGE1_STEPS, lr=3e-3, validate_every=STAGE1_STEPS // 3, n_val=N_VAL)
@@ -216,8 +218,10 @@ assert min(val_nll) < 0.7 * val_nll[0]
 # %% [markdown]
 # The NLL counts nats per demonstration plan: at initialisation the reward is nearly flat, so the
 # policy spreads its mass over many plans; after training it concentrates on the few plans that
-# look like driving. The right panel reads the same thing off the plan-end distribution: the share
-# of it within one coarse cell (4 m) of the demonstration's last cell.
+# look like driving. The right panel is a noisier view of the same thing (a handful of validation
+# scenes): the share of the plan-end distribution within one coarse cell (4 m) of the
+# demonstration's last cell. Both are far from what a well-trained model reaches; the asserts only
+# check that the NLL fell clearly (by more than 30 %).
 #
 # ## 4. The MaxEnt policy and sampled plans (Sec. 3.4, Alg. 1, Eq. (4))
 #
@@ -227,6 +231,12 @@ assert min(val_nll) < 0.7 * val_nll[0]
 # on the rewards, giving $\pi(a|s) = \exp(Q(s,a) - V(s))$ (Eq. (4)) over the nine actions (8 moves
 # and END), and samples $L$ plans from the agent's cell: the paper's "MCMC" sampling (Sec. 3.5).
 # The time-dependent policy has one slice per decision, shape (T, B, 9, H, W).
+#
+# This is where the problem formulation of Sec. 3.1 becomes concrete. Eq. (1) writes the prediction
+# as a mixture over plans, $P(\hat{\mathcal{Y}}|\mathcal{C}) = \sum_{\hat\tau} P(\hat{\mathcal{Y}}|\hat\tau,
+# \mathcal{C}) P(\hat\tau|\mathcal{C})$: the policy gives $P(\hat\tau|\mathcal{C})$, stage 2 will give
+# $P(\hat{\mathcal{Y}}|\hat\tau, \mathcal{C})$, and sampling $L$ plans replaces the sum by a Monte Carlo
+# average.
 
 # %%
 show = test[:3]
@@ -284,12 +294,12 @@ print("distinct plan end cells per scene:", [len(np.unique(e, axis=0)) for e in 
 # Stage 2 freezes stage 1 (no gradient leaves the decoder), so its outputs are computed once per
 # scene (`experiments.stage1_cache`). Per training step and scene the decoder gets $L = 32$ fresh
 # plans and, for each, embeds every state from $\mathcal{C}_{coarse}$, $\mathcal{R}$ and its
-# location (Eq. (7)), runs a BiGRU over the plan, and a GRU with soft attention emits $n + 1 = 6$
-# B&eacute;zier control points (Eq. (8)-(9)) that become a 30-step proposal (Eq. (10)-(11)).
+# location (Eq. (5)), runs a BiGRU over the plan, and a GRU with soft attention emits $n + 1 = 6$
+# Bézier control points (Eq. (6)-(7)) that become a 30-step proposal (Eq. (8)-(9)).
 # K-means groups the $L$ proposals into $K = 6$ modes; $\mathcal{P}_{mcmc}$ is each cluster's share.
 # The refinement reads $\mathcal{C}_{fine}$ along each mode's complete trajectory and adds offsets
-# (Eq. (12)) and a classification probability $\mathcal{P}_{cls}$, fused with $\mathcal{P}_{mcmc}$
-# (Eq. (13)). The loss (Sec. 3.6) is
+# (Eq. (10)) and a classification probability $\mathcal{P}_{cls}$, fused with $\mathcal{P}_{mcmc}$
+# (Eq. (11)). The loss (Sec. 3.6, Eq. (12)) is
 # $\mathcal{L} = \mathcal{L}_{reg}^P + \alpha \mathcal{L}_{reg}^T + \beta \mathcal{L}_{reg}^G + \gamma \mathcal{L}_{cls}$,
 # $\alpha = \beta = 1$, $\gamma = 3$: Huber losses of the winning proposal, trajectory and goal point
 # (winner-takes-all) and a hinge loss on $\mathcal{P}_{cls}$. The model kept is the one with the
@@ -323,7 +333,7 @@ assert last < 0.5 * first
 # `model.predict_from_stage1` does the same at test time with the paper's $L = 600$ plans. Its
 # extras hold every intermediate: the proposals $\hat{\bar{\mathcal{Y}}}$ of all plans, the K-means
 # assignments, the cluster means, $\mathcal{P}_{mcmc}$, the offsets $\Delta\hat{\mathcal{Y}}$ and
-# $\mathcal{P}_{cls}$. We check Eq. (12) and Eq. (13) and the cluster shares against them.
+# $\mathcal{P}_{cls}$. We check Eq. (10) and Eq. (11) and the cluster shares against them.
 
 # %%
 grids = (test[0].coarse_grid, test[0].fine_grid)
@@ -335,9 +345,9 @@ K, L = config.stage2.n_modes, config.stage2.n_plans_eval
 print("proposals", out2.proposals.shape, "| modes", out2.modes.shape, "| trajectories", pred.shape,
       "| p", p.shape)
 assert pred.shape == (3, K, 30, 2) and p.shape == (3, K) and out2.proposals.shape == (3, L, 30, 2)
-assert np.allclose(pred, out2.modes + out2.offsets)                                   # Eq. (12)
+assert np.allclose(pred, out2.modes + out2.offsets)                                   # Eq. (10)
 fused = out2.p_cls * out2.p_mcmc
-assert np.allclose(p, fused / fused.sum(axis=1, keepdims=True))                       # Eq. (13)
+assert np.allclose(p, fused / fused.sum(axis=1, keepdims=True))                       # Eq. (11)
 share = np.stack([np.bincount(a, minlength=K) / L for a in out2.assignments])
 assert np.allclose(out2.p_mcmc, share)                                                # P_mcmc = cluster share
 np.testing.assert_allclose(p.sum(axis=1), 1.0, atol=1e-12)
@@ -364,7 +374,7 @@ plt.tight_layout()
 # %% [markdown]
 # The Argoverse look: drivable area grey, focal history orange-red, ground truth magenta, the $K = 6$
 # predictions green with opacity rising with their fused probability $\mathcal{P}$ (written at the
-# endpoints in the zoomed view). The thin grey lines are every fifth of the 600 B&eacute;zier
+# endpoints in the zoomed view). The thin grey lines are every fifth of the 600 Bézier
 # proposals the plans produced before clustering and refinement. At this training size the modes
 # mostly differ in speed along the current lane; turns (like the left turn in the middle panel) are
 # rarely among them.

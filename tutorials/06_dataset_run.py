@@ -257,7 +257,7 @@ assert result["barricade"]["n_scenes"] == 0 or (results_dir / "figures" / "barri
 #
 # The `best.npz` files are plain `.npz` parameter dicts (`experiments.load_best`). Reloaded, they
 # predict $K = 6$ trajectories per scene whose probabilities are non-negative and sum to one, for
-# GoIRL (fused $\mathcal{P}$ of Eq. (13), $L = 600$ plans) and for BC (a softmax over its scores).
+# GoIRL (fused $\mathcal{P}$ of Eq. (11), $L = 600$ plans) and for BC (a softmax over its scores).
 
 # %%
 config = model.GoIRLConfig.from_json((RUN_DIR / "config.json").read_text())
