@@ -63,8 +63,9 @@ from goirl_ref.scene.preprocess import preprocess
 
 FAST = os.environ.get("GOIRL_FAST") == "1"
 plt.rcParams["figure.dpi"] = 72          # keeps the committed notebook small
-N_TRAIN, N_VAL, N_TEST = (20, 8, 10) if FAST else (64, 16, 32)
-STAGE1_STEPS, STAGE2_STEPS = (12, 40) if FAST else (30, 150)
+N_TRAIN, N_VAL, N_TEST = (20, 8, 8) if FAST else (64, 16, 32)
+STAGE1_STEPS, STAGE2_STEPS = (16, 40) if FAST else (30, 150)
+BATCH = 2 if FAST else 4                                  # scenes per stage-1 step
 RUN_DIR = Path(tempfile.mkdtemp(prefix="goirl_05_"))      # checkpoints and logs of this notebook
 config = model.GoIRLConfig.named("small")
 rng = np.random.default_rng(5)
@@ -182,14 +183,16 @@ print("expected moves per plan E[sum mu]:", svf.sum(axis=(1, 2)).round(2),
 #
 # ### 3.2 Training
 #
-# `experiments.train_stage1` repeats that step with AdamW on shuffled mini-batches of 4, writes a
+# `experiments.train_stage1` repeats that step with AdamW on shuffled mini-batches (4 scenes; 2 in
+# the small FAST setting), writes a
 # resumable checkpoint and a log into the run folder, scores the validation NLL every few steps
 # and returns the best parameters ("picked by validation"). The learning rate 3e-3, higher than the
 # command line's default (`RunSettings().lr`, meant for runs of hundreds of steps), trains faster in
 # this handful of steps.
 
 # %%
-settings1 = ex.RunSettings(stage1_steps=STAGE1_STEPS, lr=3e-3, validate_every=STAGE1_STEPS // 3, n_val=N_VAL)
+settings1 = ex.RunSettings(stage1_steps=STAGE1_STEPS, batch_size=BATCH, lr=3e-3, validate_every=STAGE1_STEPS // 2,
+                           n_val=N_VAL)
 val_batches = [collate(val[i:i + 8]) for i in range(0, len(val), 8)]
 t0 = time.process_time()
 with threadpool_limits(1):
@@ -418,7 +421,7 @@ assert pred_goirl.shape == (N_TEST, K, 30, 2)
 # * **Training does the work**: the trained decoder's minFDE$_6$ is a small fraction of the untrained
 #   one's (whose trajectories barely leave the agent).
 # * **The best of six is much better than the most probable mode** (minFDE$_6$ vs minFDE$_1$): the
-#   fused probabilities are still flat (Brier score around 0.7), so the most probable mode is often
+#   fused probabilities are still flat (a Brier score near 0.6), so the most probable mode is often
 #   not the closest one.
 # * **GoIRL does not beat constant velocity here.** With a few dozen training scenes and tens of
 #   steps, the six-mode constant-velocity baseline, which gets the physics of a 3-s extrapolation for
@@ -439,7 +442,7 @@ cv1 = rows["constant velocity (K=1)"]["k6"]
 print(f"minFDE6: GoIRL {g6['min_fde']:.2f} m, untrained decoder {u6['min_fde']:.2f} m, "
       f"CV K=6 {cv6['min_fde']:.2f} m; GoIRL minFDE1 {g1['min_fde']:.2f} m, CV K=1 {cv1['min_fde']:.2f} m")
 assert g6["min_fde"] < 0.5 * u6["min_fde"]                  # measured: ~0.14 (default), ~0.27 (FAST)
-assert cv6["min_fde"] < 0.85 * g6["min_fde"]                # measured: ~0.6 (default), ~0.5 (FAST)
+assert cv6["min_fde"] < 0.85 * g6["min_fde"]                # measured: ~0.6 (default), ~0.45 (FAST)
 for r in rows.values():
     assert all(np.isfinite(v) for v in r["k6"].values())
 print(f"notebook CPU time: {time.process_time() - t_start:.0f} s")
