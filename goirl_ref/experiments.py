@@ -366,11 +366,22 @@ def barricade_table(summary: dict) -> str:
         f"the barricade removes {summary.get('da_nodes_removed_mean', 0):.0f} drivable-area nodes on average.\n"
 
 
+def _prediction_panel(ax, scene, pred, prob, gt, title, region=None):
+    """One scene in the agent frame: drivable lattice, an optional hatched barricade, predictions."""
+    from goirl_ref import viz
+    viz.plot_scene_inputs(scene, ax=ax, show_agents=False, show_lanes=False, title="")
+    if region is not None:
+        ax.fill(*region.T, facecolor="none", edgecolor="red", hatch="//", lw=1.5, zorder=4)
+    viz.plot_predictions(pred, prob, ax=ax, history=scene.agent_history[0], ground_truth=gt, annotate=False,
+                         title=title)
+    ax.set_xlim(-30, 50)
+    ax.set_ylim(-40, 40)
+
+
 def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4):
     """PNG figures: prediction examples per method, and the barricade before/after for GoIRL and BC."""
     from matplotlib.figure import Figure    # no pyplot: the caller's backend (a notebook's inline one) stays
 
-    from goirl_ref import viz
     fig_dir = Path(out_dir) / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     written = []
@@ -381,12 +392,7 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4)
     for r, name in enumerate(methods):
         pred, prob = preds[name]
         for c in range(min(n_examples, len(test_scenes))):
-            ax = axes[r, c]
-            viz.plot_scene_inputs(test_scenes[c], ax=ax, show_agents=False, show_lanes=False, title="")
-            viz.plot_predictions(pred[c], prob[c], ax=ax, history=test_scenes[c].agent_history[0],
-                                 ground_truth=gt[c], annotate=False, title=name if c == 0 else None)
-            ax.set_xlim(-30, 50)
-            ax.set_ylim(-40, 40)
+            _prediction_panel(axes[r, c], test_scenes[c], pred[c], prob[c], gt[c], name if c == 0 else None)
     fig.tight_layout()
     path = fig_dir / "predictions.png"
     fig.savefig(path, dpi=80)
@@ -401,14 +407,8 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4)
             for j in range(k):
                 for col, (scene, p, q, tag) in enumerate(((barricade_examples["before"][j], pb[j], qb[j], "before"),
                                                           (barricade_examples["after"][j], pa[j], qa[j], "blocked"))):
-                    ax = axes[r, 2 * j + col]
-                    viz.plot_scene_inputs(scene, ax=ax, show_agents=False, show_lanes=False)
-                    region = barricade_examples["regions"][j]
-                    ax.fill(*region.T, facecolor="none", edgecolor="red", hatch="//", lw=1.5, zorder=4)
-                    viz.plot_predictions(p, q, ax=ax, history=scene.agent_history[0], annotate=False,
-                                         title=f"{name}: {tag}")
-                    ax.set_xlim(-30, 50)
-                    ax.set_ylim(-40, 40)
+                    _prediction_panel(axes[r, 2 * j + col], scene, p, q, None, f"{name}: {tag}",
+                                      region=barricade_examples["regions"][j])
         fig.tight_layout()
         path = fig_dir / "barricade.png"
         fig.savefig(path, dpi=80)
