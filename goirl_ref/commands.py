@@ -7,17 +7,15 @@ with threads contending).
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex
-from goirl_ref.model import ABLATIONS, GoIRLConfig
+from goirl_ref.model import GoIRLConfig
 
 DEMO_SETTINGS = ex.RunSettings(stage1_steps=40, stage2_steps=60, bc_steps=40, batch_size=4, validate_every=20,
                                n_val=16, ablations=("full",))

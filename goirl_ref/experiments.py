@@ -16,13 +16,10 @@ the best parameters so far are kept in ``best.npz``; the test split is only read
 from __future__ import annotations
 
 import json
-import os
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from goirl_ref import model, nn
 from goirl_ref.baselines import NearestNeighbour, constant_velocity, constant_velocity_multimodal
