@@ -75,6 +75,30 @@ def forecasting_metrics(pred, prob, gt, k: int = 6, miss_threshold: float = 2.0)
     }
 
 
+def mode_spread(pred, prob, k: int = 6) -> np.ndarray:
+    """Mean pairwise distance between the endpoints of the top-``k`` modes (by probability).
+
+    ``spread = 2 / (k (k - 1)) sum_{i < j} || y_hat^i_{t_f} - y_hat^j_{t_f} ||``: 0 when every mode ends
+    at the same point (collapsed modes), larger when the modes take different routes or speeds. Not an
+    Argoverse metric; reported beside them to show whether a model's K modes are distinct.
+
+    Inputs: pred (N, K', T, 2), prob (N, K') as for ``forecasting_metrics``. Returns: (N,) metres.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    prob = np.asarray(prob, dtype=np.float64)
+    if pred.ndim != 4 or pred.shape[-1] != 2 or prob.shape != pred.shape[:2]:
+        raise ValueError(f"mode_spread: pred must be (N, K, T, 2) and prob (N, K), got {pred.shape}, {prob.shape}")
+    if not (np.all(np.isfinite(pred)) and np.all(np.isfinite(prob))):
+        raise ValueError("mode_spread: pred or prob holds NaN or inf")
+    k = min(int(k), pred.shape[1])
+    if k < 2:
+        return np.zeros(pred.shape[0])
+    order = np.argsort(-prob, axis=1, kind="stable")[:, :k]
+    ends = np.take_along_axis(pred[:, :, -1], order[:, :, None], axis=1)   # N, k, 2
+    dist = np.linalg.norm(ends[:, :, None] - ends[:, None], axis=-1)        # N, k, k
+    return dist.sum(axis=(1, 2)) / (k * (k - 1))
+
+
 def summarize(metrics: dict) -> dict:
     """Means over scenarios of the metric arrays (``best_mode`` is dropped) as plain floats."""
     return {key: float(np.mean(metrics[key])) for key in METRIC_KEYS if key in metrics}

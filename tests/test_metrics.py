@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from goirl_ref.metrics import forecasting_metrics, metric_table, summarize
+from goirl_ref.metrics import forecasting_metrics, metric_table, summarize, mode_spread
 
 
 def _straight(end_x, t_f=4):
@@ -89,3 +89,17 @@ def test_bad_input_raises(bad, msg):
     args.update(bad)
     with pytest.raises(ValueError, match=msg):
         forecasting_metrics(**args)
+
+
+def test_mode_spread_hand_computed():
+    # 3 modes ending at (0,0), (3,0), (0,4): pairwise 3, 4, 5 -> mean 4; the least likely mode is dropped at k=2
+    pred = np.zeros((1, 3, 2, 2))
+    pred[0, 1, -1] = [3.0, 0.0]
+    pred[0, 2, -1] = [0.0, 4.0]
+    prob = np.array([[0.5, 0.3, 0.2]])
+    assert np.allclose(mode_spread(pred, prob, k=3), [4.0])
+    assert np.allclose(mode_spread(pred, prob, k=2), [3.0])
+    collapsed = np.repeat(pred[:, :1], 3, axis=1)
+    assert np.allclose(mode_spread(collapsed, prob), [0.0])
+    with pytest.raises(ValueError, match="NaN"):
+        mode_spread(np.full((1, 3, 2, 2), np.nan), prob)
