@@ -257,10 +257,40 @@ def fusion_forward(C_A, C_L, C_D, graph, params):
     L, caches["d2l"] = attention_stack_forward(L, graph.lane_pos, D, graph.da_pos, E["d2l"], subparams(p, "d2l"))
     D, caches["l2d"] = attention_stack_forward(D, graph.da_pos, L, graph.lane_pos, E["l2d"], subparams(p, "l2d"))
     D, caches["d2d"] = pointda_stack_forward(D, graph.da_pos, graph.da_src, graph.da_dst, subparams(p, "d2d"))
-    A, caches["l2a"] = attention_stack_forward(A, graph.agent_pos, L, graph.lane_pos, E["l2a"], subparams(p, "l2a"))
-    A, caches["a2a"] = attention_stack_forward(A, graph.agent_pos, A, graph.agent_pos, E["a2a"],
-                                               subparams(p, "a2a"), self_attention=True)
+    A, agent_caches = agent_fusion_forward(A, L, graph, p)
+    caches.update(agent_caches)
     return (A, L, D), FusionCache(caches, (np.shape(C_A), np.shape(C_L), np.shape(C_D)))
+
+
+AGENT_FUSION_STEPS = ("l2a", "a2a")     # the steps that lie only on the path to the agents' features
+
+
+def agent_fusion_forward(A, L, graph, params):
+    """L2A then A2A, the last two steps of ``fusion_forward``: the encoded agents ``A`` (N_a, F) attend
+    to the fused lanes ``L`` (N_l, F), then to each other. Nothing else in stage 1 reads their output,
+    so stage 2 can train these two steps (``model``) on stage-1 features held fixed.
+
+    Inputs: A (N_a, F) agent-encoder output, L (N_l, F) lanes after D2L, graph (needs ``agent_pos``,
+            ``lane_pos`` and ``edges["l2a"]``, ``edges["a2a"]``), params (keys ``l2a.*``, ``a2a.*``; others
+            are ignored). Returns: (A' (N_a, F), caches dict step -> caches list).
+    """
+    E, caches = graph.edges, {}
+    A, caches["l2a"] = attention_stack_forward(A, graph.agent_pos, L, graph.lane_pos, E["l2a"],
+                                               subparams(params, "l2a"))
+    A, caches["a2a"] = attention_stack_forward(A, graph.agent_pos, A, graph.agent_pos, E["a2a"],
+                                               subparams(params, "a2a"), self_attention=True)
+    return A, caches
+
+
+def agent_fusion_backward(d_agents, caches):
+    """Backward of ``agent_fusion_forward``: dA' (N_a, F) -> (dA (N_a, F), dL (N_l, F) or None, grads
+    keyed ``l2a.*``, ``a2a.*``)."""
+    grads = {}
+    dA, _, g = attention_stack_backward(d_agents, caches["a2a"], self_attention=True)
+    accumulate(grads, g, "a2a")
+    dA, dL, g = attention_stack_backward(dA, caches["l2a"])
+    accumulate(grads, g, "l2a")
+    return dA, dL, grads
 
 
 def fusion_backward(d_agents, d_lanes, d_drivable, cache):
@@ -278,10 +308,8 @@ def fusion_backward(d_agents, d_lanes, d_drivable, cache):
     def add(step, g):
         accumulate(grads, g, step)
 
-    dA, _, g = attention_stack_backward(dA, c["a2a"], self_attention=True)
-    add("a2a", g)
-    dA, dL_from_l2a, g = attention_stack_backward(dA, c["l2a"])
-    add("l2a", g)
+    dA, dL_from_l2a, g = agent_fusion_backward(dA, c)
+    accumulate(grads, g, "")
     dD, g = pointda_stack_backward(dD, c["d2d"])
     add("d2d", g)
     dD, dL_from_l2d, g = attention_stack_backward(dD, c["l2d"])
