@@ -58,33 +58,44 @@ def n_points_of(n_bezier, t_f, bezier):
     return n_bezier + 1 if bezier else t_f
 
 
-def init_proposal(rng, f_agent, d_plan, hidden, attention, phi_hidden, n_points, recurrent=True):
+def init_proposal(rng, f_agent, d_plan, hidden, attention, phi_hidden, n_points, recurrent=True, anchored=False):
     """Parameters (flat dotted keys):
 
     * ``h0.weight (hidden, f_agent)``, ``h0.bias``                                   always
     * ``attention.{w_query, w_key, bias, v}`` (``nn.init_attention(hidden, d_plan, attention)``),
-      ``gru.{weight_ih (3 hidden, d_plan + 2), weight_hh, bias_ih, bias_hh}``,
+      ``gru.{weight_ih (3 hidden, d_plan + 2 [+ 2 anchored]), weight_hh, bias_ih, bias_hh}``,
       ``phi.{0.weight, 0.bias, 1.weight, 1.bias}`` (hidden -> phi_hidden -> 2)        recurrent
     * ``oneshot.{0.*, 1.*}`` (hidden + d_plan -> phi_hidden -> 2 n_points)            one-shot
+
+    ``anchored`` (``Stage2Config.plan_anchor``, ``decoder.anchor``): the GRU also reads the anchor of
+    the point it emits, and the output layer (``phi.1`` / ``oneshot.1``) starts at zero, so an
+    untrained decoder returns the anchors themselves.
     """
     parts = [("h0", nn.init_linear(rng, f_agent, hidden))]
     if recurrent:
         parts += [("attention", nn.init_attention(rng, hidden, d_plan, attention)),
-                  ("gru", nn.init_gru_cell(rng, d_plan + 2, hidden)),
+                  ("gru", nn.init_gru_cell(rng, d_plan + (4 if anchored else 2), hidden)),
                   ("phi", nn.init_mlp(rng, hidden, phi_hidden, 2, norm=None))]
     else:
         parts += [("oneshot", nn.init_mlp(rng, hidden + d_plan, phi_hidden, 2 * n_points, norm=None))]
-    return {f"{name}.{k}": v for name, sub in parts for k, v in sub.items()}
+    params = {f"{name}.{k}": v for name, sub in parts for k, v in sub.items()}
+    if anchored:
+        out = "phi.1" if recurrent else "oneshot.1"
+        params[f"{out}.weight"] = np.zeros_like(params[f"{out}.weight"])
+        params[f"{out}.bias"] = np.zeros_like(params[f"{out}.bias"])
+    return params
 
 
 def proposal_forward(plan_features, mask, agent_feature, params, *, n_points, t_f, bezier,
-                     recurrent, position_scale):
+                     recurrent, position_scale, anchors=None):
     """Eq. (6)-(9): plan features -> points -> trajectory proposals.
 
     Inputs:
         plan_features: (B*L, H, D) ``E(tau)`` (scene-major rows); mask: (B*L, H) bool valid states.
         agent_feature: (B, F) fused target-agent feature.
         params: ``init_proposal``; n_points: ``n_points_of(n, t_f, bezier)``.
+        anchors: None (the paper) or (B*L, n_points, 2) ``decoder.anchor.plan_anchors`` (flattened):
+            ``p_i = a_i + phi(h_{i+1})`` and the GRU input of step i gains ``a_i / s``.
     Returns:
         ((proposals (B, L, t_f, 2), points (B, L, n_points, 2)), cache); ``points`` are the control
         points (``bezier=True``) or the trajectory itself.
@@ -99,6 +110,10 @@ def proposal_forward(plan_features, mask, agent_feature, params, *, n_points, t_
     l_ = nl // b_
     if not bezier and n_points != t_f:
         raise ValueError(f"proposal_forward: without the Bezier curve n_points must equal t_f={t_f}")
+    if anchors is not None:
+        anchors = np.asarray(anchors, dtype=DTYPE)
+        if anchors.shape != (nl, n_points, 2):
+            raise ValueError(f"proposal_forward: anchors must be (B*L={nl}, {n_points}, 2), got {anchors.shape}")
     h0_scene, c_h0 = nn.linear_forward(agent_feature, nn.subparams(params, "h0"))   # B, Hd
     h = np.repeat(h0_scene, l_, axis=0)                                               # B*L, Hd
     steps, oneshot = (), ()
@@ -106,10 +121,13 @@ def proposal_forward(plan_features, mask, agent_feature, params, *, n_points, t_
         p_att, p_gru, p_phi = (nn.subparams(params, k) for k in ("attention", "gru", "phi"))
         prev = np.zeros((nl, 2), dtype=DTYPE)                   # p_{-1} = present position (origin)
         points, steps = [], []
-        for _ in range(n_points):
+        for i in range(n_points):
             (context, _), c_att = nn.additive_attention_forward(h, plan_features, mask, p_att)
-            h, c_gru = nn.gru_cell_forward(np.concatenate([context, prev / position_scale], axis=1), h, p_gru)
+            x = [context, prev / position_scale] + ([] if anchors is None else [anchors[:, i] / position_scale])
+            h, c_gru = nn.gru_cell_forward(np.concatenate(x, axis=1), h, p_gru)
             prev, c_phi = nn.mlp_forward(h, p_phi, norm=None)   # N, 2
+            if anchors is not None:
+                prev = prev + anchors[:, i]
             points.append(prev)
             steps.append((c_att, c_gru, c_phi))
         points = np.stack(points, axis=1)                        # N, n_points, 2
@@ -120,6 +138,8 @@ def proposal_forward(plan_features, mask, agent_feature, params, *, n_points, t_
         flat, c_mlp = nn.mlp_forward(np.concatenate([h, pooled], axis=1), nn.subparams(params, "oneshot"),
                                      norm=None)
         points = flat.reshape(nl, n_points, 2)
+        if anchors is not None:
+            points = points + anchors
         oneshot = (c_mlp, mask, counts)
     if bezier:
         trajectory, c_bez = bezier_forward(points, t_f)
@@ -149,7 +169,7 @@ def proposal_backward(dproposals, cache: ProposalCache):
             dh_phi, g_phi = nn.mlp_backward(dpoints[:, i] + dprev_next, c_phi)
             dh_new = dh_phi if dh is None else dh + dh_phi
             dx, dh, g_gru = nn.gru_cell_backward(dh_new, c_gru)
-            dcontext, dprev_next = dx[:, :d_], dx[:, d_:] / cache.position_scale
+            dcontext, dprev_next = dx[:, :d_], dx[:, d_:d_ + 2] / cache.position_scale   # anchor input: data
             dquery, dkeys, g_att = nn.additive_attention_backward(dcontext, c_att)
             dh = dh + dquery
             dplan += dkeys
