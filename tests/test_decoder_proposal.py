@@ -8,11 +8,15 @@ from twin_stage2 import leaves, proposal as twin_proposal, tiny_config
 
 VARIANTS = {"paper": {}, "no_bezier": {"bezier": False}, "no_recurrent": {"recurrent": False},
             "neither": {"bezier": False, "recurrent": False}}
+ANCHORED = {"anchored": {}, "anchored_no_bezier": {"bezier": False}, "anchored_no_recurrent": {"recurrent": False}}
 
 
-def setup(rng, config, b=2, l=4, h=5, d=6, f=7):
+def setup(rng, config, b=2, l=4, h=5, d=6, f=7, anchored=False):
     n_points = n_points_of(config.n_bezier, config.t_f, config.bezier)
-    params = init_proposal(rng, f, d, 8, 8, 8, n_points, recurrent=config.recurrent)
+    params = init_proposal(rng, f, d, 8, 8, 8, n_points, recurrent=config.recurrent, anchored=anchored)
+    if anchored:     # the zero-initialised residual layer would hide errors in the phi / oneshot gradients
+        params = {k: (rng.normal(size=v.shape) * 0.3 if (".1." in k and not k.startswith("attention")) else v)
+                  for k, v in params.items()}
     lengths = rng.integers(1, h + 1, size=b * l)
     lengths[0] = 1                                              # a one-state plan
     mask = np.arange(h) < lengths[:, None]
@@ -83,3 +87,33 @@ def test_rejects_batch_mismatch(rng):
     params, E, mask, agent, n_points = setup(rng, config)
     with pytest.raises(ValueError, match="agent_feature"):
         run(params, E[:7], mask[:7], agent, config, n_points)
+
+
+@pytest.mark.parametrize("variant", list(ANCHORED))
+def test_anchored_forward_backward_match_torch(torch, rng, variant):
+    """p_i = a_i + phi(h_{i+1}) with the anchor also fed to the GRU: gradients equal the twin's."""
+    config = tiny_config(**ANCHORED[variant])
+    params, E, mask, agent, n_points = setup(rng, config, anchored=True)
+    anchors = rng.normal(size=(8, n_points, 2)) * 5.0
+    (proposals, points), cache = proposal_forward(
+        E, mask, agent, params, n_points=n_points, t_f=config.t_f, bezier=config.bezier,
+        recurrent=config.recurrent, position_scale=config.position_scale, anchors=readonly(anchors))
+    dprop = rng.normal(size=proposals.shape)
+    dE, dagent, grads = proposal_backward(readonly(dprop), cache)
+    tp = leaves(params, torch)
+    E_t, agent_t = torch.tensor(E, requires_grad=True), torch.tensor(agent, requires_grad=True)
+    out = twin_proposal(tp, E_t, torch.tensor(mask), agent_t, config, torch, anchors=torch.tensor(anchors))
+    out.backward(torch.tensor(dprop))
+    assert_close(proposals, out.detach().numpy(), name="proposals")
+    for k in params:
+        assert_close(grads[k], tp[k].grad.numpy(), name=k)
+    assert_close(dE, E_t.grad.numpy(), name="dE")
+    assert_close(dagent, agent_t.grad.numpy(), name="dagent")
+    # finite differences along a random direction of the agent feature (through time and the anchored
+    # outputs; a single well-scaled number, as in test_finite_differences_through_time)
+    direction = rng.normal(size=agent.shape)
+    num = numerical_grad(lambda t: proposal_forward(
+        E, mask, agent + t[0] * direction, params, n_points=n_points, t_f=config.t_f, bezier=config.bezier,
+        recurrent=config.recurrent, position_scale=config.position_scale, anchors=anchors)[0][0],
+        np.zeros(1), dprop)[0]
+    assert rel_error(np.sum(dagent * direction), num) < 1e-7

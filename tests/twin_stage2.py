@@ -76,27 +76,32 @@ def bernstein(n, t_f, torch):
     return binom * t[:, None] ** i * (1 - t[:, None]) ** (n - i)
 
 
-def proposal(p, E, mask, agent, config, torch):
-    """Eq. (6)-(9) -> proposals (B, L, t_f, 2)."""
+def proposal(p, E, mask, agent, config, torch, anchors=None):
+    """Eq. (6)-(9) -> proposals (B, L, t_f, 2); ``anchors`` (B*L, n_points, 2) or None (plan_anchor)."""
     c = config
     n_points = c.n_bezier + 1 if c.bezier else c.t_f
     b_ = agent.shape[0]
     nl = E.shape[0]
     h = torch.nn.functional.linear(agent, p["h0.weight"], p["h0.bias"]).repeat_interleave(nl // b_, dim=0)
     if c.recurrent:
-        cell = torch.nn.GRUCell(E.shape[2] + 2, h.shape[1])
+        cell = torch.nn.GRUCell(E.shape[2] + (2 if anchors is None else 4), h.shape[1])
         prev = torch.zeros(nl, 2)
         points = []
-        for _ in range(n_points):
+        for i in range(n_points):
             ctx = attention(h, E, mask, sub(p, "attention"), torch)
-            h = torch.func.functional_call(cell, sub(p, "gru"), (torch.cat([ctx, prev / c.position_scale], 1), h))
+            x = [ctx, prev / c.position_scale] + ([] if anchors is None else [anchors[:, i] / c.position_scale])
+            h = torch.func.functional_call(cell, sub(p, "gru"), (torch.cat(x, 1), h))
             prev = mlp(h, sub(p, "phi"), torch, norm=False)
+            if anchors is not None:
+                prev = prev + anchors[:, i]
             points.append(prev)
         points = torch.stack(points, dim=1)
     else:
         m = mask.to(torch.float64)
         pooled = torch.einsum("nh,nhd->nd", m, E) / m.sum(1, keepdim=True)
         points = mlp(torch.cat([h, pooled], 1), sub(p, "oneshot"), torch, norm=False).reshape(nl, n_points, 2)
+        if anchors is not None:
+            points = points + anchors
     traj = torch.einsum("si,nic->nsc", bernstein(c.n_bezier, c.t_f, torch), points) if c.bezier else points
     return traj.reshape(b_, nl // b_, c.t_f, 2)
 
