@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "generate":
-        from goirl_ref.scene.dataset import generate_main
+        from goirl_ref.scene.synthetic.dataset import generate_main
         return generate_main(args) or 0
     if args.command in ("train", "evaluate", "demo", "run"):
         from goirl_ref import commands

@@ -124,7 +124,7 @@ def run_main(args) -> int:
 
 def demo_main(args) -> int:
     """Generate a small synthetic set, train both stages and BC briefly, evaluate, write figures."""
-    from goirl_ref.scene.dataset import generate_dataset
+    from goirl_ref.scene.synthetic.dataset import generate_dataset
     out = Path(args.out)
     t0 = time.time()
     data_dir = out / "data"

@@ -10,7 +10,7 @@ import pytest
 
 from goirl_ref import commands, experiments as ex, nn
 from goirl_ref.model import GoIRLConfig
-from goirl_ref.scene.dataset import generate_dataset
+from goirl_ref.scene.synthetic.dataset import generate_dataset
 from goirl_ref.scene.preprocess import PreprocessConfig
 
 # a 40 x 40 m grid (10 x 10 MDP, horizon 10) and 50 evaluation plans keep these runs to seconds

@@ -6,8 +6,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from goirl_ref.scene.dataset import (generate_dataset, generate_main, load_split, realism_report, report_markdown,
-                                     scene_path)
+from goirl_ref.scene.synthetic.dataset import (generate_dataset, generate_main, load_split_scenarios, realism_report,
+                                               report_markdown, scene_path)
 from goirl_ref.scene.scenario import load_scenario_npz
 from goirl_ref.scene.synthetic import make_scenario
 
@@ -28,10 +28,10 @@ def test_generate_writes_splits_manifest_and_report(tmp_path):
     assert on_disk["settings"]["seed"] == 3 and on_disk["settings"]["traffic"]["dt"] == 0.1
     assert on_disk["package_version"] and on_disk["settings"]["format"].startswith("goirl-ref-synthetic")
     for split, n in (("train", 6), ("val", 3), ("test", 5)):
-        scenes = list(load_split(tmp_path / split))
+        scenes = list(load_split_scenarios(tmp_path / split))
         assert len(scenes) == n and all(s.n_steps == 50 and s.n_observed == 20 for s in scenes)
-    train_ids = {s.scenario_id for s in load_split(tmp_path / "train")}
-    assert not train_ids & {s.scenario_id for s in load_split(tmp_path / "test")}
+    train_ids = {s.scenario_id for s in load_split_scenarios(tmp_path / "train")}
+    assert not train_ids & {s.scenario_id for s in load_split_scenarios(tmp_path / "test")}
     report = json.loads((tmp_path / "realism_report.json").read_text())
     assert report["n_scenes"] == 5 and sum(report["maneuvers"].values()) == pytest.approx(1.0, abs=1e-3)
     assert "| constant velocity min_fde |" in (tmp_path / "realism_report.md").read_text()
@@ -61,7 +61,7 @@ def test_other_settings_are_refused(tmp_path):
     with pytest.raises(ValueError, match="counts must be"):
         generate_dataset(tmp_path / "x", -1, 0, 0)
     with pytest.raises(ValueError, match="not a folder"):
-        list(load_split(tmp_path / "missing"))
+        list(load_split_scenarios(tmp_path / "missing"))
 
 
 def test_realism_report_numbers_on_a_constant_velocity_scene():
@@ -92,5 +92,5 @@ def test_realism_report_numbers_on_a_constant_velocity_scene():
 def test_generate_main_takes_the_cli_namespace(tmp_path, capsys):
     code = generate_main(Namespace(out=str(tmp_path / "data"), n_train=2, n_val=1, n_test=2, seed=1))
     assert code == 0
-    assert len(list(load_split(tmp_path / "data" / "test"))) == 2
+    assert len(list(load_split_scenarios(tmp_path / "data" / "test"))) == 2
     assert "wrote 5 scenes" in capsys.readouterr().out

@@ -6,7 +6,7 @@ from matplotlib.path import Path as PolygonPath
 
 from goirl_ref.scene.scenario import load_scenario_npz
 from goirl_ref.scene.synthetic import LAYOUTS
-from goirl_ref.scene.toy_data import main, write_toy_data
+from goirl_ref.scene.synthetic.toy_data import main, write_toy_data
 
 TOY = Path(__file__).resolve().parents[1] / "toy_data"
 
@@ -40,5 +40,5 @@ def test_barricade_blocks_an_exit_lane_but_not_the_ground_truth():
 def test_command_line_writes_into_the_given_folder(tmp_path, capsys):
     assert main(["--out", str(tmp_path / "toy")]) == 0
     assert (tmp_path / "toy" / "README.md").exists()
-    assert "python -m goirl_ref.scene.toy_data" in (tmp_path / "toy" / "README.md").read_text()
+    assert "python -m goirl_ref.scene.synthetic.toy_data" in (tmp_path / "toy" / "README.md").read_text()
     assert "wrote 15 files" in capsys.readouterr().out

@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from goirl_ref.scene.recording import scenarios_on_map
+from goirl_ref.scene.synthetic.recording import scenarios_on_map
 from goirl_ref.scene.scenario import LaneSegment, MapData, validate_scenario
 from goirl_ref.scene.synthetic import LAYOUTS, make_map, make_scenarios
-from goirl_ref.scene.traffic import (TrafficConfig, build_lane_graph, idm_acceleration, simulate_traffic,
+from goirl_ref.scene.synthetic.traffic import (TrafficConfig, build_lane_graph, idm_acceleration, simulate_traffic,
                                      simulate_traffic_batch)
 
 SAMPLE_ROOT = Path(__file__).resolve().parents[2] / "shared" / "av2_sample"

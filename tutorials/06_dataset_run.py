@@ -63,7 +63,7 @@ from goirl_ref import __main__ as cli
 from goirl_ref import commands
 from goirl_ref import experiments as ex
 from goirl_ref import model
-from goirl_ref.scene.dataset import generate_dataset
+from goirl_ref.scene.synthetic.dataset import generate_dataset
 
 FAST = os.environ.get("GOIRL_FAST") == "1"
 FULL = os.environ.get("GOIRL_FULL_RUN") == "1"

@@ -1,10 +1,10 @@
 """Scenes: the ``Scenario`` data model and everything that makes or reads one.
 
-    scenario    Scenario / MapData / LaneSegment, validation, barricades (``block``), .npz storage
+    scenario    Scenario / MapData / LaneSegment, validation, barricades (``block``), time slicing
+    npz         .npz storage of a Scenario (``save_scenario_npz`` / ``load_scenario_npz``)
+    geometry    polyline resampling, normals and offsets, angle wrapping, the Bernstein basis
     av2         Argoverse 2 reader and writer (parquet + map JSON), no av2 package needed
-    synthetic   synthetic intersections (layout families with randomised geometry)
-    traffic     lane-graph traffic model (IDM, route choice, lane changes) on any map
-    recording   scenes from traffic runs: focal choice, manoeuvre labels, tracking noise, view radius
-    dataset     the scaled-down dataset: generated splits and their realism report
+    barricade   barricades for the drivable-area experiment
+    synthetic/  the synthetic-data generator: layouts, traffic, recording, dataset, toy_data
     preprocess  agent frame, lane graph, drivable-area lattice, grids, demonstrations
 """

@@ -1,6 +1,6 @@
 """Recorded scenes from traffic runs: focal choice, manoeuvre labels, tracking noise, view radius.
 
-``scenarios_on_maps`` turns runs of the traffic model (``scene/traffic.py``) into recorded ``Scenario``s
+``scenarios_on_maps`` turns runs of the traffic model (``synthetic/traffic.py``) into recorded ``Scenario``s
 (DESIGN Sec. 7). One run per map, all simulated together; each scene is a window of ``n_observed +
 n_future`` steps starting at ``warmup + window_shifts`` around a different focal vehicle:
 
@@ -24,7 +24,7 @@ import numpy as np
 from scipy.signal import lfilter
 
 from goirl_ref.scene.scenario import FOCAL_TRACK, SCORED_TRACK, TRACK_FRAGMENT, UNSCORED_TRACK, Scenario
-from goirl_ref.scene.traffic import LaneGraph, TrafficConfig, TrafficResult, simulate_traffic_batch
+from goirl_ref.scene.synthetic.traffic import LaneGraph, TrafficConfig, TrafficResult, simulate_traffic_batch
 
 MANEUVERS = ("left", "right", "straight", "lane_change", "stationary")
 

@@ -22,8 +22,8 @@ strip per road (reaching 1 m into the junction) and the convex hull of each junc
 finally rotated and shifted at random. Everything is drawn from the ``np.random.Generator`` passed in,
 so a seed fixes the map.
 
-``make_scenario`` / ``make_scenarios`` put traffic on the maps (``scene/traffic.py``) and record scenes
-(``scene/recording.py``).
+``make_scenario`` / ``make_scenarios`` put traffic on the maps (``synthetic/traffic.py``) and record scenes
+(``synthetic/recording.py``).
 """
 from __future__ import annotations
 
@@ -32,9 +32,9 @@ from functools import lru_cache
 import numpy as np
 from scipy.spatial import ConvexHull
 
-from goirl_ref.scene.recording import scenarios_on_maps
+from goirl_ref.scene.synthetic.recording import scenarios_on_maps
 from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
-from goirl_ref.scene.traffic import TrafficConfig
+from goirl_ref.scene.synthetic.traffic import TrafficConfig
 
 LAYOUTS = ("straight", "t_junction", "crossing", "curved", "merge", "y_split")
 # how often ``make_scenarios`` draws each family for a run (scenes per family then depend on the decisions)

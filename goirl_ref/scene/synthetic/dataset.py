@@ -24,9 +24,9 @@ from tqdm import tqdm
 
 from goirl_ref import __version__
 from goirl_ref.scene.scenario import Scenario, load_scenario_npz, save_scenario_npz
-from goirl_ref.scene.synthetic import LAYOUT_WEIGHTS, LAYOUTS, make_scenarios
-from goirl_ref.scene.recording import MANEUVERS, classify_futures
-from goirl_ref.scene.traffic import TrafficConfig
+from goirl_ref.scene.synthetic.layouts import LAYOUT_WEIGHTS, LAYOUTS, make_scenarios
+from goirl_ref.scene.synthetic.recording import MANEUVERS, classify_futures
+from goirl_ref.scene.synthetic.traffic import TrafficConfig
 
 GENERATOR_VERSION = "goirl-ref-synthetic-v1"
 SPLITS = ("train", "val", "test")
@@ -114,11 +114,13 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
     return manifest
 
 
-def load_split(split_dir):
-    """Iterate the ``Scenario``s of a split folder in file-name order (each file validated on load)."""
+def load_split_scenarios(split_dir):
+    """Iterate the ``Scenario``s stored in one split folder (``<out>/<split>/scene_*.npz``) in file-name order,
+    each file validated on load. (``experiments.load_split`` instead picks the split's source: a dataset
+    folder or Argoverse 2 scenario folders, and returns a list.)"""
     split_dir = Path(split_dir)
     if not split_dir.is_dir():
-        raise ValueError(f"load_split: {split_dir} is not a folder of scene_*.npz files")
+        raise ValueError(f"load_split_scenarios: {split_dir} is not a folder of scene_*.npz files")
     for path in sorted(split_dir.glob("scene_*.npz")):
         yield load_scenario_npz(path)
 
@@ -145,7 +147,7 @@ def realism_report(split_dir_or_scenarios) -> dict:
     agents per scene and valid at the present; ``constant_velocity`` minADE / minFDE @1 and miss rate
     (FDE > 2 m) of extrapolating the focal's recorded velocity at the present step.
     """
-    scenes = load_split(split_dir_or_scenarios) if isinstance(split_dir_or_scenarios, (str, Path)) \
+    scenes = load_split_scenarios(split_dir_or_scenarios) if isinstance(split_dir_or_scenarios, (str, Path)) \
         else split_dir_or_scenarios
     speeds, accels, labels, layouts, ade, fde, n_agents, n_present = [], [], [], {}, [], [], [], []
     for s in scenes:

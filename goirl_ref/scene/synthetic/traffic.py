@@ -1,7 +1,7 @@
 """Traffic on any lane graph: lane-graph routes, IDM car following, curvature limits, lane changes.
 
 A microscopic simulator at 10 Hz that only needs a ``MapData`` lane graph, so it runs on the synthetic
-layouts of ``scene/synthetic.py`` and on a real Argoverse 2 map alike (DESIGN Sec. 7). Each vehicle
+layouts of ``synthetic/layouts.py`` and on a real Argoverse 2 map alike (DESIGN Sec. 7). Each vehicle
 holds a *route* (a chain of lanes drawn among the successors, turns weighted by ``turn_weight``) and
 its arclength ``s`` along it. One Python loop over time steps; every step is vectorised over vehicles:
 
@@ -23,236 +23,20 @@ its arclength ``s`` along it. One Python loop over time steps; every step is vec
 * vehicles enter at lanes without predecessors (``spawn_rate``) and leave where their route ends.
 
 ``simulate_traffic_batch`` runs several maps at once (their lane graphs side by side), which is how the
-dataset generator gets its throughput; ``scene/recording.py`` turns runs into recorded ``Scenario``s.
+dataset generator gets its throughput; ``synthetic/recording.py`` turns runs into recorded ``Scenario``s.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import numpy as np
 
-V_CAP = 30.0       # m/s, speed limit where a lane is straight
+from goirl_ref.scene.synthetic.config import TrafficConfig
+from goirl_ref.scene.synthetic.lane_graph import (B_CURVE, LaneGraph, build_lane_graph, locate, merge_graphs,
+                                                  sample_routes)
+
 K_AHEAD = 4        # route lanes searched for a leader (current + 3)
-GRAPH_SPACING = 0.5   # m, centerline resampling of the lane graph
-SMOOTH_HALF = 5       # points either side in the centerline moving average (2.5 m)
-CURVATURE_HALF = 2    # segments either side in the heading difference of the curvature
-B_CURVE = 2.0      # m/s^2, comfortable braking used for the curve speed profile
 SPAWN_EVERY = 5    # steps between checks for entering vehicles
-
-
-@dataclass(frozen=True)
-class TrafficConfig:
-    """Every knob of the traffic model and of the scene recording (SI units)."""
-    dt: float = 0.1
-    a_lat_max: float = 3.0                 # curvature speed limit v <= sqrt(a_lat_max / kappa)
-    density: tuple = (1 / 35, 1 / 14)      # vehicles per metre of lane at the start (range per run)
-    approach_boost: float = 3.0            # density factor on lanes leading to a route choice
-    v0: tuple = (5.0, 14.5)                # desired speeds of ordinary vehicles
-    slow_share: float = 0.1                # slow leaders with desired speed in ``slow_v0``
-    slow_v0: tuple = (3.0, 5.0)
-    bus_share: float = 0.05                # 11-12 m long, desired speed 5-9 m/s
-    stop_share: float = 0.1                # vehicles that stop once for 1-3 s
-    spawn_rate: float = 0.25               # vehicles / s entering at each lane without predecessor
-    turn_weight: float = 1.5               # route choice weight of a turning successor (straight: 1)
-    lc_every: int = 5                      # steps between lane-change decisions
-    lc_threshold: float = 0.2              # m/s^2, MOBIL incentive threshold
-    lc_politeness: float = 0.3
-    lc_discretionary: float = 0.015        # chance of a safe lane change without incentive, per decision
-    lc_duration: float = 3.0               # s, lateral move from one lane centre to the other
-    b_safe: float = 4.0                    # m/s^2, the most a lane change may make the new follower brake
-    route_length: float = 250.0            # m of lanes chosen ahead at spawn / lane change
-    lookahead: float = 100.0               # m, farther leaders are ignored
-    merge_distance: float = 30.0           # m, a vehicle about to enter a's lane counts within this distance
-    lane_types: tuple = ("VEHICLE", "BUS")
-    # scene recording (used by ``recording.scenarios_on_maps``)
-    warmup: int = 10                       # steps simulated before the earliest scene window
-    window_shifts: tuple = (0, 5, 10, 15, 20, 25, 30, 35, 40)   # scene windows start at warmup + shift
-    decision_within: int = 20              # a junction decision must fall in the first steps of the future
-    view_radius: float = 60.0              # m, other agents are valid while this close to the focal
-    position_noise: float = 0.05           # m, AR(1) tracking noise (stationary std) on positions
-    noise_correlation: float = 0.9         # AR(1) coefficient per step
-    velocity_noise: float = 0.1            # m/s
-    heading_noise: float = 0.02            # rad
-    min_focal_speed: float = 2.0           # m/s at the present step
-    junction_share: float = 0.85           # chance to pick a focal that passes a junction decision
-    turn_share: float = 0.5                # among those, the share of turning ones
-    plain_scenes_per_run: int = 2          # at most this many scenes from a run without junction decisions
-
-    @classmethod
-    def from_options(cls, **options) -> "TrafficConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise ValueError(f"TrafficConfig: unknown option(s) {unknown}; known: {sorted(known)}")
-        return cls(**options)
-
-
-class LaneGraph(NamedTuple):
-    """A ``MapData`` lane graph as arrays (L drivable lanes, P resampled centerline points)."""
-    ids: np.ndarray            # (L,) map lane ids
-    points: np.ndarray         # (P, 2) smoothed centerlines, each lane resampled every <= GRAPH_SPACING
-    first: np.ndarray          # (L,) index of a lane's first point
-    n_points: np.ndarray       # (L,)
-    step: np.ndarray           # (L,) spacing of a lane's points
-    length: np.ndarray         # (L,)
-    v_allow: np.ndarray        # (P,) fastest speed from which every curve ahead (same lane) is reachable
-    successors: np.ndarray     # (L, S) lane indices, -1 padded
-    successor_weight: np.ndarray  # (L, S) route-choice weights (0 where padded)
-    left: np.ndarray           # (L,) neighbour lane index or -1 (same direction only)
-    right: np.ndarray
-    is_intersection: np.ndarray  # (L,) bool
-    sources: np.ndarray        # lanes without a predecessor (vehicles enter here)
-
-
-def _padded(rows: list, fill, dtype) -> np.ndarray:
-    width = max([len(r) for r in rows] + [1])
-    out = np.full((len(rows), width), fill, dtype=dtype)
-    for i, r in enumerate(rows):
-        out[i, :len(r)] = r
-    return out
-
-
-def build_lane_graph(map_data, config: TrafficConfig = TrafficConfig(), b_comf: float = B_CURVE) -> LaneGraph:
-    """Arrays of the drivable lanes (``lane_type`` in ``config.lane_types``, length > 0.1 m).
-
-    Centerlines are resampled every <= ``GRAPH_SPACING`` m and smoothed by a centred moving average of
-    up to ``2 SMOOTH_HALF + 1`` points (shrinking towards the fixed lane ends), so vehicles follow
-    smooth paths even on coarse real polylines. Curvature ``kappa_i = |wrap(psi_{i+c} - psi_{i-c})| /
-    (2 c h)`` from segment headings psi (c = ``CURVATURE_HALF``); ``v_lim = min(sqrt(a_lat_max / kappa),
-    V_CAP)``; ``v_allow_i = sqrt(min_{j >= i} (v_lim_j^2 + 2 b s_j) - 2 b s_i)`` within the lane (a reverse
-    cumulative minimum). Unknown neighbour / successor ids and neighbours driving the other way are
-    dropped.
-    """
-    lanes = [l for l in map_data.lanes.values() if l.lane_type in config.lane_types]
-    raw = [np.asarray(l.centerline, dtype=np.float64).reshape(-1, 2) for l in lanes]
-    length = np.array([np.hypot(*np.diff(c, axis=0).T).sum() for c in raw])
-    lanes = [l for l, n in zip(lanes, length) if n > 0.1]
-    if not lanes:
-        raise ValueError("build_lane_graph: the map has no drivable lane (lane_type in "
-                         f"{config.lane_types}, length > 0.1 m)")
-    raw = [np.asarray(l.centerline, dtype=np.float64).reshape(-1, 2) for l in lanes]
-    if not all(np.all(np.isfinite(c)) for c in raw):
-        raise ValueError("build_lane_graph: a lane centerline holds NaN or inf")
-    n_lanes = len(lanes)
-    # resample every lane at once: one interp over the concatenated arclength (strictly increasing)
-    counts = np.array([len(c) for c in raw])
-    cat = np.concatenate(raw)
-    owner = np.repeat(np.arange(n_lanes), counts)
-    seg = np.where(owner[1:] == owner[:-1], np.hypot(*np.diff(cat, axis=0).T), 1.0)
-    arc = np.concatenate([[0.0], np.cumsum(seg)]) + 1e-9 * np.arange(len(cat))
-    start = arc[np.cumsum(counts) - counts]
-    length = arc[np.cumsum(counts) - 1] - start
-    n_seg = np.maximum(np.ceil(length / GRAPH_SPACING), 1).astype(np.int64)
-    first = np.cumsum(n_seg + 1) - (n_seg + 1)
-    lane_of = np.repeat(np.arange(n_lanes), n_seg + 1)
-    local = np.arange(lane_of.size) - first[lane_of]
-    step = length / n_seg
-    query = start[lane_of] + local * step[lane_of]
-    points = np.stack([np.interp(query, arc, cat[:, 0]), np.interp(query, arc, cat[:, 1])], axis=1)
-    half = np.minimum(np.minimum(local, n_seg[lane_of] - local), SMOOTH_HALF)       # window never leaves the lane
-    window_sum = np.concatenate([np.zeros((1, 2)), np.cumsum(points, axis=0)])
-    points = (window_sum[np.arange(len(points)) + half + 1] - window_sum[np.arange(len(points)) - half]) \
-        / (2 * half + 1)[:, None]
-
-    # curvature and the comfortable speed profile
-    d = np.diff(points, axis=0, append=points[-1:])
-    psi = np.arctan2(d[:, 1], d[:, 0])                              # heading of segment i -> i+1
-    lo = first[lane_of] + np.maximum(local - CURVATURE_HALF, 0)
-    hi = first[lane_of] + np.minimum(local + CURVATURE_HALF - 1, n_seg[lane_of] - 1)
-    turn = np.abs(np.pi - np.mod(np.pi - (psi[hi] - psi[lo]), 2 * np.pi))
-    kappa = np.where(hi > lo, turn / np.maximum(hi - lo, 1) / step[lane_of], 0.0)
-    v_lim = np.minimum(np.sqrt(config.a_lat_max / np.maximum(kappa, 1e-9)), V_CAP)
-    s_local = local * step[lane_of]
-    q = np.full((n_lanes, int(n_seg.max()) + 1), np.inf)
-    q[lane_of, local] = v_lim ** 2 + 2 * b_comf * s_local
-    q = np.minimum.accumulate(q[:, ::-1], axis=1)[:, ::-1]
-    v_allow = np.sqrt(np.maximum(q[lane_of, local] - 2 * b_comf * s_local, 0.0))
-
-    index = {l.id: i for i, l in enumerate(lanes)}
-    heading_in = psi[first]
-    heading_out = psi[first + n_seg - 1]
-    succ = [[index[s] for s in l.successors if s in index] for l in lanes]
-    has_pred = np.zeros(n_lanes, dtype=bool)
-    for i, l in enumerate(lanes):
-        has_pred[i] = any(p in index for p in l.predecessors)
-        for s in succ[i]:
-            has_pred[s] = True
-    successors = _padded(succ, -1, np.int64)
-    turning = np.abs(np.pi - np.mod(np.pi - (heading_out - heading_in), 2 * np.pi)) > np.deg2rad(30)
-    weight = np.where(successors >= 0, np.where(turning[successors], config.turn_weight, 1.0), 0.0)
-
-    def neighbour(name):
-        nb = np.array([index.get(getattr(l, name), -1) for l in lanes], dtype=np.int64)
-        same_way = np.cos(heading_in - heading_in[nb]) > 0.5
-        return np.where((nb >= 0) & same_way, nb, -1)
-
-    return LaneGraph(ids=np.array([l.id for l in lanes], dtype=np.int64), points=points, first=first,
-                     n_points=n_seg + 1, step=step, length=length, v_allow=v_allow, successors=successors,
-                     successor_weight=weight, left=neighbour("left_neighbor"), right=neighbour("right_neighbor"),
-                     is_intersection=np.array([bool(l.is_intersection) for l in lanes]),
-                     sources=np.flatnonzero(~has_pred))
-
-
-def merge_graphs(graphs: list) -> tuple:
-    """Several lane graphs side by side as one (indices shifted); returns ``(graph, lane_offsets)``."""
-    if len(graphs) == 1:
-        return graphs[0], np.zeros(1, dtype=np.int64)
-    n_lanes = np.array([len(g.ids) for g in graphs])
-    lane_off = np.concatenate([[0], np.cumsum(n_lanes)[:-1]])
-    point_off = np.concatenate([[0], np.cumsum([len(g.points) for g in graphs])[:-1]])
-    width = max(g.successors.shape[1] for g in graphs)
-    shift = lambda a, o: np.where(a >= 0, a + o, -1)  # noqa: E731
-    pad = lambda a, fill: np.pad(a, ((0, 0), (0, width - a.shape[1])), constant_values=fill)  # noqa: E731
-    cat = lambda name: np.concatenate([getattr(g, name) for g in graphs])  # noqa: E731
-    merged = LaneGraph(
-        ids=cat("ids"), points=cat("points"), first=np.concatenate([g.first + o for g, o in zip(graphs, point_off)]),
-        n_points=cat("n_points"), step=cat("step"), length=cat("length"), v_allow=cat("v_allow"),
-        successors=np.concatenate([pad(shift(g.successors, o), -1) for g, o in zip(graphs, lane_off)]),
-        successor_weight=np.concatenate([pad(g.successor_weight, 0.0) for g in graphs]),
-        left=np.concatenate([shift(g.left, o) for g, o in zip(graphs, lane_off)]),
-        right=np.concatenate([shift(g.right, o) for g, o in zip(graphs, lane_off)]),
-        is_intersection=cat("is_intersection"), sources=np.concatenate([g.sources + o for g, o in zip(graphs, lane_off)]))
-    return merged, lane_off
-
-
-def locate(graph: LaneGraph, lane, s_lane):
-    """(K,) lane indices and arclengths on them -> ((K, 2) points, (K, 2) unit tangents, (K,) v_allow)."""
-    h = graph.step[lane]
-    k = np.minimum(np.maximum(np.floor(s_lane / h).astype(np.int64), 0), graph.n_points[lane] - 2)
-    j = graph.first[lane] + k
-    frac = np.minimum(np.maximum(s_lane / h - k, 0.0), 1.0)[:, None]
-    chord = graph.points[j + 1] - graph.points[j]
-    tangent = chord / np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-9)[:, None]
-    return graph.points[j] + frac * chord, tangent, graph.v_allow[j + 1]
-
-
-def sample_routes(graph: LaneGraph, start_lane, rng, config: TrafficConfig):
-    """Random lane chains from ``start_lane`` (K,): successors drawn with ``successor_weight``.
-
-    Returns ``(route (K, R) lane indices -1 padded, offsets (K, R + 1) arclength where each route lane
-    starts, inf after the end)``; chains stop after ``config.route_length`` metres or at a dead end.
-    """
-    k = len(start_lane)
-    route = np.full((k, 40), -1, dtype=np.int64)
-    route[:, 0] = start_lane
-    total = graph.length[start_lane].copy()
-    n_used = 1
-    for r in range(1, route.shape[1]):                   # loop over route depth, vectorised over vehicles
-        last = route[:, r - 1]
-        going = (last >= 0) & (total < config.route_length)
-        if not going.any():
-            break
-        w = graph.successor_weight[last] * going[:, None]
-        cum = np.cumsum(w, axis=1)
-        pick = (cum <= rng.random(k)[:, None] * cum[:, -1:]).sum(axis=1)
-        nxt = np.where(cum[:, -1] > 0, graph.successors[last, np.minimum(pick, w.shape[1] - 1)], -1)
-        route[:, r] = nxt
-        total += np.where(nxt >= 0, graph.length[nxt], 0.0)
-        n_used = r + 1
-    route = route[:, :n_used]
-    lengths = np.where(route >= 0, graph.length[route], np.inf)
-    return route, np.concatenate([np.zeros((k, 1)), np.cumsum(lengths, axis=1)], axis=1)
 
 
 # ------------------------------------------------------------------------------------------ simulation

@@ -2,10 +2,10 @@
 
 Regenerate (byte-identical) with::
 
-    python -m goirl_ref.scene.toy_data            # writes ./toy_data next to the package
-    python -m goirl_ref.scene.toy_data --out DIR
+    python -m goirl_ref.scene.synthetic.toy_data            # writes ./toy_data next to the package
+    python -m goirl_ref.scene.synthetic.toy_data --out DIR
 
-Each scene is one ``.npz`` written by ``scenario.save_scenario_npz`` and then re-zipped with fixed
+Each scene is one ``.npz`` written by ``npz.save_scenario_npz`` and then re-zipped with fixed
 member timestamps (``np.savez`` stamps members with the current time, so its bytes change from run to
 run although the arrays do not). ``settings.json`` records the generator settings; ``README.md``
 lists the files.
@@ -26,13 +26,13 @@ from pathlib import Path
 import numpy as np
 
 from goirl_ref.scene.scenario import Scenario, block, save_scenario_npz
-from goirl_ref.scene.synthetic import LAYOUTS, make_scenarios
-from goirl_ref.scene.traffic import TrafficConfig
+from goirl_ref.scene.synthetic.layouts import LAYOUTS, make_scenarios
+from goirl_ref.scene.synthetic.traffic import TrafficConfig
 
 SEED = 20250713
 SCENES_PER_LAYOUT = 2
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)
-DEFAULT_OUT = Path(__file__).resolve().parents[2] / "toy_data"
+DEFAULT_OUT = Path(__file__).resolve().parents[3] / "toy_data"
 
 
 def save_npz_reproducible(scenario: Scenario, path) -> Path:
@@ -109,12 +109,12 @@ Small synthetic scenes committed with goirl-ref (generated, do not edit by hand)
 
 Regenerate (byte-identical) from the repository root with
 
-    python -m goirl_ref.scene.toy_data
+    python -m goirl_ref.scene.synthetic.toy_data
 
-Each file is one `Scenario` (`goirl_ref.scene.scenario.load_scenario_npz`): 10 Hz, 20 observed + 30 future
-steps, agents, the lane graph and drivable areas of a `goirl_ref.scene.synthetic` layout, traffic from
-`goirl_ref.scene.traffic`. `crossing_barricade.npz` has one blocked region (the paper's barricade) across an
-exit arm the focal could take but does not. Generator settings: `settings.json`.
+Each file is one `Scenario` (`goirl_ref.scene.npz.load_scenario_npz`): 10 Hz, 20 observed + 30 future steps,
+agents, the lane graph and drivable areas of a `goirl_ref.scene.synthetic.layouts` layout, traffic from
+`goirl_ref.scene.synthetic.traffic`. `crossing_barricade.npz` has one blocked region (the paper's
+barricade) across an exit arm the focal could take but does not. Generator settings: `settings.json`.
 """
 
 
@@ -134,7 +134,7 @@ def write_toy_data(out_dir=DEFAULT_OUT) -> list:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m goirl_ref.scene.toy_data", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m goirl_ref.scene.synthetic.toy_data", description=__doc__.split("\n")[0])
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="output folder (default: toy_data/ of the checkout)")
     args = parser.parse_args(argv)
     paths = write_toy_data(args.out)
