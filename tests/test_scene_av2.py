@@ -9,9 +9,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from goirl_ref.scene.av2 import (
-    NUM_CENTERLINE_INTERP_PTS, load_map, load_scenario, resample_polyline, save_map, save_scenario,
-)
+from goirl_ref.scene.av2 import NUM_CENTERLINE_INTERP_PTS, load_map, load_scenario, save_map, save_scenario
+from goirl_ref.scene.geometry import resample_polyline_by_count
 from goirl_ref.scene.scenario import MapData, load_scenario_npz, save_scenario_npz, validate_scenario
 from test_scene_scenario import assert_scenarios_equal, make_scenario
 
@@ -131,16 +130,17 @@ def test_centerline_derived_from_boundaries_when_absent(tmp_path):
     assert lane.centerline.shape == lane.left_boundary.shape == (NUM_CENTERLINE_INTERP_PTS, 2)
     left = np.array([[19.0, 1.0], [24.0, 6.0], [26.0, 12.5]])
     right = np.array([[21.0, -1.0], [26.0, 4.0], [28.0, 11.5]])
-    assert np.allclose(lane.centerline, 0.5 * (resample_polyline(left, 10) + resample_polyline(right, 10)), atol=1e-12)
+    assert np.allclose(lane.centerline, 0.5 * (resample_polyline_by_count(left, 10)
+                                               + resample_polyline_by_count(right, 10)), atol=1e-12)
     assert np.allclose(lanes[7].centerline[:, 0], np.linspace(0, 20, 10)) and np.allclose(lanes[7].centerline[:, 1], 0)
 
 
 def test_resample_polyline_by_arc_length():
     line = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [4.0, 0.0]])
-    assert np.allclose(resample_polyline(line, 5), [[0, 0], [1, 0], [2, 0], [3, 0], [4, 0]])
-    corner = resample_polyline(np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]]), 5)
+    assert np.allclose(resample_polyline_by_count(line, 5), [[0, 0], [1, 0], [2, 0], [3, 0], [4, 0]])
+    corner = resample_polyline_by_count(np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]]), 5)
     assert np.allclose(corner, [[0, 0], [1, 0], [2, 0], [2, 1], [2, 2]])
-    assert np.array_equal(resample_polyline(np.array([[1.0, 2.0], [1.0, 2.0]]), 3), [[1, 2]] * 3)
+    assert np.array_equal(resample_polyline_by_count(np.array([[1.0, 2.0], [1.0, 2.0]]), 3), [[1, 2]] * 3)
 
 
 @pytest.mark.parametrize("change, message", [

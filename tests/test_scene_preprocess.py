@@ -11,9 +11,9 @@ import pytest
 from scipy import sparse
 
 from goirl_ref.irl.grid import Grid
+from goirl_ref.scene.geometry import resample_polylines_by_spacing
 from goirl_ref.scene.preprocess import (EIGHT_NEIGHBOURS, PreprocessConfig, adaptor_indices,
-                                        benchmark_preprocess, dilated_powers, preprocess,
-                                        resample_polylines)
+                                        benchmark_preprocess, dilated_powers, preprocess)
 from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
 
 
@@ -114,7 +114,8 @@ def test_lane_nodes_of_a_straight_lane():
 
 
 def test_resample_uneven_polyline():
-    points, n = resample_polylines([np.array([[0.0, 0], [3, 0], [3, 4]]), np.array([[0.0, 0], [0.5, 0]])], 2.0)
+    points, n = resample_polylines_by_spacing([np.array([[0.0, 0], [3, 0], [3, 4]]), np.array([[0.0, 0], [0.5, 0]])],
+                                              2.0)
     assert n.tolist() == [4, 1]                  # 7 m -> 4 steps of 1.75 m; 0.5 m -> 1 step
     np.testing.assert_allclose(points[:5], [[0, 0], [1.75, 0], [3, 0.5], [3, 2.25], [3, 4]], atol=1e-12)
     np.testing.assert_allclose(points[5:], [[0, 0], [0.5, 0]])

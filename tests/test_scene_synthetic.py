@@ -5,7 +5,7 @@ from matplotlib.path import Path
 
 from goirl_ref.scene.scenario import validate_scenario
 from goirl_ref.scene.synthetic import LAYOUTS, make_map, make_scenario, make_scenarios
-from goirl_ref.scene.synthetic.layouts import wrap_angle
+from goirl_ref.scene.geometry import wrap_angle
 
 SEEDS = (0, 1, 2)
 

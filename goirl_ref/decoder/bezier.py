@@ -13,38 +13,13 @@ fixed Bernstein matrix ``M (t_f, n+1)``:
 """
 from __future__ import annotations
 
-from math import comb
 from typing import NamedTuple
 
 import numpy as np
 
+from goirl_ref.scene.geometry import bernstein_basis  # Eq. (8), shared with the synthetic layouts
+
 DTYPE = np.float64
-
-
-def bernstein_basis(n, t) -> np.ndarray:
-    """Eq. (8): ``b_{i,n}(t) = \\binom{n}{i} t^i (1 - t)^{n-i}``, ``i = 0 .. n``.
-
-    Properties (tested): the rows sum to 1 (partition of unity), ``b(0) = e_0`` and ``b(1) = e_n``
-    (the curve starts at ``p_0`` and ends at ``p_n``), every entry lies in ``[0, 1]``.
-
-    Inputs:
-        n: int >= 1, the degree (the paper uses n = 5).
-        t: (T,) floats in [0, 1].
-    Returns:
-        (T, n+1) float64 matrix ``M[s, i] = b_{i,n}(t_s)``.
-    """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"bernstein_basis: degree n must be an int >= 1, got {n!r}")
-    n = int(n)
-    t = np.asarray(t, dtype=DTYPE)
-    if t.ndim != 1:
-        raise ValueError(f"bernstein_basis: t must be 1-D, got shape {t.shape}")
-    if not np.all(np.isfinite(t)) or np.any(t < 0.0) or np.any(t > 1.0):
-        raise ValueError("bernstein_basis: t must hold finite values in [0, 1]")
-    i = np.arange(n + 1)                                           # n+1
-    binom = np.array([comb(n, k) for k in range(n + 1)], dtype=DTYPE)
-    # t**0 = 1 and (1-t)**0 = 1 also at t = 0 / t = 1 (numpy: 0.0**0 == 1.0)
-    return binom * t[:, None] ** i * (1.0 - t[:, None]) ** (n - i)  # T, n+1
 
 
 def bezier_times(t_f) -> np.ndarray:

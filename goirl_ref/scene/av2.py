@@ -23,6 +23,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .geometry import resample_polyline_by_count
 from .scenario import LaneSegment, MapData, Scenario, slice_time, validate_scenario
 
 AV_TRACK_ID = "AV"                 # the autonomous vehicle's track id in AV2 files
@@ -49,25 +50,6 @@ LANE_KEYS = ("id", "left_lane_boundary", "right_lane_boundary", "predecessors", 
 # ---------------------------------------------------------------------------------------------------
 # Map
 # ---------------------------------------------------------------------------------------------------
-
-def resample_polyline(points: np.ndarray, n_points: int) -> np.ndarray:
-    """``n_points`` points equally spaced by arc length along a (P, 2) polyline (as av2's ``interp_arc``).
-
-    The first and last points are kept; repeated points are harmless; a polyline of zero length gives
-    ``n_points`` copies of its point. Returns (n_points, 2) float64.
-    """
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[0] < 1 or n_points < 2:
-        raise ValueError(f"resample_polyline: need (P >= 1, 2) points and n_points >= 2, "
-                         f"got {points.shape} and {n_points}")
-    step = np.linalg.norm(np.diff(points, axis=0), axis=1)                  # (P-1,)
-    keep = np.concatenate([[True], step > 0])                               # drop zero-length segments
-    points, arc = points[keep], np.concatenate([[0.0], np.cumsum(step[step > 0])])
-    if arc[-1] == 0.0:
-        return np.repeat(points[:1], n_points, axis=0)
-    s = np.linspace(0.0, arc[-1], n_points)
-    return np.stack([np.interp(s, arc, points[:, 0]), np.interp(s, arc, points[:, 1])], axis=1)
-
 
 def _points(value, where: str, name: str, min_points: int) -> np.ndarray:
     """AV2 point list ``[{"x": .., "y": .., "z": ..}, ...]`` -> (P, 2) float64 (z dropped)."""
@@ -103,8 +85,8 @@ def _parse_lane(raw, key: str, where: str) -> LaneSegment:
     if "centerline" in raw:
         centerline = _points(raw["centerline"], where, "centerline", 2)
     else:   # the official API: mean of both boundaries resampled to 10 points
-        centerline = 0.5 * (resample_polyline(left, NUM_CENTERLINE_INTERP_PTS)
-                            + resample_polyline(right, NUM_CENTERLINE_INTERP_PTS))
+        centerline = 0.5 * (resample_polyline_by_count(left, NUM_CENTERLINE_INTERP_PTS)
+                            + resample_polyline_by_count(right, NUM_CENTERLINE_INTERP_PTS))
     n = len(centerline)
     ids = {}
     for name in ("predecessors", "successors"):
@@ -119,8 +101,8 @@ def _parse_lane(raw, key: str, where: str) -> LaneSegment:
         raise ValueError(f"{where}: 'lane_type' must be a string, got {raw['lane_type']!r}")
     return LaneSegment(
         id=lane_id, centerline=centerline,
-        left_boundary=left if len(left) == n else resample_polyline(left, n),
-        right_boundary=right if len(right) == n else resample_polyline(right, n),
+        left_boundary=left if len(left) == n else resample_polyline_by_count(left, n),
+        right_boundary=right if len(right) == n else resample_polyline_by_count(right, n),
         predecessors=ids["predecessors"], successors=ids["successors"],
         left_neighbor=ids["left_neighbor_id"], right_neighbor=ids["right_neighbor_id"],
         is_intersection=raw["is_intersection"], lane_type=raw["lane_type"])

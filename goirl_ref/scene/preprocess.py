@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 
 from goirl_ref.irl.grid import Grid
 from goirl_ref.irl.quantize import pad_plans, quantize_trajectory
+from goirl_ref.scene.geometry import resample_polylines_by_spacing
 from goirl_ref.scene.scenario import Scenario, validate_scenario
 
 # (d_row, d_col) of the 8 lattice neighbours; each offset and its negation are both present, so the
@@ -196,31 +197,6 @@ def _agents(scenario, config, origin, rotation):
 
 # -------------------------------------------------------------------------------------------- lane graph
 
-def resample_polylines(polylines, spacing):
-    """Resample each (P_j, 2) polyline at ``n_j = ceil(length_j / spacing)`` equal arc-length steps.
-
-    Vectorised over all polylines at once: they are laid end to end on one arc-length axis (separated
-    by a 1 m gap) and interpolated with a single ``np.interp``.
-
-    Returns (points (sum_j (n_j + 1), 2), n_steps (J,) int); polyline j owns ``n_j + 1`` points.
-    """
-    counts = np.array([len(p) for p in polylines], dtype=np.int64)
-    pts = np.concatenate(polylines).astype(np.float64)                            # P,2
-    owner = np.repeat(np.arange(len(polylines)), counts)
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    step = np.hypot(*np.diff(pts, axis=0).T) * (owner[1:] == owner[:-1])        # 0 across polylines
-    arc = np.concatenate([[0.0], np.cumsum(step)])
-    arc = arc - arc[first][owner]                                               # arc length within polyline
-    length = arc[first + counts - 1]
-    n_steps = np.maximum(1, np.ceil(length / spacing - 1e-9)).astype(np.int64)
-    offset = np.concatenate([[0.0], np.cumsum(length + 1.0)[:-1]])
-    sample_owner = np.repeat(np.arange(len(polylines)), n_steps + 1)
-    k = np.arange(sample_owner.size) - np.repeat(np.cumsum(n_steps + 1) - (n_steps + 1), n_steps + 1)
-    t = offset[sample_owner] + length[sample_owner] * k / n_steps[sample_owner]
-    axis = arc + offset[owner]
-    return np.stack([np.interp(t, axis, pts[:, 0]), np.interp(t, axis, pts[:, 1])], axis=1), n_steps
-
-
 def _binarise(m):
     m = sparse.csr_matrix(m, dtype=np.float64)
     m.sum_duplicates()
@@ -254,8 +230,8 @@ def _lanes(scenario, config, origin, rotation):
                lane_left=empty, lane_right=empty)
     if not lanes:
         return out
-    points, n_steps = resample_polylines([(np.asarray(l.centerline) - origin) @ rotation.T for l in lanes],
-                                         config.lane_spacing)
+    points, n_steps = resample_polylines_by_spacing([(np.asarray(l.centerline) - origin) @ rotation.T for l in lanes],
+                                                    config.lane_spacing)
     node_lane = np.repeat(np.arange(len(lanes)), n_steps)
     point_first = np.cumsum(n_steps + 1) - (n_steps + 1)
     a = point_first[node_lane] + (np.arange(node_lane.size) - np.repeat(np.cumsum(n_steps) - n_steps, n_steps))

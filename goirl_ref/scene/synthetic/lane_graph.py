@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from goirl_ref.scene.geometry import resample_polylines_by_spacing, wrap_angle
 from goirl_ref.scene.synthetic.config import TrafficConfig
 
 V_CAP = 30.0       # m/s, speed limit where a lane is straight
@@ -68,21 +69,13 @@ def build_lane_graph(map_data, config: TrafficConfig = TrafficConfig(), b_comf: 
     if not all(np.all(np.isfinite(c)) for c in raw):
         raise ValueError("build_lane_graph: a lane centerline holds NaN or inf")
     n_lanes = len(lanes)
-    # resample every lane at once: one interp over the concatenated arclength (strictly increasing)
-    counts = np.array([len(c) for c in raw])
-    cat = np.concatenate(raw)
-    owner = np.repeat(np.arange(n_lanes), counts)
-    seg = np.where(owner[1:] == owner[:-1], np.hypot(*np.diff(cat, axis=0).T), 1.0)
-    arc = np.concatenate([[0.0], np.cumsum(seg)]) + 1e-9 * np.arange(len(cat))
-    start = arc[np.cumsum(counts) - counts]
-    length = arc[np.cumsum(counts) - 1] - start
-    n_seg = np.maximum(np.ceil(length / GRAPH_SPACING), 1).astype(np.int64)
+    # resample every lane at once (a tiny jitter keeps the joint arclength axis strictly increasing)
+    points, n_seg, length = resample_polylines_by_spacing(raw, GRAPH_SPACING, axis="running", arc_jitter=1e-9,
+                                                          return_length=True)
     first = np.cumsum(n_seg + 1) - (n_seg + 1)
     lane_of = np.repeat(np.arange(n_lanes), n_seg + 1)
     local = np.arange(lane_of.size) - first[lane_of]
     step = length / n_seg
-    query = start[lane_of] + local * step[lane_of]
-    points = np.stack([np.interp(query, arc, cat[:, 0]), np.interp(query, arc, cat[:, 1])], axis=1)
     half = np.minimum(np.minimum(local, n_seg[lane_of] - local), SMOOTH_HALF)       # window never leaves the lane
     window_sum = np.concatenate([np.zeros((1, 2)), np.cumsum(points, axis=0)])
     points = (window_sum[np.arange(len(points)) + half + 1] - window_sum[np.arange(len(points)) - half]) \
@@ -93,7 +86,7 @@ def build_lane_graph(map_data, config: TrafficConfig = TrafficConfig(), b_comf: 
     psi = np.arctan2(d[:, 1], d[:, 0])                              # heading of segment i -> i+1
     lo = first[lane_of] + np.maximum(local - CURVATURE_HALF, 0)
     hi = first[lane_of] + np.minimum(local + CURVATURE_HALF - 1, n_seg[lane_of] - 1)
-    turn = np.abs(np.pi - np.mod(np.pi - (psi[hi] - psi[lo]), 2 * np.pi))
+    turn = np.abs(wrap_angle(psi[hi] - psi[lo]))
     kappa = np.where(hi > lo, turn / np.maximum(hi - lo, 1) / step[lane_of], 0.0)
     v_lim = np.minimum(np.sqrt(config.a_lat_max / np.maximum(kappa, 1e-9)), V_CAP)
     s_local = local * step[lane_of]
@@ -112,7 +105,7 @@ def build_lane_graph(map_data, config: TrafficConfig = TrafficConfig(), b_comf: 
         for s in succ[i]:
             has_pred[s] = True
     successors = _padded(succ, -1, np.int64)
-    turning = np.abs(np.pi - np.mod(np.pi - (heading_out - heading_in), 2 * np.pi)) > np.deg2rad(30)
+    turning = np.abs(wrap_angle(heading_out - heading_in)) > np.deg2rad(30)
     weight = np.where(successors >= 0, np.where(turning[successors], config.turn_weight, 1.0), 0.0)
 
     def neighbour(name):

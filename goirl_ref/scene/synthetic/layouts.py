@@ -27,13 +27,13 @@ so a seed fixes the map.
 """
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 from scipy.spatial import ConvexHull
 
-from goirl_ref.scene.synthetic.recording import scenarios_on_maps
+from goirl_ref.scene.geometry import (bernstein_basis, left_normals, offset_polyline, resample_polyline_by_spacing,
+                                     wrap_angle)
 from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
+from goirl_ref.scene.synthetic.recording import scenarios_on_maps
 from goirl_ref.scene.synthetic.traffic import TrafficConfig
 
 LAYOUTS = ("straight", "t_junction", "crossing", "curved", "merge", "y_split")
@@ -45,38 +45,6 @@ TURN_ANGLE = np.deg2rad(40.0)    # |heading change| above which a junction move 
 U_TURN_ANGLE = np.deg2rad(150.0)  # moves turning more than this are not built
 
 
-def wrap_angle(a):
-    """Angles wrapped to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2.0 * np.pi)
-
-
-def resample_polyline(points, spacing: float = SPACING) -> np.ndarray:
-    """(P, 2) polyline -> (M, 2) points equally spaced along its arclength, step <= ``spacing``."""
-    points = np.asarray(points, dtype=np.float64)
-    d = points[1:] - points[:-1]
-    s = np.zeros(len(points))
-    np.cumsum(np.hypot(d[:, 0], d[:, 1]), out=s[1:])
-    n = max(int(np.ceil(s[-1] / spacing)), 1)
-    t = np.arange(n + 1) * (s[-1] / n)
-    out = np.empty((n + 1, 2))
-    out[:, 0], out[:, 1] = np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])
-    return out
-
-
-def left_normals(points) -> np.ndarray:
-    """(P, 2) unit normals pointing to the left of the direction of travel (central differences)."""
-    d = np.empty_like(points)
-    d[1:-1] = points[2:] - points[:-2]
-    d[0], d[-1] = points[1] - points[0], points[-1] - points[-2]
-    d /= np.hypot(d[:, 0], d[:, 1])[:, None]
-    return np.stack([-d[:, 1], d[:, 0]], axis=1)
-
-
-def offset_polyline(points, offset: float) -> np.ndarray:
-    """The polyline shifted ``offset`` metres to its left (negative: to the right)."""
-    return points + offset * left_normals(points)
-
-
 def bezier(p0, h0, p1, h1, k: float = 0.4, n: int = 40) -> np.ndarray:
     """Cubic Bezier from ``p0`` leaving along unit heading ``h0`` to ``p1`` arriving along ``h1``.
 
@@ -85,16 +53,7 @@ def bezier(p0, h0, p1, h1, k: float = 0.4, n: int = 40) -> np.ndarray:
     """
     d = np.hypot(*(p1 - p0))
     c = np.stack([p0, p0 + k * d * h0, p1 - k * d * h1, p1])              # 4, 2
-    return _bernstein3(n) @ c
-
-
-@lru_cache(maxsize=8)
-def _bernstein3(n: int) -> np.ndarray:
-    """(n, 4) cubic Bernstein basis at n equally spaced t in [0, 1] (read-only, cached)."""
-    t = np.linspace(0.0, 1.0, n)[:, None]
-    basis = np.concatenate([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t ** 2 * (1 - t), t ** 3], axis=1)
-    basis.flags.writeable = False
-    return basis
+    return bernstein_basis(3, np.linspace(0.0, 1.0, n), powers_by_column=True) @ c
 
 
 def _direction(angle) -> np.ndarray:
@@ -120,7 +79,7 @@ class _MapBuilder:
         self.lanes, self.areas = {}, []
 
     def lane(self, centerline, width, is_intersection=False) -> int:
-        c = resample_polyline(centerline)
+        c = resample_polyline_by_spacing(centerline, SPACING)
         n = left_normals(c)
         lane_id = len(self.lanes) + 1
         self.lanes[lane_id] = LaneSegment(id=lane_id, centerline=c, left_boundary=c + 0.5 * width * n,
@@ -155,7 +114,7 @@ def _road(b: _MapBuilder, ref, n_fwd: int, n_bwd: int, width: float, cuts=(), ex
     ``fwd[p][k]`` / ``bwd[p][k]`` = id of lane k (0 = leftmost) in piece p, pieces in travel order.
     The road's drivable strip reaches ``extend = (before, after)`` metres beyond the ends of ``ref``.
     """
-    ref = resample_polyline(ref, 0.5 * SPACING)
+    ref = resample_polyline_by_spacing(ref, 0.5 * SPACING)
     n = len(ref)
     bounds = [0] + [int(round(f * (n - 1))) for f in cuts] + [n - 1]
     pieces = list(zip(bounds[:-1], bounds[1:]))
@@ -286,7 +245,8 @@ def _merge(b, rng):
     b.link(ids[1], ids[2])
     b.link(ids[2], fwd[3][-1])
     b.lanes[ids[1]].left_neighbor = fwd[1][-1]            # merging early is a lane change
-    b.areas += [_strip(resample_polyline(line), 0.5 * width + MARGIN) for line in (approach, accel, taper)]
+    b.areas += [_strip(resample_polyline_by_spacing(line, SPACING), 0.5 * width + MARGIN)
+                for line in (approach, accel, taper)]
 
 
 def _t_junction(b, rng):

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.signal import lfilter
 
+from goirl_ref.scene.geometry import wrap_angle
 from goirl_ref.scene.scenario import FOCAL_TRACK, SCORED_TRACK, TRACK_FRAGMENT, UNSCORED_TRACK, Scenario
 from goirl_ref.scene.synthetic.traffic import LaneGraph, TrafficConfig, TrafficResult, simulate_traffic_batch
 
@@ -48,7 +49,7 @@ def classify_futures(xy, n_observed: int, turn_angle: float = np.deg2rad(30.0), 
     standing = np.hypot(before[:, 0], before[:, 1]) < 0.5       # use the first future motion instead
     before = np.where(standing[:, None], xy[:, min(p + 5, xy.shape[1] - 1)] - xy[:, p], before)
     psi0 = np.arctan2(before[:, 1], before[:, 0])
-    dpsi = np.pi - np.mod(np.pi - (np.arctan2(after[:, 1], after[:, 0]) - psi0), 2 * np.pi)
+    dpsi = wrap_angle(np.arctan2(after[:, 1], after[:, 0]) - psi0)
     lateral = -np.sin(psi0) * travel[:, 0] + np.cos(psi0) * travel[:, 1]
     label = np.where(np.abs(lateral - dist * np.sin(dpsi / 2)) > lane_offset, "lane_change", "straight")
     label = np.where(np.abs(dpsi) > turn_angle, np.where(dpsi > 0, "left", "right"), label)
