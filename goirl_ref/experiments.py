@@ -27,7 +27,8 @@ from goirl_ref.encoder.stage1 import collate, stage1_loss, stage1_validation
 from goirl_ref.metrics import forecasting_metrics, metric_table, summarize
 from goirl_ref.scene.barricade import arm_barricade, mass_entering
 from goirl_ref.scene.preprocess import preprocess
-from goirl_ref.scene.scenario import block, load_scenario_npz
+from goirl_ref.scene.npz import load_scenario_npz
+from goirl_ref.scene.scenario import block
 from goirl_ref.train import epoch_order, train_loop
 
 try:

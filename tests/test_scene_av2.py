@@ -11,7 +11,8 @@ import pytest
 
 from goirl_ref.scene.av2 import NUM_CENTERLINE_INTERP_PTS, load_map, load_scenario, save_map, save_scenario
 from goirl_ref.scene.geometry import resample_polyline_by_count
-from goirl_ref.scene.scenario import MapData, load_scenario_npz, save_scenario_npz, validate_scenario
+from goirl_ref.scene.npz import load_scenario_npz, save_scenario_npz
+from goirl_ref.scene.scenario import MapData, validate_scenario
 from test_scene_scenario import assert_scenarios_equal, make_scenario
 
 SAMPLE_ROOT = Path(__file__).resolve().parents[2] / "shared" / "av2_sample"

@@ -8,7 +8,7 @@ import pytest
 
 from goirl_ref.scene.synthetic.dataset import (generate_dataset, generate_main, load_split_scenarios, realism_report,
                                                report_markdown, scene_path)
-from goirl_ref.scene.scenario import load_scenario_npz
+from goirl_ref.scene.npz import load_scenario_npz
 from goirl_ref.scene.synthetic import make_scenario
 
 def _generate(out, n_train=6, n_val=3, n_test=5, seed=3, **kw):

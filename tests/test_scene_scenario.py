@@ -5,10 +5,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from goirl_ref.scene.scenario import (
-    LaneSegment, MapData, Scenario, block, load_scenario_npz, save_scenario_npz, slice_time,
-    validate_scenario,
-)
+from goirl_ref.scene.npz import load_scenario_npz, save_scenario_npz
+from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario, block, slice_time, validate_scenario
 
 
 def make_scenario(n_agents=4, n_steps=8, n_observed=3) -> Scenario:

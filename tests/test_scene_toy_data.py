@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.path import Path as PolygonPath
 
-from goirl_ref.scene.scenario import load_scenario_npz
+from goirl_ref.scene.npz import load_scenario_npz
 from goirl_ref.scene.synthetic import LAYOUTS
 from goirl_ref.scene.synthetic.toy_data import main, write_toy_data
 

@@ -23,7 +23,8 @@ import numpy as np
 from tqdm import tqdm
 
 from goirl_ref import __version__
-from goirl_ref.scene.scenario import Scenario, load_scenario_npz, save_scenario_npz
+from goirl_ref.scene.npz import load_scenario_npz, save_scenario_npz
+from goirl_ref.scene.scenario import Scenario
 from goirl_ref.scene.synthetic.layouts import LAYOUT_WEIGHTS, LAYOUTS, make_scenarios
 from goirl_ref.scene.synthetic.recording import MANEUVERS, classify_futures
 from goirl_ref.scene.synthetic.traffic import TrafficConfig

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from goirl_ref.scene.scenario import Scenario, block, save_scenario_npz
+from goirl_ref.scene.npz import save_scenario_npz
+from goirl_ref.scene.scenario import Scenario, block
 from goirl_ref.scene.synthetic.layouts import LAYOUTS, make_scenarios
 from goirl_ref.scene.synthetic.traffic import TrafficConfig
 
