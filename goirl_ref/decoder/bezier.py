@@ -17,9 +17,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from goirl_ref.nn import DTYPE
 from goirl_ref.scene.geometry import bernstein_basis  # Eq. (8), shared with the synthetic layouts
-
-DTYPE = np.float64
 
 
 def bezier_times(t_f) -> np.ndarray:

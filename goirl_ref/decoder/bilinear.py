@@ -28,7 +28,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-DTYPE = np.float64
+from goirl_ref.nn import DTYPE
 
 
 class BilinearCache(NamedTuple):

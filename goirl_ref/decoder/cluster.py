@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-DTYPE = np.float64
+from goirl_ref.nn import DTYPE
 
 
 def _complete_clusters(x, labels, n_modes):

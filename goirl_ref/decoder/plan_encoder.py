@@ -23,8 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from goirl_ref import nn
-
-DTYPE = np.float64
+from goirl_ref.nn import DTYPE
 
 
 class PlanEncoderCache(NamedTuple):

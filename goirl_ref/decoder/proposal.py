@@ -39,8 +39,7 @@ import numpy as np
 
 from goirl_ref import nn
 from goirl_ref.decoder.bezier import bezier_backward, bezier_forward
-
-DTYPE = np.float64
+from goirl_ref.nn import DTYPE
 
 
 class ProposalCache(NamedTuple):

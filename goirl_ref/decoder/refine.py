@@ -28,8 +28,7 @@ import numpy as np
 
 from goirl_ref import nn
 from goirl_ref.decoder.bilinear import bilinear_sample_backward, bilinear_sample_forward
-
-DTYPE = np.float64
+from goirl_ref.nn import DTYPE
 
 
 class RefineCache(NamedTuple):

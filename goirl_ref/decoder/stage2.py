@@ -34,8 +34,7 @@ from goirl_ref.decoder.plan_encoder import init_plan_encoder, plan_encoder_backw
 from goirl_ref.decoder.proposal import init_proposal, n_points_of, proposal_backward, proposal_forward
 from goirl_ref.decoder.refine import (fuse_probabilities_backward, fuse_probabilities_forward, init_refine,
                                       refine_backward, refine_forward)
-
-DTYPE = np.float64
+from goirl_ref.nn import DTYPE
 
 
 @dataclass(frozen=True)

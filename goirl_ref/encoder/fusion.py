@@ -42,8 +42,6 @@ from goirl_ref.nn import (
 from goirl_ref.encoder.lane import laneconv_stack_forward, laneconv_stack_backward, _n_layers
 from goirl_ref.encoder.drivable import pointda_stack_forward, pointda_stack_backward
 
-STEPS = ("a2l", "l2l", "d2l", "l2d", "d2d", "l2a", "a2a")     # Fig. 6, in order
-
 
 # ------------------------------------------------------------------------------------------- edges
 

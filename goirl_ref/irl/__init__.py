@@ -10,7 +10,7 @@
 Imports nothing of the project outside this package (``grid.py`` is shared with the scene code).
 """
 from .grid import Grid
-from .mdp import ACTION_STEPS, END, MOVES, N_ACTIONS, action_of_step, shift_maps
+from .mdp import END, MOVES, N_ACTIONS, action_of_step, shift_maps
 from .value_iteration import SoftValueIteration, soft_value_iteration
 from .svf import expected_svf
 from .sampling import sample_plans
@@ -18,7 +18,7 @@ from .quantize import pad_plans, quantize_trajectory
 from .maxent import demo_visitation, maxent_nll, plan_log_prob
 
 __all__ = [
-    "Grid", "MOVES", "END", "N_ACTIONS", "ACTION_STEPS", "action_of_step", "shift_maps",
+    "Grid", "MOVES", "END", "N_ACTIONS", "action_of_step", "shift_maps",
     "SoftValueIteration", "soft_value_iteration", "expected_svf", "sample_plans",
     "quantize_trajectory", "pad_plans", "maxent_nll", "plan_log_prob", "demo_visitation",
 ]

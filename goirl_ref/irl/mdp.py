@@ -35,10 +35,6 @@ MOVES.setflags(write=False)
 END = 8            # the terminating action: Q(s, END) = R_goal(s)
 N_ACTIONS = 9      # A: 8 moves + END
 
-# action -> (d_row, d_col) including END as a zero step (a plan that ended stays where it is)
-ACTION_STEPS = np.concatenate([MOVES, np.zeros((1, 2), dtype=np.int64)])
-ACTION_STEPS.setflags(write=False)
-
 
 class ShiftMaps(NamedTuple):
     """Precomputed transition of an ``H x W`` grid (see the module docstring).

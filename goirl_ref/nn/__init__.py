@@ -12,42 +12,38 @@ Conventions (``DESIGN.md`` section 3):
 This package imports nothing else of the project.
 """
 
-import numpy as np
-
-DTYPE = np.float64
-
-from .activations import (  # noqa: E402
+from .activations import (
     relu_forward, relu_backward, leaky_relu_forward, leaky_relu_backward,
     tanh_forward, tanh_backward, sigmoid_forward, sigmoid_backward,
     logsigmoid_forward, logsigmoid_backward,
 )
-from .softmax import (  # noqa: E402
+from .softmax import (
     softmax_forward, softmax_backward, log_softmax_forward, log_softmax_backward,
     logsumexp_forward, logsumexp_backward,
 )
-from .linear import linear_forward, linear_backward, init_linear  # noqa: E402
-from .norm import (  # noqa: E402
+from .linear import linear_forward, linear_backward, init_linear
+from .norm import (
     layer_norm_forward, layer_norm_backward, group_norm_forward, group_norm_backward,
     init_layer_norm, init_group_norm,
 )
-from .conv import (  # noqa: E402
+from .conv import (
     conv1d_forward, conv1d_backward, conv2d_forward, conv2d_backward,
     conv1x1_forward, conv1x1_backward, upsample1d_forward, upsample1d_backward, init_conv,
 )
-from .graph import (  # noqa: E402
+from .graph import (
     gather_forward, gather_backward, scatter_add_forward, scatter_add_backward,
     segment_max_forward, segment_max_backward, segment_softmax_forward, segment_softmax_backward,
 )
-from .rnn import (  # noqa: E402
+from .rnn import (
     gru_cell_forward, gru_cell_backward, gru_forward, gru_backward, bigru_forward, bigru_backward,
     init_gru_cell, init_bigru,
 )
-from .attention import additive_attention_forward, additive_attention_backward, init_attention  # noqa: E402
-from .blocks import (  # noqa: E402
+from .attention import additive_attention_forward, additive_attention_backward, init_attention
+from .blocks import (
     mlp_forward, mlp_backward, residual_block_forward, residual_block_backward, init_mlp, init_residual_block,
 )
-from .losses import (  # noqa: E402
+from .losses import (
     huber_distance_forward, huber_distance_backward, hinge_forward, hinge_backward,
 )
-from .optim import AdamW  # noqa: E402
-from .params import subparams, accumulate, save_npz, load_npz, check_finite  # noqa: E402
+from .optim import AdamW
+from .params import DTYPE, subparams, accumulate, save_npz, load_npz, check_finite

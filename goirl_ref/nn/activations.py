@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-DTYPE = np.float64  # == goirl_ref.nn.DTYPE (not imported: the package __init__ imports this module)
+from .params import DTYPE
 
 
 # ---------------------------------------------------------------- ReLU / LeakyReLU

@@ -13,7 +13,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-DTYPE = np.float64
+from .params import DTYPE
+
 ATTENTION_KEYS = ("w_query", "w_key", "bias", "v")
 
 

@@ -17,9 +17,7 @@ import numpy as np
 from .activations import ReluCache, relu_backward, relu_forward
 from .linear import LinearCache, init_linear, linear_backward, linear_forward
 from .norm import LayerNormCache, init_layer_norm, layer_norm_backward, layer_norm_forward
-from .params import accumulate, check_keys, subparams
-
-DTYPE = np.float64  # == goirl_ref.nn.DTYPE (not imported: the package __init__ imports this module)
+from .params import DTYPE, accumulate, check_keys, subparams
 
 
 def _prefixed(prefix, params):

@@ -28,9 +28,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from .params import check_keys
-
-DTYPE = np.float64  # == goirl_ref.nn.DTYPE (not imported: the package __init__ imports this module)
+from .params import DTYPE, check_keys
 
 
 def _as_tuple(value, n, name, op, minimum):

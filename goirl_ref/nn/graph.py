@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-DTYPE = np.float64
+from .params import DTYPE
 
 
 def _check_index(name, index, n_entries, n_range, op):

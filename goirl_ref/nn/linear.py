@@ -8,9 +8,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .params import check_keys
-
-DTYPE = np.float64  # == goirl_ref.nn.DTYPE (not imported: the package __init__ imports this module)
+from .params import DTYPE, check_keys
 
 
 class LinearCache(NamedTuple):

@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-DTYPE = np.float64
+from .params import DTYPE
 
 
 class HuberCache(NamedTuple):

@@ -11,7 +11,7 @@ The state is a flat dict of arrays, so a checkpoint is one ``.npz`` (no pickle).
 """
 import numpy as np
 
-DTYPE = np.float64
+from .params import DTYPE
 
 
 class AdamW:

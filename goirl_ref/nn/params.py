@@ -16,7 +16,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-DTYPE = np.float64  # == goirl_ref.nn.DTYPE (not imported: the package __init__ imports this module)
+DTYPE = np.float64  # the project's one float type, exported as goirl_ref.nn.DTYPE (DESIGN Sec. 3)
 
 
 def check_keys(op, params, required, optional=()):

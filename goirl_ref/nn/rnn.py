@@ -17,7 +17,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-DTYPE = np.float64
+from .params import DTYPE
+
 GRU_KEYS = ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
 
 

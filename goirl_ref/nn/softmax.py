@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-DTYPE = np.float64  # == goirl_ref.nn.DTYPE (not imported: the package __init__ imports this module)
+from .params import DTYPE
 
 
 def _kept(x, mask, op):
