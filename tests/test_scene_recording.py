@@ -5,12 +5,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from goirl_ref.scene.synthetic.recording import classify_future, classify_futures, scenarios_on_map
 from goirl_ref.scene.scenario import validate_scenario
 from goirl_ref.scene.synthetic import make_map, make_scenarios
-from goirl_ref.scene.synthetic.traffic import TrafficConfig
+from goirl_ref.scene.synthetic.recording import RecordingConfig, classify_future, classify_futures, scenarios_on_map
 
-CFG = TrafficConfig()
+CFG = RecordingConfig()
 
 
 # ---------------------------------------------------------------------------------------- by hand

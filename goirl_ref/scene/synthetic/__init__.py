@@ -11,14 +11,15 @@
 from goirl_ref.scene.synthetic.config import TrafficConfig
 from goirl_ref.scene.synthetic.lane_graph import LaneGraph, build_lane_graph
 from goirl_ref.scene.synthetic.traffic import TrafficResult, idm_acceleration, simulate_traffic, simulate_traffic_batch
-from goirl_ref.scene.synthetic.recording import (MANEUVERS, FocalInfo, classify_future, classify_futures,
-                                                 focal_candidates, scenarios_on_map, scenarios_on_maps)
+from goirl_ref.scene.synthetic.recording import (MANEUVERS, FocalInfo, RecordingConfig, classify_future,
+                                                 classify_futures, focal_candidates, scenarios_on_map,
+                                                 scenarios_on_maps, split_options)
 from goirl_ref.scene.synthetic.layouts import LAYOUT_WEIGHTS, LAYOUTS, make_map, make_scenario, make_scenarios
 from goirl_ref.scene.synthetic.dataset import generate_dataset, load_split_scenarios, realism_report
 
 __all__ = [
     "TrafficConfig", "LaneGraph", "build_lane_graph", "TrafficResult", "idm_acceleration", "simulate_traffic",
-    "simulate_traffic_batch", "MANEUVERS", "FocalInfo", "classify_future", "classify_futures", "focal_candidates",
-    "scenarios_on_map", "scenarios_on_maps", "LAYOUT_WEIGHTS", "LAYOUTS", "make_map", "make_scenario",
-    "make_scenarios", "generate_dataset", "load_split_scenarios", "realism_report",
+    "simulate_traffic_batch", "MANEUVERS", "FocalInfo", "RecordingConfig", "split_options", "classify_future",
+    "classify_futures", "focal_candidates", "scenarios_on_map", "scenarios_on_maps", "LAYOUT_WEIGHTS", "LAYOUTS",
+    "make_map", "make_scenario", "make_scenarios", "generate_dataset", "load_split_scenarios", "realism_report",
 ]

@@ -1,4 +1,4 @@
-"""Settings of the traffic model (``traffic.py``, ``lane_graph.py``), SI units."""
+"""``TrafficConfig``: the settings of the traffic model (``traffic.py``, ``lane_graph.py``), SI units."""
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
@@ -6,7 +6,7 @@ from dataclasses import dataclass, fields
 
 @dataclass(frozen=True)
 class TrafficConfig:
-    """Every knob of the traffic model and of the scene recording (SI units)."""
+    """Every knob of the traffic model (SI units); the scene recording has ``recording.RecordingConfig``."""
     dt: float = 0.1
     a_lat_max: float = 3.0                 # curvature speed limit v <= sqrt(a_lat_max / kappa)
     density: tuple = (1 / 35, 1 / 14)      # vehicles per metre of lane at the start (range per run)
@@ -28,19 +28,6 @@ class TrafficConfig:
     lookahead: float = 100.0               # m, farther leaders are ignored
     merge_distance: float = 30.0           # m, a vehicle about to enter a's lane counts within this distance
     lane_types: tuple = ("VEHICLE", "BUS")
-    # scene recording (used by ``recording.scenarios_on_maps``)
-    warmup: int = 10                       # steps simulated before the earliest scene window
-    window_shifts: tuple = (0, 5, 10, 15, 20, 25, 30, 35, 40)   # scene windows start at warmup + shift
-    decision_within: int = 20              # a junction decision must fall in the first steps of the future
-    view_radius: float = 60.0              # m, other agents are valid while this close to the focal
-    position_noise: float = 0.05           # m, AR(1) tracking noise (stationary std) on positions
-    noise_correlation: float = 0.9         # AR(1) coefficient per step
-    velocity_noise: float = 0.1            # m/s
-    heading_noise: float = 0.02            # rad
-    min_focal_speed: float = 2.0           # m/s at the present step
-    junction_share: float = 0.85           # chance to pick a focal that passes a junction decision
-    turn_share: float = 0.5                # among those, the share of turning ones
-    plain_scenes_per_run: int = 2          # at most this many scenes from a run without junction decisions
 
     @classmethod
     def from_options(cls, **options) -> "TrafficConfig":

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +25,7 @@ from goirl_ref import __version__
 from goirl_ref.scene.npz import load_scenario_npz, save_scenario_npz
 from goirl_ref.scene.scenario import Scenario
 from goirl_ref.scene.synthetic.layouts import LAYOUT_WEIGHTS, LAYOUTS, make_scenarios
-from goirl_ref.scene.synthetic.recording import MANEUVERS, classify_futures
-from goirl_ref.scene.synthetic.traffic import TrafficConfig
+from goirl_ref.scene.synthetic.recording import MANEUVERS, classify_futures, settings_dict, split_options
 
 GENERATOR_VERSION = "goirl-ref-synthetic-v1"
 SPLITS = ("train", "val", "test")
@@ -45,11 +43,11 @@ def _runs_per_batch(chunk_size: int) -> int:
 
 
 def _settings(seed, chunk_size, n_observed, n_future, options) -> dict:
-    config = TrafficConfig.from_options(**options)
+    traffic, recording = split_options(**options)
     return dict(format=GENERATOR_VERSION, seed=int(seed), chunk_size=int(chunk_size),
                 runs_per_batch=_runs_per_batch(chunk_size), n_observed=int(n_observed),
                 n_future=int(n_future), layouts=list(LAYOUTS), layout_weights=LAYOUT_WEIGHTS,
-                traffic=json.loads(json.dumps(asdict(config))))
+                traffic=json.loads(json.dumps(settings_dict(traffic, recording))))
 
 
 def _loads(path: Path) -> bool:
@@ -65,7 +63,7 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
                      n_observed: int = 20, n_future: int = 30, report: bool = True, **options) -> dict:
     """Write the three splits into ``out_dir`` (resumable) and return the manifest.
 
-    ``options``: ``TrafficConfig`` fields. A folder holding a manifest with other settings (seed, chunk
+    ``options``: ``TrafficConfig`` / ``RecordingConfig`` fields. A folder holding a manifest with other settings (seed, chunk
     size, lengths, options, generator version) is refused with ValueError rather than mixed. With
     ``report`` the realism report of the test split (or of the largest non-empty split) is written to
     ``realism_report.json`` / ``.md``.

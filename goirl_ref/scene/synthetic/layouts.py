@@ -33,8 +33,7 @@ from scipy.spatial import ConvexHull
 from goirl_ref.scene.geometry import (bernstein_basis, left_normals, offset_polyline, resample_polyline_by_spacing,
                                      wrap_angle)
 from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
-from goirl_ref.scene.synthetic.recording import scenarios_on_maps
-from goirl_ref.scene.synthetic.traffic import TrafficConfig
+from goirl_ref.scene.synthetic.recording import scenarios_on_maps, split_options
 
 LAYOUTS = ("straight", "t_junction", "crossing", "curved", "merge", "y_split")
 # how often ``make_scenarios`` draws each family for a run (scenes per family then depend on the decisions)
@@ -296,13 +295,13 @@ def make_scenarios(rng: np.random.Generator, n: int, layout: str | None = None, 
     """``n`` synthetic scenes: batches of ``runs_per_batch`` random maps of ``layout`` (None = a family
     drawn with ``LAYOUT_WEIGHTS`` per map), traffic simulated on all of them at once, and up to
     ``scenes_per_run`` scenes per run, each around a different focal vehicle
-    (``recording.scenarios_on_maps``). ``options`` are ``traffic.TrafficConfig`` fields.
+    (``recording.scenarios_on_maps``). ``options`` are ``TrafficConfig`` and ``RecordingConfig`` fields.
 
     Returns a list of ``Scenario`` (``(Scenario, FocalInfo)`` pairs with ``with_info``) in generation
     order; ids read ``syn-<layout>-<run>-<track>``, ``city`` is ``synthetic:<layout>``. The result is a
     deterministic function of the generator state and the arguments (batch size included).
     """
-    config = TrafficConfig.from_options(**options)
+    traffic, recording = split_options(**options)
     if int(n) < 0 or int(scenes_per_run) < 1 or int(runs_per_batch) < 1:
         raise ValueError(f"make_scenarios: need n >= 0, scenes_per_run >= 1 and runs_per_batch >= 1, got {n}, "
                          f"{scenes_per_run}, {runs_per_batch}")
@@ -314,10 +313,10 @@ def make_scenarios(rng: np.random.Generator, n: int, layout: str | None = None, 
         names = ([layout] * runs_per_batch if layout is not None else
                  [LAYOUTS[i] for i in rng.choice(len(LAYOUTS), size=runs_per_batch, p=weights / weights.sum())])
         maps = [make_map(rng, name) for name in names]
-        runs = scenarios_on_maps(maps, rng, n_observed, n_future, scenes_per_run, config,
+        runs = scenarios_on_maps(maps, rng, n_observed, n_future, scenes_per_run, recording,
                                  id_prefixes=[f"syn-{name}" for name in names],
                                  cities=[f"synthetic:{name}" for name in names], with_info=with_info,
-                                 balance=balance)
+                                 balance=balance, traffic=traffic)
         scenes = [s for run in runs for s in run]
         empty_batches = 0 if scenes else empty_batches + 1
         if empty_batches >= 10:
@@ -329,6 +328,6 @@ def make_scenarios(rng: np.random.Generator, n: int, layout: str | None = None, 
 def make_scenario(rng: np.random.Generator, layout: str | None = None, n_observed: int = 20, n_future: int = 30,
                   **options) -> Scenario:
     """One synthetic scene (10 Hz, ``n_observed`` history + ``n_future`` future steps) on a fresh map of
-    ``layout`` (None = a random family). ``options``: ``traffic.TrafficConfig`` fields. Deterministic
-    given the generator state."""
+    ``layout`` (None = a random family). ``options``: ``TrafficConfig`` / ``RecordingConfig`` fields.
+    Deterministic given the generator state."""
     return make_scenarios(rng, 1, layout, n_observed, n_future, scenes_per_run=1, runs_per_batch=1, **options)[0]

@@ -14,10 +14,12 @@ n_future`` steps starting at ``warmup + window_shifts`` around a different focal
   is valid while on the map and within ``view_radius`` of the focal's true position, so agents appear
   and disappear; the focal is valid throughout.
 
-Every knob lives in ``traffic.TrafficConfig`` (its scene-recording fields).
+Every knob of the recording lives in ``RecordingConfig``; the traffic itself is set by ``TrafficConfig``.
+``split_options`` sorts keyword options (as ``make_scenarios`` takes them) into the two.
 """
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass, fields
 from typing import NamedTuple
 
 import numpy as np
@@ -25,9 +27,45 @@ from scipy.signal import lfilter
 
 from goirl_ref.scene.geometry import wrap_angle
 from goirl_ref.scene.scenario import FOCAL_TRACK, SCORED_TRACK, TRACK_FRAGMENT, UNSCORED_TRACK, Scenario
-from goirl_ref.scene.synthetic.traffic import LaneGraph, TrafficConfig, TrafficResult, simulate_traffic_batch
+from goirl_ref.scene.synthetic.config import TrafficConfig
+from goirl_ref.scene.synthetic.traffic import LaneGraph, TrafficResult, simulate_traffic_batch
 
 MANEUVERS = ("left", "right", "straight", "lane_change", "stationary")
+
+
+@dataclass(frozen=True)
+class RecordingConfig:
+    """Every knob of the scene recording (SI units; simulation steps of ``TrafficConfig.dt``)."""
+    warmup: int = 10                       # steps simulated before the earliest scene window
+    window_shifts: tuple = (0, 5, 10, 15, 20, 25, 30, 35, 40)   # scene windows start at warmup + shift
+    decision_within: int = 20              # a junction decision must fall in the first steps of the future
+    view_radius: float = 60.0              # m, other agents are valid while this close to the focal
+    position_noise: float = 0.05           # m, AR(1) tracking noise (stationary std) on positions
+    noise_correlation: float = 0.9         # AR(1) coefficient per step
+    velocity_noise: float = 0.1            # m/s
+    heading_noise: float = 0.02            # rad
+    min_focal_speed: float = 2.0           # m/s at the present step
+    junction_share: float = 0.85           # chance to pick a focal that passes a junction decision
+    turn_share: float = 0.5                # among those, the share of turning ones
+    plain_scenes_per_run: int = 2          # at most this many scenes from a run without junction decisions
+
+
+def split_options(**options) -> tuple:
+    """Keyword options -> ``(TrafficConfig, RecordingConfig)``; ValueError names unknown ones."""
+    traffic_names = {f.name for f in fields(TrafficConfig)}
+    recording_names = {f.name for f in fields(RecordingConfig)}
+    unknown = sorted(set(options) - traffic_names - recording_names)
+    if unknown:
+        raise ValueError(f"unknown option(s) {unknown}; known: TrafficConfig {sorted(traffic_names)}, "
+                         f"RecordingConfig {sorted(recording_names)}")
+    return (TrafficConfig(**{k: v for k, v in options.items() if k in traffic_names}),
+            RecordingConfig(**{k: v for k, v in options.items() if k in recording_names}))
+
+
+def settings_dict(traffic: TrafficConfig, recording: RecordingConfig) -> dict:
+    """Both configs as one JSON-ready dict, traffic fields first (the ``traffic`` entry of dataset
+    manifests and ``toy_data/settings.json``)."""
+    return {**asdict(traffic), **asdict(recording)}
 
 
 def classify_futures(xy, n_observed: int, turn_angle: float = np.deg2rad(30.0), lane_offset: float = 2.0):
@@ -79,7 +117,7 @@ def _ar1_noise(rng, shape, sigma, rho):
 
 
 def focal_candidates(result: TrafficResult, start: int, n_observed: int, n_future: int,
-                     config: TrafficConfig = TrafficConfig()) -> list:
+                     config: RecordingConfig = RecordingConfig()) -> list:
     """``FocalInfo`` of every vehicle that may be the focal of the window ``[start, start + n_observed +
     n_future)``: on the map throughout, no bus, faster than ``min_focal_speed`` at the present.
 
@@ -97,7 +135,7 @@ def focal_candidates(result: TrafficResult, start: int, n_observed: int, n_futur
     return [FocalInfo(int(a), int(start), bool(j), str(m)) for a, j, m in zip(rows, passes.any(axis=1), maneuvers)]
 
 
-def _pick_focals(candidates: list, n: int, rng, config: TrafficConfig, balance: dict) -> list:
+def _pick_focals(candidates: list, n: int, rng, config: RecordingConfig, balance: dict) -> list:
     """Up to ``n`` focals, one scene per vehicle (``plain_scenes_per_run`` if the run has no junction
     decision).
 
@@ -134,19 +172,21 @@ def _pick_focals(candidates: list, n: int, rng, config: TrafficConfig, balance: 
 
 
 def scenarios_on_map(map_data, rng: np.random.Generator, n_observed: int = 20, n_future: int = 30,
-                     n_scenes: int = 1, config: TrafficConfig = TrafficConfig(), graph: LaneGraph | None = None,
-                     id_prefix: str = "traffic", city: str = "", with_info: bool = False) -> list:
+                     n_scenes: int = 1, config: RecordingConfig = RecordingConfig(), graph: LaneGraph | None = None,
+                     id_prefix: str = "traffic", city: str = "", with_info: bool = False,
+                     traffic: TrafficConfig = TrafficConfig()) -> list:
     """Up to ``n_scenes`` recorded scenes of one traffic run on ``map_data`` (see ``scenarios_on_maps``)."""
     return scenarios_on_maps([map_data], rng, n_observed, n_future, n_scenes, config,
-                             None if graph is None else [graph], [id_prefix], [city], with_info)[0]
+                             None if graph is None else [graph], [id_prefix], [city], with_info, traffic=traffic)[0]
 
 
 def scenarios_on_maps(maps: list, rng: np.random.Generator, n_observed: int = 20, n_future: int = 30,
-                      n_scenes: int = 1, config: TrafficConfig = TrafficConfig(), graphs: list | None = None,
+                      n_scenes: int = 1, config: RecordingConfig = RecordingConfig(), graphs: list | None = None,
                       id_prefixes: list | None = None, cities: list | None = None, with_info: bool = False,
-                      balance: dict | None = None) -> list:
+                      balance: dict | None = None, traffic: TrafficConfig = TrafficConfig()) -> list:
     """One traffic run per map (simulated together) and up to ``n_scenes`` scenes per run, each around a
     different focal vehicle, in windows starting at ``warmup + window_shifts`` (one per scene).
+    ``config`` sets the recording, ``traffic`` the simulation (``simulate_traffic_batch``).
 
     Recording: positions get AR(1) tracking noise, velocities and headings white noise; another
     vehicle is valid while it is on the map and within ``view_radius`` of the focal's true position
@@ -162,7 +202,7 @@ def scenarios_on_maps(maps: list, rng: np.random.Generator, n_observed: int = 20
         raise ValueError(f"scenarios_on_maps: need n_observed >= 6 and n_future >= 5, got {n_observed}, {n_future}")
     shifts = sorted({int(w) for w in config.window_shifts} | {0})
     n_steps = config.warmup + max(shifts) + t
-    results = simulate_traffic_batch(maps, rng, n_steps, config, graphs)
+    results = simulate_traffic_batch(maps, rng, n_steps, traffic, graphs)
     id_prefixes = ["traffic"] * len(maps) if id_prefixes is None else id_prefixes
     cities = [""] * len(maps) if cities is None else cities
     balance = dict(turn=0, straight=0, other=0) if balance is None else balance
@@ -171,11 +211,11 @@ def scenarios_on_maps(maps: list, rng: np.random.Generator, n_observed: int = 20
         candidates = [c for w in shifts for c in focal_candidates(result, config.warmup + w, n_observed, n_future,
                                                                  config)]
         out.append(_record(map_data, result, _pick_focals(candidates, n_scenes, rng, config, balance), rng, n_observed, t,
-                           config, prefix, city, with_info))
+                           config, traffic.dt, prefix, city, with_info))
     return out
 
 
-def _record(map_data, result, chosen, rng, n_observed, t, config, prefix, city, with_info) -> list:
+def _record(map_data, result, chosen, rng, n_observed, t, config, dt, prefix, city, with_info) -> list:
     """The ``Scenario`` of each chosen focal: noisy tracks of the vehicles in view, in its window."""
     if not chosen:
         return []
@@ -203,6 +243,6 @@ def _record(map_data, result, chosen, rng, n_observed, t, config, prefix, city, 
             velocities=np.where(v[..., None], velocities[keep, win], 0.0),
             track_ids=[str(a) for a in keep], object_types=["bus" if result.is_bus[a] else "vehicle" for a in keep],
             track_categories=categories, focal_index=focal, n_observed=int(n_observed),
-            timestamps=np.arange(t) * config.dt, map=map_data, city=city)
+            timestamps=np.arange(t) * dt, map=map_data, city=city)
         out.append((scenario, info) if with_info else scenario)
     return out

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import zipfile
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +27,8 @@ import numpy as np
 from goirl_ref.scene.npz import save_scenario_npz
 from goirl_ref.scene.scenario import Scenario, block
 from goirl_ref.scene.synthetic.layouts import LAYOUTS, make_scenarios
-from goirl_ref.scene.synthetic.traffic import TrafficConfig
+from goirl_ref.scene.synthetic.config import TrafficConfig
+from goirl_ref.scene.synthetic.recording import RecordingConfig, settings_dict
 
 SEED = 20250713
 SCENES_PER_LAYOUT = 2
@@ -127,7 +127,7 @@ def write_toy_data(out_dir=DEFAULT_OUT) -> list:
     for name, scenario in toy_scenes():
         paths.append(save_npz_reproducible(scenario, out_dir / f"{name}.npz"))
     settings = dict(seed=SEED, scenes_per_layout=SCENES_PER_LAYOUT, layouts=list(LAYOUTS), n_observed=20, n_future=30,
-                    traffic=json.loads(json.dumps(asdict(TrafficConfig()))))
+                    traffic=json.loads(json.dumps(settings_dict(TrafficConfig(), RecordingConfig()))))
     (out_dir / "settings.json").write_text(json.dumps(settings, indent=2) + "\n")
     files = "\n".join(f"- `{p.name}` ({p.stat().st_size // 1024} KiB)" for p in paths)
     (out_dir / "README.md").write_text(README.format(files=files))

@@ -219,6 +219,9 @@ def simulate_traffic_batch(maps: list, rng: np.random.Generator, n_steps: int,
     Inputs: ``maps`` list of ``MapData`` (ignored where ``graphs`` holds prebuilt lane graphs), ``rng``
     the only randomness, ``n_steps`` >= 1. Returns one ``TrafficResult`` per map with the true state of
     every vehicle ever on it (rows in spawn order); step 0 is the initial state.
+
+    A step: ``_positions``, ``_leaders``, ``_record_step``, ``_stop_and_go``, ``_desired_speed`` (IDM),
+    ``_lane_changes`` every ``lc_every`` steps, ``_integrate``, ``_spawn_entering`` every ``SPAWN_EVERY``.
     """
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"simulate_traffic: rng must be a numpy.random.Generator, got {type(rng).__name__}")
@@ -233,99 +236,139 @@ def simulate_traffic_batch(maps: list, rng: np.random.Generator, n_steps: int,
     capacity = len(lane0) + int(2 * len(g.sources) * cfg.spawn_rate * n_steps * cfg.dt) + 8
     f = _Fleet(g, capacity, cfg, rng)
     f.spawn(lane0, s0, 0, n_steps, cap0)
-    v_entry = g.v_allow[g.first]
     rec = {k: np.zeros((n_steps, capacity)) for k in ("s_lane", "speed", "lateral", "lateral_rate")}
     rec["lane"] = np.full((n_steps, capacity), -1, dtype=np.int64)
-    ar, cols = np.arange(capacity), np.arange(K_AHEAD)
     stopping = False
     for t in range(n_steps):
-        # --- where everybody is: route index r; the current lane and the next ones; where they start
-        r = np.argmax(f.offset[:, 1:] > f.s[:, None], axis=1)            # offsets end in inf
-        ahead = f.route[ar[:, None], r[:, None] + cols]                   # A, K lane indices
-        f.active &= ahead[:, 0] >= 0                 # beyond the route's last lane: left the map
-        ahead[~f.active] = -1
-        u = f.s[:, None] - f.offset[ar[:, None], r[:, None] + cols]       # A, K position relative to lane starts
-        lane = ahead[:, 0]
-        s_lane = np.where(f.active, u[:, 0], 0.0)
-        # --- leader: the nearest vehicle ahead on a's next K lanes, either on that lane now ("real") or
-        #     about to enter it within its next two lanes ("virtual", counted within merge_distance)
-        key = np.where(ahead >= 0, ahead * span + u, np.inf)              # A, K; entries = queries
-        bound, to_start = (ahead + 0.5) * span, -u                        # A, K: end of key range; way to lane
-        real_order = np.argsort(key[:, 0])
-        d_real, own_real = _nearest_ahead(key[real_order, 0], real_order, key, ahead >= 0, bound)
-        virtual = key[:, 1:3].ravel()
-        virtual_order = np.argsort(virtual)
-        d_virtual, own_virtual = _nearest_ahead(virtual[virtual_order], virtual_order // 2, key,
-                                                (ahead >= 0) & (to_start < cfg.merge_distance), bound)
-        # (a's own entries equal its query keys and are skipped: side="right")
-        is_real = d_real <= d_virtual
-        dist = np.where(is_real, d_real, d_virtual)
-        k_best = np.argmin(dist, axis=1)
-        lead = np.where(is_real, own_real, own_virtual)[ar, k_best]
-        gap = dist[ar, k_best] - 0.5 * (f.length + f.length[lead])
-        gap[gap > cfg.lookahead] = np.inf
-        v_lead = f.v[lead]
-        # hard limit: real leaders, and virtual ones in the last 5 m before the merge (a yield line)
-        d_yield = np.where(to_start < 5.0, d_virtual, np.inf)
-        hard = np.minimum(d_real, d_yield)
-        k_hard = np.argmin(hard, axis=1)
-        hard_lead = np.where(d_real <= d_yield, own_real, own_virtual)[ar, k_hard]
-        hard_gap = hard[ar, k_hard] - 0.5 * (f.length + f.length[hard_lead])
+        ahead, u, lane, s_lane = _positions(f)
+        key, gap, v_lead, hard_gap = _leaders(f, ahead, u, span)
         if t == 0:               # initial placement checked spacing within lanes only: drop overlaps
             f.active &= ~(gap < 1.0)
             lane, s_lane = np.where(f.active, lane, -1), np.where(f.active, s_lane, 0.0)
-        x = f.lc_x
-        rec["lateral"][t] = f.d0 * (1.0 - x * x * (3.0 - 2.0 * x))             # smoothstep from d0 to 0
-        rec["lateral_rate"][t] = -f.d0 * 6.0 * x * (1.0 - x) * f.v / f.lc_len
-        rec["lane"][t], rec["s_lane"][t], rec["speed"][t] = lane, s_lane, f.v
+        _record_step(rec, t, f, lane, s_lane)
         if t == n_steps - 1:
             break
-        # --- stop-and-go: a virtual obstacle ahead of vehicles whose stop time has come
-        if t in f.stop_steps:
-            trigger = f.active & (f.stop_at == t)
-            f.s_stop = np.where(trigger, f.s + f.v ** 2 / (2 * f.b_comf) + 3.0, f.s_stop)
-            stopping = True
-        if stopping:
-            gap_stop = f.s_stop - f.s - 0.5 * f.length
-            at_stop = gap_stop < gap
-            gap, v_lead = np.where(at_stop, gap_stop, gap), np.where(at_stop, 0.0, v_lead)
-            waiting = np.isfinite(f.s_stop) & (f.v < 0.3) & (gap_stop < 5.0)
-            f.stop_wait -= waiting
-            f.s_stop[waiting & (f.stop_wait <= 0)] = np.inf
-            stopping = bool(np.isfinite(f.s_stop).any())
-
-        # --- desired speed: own wish, curves on this lane and at the entries of the next two lanes
-        safe_lane = np.maximum(lane, 0)
-        k = np.minimum((s_lane / g.step[safe_lane]).astype(np.int64), g.n_points[safe_lane] - 2)
-        v_next = np.where(ahead[:, 1:3] >= 0, np.sqrt(v_entry[ahead[:, 1:3]] ** 2
-                                                       + 2.0 * B_CURVE * np.maximum(-u[:, 1:3], 0.0)), np.inf)
-        v_allow = np.minimum(g.v_allow[g.first[safe_lane] + k + 1], np.minimum(v_next[:, 0], v_next[:, 1]))
-        v_des = np.minimum(f.v0, v_allow)
-        acc = idm_acceleration(f.v, v_des, gap, f.v - v_lead, f.a_max, f.b_comf, f.headway, f.s0)
+        gap, v_lead, stopping = _stop_and_go(f, t, gap, v_lead, stopping)
+        v_allow, v_des, acc = _desired_speed(f, g, ahead, u, lane, s_lane, gap, v_lead)
         if t % cfg.lc_every == 0:
             _lane_changes(f, g, lane, s_lane, v_des, acc, span, key)
-
-        # --- integrate (ballistic); never closer than 0.2 m to the leader, never faster than the curve
-        v_new = np.minimum(np.maximum(f.v + acc * cfg.dt, 0.0), v_allow)
-        ds_free = 0.5 * (f.v + v_new) * cfg.dt
-        ds = np.minimum(ds_free, np.maximum(hard_gap - 0.2, 0.0))
-        clamped = np.minimum(v_new, np.maximum(2.0 * ds / cfg.dt - f.v, 0.0))    # consistent with ds
-        f.v = np.where(ds < ds_free, clamped, v_new) * f.active
-        f.s = f.s + ds * f.active
-        f.lc_x = np.minimum(f.lc_x + ds / f.lc_len, 1.0)
-        f.lc_cool -= cfg.dt
-
-        # --- vehicles entering at lanes without predecessors, when the entry is clear (checked every 0.5 s)
-        draw = rng.random(len(g.sources)) < cfg.spawn_rate * cfg.dt * SPAWN_EVERY if t % SPAWN_EVERY == 0 else [False]
-        if np.any(draw):
-            src = g.sources[draw]
-            r = np.argmax(f.offset[:, 1:] > f.s[:, None], axis=1)                  # after this step's moves
-            now = np.where(f.active, f.route[ar, r], -1)
-            occupied = np.sort(np.where(now >= 0, now * span + f.s - f.offset[ar, r], np.inf))
-            first_s, _ = _nearest_ahead(occupied, ar, src * span - 1e-9, True, (src + 0.5) * span)
-            clear = first_s > 15.0
-            f.spawn(src[clear], np.zeros(clear.sum()), t + 1, n_steps, np.maximum((first_s[clear] - 10.0) / 1.5, 0.0))
+        _integrate(f, acc, v_allow, hard_gap)
+        if t % SPAWN_EVERY == 0:
+            _spawn_entering(f, g, rng, t, n_steps, span)
     return _split_runs(f, g, graphs, lane_off, map_of_lane, rec)
+
+
+def _positions(f: _Fleet) -> tuple:
+    """``ahead`` (A, K) current and next route lanes (-1: none), ``u`` (A, K) positions relative to their
+    starts, ``lane`` / ``s_lane`` (A,); vehicles beyond their route's last lane leave (``f.active``)."""
+    ar, cols = np.arange(len(f.active)), np.arange(K_AHEAD)
+    r = np.argmax(f.offset[:, 1:] > f.s[:, None], axis=1)            # offsets end in inf
+    ahead = f.route[ar[:, None], r[:, None] + cols]                   # A, K lane indices
+    f.active &= ahead[:, 0] >= 0                 # beyond the route's last lane: left the map
+    ahead[~f.active] = -1
+    u = f.s[:, None] - f.offset[ar[:, None], r[:, None] + cols]       # A, K position relative to lane starts
+    lane = ahead[:, 0]
+    s_lane = np.where(f.active, u[:, 0], 0.0)
+    return ahead, u, lane, s_lane
+
+
+def _leaders(f: _Fleet, ahead, u, span: float) -> tuple:
+    """The nearest vehicle ahead on a's next K lanes, either on that lane now ("real") or about to enter
+    it within its next two lanes ("virtual", counted within ``merge_distance``).
+
+    Returns ``(key (A, K) lane keys, gap (A,) to the leader (inf beyond lookahead), v_lead (A,),
+    hard_gap (A,))``; the hard gap counts real leaders and virtual ones in the last 5 m before the merge
+    (a yield line).
+    """
+    cfg, ar = f.cfg, np.arange(len(f.active))
+    key = np.where(ahead >= 0, ahead * span + u, np.inf)              # A, K; entries = queries
+    bound, to_start = (ahead + 0.5) * span, -u                        # A, K: end of key range; way to lane
+    real_order = np.argsort(key[:, 0])
+    d_real, own_real = _nearest_ahead(key[real_order, 0], real_order, key, ahead >= 0, bound)
+    virtual = key[:, 1:3].ravel()
+    virtual_order = np.argsort(virtual)
+    d_virtual, own_virtual = _nearest_ahead(virtual[virtual_order], virtual_order // 2, key,
+                                            (ahead >= 0) & (to_start < cfg.merge_distance), bound)
+    # (a's own entries equal its query keys and are skipped: side="right")
+    is_real = d_real <= d_virtual
+    dist = np.where(is_real, d_real, d_virtual)
+    k_best = np.argmin(dist, axis=1)
+    lead = np.where(is_real, own_real, own_virtual)[ar, k_best]
+    gap = dist[ar, k_best] - 0.5 * (f.length + f.length[lead])
+    gap[gap > cfg.lookahead] = np.inf
+    v_lead = f.v[lead]
+    d_yield = np.where(to_start < 5.0, d_virtual, np.inf)
+    hard = np.minimum(d_real, d_yield)
+    k_hard = np.argmin(hard, axis=1)
+    hard_lead = np.where(d_real <= d_yield, own_real, own_virtual)[ar, k_hard]
+    hard_gap = hard[ar, k_hard] - 0.5 * (f.length + f.length[hard_lead])
+    return key, gap, v_lead, hard_gap
+
+
+def _record_step(rec: dict, t: int, f: _Fleet, lane, s_lane) -> None:
+    """Row ``t`` of the record: lane, arclength, speed and the lane-change offset (a smoothstep from d0 to 0)."""
+    x = f.lc_x
+    rec["lateral"][t] = f.d0 * (1.0 - x * x * (3.0 - 2.0 * x))             # smoothstep from d0 to 0
+    rec["lateral_rate"][t] = -f.d0 * 6.0 * x * (1.0 - x) * f.v / f.lc_len
+    rec["lane"][t], rec["s_lane"][t], rec["speed"][t] = lane, s_lane, f.v
+
+
+def _stop_and_go(f: _Fleet, t: int, gap, v_lead, stopping: bool) -> tuple:
+    """A virtual obstacle (leader at speed 0) ahead of vehicles whose stop time came, gone once they waited."""
+    if t in f.stop_steps:
+        trigger = f.active & (f.stop_at == t)
+        f.s_stop = np.where(trigger, f.s + f.v ** 2 / (2 * f.b_comf) + 3.0, f.s_stop)
+        stopping = True
+    if stopping:
+        gap_stop = f.s_stop - f.s - 0.5 * f.length
+        at_stop = gap_stop < gap
+        gap, v_lead = np.where(at_stop, gap_stop, gap), np.where(at_stop, 0.0, v_lead)
+        waiting = np.isfinite(f.s_stop) & (f.v < 0.3) & (gap_stop < 5.0)
+        f.stop_wait -= waiting
+        f.s_stop[waiting & (f.stop_wait <= 0)] = np.inf
+        stopping = bool(np.isfinite(f.s_stop).any())
+    return gap, v_lead, stopping
+
+
+def _desired_speed(f: _Fleet, g: LaneGraph, ahead, u, lane, s_lane, gap, v_lead) -> tuple:
+    """``(v_allow, v_des, IDM acc)``: own wish, curves on this lane and at the entries of the next two."""
+    safe_lane = np.maximum(lane, 0)
+    k = np.minimum((s_lane / g.step[safe_lane]).astype(np.int64), g.n_points[safe_lane] - 2)
+    v_entry = g.v_allow[g.first]
+    v_next = np.where(ahead[:, 1:3] >= 0, np.sqrt(v_entry[ahead[:, 1:3]] ** 2
+                                                   + 2.0 * B_CURVE * np.maximum(-u[:, 1:3], 0.0)), np.inf)
+    v_allow = np.minimum(g.v_allow[g.first[safe_lane] + k + 1], np.minimum(v_next[:, 0], v_next[:, 1]))
+    v_des = np.minimum(f.v0, v_allow)
+    acc = idm_acceleration(f.v, v_des, gap, f.v - v_lead, f.a_max, f.b_comf, f.headway, f.s0)
+    return v_allow, v_des, acc
+
+
+def _integrate(f: _Fleet, acc, v_allow, hard_gap) -> None:
+    """Ballistic update; never closer than 0.2 m to the leader, never faster than the curve allows."""
+    dt = f.cfg.dt
+    v_new = np.minimum(np.maximum(f.v + acc * dt, 0.0), v_allow)
+    ds_free = 0.5 * (f.v + v_new) * dt
+    ds = np.minimum(ds_free, np.maximum(hard_gap - 0.2, 0.0))
+    clamped = np.minimum(v_new, np.maximum(2.0 * ds / dt - f.v, 0.0))    # consistent with ds
+    f.v = np.where(ds < ds_free, clamped, v_new) * f.active
+    f.s = f.s + ds * f.active
+    f.lc_x = np.minimum(f.lc_x + ds / f.lc_len, 1.0)
+    f.lc_cool -= dt
+
+
+def _spawn_entering(f: _Fleet, g: LaneGraph, rng, t: int, n_steps: int, span: float) -> None:
+    """Vehicles entering at lanes without predecessors (chance ``spawn_rate dt SPAWN_EVERY``) if clear."""
+    cfg, ar = f.cfg, np.arange(len(f.active))
+    draw = rng.random(len(g.sources)) < cfg.spawn_rate * cfg.dt * SPAWN_EVERY
+    if not np.any(draw):
+        return
+    src = g.sources[draw]
+    r = np.argmax(f.offset[:, 1:] > f.s[:, None], axis=1)                  # after this step's moves
+    now = np.where(f.active, f.route[ar, r], -1)
+    occupied = np.sort(np.where(now >= 0, now * span + f.s - f.offset[ar, r], np.inf))
+    first_s, _ = _nearest_ahead(occupied, ar, src * span - 1e-9, True, (src + 0.5) * span)
+    clear = first_s > 15.0
+    f.spawn(src[clear], np.zeros(clear.sum()), t + 1, n_steps, np.maximum((first_s[clear] - 10.0) / 1.5, 0.0))
 
 
 def _split_runs(f: _Fleet, g: LaneGraph, graphs: list, lane_off, map_of_lane, rec: dict) -> list:
