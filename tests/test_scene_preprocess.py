@@ -12,8 +12,9 @@ from scipy import sparse
 
 from goirl_ref.irl.grid import Grid
 from goirl_ref.scene.geometry import resample_polylines_by_spacing
-from goirl_ref.scene.preprocess import (EIGHT_NEIGHBOURS, PreprocessConfig, adaptor_indices,
-                                        benchmark_preprocess, dilated_powers, preprocess)
+from goirl_ref.scene.preprocess import (EIGHT_NEIGHBOURS, PreprocessConfig, adaptor_indices, dilated_powers,
+                                        preprocess)
+from goirl_ref.scene.timing import benchmark_preprocess
 from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
 
 

@@ -7,4 +7,5 @@
     barricade   barricades for the drivable-area experiment
     synthetic/  the synthetic-data generator: layouts, traffic, recording, dataset, toy_data
     preprocess  agent frame, lane graph, drivable-area lattice, grids, demonstrations
+    timing      milliseconds per preprocessing stage (``benchmark_preprocess``)
 """

@@ -10,7 +10,7 @@ position, +x along its heading; ``SceneInputs.to_world_frame`` maps predictions 
 barricades) with 8-neighbour dilated edges; the fine grid (100 x 100 at 1 m) with the feature
 adaptor's nearest-DA-node index per cell; the coarse MDP grid (25 x 25) with the focal's quantized
 future as the demonstration (Sec. 3.4). Choices where the paper is silent are written in
-``PreprocessConfig`` and ``SceneInputs``.
+``PreprocessConfig`` and ``SceneInputs``. Timing per stage: ``scene/timing.py``.
 """
 from __future__ import annotations
 
@@ -380,29 +380,3 @@ def preprocess(scenario: Scenario, config: PreprocessConfig = PreprocessConfig()
     return SceneInputs(scenario_id=scenario.scenario_id, origin=origin, rotation=rotation, heading=heading,
                        **agents, **lanes, **drivable, fine_grid=fine, coarse_grid=coarse,
                        adaptor_index=adaptor, demo_cells=demo_cells, demo_length=int(demo_length))
-
-
-def benchmark_preprocess(scenarios, config: PreprocessConfig = PreprocessConfig(), repeats: int = 3,
-                         verbose: bool = True) -> dict:
-    """Time ``preprocess`` per scene (best of ``repeats``); returns per-stage and total milliseconds.
-
-    Returns {"total_ms": (S,) array, "<stage>_ms": (S,) array, "n_lane_nodes": (S,), "n_da_nodes": (S,)}.
-    """
-    rows = []
-    for scenario in scenarios:
-        best, sizes = None, None
-        for _ in range(repeats):
-            t = {}
-            inputs = preprocess(scenario, config, timings=t)
-            t["total"] = sum(t.values())
-            best = t if best is None or t["total"] < best["total"] else best
-            sizes = (len(inputs.lane_nodes), len(inputs.da_nodes))
-        rows.append((best, sizes))
-    result = {f"{k}_ms": np.array([1e3 * b[k] for b, _ in rows]) for k in rows[0][0]} if rows else {}
-    result["n_lane_nodes"] = np.array([s[0] for _, s in rows])
-    result["n_da_nodes"] = np.array([s[1] for _, s in rows])
-    if verbose and rows:
-        stages = ", ".join(f"{k[:-3]} {v.mean():.1f}" for k, v in result.items() if k.endswith("_ms"))
-        print(f"preprocess: {len(rows)} scenes, mean ms per scene: {stages}; "
-              f"mean nodes: lanes {result['n_lane_nodes'].mean():.0f}, DA {result['n_da_nodes'].mean():.0f}")
-    return result
