@@ -52,7 +52,7 @@ rng = np.random.default_rng(2)
 #
 # Every family has randomised geometry (lane counts, widths, arm angles, curvature), a lane graph in
 # the Argoverse 2 vocabulary and drivable-area polygons (`synthetic.make_map`). The traffic model
-# (`scene/traffic.py`) then drives on it and one vehicle becomes the focal agent;
+# (`scene/synthetic/traffic.py`) then drives on it and one vehicle becomes the focal agent;
 # `synthetic.make_scenario(rng, layout=...)` does both. Orange-red: the focal agent's 2 s history,
 # magenta: its 3 s ground truth, blue-grey: the other agents.
 
