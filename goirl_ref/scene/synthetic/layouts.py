@@ -22,19 +22,18 @@ strip per road (reaching 1 m into the junction) and the convex hull of each junc
 finally rotated and shifted at random. Everything is drawn from the ``np.random.Generator`` passed in,
 so a seed fixes the map.
 
-``make_scenario`` / ``make_scenarios`` put traffic on the maps (``scene/traffic.py``) and record scenes
-(``scene/recording.py``).
+``make_scenario`` / ``make_scenarios`` put traffic on the maps (``synthetic/traffic.py``) and record scenes
+(``synthetic/recording.py``).
 """
 from __future__ import annotations
-
-from functools import lru_cache
 
 import numpy as np
 from scipy.spatial import ConvexHull
 
-from goirl_ref.scene.recording import scenarios_on_maps
+from goirl_ref.scene.geometry import (bernstein_basis, left_normals, offset_polyline, resample_polyline_by_spacing,
+                                     wrap_angle)
 from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
-from goirl_ref.scene.traffic import TrafficConfig
+from goirl_ref.scene.synthetic.recording import scenarios_on_maps, split_options
 
 LAYOUTS = ("straight", "t_junction", "crossing", "curved", "merge", "y_split")
 # how often ``make_scenarios`` draws each family for a run (scenes per family then depend on the decisions)
@@ -45,38 +44,6 @@ TURN_ANGLE = np.deg2rad(40.0)    # |heading change| above which a junction move 
 U_TURN_ANGLE = np.deg2rad(150.0)  # moves turning more than this are not built
 
 
-def wrap_angle(a):
-    """Angles wrapped to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2.0 * np.pi)
-
-
-def resample_polyline(points, spacing: float = SPACING) -> np.ndarray:
-    """(P, 2) polyline -> (M, 2) points equally spaced along its arclength, step <= ``spacing``."""
-    points = np.asarray(points, dtype=np.float64)
-    d = points[1:] - points[:-1]
-    s = np.zeros(len(points))
-    np.cumsum(np.hypot(d[:, 0], d[:, 1]), out=s[1:])
-    n = max(int(np.ceil(s[-1] / spacing)), 1)
-    t = np.arange(n + 1) * (s[-1] / n)
-    out = np.empty((n + 1, 2))
-    out[:, 0], out[:, 1] = np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])
-    return out
-
-
-def left_normals(points) -> np.ndarray:
-    """(P, 2) unit normals pointing to the left of the direction of travel (central differences)."""
-    d = np.empty_like(points)
-    d[1:-1] = points[2:] - points[:-2]
-    d[0], d[-1] = points[1] - points[0], points[-1] - points[-2]
-    d /= np.hypot(d[:, 0], d[:, 1])[:, None]
-    return np.stack([-d[:, 1], d[:, 0]], axis=1)
-
-
-def offset_polyline(points, offset: float) -> np.ndarray:
-    """The polyline shifted ``offset`` metres to its left (negative: to the right)."""
-    return points + offset * left_normals(points)
-
-
 def bezier(p0, h0, p1, h1, k: float = 0.4, n: int = 40) -> np.ndarray:
     """Cubic Bezier from ``p0`` leaving along unit heading ``h0`` to ``p1`` arriving along ``h1``.
 
@@ -85,16 +52,7 @@ def bezier(p0, h0, p1, h1, k: float = 0.4, n: int = 40) -> np.ndarray:
     """
     d = np.hypot(*(p1 - p0))
     c = np.stack([p0, p0 + k * d * h0, p1 - k * d * h1, p1])              # 4, 2
-    return _bernstein3(n) @ c
-
-
-@lru_cache(maxsize=8)
-def _bernstein3(n: int) -> np.ndarray:
-    """(n, 4) cubic Bernstein basis at n equally spaced t in [0, 1] (read-only, cached)."""
-    t = np.linspace(0.0, 1.0, n)[:, None]
-    basis = np.concatenate([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t ** 2 * (1 - t), t ** 3], axis=1)
-    basis.flags.writeable = False
-    return basis
+    return bernstein_basis(3, np.linspace(0.0, 1.0, n), powers_by_column=True) @ c
 
 
 def _direction(angle) -> np.ndarray:
@@ -120,7 +78,7 @@ class _MapBuilder:
         self.lanes, self.areas = {}, []
 
     def lane(self, centerline, width, is_intersection=False) -> int:
-        c = resample_polyline(centerline)
+        c = resample_polyline_by_spacing(centerline, SPACING)
         n = left_normals(c)
         lane_id = len(self.lanes) + 1
         self.lanes[lane_id] = LaneSegment(id=lane_id, centerline=c, left_boundary=c + 0.5 * width * n,
@@ -155,7 +113,7 @@ def _road(b: _MapBuilder, ref, n_fwd: int, n_bwd: int, width: float, cuts=(), ex
     ``fwd[p][k]`` / ``bwd[p][k]`` = id of lane k (0 = leftmost) in piece p, pieces in travel order.
     The road's drivable strip reaches ``extend = (before, after)`` metres beyond the ends of ``ref``.
     """
-    ref = resample_polyline(ref, 0.5 * SPACING)
+    ref = resample_polyline_by_spacing(ref, 0.5 * SPACING)
     n = len(ref)
     bounds = [0] + [int(round(f * (n - 1))) for f in cuts] + [n - 1]
     pieces = list(zip(bounds[:-1], bounds[1:]))
@@ -286,7 +244,8 @@ def _merge(b, rng):
     b.link(ids[1], ids[2])
     b.link(ids[2], fwd[3][-1])
     b.lanes[ids[1]].left_neighbor = fwd[1][-1]            # merging early is a lane change
-    b.areas += [_strip(resample_polyline(line), 0.5 * width + MARGIN) for line in (approach, accel, taper)]
+    b.areas += [_strip(resample_polyline_by_spacing(line, SPACING), 0.5 * width + MARGIN)
+                for line in (approach, accel, taper)]
 
 
 def _t_junction(b, rng):
@@ -336,13 +295,13 @@ def make_scenarios(rng: np.random.Generator, n: int, layout: str | None = None, 
     """``n`` synthetic scenes: batches of ``runs_per_batch`` random maps of ``layout`` (None = a family
     drawn with ``LAYOUT_WEIGHTS`` per map), traffic simulated on all of them at once, and up to
     ``scenes_per_run`` scenes per run, each around a different focal vehicle
-    (``recording.scenarios_on_maps``). ``options`` are ``traffic.TrafficConfig`` fields.
+    (``recording.scenarios_on_maps``). ``options`` are ``TrafficConfig`` and ``RecordingConfig`` fields.
 
     Returns a list of ``Scenario`` (``(Scenario, FocalInfo)`` pairs with ``with_info``) in generation
     order; ids read ``syn-<layout>-<run>-<track>``, ``city`` is ``synthetic:<layout>``. The result is a
     deterministic function of the generator state and the arguments (batch size included).
     """
-    config = TrafficConfig.from_options(**options)
+    traffic, recording = split_options(**options)
     if int(n) < 0 or int(scenes_per_run) < 1 or int(runs_per_batch) < 1:
         raise ValueError(f"make_scenarios: need n >= 0, scenes_per_run >= 1 and runs_per_batch >= 1, got {n}, "
                          f"{scenes_per_run}, {runs_per_batch}")
@@ -354,10 +313,10 @@ def make_scenarios(rng: np.random.Generator, n: int, layout: str | None = None, 
         names = ([layout] * runs_per_batch if layout is not None else
                  [LAYOUTS[i] for i in rng.choice(len(LAYOUTS), size=runs_per_batch, p=weights / weights.sum())])
         maps = [make_map(rng, name) for name in names]
-        runs = scenarios_on_maps(maps, rng, n_observed, n_future, scenes_per_run, config,
+        runs = scenarios_on_maps(maps, rng, n_observed, n_future, scenes_per_run, recording,
                                  id_prefixes=[f"syn-{name}" for name in names],
                                  cities=[f"synthetic:{name}" for name in names], with_info=with_info,
-                                 balance=balance)
+                                 balance=balance, traffic=traffic)
         scenes = [s for run in runs for s in run]
         empty_batches = 0 if scenes else empty_batches + 1
         if empty_batches >= 10:
@@ -369,6 +328,6 @@ def make_scenarios(rng: np.random.Generator, n: int, layout: str | None = None, 
 def make_scenario(rng: np.random.Generator, layout: str | None = None, n_observed: int = 20, n_future: int = 30,
                   **options) -> Scenario:
     """One synthetic scene (10 Hz, ``n_observed`` history + ``n_future`` future steps) on a fresh map of
-    ``layout`` (None = a random family). ``options``: ``traffic.TrafficConfig`` fields. Deterministic
-    given the generator state."""
+    ``layout`` (None = a random family). ``options``: ``TrafficConfig`` / ``RecordingConfig`` fields.
+    Deterministic given the generator state."""
     return make_scenarios(rng, 1, layout, n_observed, n_future, scenes_per_run=1, runs_per_batch=1, **options)[0]

@@ -2,10 +2,10 @@
 
 Regenerate (byte-identical) with::
 
-    python -m goirl_ref.scene.toy_data            # writes ./toy_data next to the package
-    python -m goirl_ref.scene.toy_data --out DIR
+    python -m goirl_ref.scene.synthetic.toy_data            # writes ./toy_data next to the package
+    python -m goirl_ref.scene.synthetic.toy_data --out DIR
 
-Each scene is one ``.npz`` written by ``scenario.save_scenario_npz`` and then re-zipped with fixed
+Each scene is one ``.npz`` written by ``npz.save_scenario_npz`` and then re-zipped with fixed
 member timestamps (``np.savez`` stamps members with the current time, so its bytes change from run to
 run although the arrays do not). ``settings.json`` records the generator settings; ``README.md``
 lists the files.
@@ -20,19 +20,20 @@ from __future__ import annotations
 import argparse
 import json
 import zipfile
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from goirl_ref.scene.scenario import Scenario, block, save_scenario_npz
-from goirl_ref.scene.synthetic import LAYOUTS, make_scenarios
-from goirl_ref.scene.traffic import TrafficConfig
+from goirl_ref.scene.npz import save_scenario_npz
+from goirl_ref.scene.scenario import Scenario, block
+from goirl_ref.scene.synthetic.layouts import LAYOUTS, make_scenarios
+from goirl_ref.scene.synthetic.config import TrafficConfig
+from goirl_ref.scene.synthetic.recording import RecordingConfig, settings_dict
 
 SEED = 20250713
 SCENES_PER_LAYOUT = 2
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)
-DEFAULT_OUT = Path(__file__).resolve().parents[2] / "toy_data"
+DEFAULT_OUT = Path(__file__).resolve().parents[3] / "toy_data"
 
 
 def save_npz_reproducible(scenario: Scenario, path) -> Path:
@@ -109,12 +110,12 @@ Small synthetic scenes committed with goirl-ref (generated, do not edit by hand)
 
 Regenerate (byte-identical) from the repository root with
 
-    python -m goirl_ref.scene.toy_data
+    python -m goirl_ref.scene.synthetic.toy_data
 
-Each file is one `Scenario` (`goirl_ref.scene.scenario.load_scenario_npz`): 10 Hz, 20 observed + 30 future
-steps, agents, the lane graph and drivable areas of a `goirl_ref.scene.synthetic` layout, traffic from
-`goirl_ref.scene.traffic`. `crossing_barricade.npz` has one blocked region (the paper's barricade) across an
-exit arm the focal could take but does not. Generator settings: `settings.json`.
+Each file is one `Scenario` (`goirl_ref.scene.npz.load_scenario_npz`): 10 Hz, 20 observed + 30 future steps,
+agents, the lane graph and drivable areas of a `goirl_ref.scene.synthetic.layouts` layout, traffic from
+`goirl_ref.scene.synthetic.traffic`. `crossing_barricade.npz` has one blocked region (the paper's
+barricade) across an exit arm the focal could take but does not. Generator settings: `settings.json`.
 """
 
 
@@ -126,7 +127,7 @@ def write_toy_data(out_dir=DEFAULT_OUT) -> list:
     for name, scenario in toy_scenes():
         paths.append(save_npz_reproducible(scenario, out_dir / f"{name}.npz"))
     settings = dict(seed=SEED, scenes_per_layout=SCENES_PER_LAYOUT, layouts=list(LAYOUTS), n_observed=20, n_future=30,
-                    traffic=json.loads(json.dumps(asdict(TrafficConfig()))))
+                    traffic=json.loads(json.dumps(settings_dict(TrafficConfig(), RecordingConfig()))))
     (out_dir / "settings.json").write_text(json.dumps(settings, indent=2) + "\n")
     files = "\n".join(f"- `{p.name}` ({p.stat().st_size // 1024} KiB)" for p in paths)
     (out_dir / "README.md").write_text(README.format(files=files))
@@ -134,7 +135,7 @@ def write_toy_data(out_dir=DEFAULT_OUT) -> list:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m goirl_ref.scene.toy_data", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m goirl_ref.scene.synthetic.toy_data", description=__doc__.split("\n")[0])
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="output folder (default: toy_data/ of the checkout)")
     args = parser.parse_args(argv)
     paths = write_toy_data(args.out)

@@ -16,17 +16,16 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from goirl_ref import __version__
-from goirl_ref.scene.scenario import Scenario, load_scenario_npz, save_scenario_npz
-from goirl_ref.scene.synthetic import LAYOUT_WEIGHTS, LAYOUTS, make_scenarios
-from goirl_ref.scene.recording import MANEUVERS, classify_futures
-from goirl_ref.scene.traffic import TrafficConfig
+from goirl_ref.scene.npz import load_scenario_npz, save_scenario_npz
+from goirl_ref.scene.scenario import Scenario
+from goirl_ref.scene.synthetic.layouts import LAYOUT_WEIGHTS, LAYOUTS, make_scenarios
+from goirl_ref.scene.synthetic.recording import MANEUVERS, classify_futures, settings_dict, split_options
 
 GENERATOR_VERSION = "goirl-ref-synthetic-v1"
 SPLITS = ("train", "val", "test")
@@ -44,11 +43,11 @@ def _runs_per_batch(chunk_size: int) -> int:
 
 
 def _settings(seed, chunk_size, n_observed, n_future, options) -> dict:
-    config = TrafficConfig.from_options(**options)
+    traffic, recording = split_options(**options)
     return dict(format=GENERATOR_VERSION, seed=int(seed), chunk_size=int(chunk_size),
                 runs_per_batch=_runs_per_batch(chunk_size), n_observed=int(n_observed),
                 n_future=int(n_future), layouts=list(LAYOUTS), layout_weights=LAYOUT_WEIGHTS,
-                traffic=json.loads(json.dumps(asdict(config))))
+                traffic=json.loads(json.dumps(settings_dict(traffic, recording))))
 
 
 def _loads(path: Path) -> bool:
@@ -64,7 +63,7 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
                      n_observed: int = 20, n_future: int = 30, report: bool = True, **options) -> dict:
     """Write the three splits into ``out_dir`` (resumable) and return the manifest.
 
-    ``options``: ``TrafficConfig`` fields. A folder holding a manifest with other settings (seed, chunk
+    ``options``: ``TrafficConfig`` / ``RecordingConfig`` fields. A folder holding a manifest with other settings (seed, chunk
     size, lengths, options, generator version) is refused with ValueError rather than mixed. With
     ``report`` the realism report of the test split (or of the largest non-empty split) is written to
     ``realism_report.json`` / ``.md``.
@@ -114,11 +113,13 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
     return manifest
 
 
-def load_split(split_dir):
-    """Iterate the ``Scenario``s of a split folder in file-name order (each file validated on load)."""
+def load_split_scenarios(split_dir):
+    """Iterate the ``Scenario``s stored in one split folder (``<out>/<split>/scene_*.npz``) in file-name order,
+    each file validated on load. (``experiments.load_split`` instead picks the split's source: a dataset
+    folder or Argoverse 2 scenario folders, and returns a list.)"""
     split_dir = Path(split_dir)
     if not split_dir.is_dir():
-        raise ValueError(f"load_split: {split_dir} is not a folder of scene_*.npz files")
+        raise ValueError(f"load_split_scenarios: {split_dir} is not a folder of scene_*.npz files")
     for path in sorted(split_dir.glob("scene_*.npz")):
         yield load_scenario_npz(path)
 
@@ -145,7 +146,7 @@ def realism_report(split_dir_or_scenarios) -> dict:
     agents per scene and valid at the present; ``constant_velocity`` minADE / minFDE @1 and miss rate
     (FDE > 2 m) of extrapolating the focal's recorded velocity at the present step.
     """
-    scenes = load_split(split_dir_or_scenarios) if isinstance(split_dir_or_scenarios, (str, Path)) \
+    scenes = load_split_scenarios(split_dir_or_scenarios) if isinstance(split_dir_or_scenarios, (str, Path)) \
         else split_dir_or_scenarios
     speeds, accels, labels, layouts, ade, fde, n_agents, n_present = [], [], [], {}, [], [], [], []
     for s in scenes:
