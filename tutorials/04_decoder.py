@@ -50,7 +50,8 @@ from threadpoolctl import threadpool_limits
 
 from goirl_ref import decoder, model, nn, viz
 from goirl_ref.decoder.bezier import bernstein_basis, bezier_times
-from goirl_ref.decoder.stage2 import stage2_forward, stage2_loss_from_outputs
+from goirl_ref.decoder.loss import stage2_loss_from_outputs
+from goirl_ref.decoder.stage2 import stage2_forward
 from goirl_ref.encoder.stage1 import collate, stage1_loss
 from goirl_ref.experiments import _rows, prepare, stage1_cache
 from goirl_ref.metrics import forecasting_metrics, summarize
@@ -475,7 +476,7 @@ plt.tight_layout()
 #
 # Winner-takes-all: only the winning mode is regressed, so the other modes are free to cover other
 # manoeuvres. The hand computation is a loop over scenes and must equal
-# `decoder.stage2.stage2_loss_from_outputs` (which also returns the gradient for the backward).
+# `decoder.loss.stage2_loss_from_outputs` (which also returns the gradient for the backward).
 
 # %%
 batch = np.arange(4)

@@ -1,15 +1,10 @@
-"""Stage 2 of GoIRL: the hierarchical trajectory decoder, its losses and its backward (Sec. 3.5-3.6).
+"""Stage 2 of GoIRL: the hierarchical trajectory decoder and its backward (Sec. 3.5-3.6).
 
     plans (B, L, H, 2) --plan_encoder--> E(tau) --proposal--> proposals (B, L, t_f, 2)
       --cluster (K-means)--> modes \\bar Y (B, K, t_f, 2), P_mcmc --refine--> Y, P_cls --Eq. 11--> P
 
-Loss (Sec. 3.6, App. A.2, DESIGN.md section 5), averaged over the B scenes:
-
-    k* = argmin_k ||Y_{k, t_f} - y^GT_{t_f}||                         (winner: min FDE of refined modes)
-    L = L_reg^P + alpha L_reg^T + beta L_reg^G + gamma L_cls,          alpha = beta = 1, gamma = 3
-    L_reg^P = (1/t_f) sum_t Huber(||\\bar Y_{k*,t} - y^GT_t||)          (the winning cluster mean)
-    L_reg^T = (1/t_f) sum_t Huber(||Y_{k*,t} - y^GT_t||),    L_reg^G = Huber(||Y_{k*,t_f} - y^GT_{t_f}||)
-    L_cls = 1/(K-1) sum_{k != k*} max(P_cls(k) - P_cls(k*) + 0.2, 0)
+Loss: Eq. (12), ``L = L_reg^P + alpha L_reg^T + beta L_reg^G + gamma L_cls`` (WTA Huber + hinge), in
+``decoder.loss``; ``stage2_loss`` below runs forward, loss and backward in one call.
 
 The winner and the K-means assignment are discrete choices of the forward pass (no gradient); the
 backward runs through everything else: refinement -> cluster means -> member proposals -> Bezier
@@ -30,6 +25,7 @@ import numpy as np
 
 from goirl_ref import nn
 from goirl_ref.decoder.cluster import cluster_mean_backward, cluster_mean_forward, kmeans_assign
+from goirl_ref.decoder.loss import stage2_loss_from_outputs
 from goirl_ref.decoder.plan_encoder import init_plan_encoder, plan_encoder_backward, plan_encoder_forward
 from goirl_ref.decoder.proposal import init_proposal, n_points_of, proposal_backward, proposal_forward
 from goirl_ref.decoder.refine import (fuse_probabilities_backward, fuse_probabilities_forward, init_refine,
@@ -260,45 +256,9 @@ def stage2_backward(d_outputs, cache: Stage2Cache):
     return grads, d_inputs
 
 
-def stage2_loss_from_outputs(outputs: Stage2Outputs, gt, config: Stage2Config):
-    """The Sec. 3.6 loss of a forward's outputs -> (loss, parts, d_outputs for ``stage2_backward``).
-
-    ``parts``: floats ``proposal``, ``trajectory``, ``goal``, ``cls``, ``total`` (batch means, before
-    the alpha / beta / gamma weights) and ``winner`` (B,) int.
-    """
-    c = config
-    gt = np.asarray(gt, dtype=DTYPE)
-    b_, k_, t_f, _ = outputs.trajectories.shape
-    if gt.shape != (b_, t_f, 2):
-        raise ValueError(f"stage2_loss: gt must be (B={b_}, t_f={t_f}, 2), got {gt.shape}")
-    nn.check_finite("stage2_loss gt", gt)
-    fde = np.linalg.norm(outputs.trajectories[:, :, -1] - gt[:, None, -1], axis=-1)     # B, K
-    winner = np.argmin(fde, axis=1)
-    rows = np.arange(b_)
-    l_p, c_p = nn.huber_distance_forward(outputs.modes[rows, winner], gt)              # B
-    l_t, c_t = nn.huber_distance_forward(outputs.trajectories[rows, winner], gt)
-    l_g, c_g = nn.huber_distance_forward(outputs.trajectories[rows, winner][:, -1:], gt[:, -1:])
-    dmodes = np.zeros_like(outputs.modes)
-    dtraj = np.zeros_like(outputs.trajectories)
-    ones = np.full(b_, 1.0 / b_)
-    dmodes[rows, winner] = nn.huber_distance_backward(ones, c_p)
-    dtraj[rows, winner] = c.alpha * nn.huber_distance_backward(ones, c_t)
-    dtraj[rows, winner, -1:] += c.beta * nn.huber_distance_backward(ones, c_g)
-    d_outputs = {"modes": dmodes, "trajectories": dtraj}
-    l_cls = 0.0
-    if c.refine:
-        hinge, c_h = nn.hinge_forward(outputs.p_cls, winner, margin=c.margin)
-        l_cls = float(hinge.mean())
-        d_outputs["p_cls"] = c.gamma * nn.hinge_backward(ones, c_h)
-    parts = {"proposal": float(l_p.mean()), "trajectory": float(l_t.mean()), "goal": float(l_g.mean()),
-             "cls": l_cls}
-    loss = parts["proposal"] + c.alpha * parts["trajectory"] + c.beta * parts["goal"] + c.gamma * l_cls
-    parts.update(total=loss, winner=winner)
-    return loss, parts, d_outputs
-
-
 def stage2_loss(params, inputs: Stage2Inputs, gt, config: Stage2Config, rng=None, assignments=None):
-    """Forward + Sec. 3.6 loss + backward -> (loss, parts, grads); grads has exactly the keys of params."""
+    """Forward + Eq. (12) loss (``decoder.loss``) + backward -> (loss, parts, grads); grads has exactly
+    the keys of params."""
     outputs, cache = stage2_forward(params, inputs, config, rng, assignments)
     loss, parts, d_outputs = stage2_loss_from_outputs(outputs, gt, config)
     grads, _ = stage2_backward(d_outputs, cache)
