@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from goirl_ref import model, nn
+from goirl_ref import baselines, model, nn
 from goirl_ref.baselines import NearestNeighbour, constant_velocity, constant_velocity_multimodal
 from goirl_ref.encoder.stage1 import collate, stage1_loss, stage1_validation
 from goirl_ref.metrics import forecasting_metrics, metric_table, summarize
@@ -224,14 +224,14 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
 
 def train_bc(scenes, val_scenes, config, run_dir, settings: RunSettings, progress=True) -> dict:
     run_dir = Path(run_dir) / "bc"
-    params = model.init_bc(np.random.default_rng([settings.seed, 3]), config)
+    params = baselines.init_bc(np.random.default_rng([settings.seed, 3]), config)
     val_scenes = val_scenes[:settings.n_val]
     val_gt, _ = model.focal_future(val_scenes, config.stage2.t_f)
     counter = {"step": len(log_steps(run_dir))}
 
     def loss_and_grads(p, idx):
         counter["step"] += 1
-        loss, _, grads = model.bc_loss_and_grads(p, [scenes[i] for i in idx], config)
+        loss, _, grads = baselines.bc_loss_and_grads(p, [scenes[i] for i in idx], config)
         return loss, grads
 
     def validate(p):
@@ -247,7 +247,7 @@ def train_bc(scenes, val_scenes, config, run_dir, settings: RunSettings, progres
 
 
 def bc_predict_all(params, scenes, config, batch_size=8):
-    out = [model.bc_predict(params, scenes[i:i + batch_size], config) for i in range(0, len(scenes), batch_size)]
+    out = [baselines.bc_predict(params, scenes[i:i + batch_size], config) for i in range(0, len(scenes), batch_size)]
     return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
 
 

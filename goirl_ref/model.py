@@ -10,10 +10,8 @@ Training has two stages (Sec. 3.6): ``stage1_loss`` (``encoder.stage1``) trains 
 reward head with the MaxEnt objective; ``stage2_loss_and_grads`` below freezes them (no gradient
 leaves the decoder) and trains the decoder with ``L_P + L_T + L_G + 3 L_cls``.
 
-``BehaviourCloning`` is the paper's BC counterpart: the *same* stage-1 encoder with a LaneGCN-style
-regression head (K trajectories + scores, WTA Huber + hinge), trained end to end with the same
-manual backprop. It sees the drivable area through the encoder (DA nodes fused into lanes and
-agents) but has no planning step, which is what the barricade experiment probes.
+The behaviour-cloning counterpart (the same stage-1 encoder with a regression head) lives in
+``goirl_ref.baselines``.
 
 This is the only module that knows every stage.
 """
@@ -24,7 +22,6 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from goirl_ref import nn
 from goirl_ref.decoder.stage2 import (Stage2Config, Stage2Inputs, init_stage2, stage2_backward, stage2_forward,
                                       stage2_loss_from_outputs)
 from goirl_ref.encoder.stage1 import (PAPER, SMALL, Stage1Config, collate, init_stage1, stage1_backward,
@@ -177,69 +174,3 @@ def init_goirl(rng, config: GoIRLConfig):
     s1 = config.stage1
     params2 = init_stage2(rng, config.stage2, s1.feature, s1.reward_channels, s1.da_feature)
     return params1, params2
-
-
-# ------------------------------------------------------------------------------- behaviour cloning
-
-def init_bc(rng, config: GoIRLConfig) -> dict:
-    """BC parameters: ``encoder.*`` (a stage-1 encoder) and ``head.*`` (LaneGCN-style regression head:
-    a residual block, a linear layer to K * t_f * 2 coordinates and a linear layer to K scores)."""
-    s1, s2 = config.stage1, config.stage2
-    params = {f"encoder.{k}": v for k, v in init_stage1(rng, s1).items()}
-    parts = {"block": nn.init_residual_block(rng, s1.feature, config.bc_hidden),
-             "reg": nn.init_linear(rng, config.bc_hidden, s2.n_modes * s2.t_f * 2),
-             "cls": nn.init_linear(rng, config.bc_hidden, s2.n_modes)}
-    params.update({f"head.{name}.{k}": v for name, sub in parts.items() for k, v in sub.items()})
-    return params
-
-
-def bc_forward(params: dict, scenes, config: GoIRLConfig):
-    """BC forward: (trajectories (B, K, t_f, 2) in metres, p_cls (B, K)), cache.
-
-    ``h = LinearRes(C_A[target])``; ``Y = reshape(W_reg h + b_reg)``; ``P_cls = softmax(W_cls h + b_cls)``."""
-    s2 = config.stage2
-    batch = collate(scenes)
-    outputs1, c_enc = stage1_forward(nn.subparams(params, "encoder"), batch, config.stage1)
-    h, c_block = nn.residual_block_forward(outputs1["target_feature"], nn.subparams(params, "head.block"))
-    flat, c_reg = nn.linear_forward(h, nn.subparams(params, "head.reg"))
-    logits, c_cls = nn.linear_forward(h, nn.subparams(params, "head.cls"))
-    p_cls, c_soft = nn.softmax_forward(logits)
-    trajectories = flat.reshape(len(scenes), s2.n_modes, s2.t_f, 2)
-    return (trajectories, p_cls), (c_enc, c_block, c_reg, c_cls, c_soft)
-
-
-def bc_loss_and_grads(params: dict, scenes, config: GoIRLConfig):
-    """WTA loss ``L_T + L_G + 3 L_cls`` (the GoIRL stage-2 loss without the proposal term) and its
-    gradient for every BC parameter (head and encoder)."""
-    s2 = config.stage2
-    (traj, p_cls), (c_enc, c_block, c_reg, c_cls, c_soft) = bc_forward(params, scenes, config)
-    gt, ok = focal_future(scenes, s2.t_f)
-    if not np.all(ok):
-        raise ValueError("bc_loss_and_grads: every training scene needs a fully observed focal future")
-    b_ = len(scenes)
-    rows = np.arange(b_)
-    winner = np.argmin(np.linalg.norm(traj[:, :, -1] - gt[:, None, -1], axis=-1), axis=1)
-    l_t, c_t = nn.huber_distance_forward(traj[rows, winner], gt)
-    l_g, c_g = nn.huber_distance_forward(traj[rows, winner][:, -1:], gt[:, -1:])
-    hinge, c_h = nn.hinge_forward(p_cls, winner, margin=s2.margin)
-    ones = np.full(b_, 1.0 / b_)
-    dtraj = np.zeros_like(traj)
-    dtraj[rows, winner] = s2.alpha * nn.huber_distance_backward(ones, c_t)
-    dtraj[rows, winner, -1:] += s2.beta * nn.huber_distance_backward(ones, c_g)
-    dlogits = nn.softmax_backward(s2.gamma * nn.hinge_backward(ones, c_h), c_soft)
-    grads = {}
-    dh_reg, g = nn.linear_backward(dtraj.reshape(b_, -1), c_reg)
-    nn.accumulate(grads, g, "head.reg")
-    dh_cls, g = nn.linear_backward(dlogits, c_cls)
-    nn.accumulate(grads, g, "head.cls")
-    dfeat, g = nn.residual_block_backward(dh_reg + dh_cls, c_block)
-    nn.accumulate(grads, g, "head.block")
-    nn.accumulate(grads, stage1_backward({"target_feature": dfeat}, c_enc), "encoder")
-    loss = float(l_t.mean() * s2.alpha + l_g.mean() * s2.beta + s2.gamma * hinge.mean())
-    parts = {"trajectory": float(l_t.mean()), "goal": float(l_g.mean()), "cls": float(hinge.mean()), "total": loss}
-    return loss, parts, grads
-
-
-def bc_predict(params: dict, scenes, config: GoIRLConfig):
-    (traj, p_cls), _ = bc_forward(params, scenes, config)
-    return traj, p_cls

@@ -34,7 +34,7 @@
 # drivable-area graph, fusion; each model trains its own copy). GoIRL adds the feature adaptor, the
 # reward head, value iteration, plan sampling and the hierarchical decoder (Sec. 3.3-3.5); the BC
 # baseline adds a LaneGCN-style regression head on the target agent's feature
-# (`goirl_ref.model.bc_forward`). Both get the barricade as input, since preprocessing drops the DA
+# (`goirl_ref.baselines.bc_forward`). Both get the barricade as input, since preprocessing drops the DA
 # nodes inside it; only GoIRL plans on it.
 #
 # This notebook
