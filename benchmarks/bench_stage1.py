@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from goirl_ref.encoder import SMALL, collate, count_parameters, init_stage1, stage1_loss
+from goirl_ref.encoder import SMALL, collate, count_parameters, init_stage1
+from goirl_ref.model import stage1_loss
 from goirl_ref.encoder.fusion import build_fusion_graph
 from goirl_ref.scene.preprocess import PreprocessConfig, preprocess
 from goirl_ref.scene.synthetic import make_scenarios

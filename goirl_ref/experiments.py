@@ -23,7 +23,6 @@ import numpy as np
 
 from goirl_ref import baselines, model, nn
 from goirl_ref.baselines import NearestNeighbour, constant_velocity, constant_velocity_multimodal
-from goirl_ref.encoder.stage1 import collate, stage1_loss, stage1_validation
 from goirl_ref.metrics import forecasting_metrics, metric_table, summarize
 from goirl_ref.scene.barricade import arm_barricade, mass_entering
 from goirl_ref.scene.preprocess import preprocess
@@ -157,16 +156,16 @@ def _optimizer(params, settings):
 def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, progress=True) -> dict:
     run_dir = Path(run_dir) / "stage1"
     params = model.init_goirl(np.random.default_rng([settings.seed, 1]), config)[0]
-    val_batches = [collate(val_scenes[i:i + 8]) for i in range(0, min(len(val_scenes), settings.n_val), 8)]
+    val_batches = [model.collate(val_scenes[i:i + 8]) for i in range(0, min(len(val_scenes), settings.n_val), 8)]
     counter = {"step": len(log_steps(run_dir))}
 
     def loss_and_grads(p, idx):
         counter["step"] += 1
-        loss, grads, _ = stage1_loss(p, collate([scenes[i] for i in idx]), config.stage1)
+        loss, grads, _ = model.stage1_loss(p, model.collate([scenes[i] for i in idx]), config.stage1)
         return loss, grads
 
     def validate(p):
-        report = stage1_validation(p, val_batches, config.stage1)
+        report = model.stage1_validation(p, val_batches, config.stage1)
         return {**report, **_keep_best(run_dir, p, report["nll"], counter["step"])}
 
     train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed),

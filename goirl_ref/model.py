@@ -6,8 +6,8 @@
       --irl.sample_plans-->  L plans from the agent's coarse cell             (the paper's "MCMC")
       --decoder.stage2_forward-->  K trajectories Y, probabilities P         (Sec. 3.5)
 
-Training has two stages (Sec. 3.6): ``stage1_loss`` (``encoder.stage1``) trains the encoders and the
-reward head with the MaxEnt objective; ``stage2_loss_and_grads`` below freezes them (no gradient
+Training has two stages (Sec. 3.6): ``stage1_loss`` trains the encoders and the reward head with the
+MaxEnt objective (``stage1_validation`` scores it); ``stage2_loss_and_grads`` freezes them (no gradient
 leaves the decoder) and trains the decoder with ``L_P + L_T + L_G + 3 L_cls``.
 
 The behaviour-cloning counterpart (the same stage-1 encoder with a regression head) lives in
@@ -24,9 +24,10 @@ import numpy as np
 
 from goirl_ref.decoder.stage2 import (Stage2Config, Stage2Inputs, init_stage2, stage2_backward, stage2_forward,
                                       stage2_loss_from_outputs)
-from goirl_ref.encoder.stage1 import (PAPER, SMALL, Stage1Config, collate, init_stage1, stage1_backward,
-                                      stage1_forward)
-from goirl_ref.irl import sample_plans, soft_value_iteration
+from goirl_ref.encoder.stage1 import (PAPER, SMALL, Stage1Batch, Stage1Config, collate, init_stage1,
+                                      stage1_backward, stage1_forward)
+from goirl_ref.irl import expected_svf, maxent_nll, plan_log_prob, sample_plans, soft_value_iteration
+from goirl_ref.nn import check_finite
 from goirl_ref.scene.preprocess import PreprocessConfig
 
 # The decoder at a size that trains in minutes on 2 cores (DESIGN: documented small default); the
@@ -98,6 +99,52 @@ def focal_future(scenes, t_f: int):
     if fut.shape[1] != t_f:
         raise ValueError(f"focal_future: scenes hold {fut.shape[1]} future steps, the decoder needs t_f={t_f}")
     return fut, ok
+
+
+# ---------------------------------------------------------------------------------------- stage 1
+
+def stage1_loss(params, batch: Stage1Batch, config: Stage1Config = SMALL):
+    """Mean MaxEnt NLL over the batch, its gradient for every parameter, and the forward outputs.
+
+    ``loss = (1/B) sum_b nll_b``; ``maxent_nll`` gives ``d nll_b / dR_b = E[mu_b] - mu_D,b`` (Eq. 3) and
+    the same for ``R_goal``; divided by B they enter ``stage1_backward``.
+
+    Returns: (loss float, grads dict with the keys of params, outputs dict).
+    """
+    outputs, cache = stage1_forward(params, batch, config)
+    nll, d_reward, d_goal = maxent_nll(outputs["reward"], outputs["goal_reward"], batch.demo_cells,
+                                       batch.demo_lengths, config.n_iters, config.horizon,
+                                       time_dependent=config.time_dependent)
+    B = batch.n_scenes
+    grads = stage1_backward({"reward": d_reward / B, "goal_reward": d_goal / B}, cache)
+    loss = float(np.mean(nll))
+    check_finite("stage 1 loss", np.asarray(loss))
+    return loss, grads, outputs
+
+
+def stage1_validation(params, batches, config: Stage1Config = SMALL) -> dict:
+    """Mean NLL and goal accuracy over mini-batches (forward only).
+
+    ``goal_mass_within_1``: the share of ``goal_svf`` (the plan-end distribution) within one coarse
+    cell (Chebyshev distance <= 1, a 3 x 3 block) of the demonstration's final cell, averaged over
+    scenes. Returns {"nll", "goal_mass_within_1", "n_scenes"}.
+    """
+    nll_all, mass_all = [], []
+    for batch in batches:                                      # mini-batches, not scenes
+        outputs, _ = stage1_forward(params, batch, config)
+        vi = soft_value_iteration(outputs["reward"], outputs["goal_reward"], config.n_iters,
+                                  time_dependent=config.time_dependent)
+        nll_all.append(-plan_log_prob(vi, batch.demo_cells, batch.demo_lengths, config.horizon))
+        _, goal_svf = expected_svf(vi.policy, batch.demo_cells[:, 0], config.horizon)
+        end = batch.demo_cells[np.arange(batch.n_scenes), batch.demo_lengths - 1]        # B, 2
+        rows = np.arange(goal_svf.shape[1])[None, :, None]
+        cols = np.arange(goal_svf.shape[2])[None, None, :]
+        near = (np.abs(rows - end[:, 0, None, None]) <= 1) & (np.abs(cols - end[:, 1, None, None]) <= 1)
+        mass_all.append((goal_svf * near).sum(axis=(1, 2)))
+    if not nll_all:
+        raise ValueError("stage1_validation: got no batches")
+    nll, mass = np.concatenate(nll_all), np.concatenate(mass_all)
+    return {"nll": float(nll.mean()), "goal_mass_within_1": float(mass.mean()), "n_scenes": int(nll.size)}
 
 
 # ------------------------------------------------------------------------------------------ GoIRL

@@ -4,9 +4,9 @@ import pytest
 
 import twin_stage1 as twin
 from goirl_ref.encoder import (
-    Stage1Config, SMALL, PAPER, init_stage1, collate, stage1_forward, stage1_backward, stage1_loss,
-    stage1_validation, count_parameters,
+    Stage1Config, SMALL, PAPER, init_stage1, collate, stage1_forward, stage1_backward, count_parameters,
 )
+from goirl_ref.model import stage1_loss, stage1_validation
 from goirl_ref.irl import expected_svf, maxent_nll, soft_value_iteration
 from goirl_ref.nn import AdamW
 from gradcheck import assert_close

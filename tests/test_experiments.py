@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from goirl_ref import commands, experiments as ex, nn
+from goirl_ref import commands, experiments as ex, model, nn
 from goirl_ref.model import GoIRLConfig
 from goirl_ref.scene.dataset import generate_dataset
 from goirl_ref.scene.preprocess import PreprocessConfig
@@ -74,7 +74,7 @@ def test_stage1_training_resumes_after_a_crash_exactly(tiny_data, tmp_path, monk
     settings = ex.RunSettings(stage1_steps=3, batch_size=2, validate_every=0, checkpoint_every=1, n_val=2)
     ex.train_stage1(scenes, val, config, tmp_path / "straight", settings, progress=False)
 
-    real = ex.stage1_loss
+    real = model.stage1_loss
     calls = {"n": 0}
 
     def crash_on_second(*a, **k):
@@ -83,10 +83,10 @@ def test_stage1_training_resumes_after_a_crash_exactly(tiny_data, tmp_path, monk
             raise RuntimeError("simulated crash")
         return real(*a, **k)
 
-    monkeypatch.setattr(ex, "stage1_loss", crash_on_second)
+    monkeypatch.setattr(model, "stage1_loss", crash_on_second)
     with pytest.raises(RuntimeError, match="simulated crash"):
         ex.train_stage1(scenes, val, config, tmp_path / "crashed", settings, progress=False)
-    monkeypatch.setattr(ex, "stage1_loss", real)
+    monkeypatch.setattr(model, "stage1_loss", real)
     saved = nn.load_npz(tmp_path / "crashed" / "stage1" / "checkpoint.npz")
     assert int(saved["step"]) == 1                                  # nothing checkpointed was lost
     ex.train_stage1(scenes, val, config, tmp_path / "crashed", settings, progress=False)

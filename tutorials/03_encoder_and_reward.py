@@ -45,10 +45,9 @@ from matplotlib.path import Path as PolygonPath
 from threadpoolctl import threadpool_limits
 
 from goirl_ref import nn, viz
-from goirl_ref.encoder.stage1 import collate, count_parameters, init_stage1, stage1_forward, stage1_loss, \
-    stage1_validation
+from goirl_ref.encoder.stage1 import collate, count_parameters, init_stage1, stage1_forward
 from goirl_ref.irl import expected_svf, sample_plans, soft_value_iteration
-from goirl_ref.model import GoIRLConfig
+from goirl_ref.model import GoIRLConfig, stage1_loss, stage1_validation
 from goirl_ref.scene import synthetic
 from goirl_ref.scene.barricade import arm_barricade
 from goirl_ref.scene.preprocess import preprocess

@@ -52,9 +52,10 @@ from goirl_ref import decoder, model, nn, viz
 from goirl_ref.decoder.bezier import bernstein_basis, bezier_times
 from goirl_ref.decoder.loss import stage2_loss_from_outputs
 from goirl_ref.decoder.stage2 import stage2_forward
-from goirl_ref.encoder.stage1 import collate, stage1_loss
+from goirl_ref.encoder.stage1 import collate
 from goirl_ref.experiments import _rows, prepare, stage1_cache
 from goirl_ref.metrics import forecasting_metrics, summarize
+from goirl_ref.model import stage1_loss
 from goirl_ref.scene import synthetic
 from goirl_ref.train import epoch_order
 
@@ -77,7 +78,7 @@ t_start = time.perf_counter()
 # (stage 1 ~0.12 M parameters, the decoder with GRU width 32).
 #
 # **Stage 1** (Sec. 3.6, first phase): AdamW on the MaxEnt NLL of the demonstrations
-# (`encoder.stage1.stage1_loss`). **Stage 2**: the stage-1 outputs are computed once and frozen
+# (`model.stage1_loss`). **Stage 2**: the stage-1 outputs are computed once and frozen
 # (`experiments.stage1_cache`); every step samples $L = 32$ plans per scene from the policy and runs
 # `model.stage2_loss_and_grads` (forward, the loss of Eq. 12 and the hand-written backward).
 

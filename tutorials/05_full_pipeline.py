@@ -21,7 +21,7 @@
 # |---|---|---|
 # | 1. scenes: context $\mathcal{C} = \{\mathcal{X}, \mathcal{O}, \mathcal{M}\}$ and future $\mathcal{Y}$ | Sec. 3.1 | `scene.synthetic.make_scenarios` |
 # | 2. agent-centric frame, lane graph, drivable-area lattice, grids | Sec. 3.3, Sec. 4.1, App. A.1 | `scene.preprocess.preprocess`, `experiments.prepare` |
-# | 3. stage 1: encoder + feature adaptor + reward head, trained by MaxEnt IRL | Sec. 3.3, 3.4, 3.6 | `encoder.stage1.stage1_loss`, `experiments.train_stage1` |
+# | 3. stage 1: encoder + feature adaptor + reward head, trained by MaxEnt IRL | Sec. 3.3, 3.4, 3.6 | `model.stage1_loss`, `experiments.train_stage1` |
 # | 4. the MaxEnt policy and $L$ sampled plans | Sec. 3.4 (Alg. 1), Sec. 3.5 | `model.stage1_outputs`, `model.sample_from_policy` |
 # | 5. stage 2: the hierarchical decoder on the frozen stage 1 | Sec. 3.5, 3.6 | `experiments.train_stage2` |
 # | 6. $K$ predictions with probabilities | Sec. 3.5 | `model.predict_from_stage1`, `viz.plot_predictions` |
@@ -55,9 +55,10 @@ warnings.filterwarnings("ignore", message="IProgress not found")   # tqdm withou
 from goirl_ref import experiments as ex
 from goirl_ref import model, viz
 from goirl_ref.baselines import constant_velocity, constant_velocity_multimodal
-from goirl_ref.encoder.stage1 import collate, stage1_loss, stage1_validation
+from goirl_ref.encoder.stage1 import collate
 from goirl_ref.irl import END, MOVES, demo_visitation, expected_svf, maxent_nll, soft_value_iteration
 from goirl_ref.metrics import forecasting_metrics, metric_table, summarize
+from goirl_ref.model import stage1_loss, stage1_validation
 from goirl_ref.scene import synthetic
 from goirl_ref.scene.preprocess import preprocess
 

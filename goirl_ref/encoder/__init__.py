@@ -8,9 +8,10 @@ Data flow (each module one paper idea, each a pure ``*_forward`` / ``*_backward`
     fusion.py    A2L, L2L, D2L, L2D, D2D, L2A, A2A graph attention (Fig. 6)
     adaptor.py   nearest DA node per fine cell, zeros beyond 1 m           -> C_fine (B, F_d, H, W)
     reward.py    strided CNN -> C_coarse; 1x1 conv + logsigmoid            -> R, R_goal (B, h, w)
-    stage1.py    config, parameter init, collate, whole forward / backward, MaxEnt loss, validation
+    stage1.py    config, parameter init, collate, whole forward / backward
+                 (the MaxEnt loss and validation: ``goirl_ref.model``)
 """
 from .stage1 import (  # noqa: F401
     Stage1Config, SMALL, PAPER, Stage1Batch, init_stage1, collate, stage1_forward, stage1_backward,
-    stage1_loss, stage1_validation, count_parameters,
+    count_parameters,
 )

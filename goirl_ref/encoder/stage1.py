@@ -3,9 +3,11 @@
     C_A = AgentNet(A),  C_L = LaneConv(u),  C_D = PointDA(V_d)          encoders (App. A.1)
     (C_A, C_L, C_D) <- A2L, L2L, D2L, L2D, D2D, L2A, A2A                  fusion (Fig. 6)
     C_fine = adaptor(C_D);  (C_coarse, R, R_goal) = head(C_fine)          Sec. 3.3
-    loss = mean_b nll_b(R, R_goal; demo_b),   dR = (E[mu] - mu_D) / B     Eq. (2)-(3), irl.maxent_nll
+    loss = mean_b nll_b(R, R_goal; demo_b),   dR = (E[mu] - mu_D) / B     Eq. (2)-(3), model.stage1_loss
 
-The backward pass feeds the MaxEnt gradient ``(d_reward, d_goal) = (E[mu] - mu_D, E[mu_goal] -
+This module holds the config, parameter init, ``collate`` and the forward / backward pass; the MaxEnt
+loss and the validation numbers that drive it are wired in ``goirl_ref.model`` (``stage1_loss``,
+``stage1_validation``), next to the stage-2 step. The backward pass feeds the MaxEnt gradient ``(d_reward, d_goal) = (E[mu] - mu_D, E[mu_goal] -
 mu_D_goal)`` into the reward head and runs every layer's backward in reverse. With
 ``time_dependent=True`` (the default here) the policy is the exact finite-horizon one and this is the
 exact gradient of the NLL, so it equals autograd through unrolled value iteration (tests); with
@@ -27,7 +29,6 @@ import numpy as np
 from scipy import sparse
 
 from goirl_ref.nn import DTYPE, subparams, accumulate, check_finite
-from goirl_ref.irl import maxent_nll, soft_value_iteration, expected_svf, plan_log_prob
 from goirl_ref.encoder.agent import init_agent_encoder, agent_encoder_forward, agent_encoder_backward
 from goirl_ref.encoder.lane import init_lane_encoder, lane_encoder_forward, lane_encoder_backward, lane_relations
 from goirl_ref.encoder.drivable import init_da_encoder, da_encoder_forward, da_encoder_backward, check_edges
@@ -298,48 +299,3 @@ def stage1_backward(d_outputs, cache: Stage1Cache) -> dict:
     if extra:
         raise ValueError(f"stage1_backward: gradients for unknown parameters {sorted(extra)[:5]}")
     return grads
-
-
-def stage1_loss(params, batch: Stage1Batch, config: Stage1Config = SMALL):
-    """Mean MaxEnt NLL over the batch, its gradient for every parameter, and the forward outputs.
-
-    ``loss = (1/B) sum_b nll_b``; ``maxent_nll`` gives ``d nll_b / dR_b = E[mu_b] - mu_D,b`` (Eq. 3) and
-    the same for ``R_goal``; divided by B they enter ``stage1_backward``.
-
-    Returns: (loss float, grads dict with the keys of params, outputs dict).
-    """
-    outputs, cache = stage1_forward(params, batch, config)
-    nll, d_reward, d_goal = maxent_nll(outputs["reward"], outputs["goal_reward"], batch.demo_cells,
-                                       batch.demo_lengths, config.n_iters, config.horizon,
-                                       time_dependent=config.time_dependent)
-    B = batch.n_scenes
-    grads = stage1_backward({"reward": d_reward / B, "goal_reward": d_goal / B}, cache)
-    loss = float(np.mean(nll))
-    check_finite("stage 1 loss", np.asarray(loss))
-    return loss, grads, outputs
-
-
-def stage1_validation(params, batches, config: Stage1Config = SMALL) -> dict:
-    """Mean NLL and goal accuracy over mini-batches (forward only).
-
-    ``goal_mass_within_1``: the share of ``goal_svf`` (the plan-end distribution) within one coarse
-    cell (Chebyshev distance <= 1, a 3 x 3 block) of the demonstration's final cell, averaged over
-    scenes. Returns {"nll", "goal_mass_within_1", "n_scenes"}.
-    """
-    nll_all, mass_all = [], []
-    for batch in batches:                                      # mini-batches, not scenes
-        outputs, _ = stage1_forward(params, batch, config)
-        vi = soft_value_iteration(outputs["reward"], outputs["goal_reward"], config.n_iters,
-                                  time_dependent=config.time_dependent)
-        nll_all.append(-plan_log_prob(vi, batch.demo_cells, batch.demo_lengths, config.horizon))
-        _, goal_svf = expected_svf(vi.policy, batch.demo_cells[:, 0], config.horizon)
-        end = batch.demo_cells[np.arange(batch.n_scenes), batch.demo_lengths - 1]        # B, 2
-        rows = np.arange(goal_svf.shape[1])[None, :, None]
-        cols = np.arange(goal_svf.shape[2])[None, None, :]
-        near = (np.abs(rows - end[:, 0, None, None]) <= 1) & (np.abs(cols - end[:, 1, None, None]) <= 1)
-        mass_all.append((goal_svf * near).sum(axis=(1, 2)))
-    if not nll_all:
-        raise ValueError("stage1_validation: got no batches")
-    nll, mass = np.concatenate(nll_all), np.concatenate(mass_all)
-    return {"nll": float(nll.mean()), "goal_mass_within_1": float(mass.mean()), "n_scenes": int(nll.size)}
-
