@@ -33,12 +33,12 @@ def main():
     args = parser.parse_args()
     run = Path(args.run)
     config = _config_for(run)
-    train, _, _ = ex.prepare(ex.load_split(args.data, "train", limit=args.n_train), config)
-    val, _, _ = ex.prepare(ex.load_split(args.data, "val", limit=args.n_val), config)
+    train, _, _ = ex.prepare(ex.load_split_scenarios(args.data, "train", limit=args.n_train), config)
+    val, _, _ = ex.prepare(ex.load_split_scenarios(args.data, "val", limit=args.n_val), config)
     params1 = ex.load_best(run / "stage1")
     rows = {}
     with threadpool_limits(1):
-        cache, val_cache = ex.stage1_cache(params1, train, config), ex.stage1_cache(params1, val, config)
+        cache, val_cache = ex.Stage1Memo(params1, train, config).fill(), ex.Stage1Memo(params1, val, config)
         gt, _ = model.focal_future(train, config.stage2.t_f)
         val_gt, _ = model.focal_future(val, config.stage2.t_f)
         grids = ex._grids(train)
@@ -49,7 +49,7 @@ def main():
             t0 = time.perf_counter()
             for step in range(args.steps):
                 idx = ex.epoch_order(len(train), step, 4, 2)
-                _, _, grads = model.stage2_loss_and_grads(params, ex._rows(cache, idx), gt[idx], grids, cfg,
+                _, _, grads = model.stage2_loss_and_grads(params, cache.rows(idx), gt[idx], grids, cfg,
                                                           np.random.default_rng([0, 20, step]))
                 opt.step(grads)
             per_step = (time.perf_counter() - t0) / args.steps

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from threadpoolctl import threadpool_limits
 
-from goirl_ref import experiments as ex
+from goirl_ref import experiments as ex, viz
 from goirl_ref.model import GoIRLConfig
 
 DEMO_SETTINGS = ex.RunSettings(stage1_steps=40, stage2_steps=60, bc_steps=40, batch_size=4, validate_every=20,
@@ -36,7 +36,7 @@ def _splits(args, config, names=("train", "val", "test"), limits=None):
     out = {}
     for split in names:
         limit = None if limits is None else limits.get(split)
-        scenarios = ex.load_split(getattr(args, "data", None), split, getattr(args, "av2_dir", None), limit=limit)
+        scenarios = ex.load_split_scenarios(getattr(args, "data", None), split, getattr(args, "av2_dir", None), limit=limit)
         scenes, kept, skipped = ex.prepare(scenarios, config)
         if not scenes:
             raise ValueError(f"split {split}: no usable scene (skipped: {skipped})")
@@ -83,7 +83,7 @@ def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True):
     meta = {"command": command, "n_train": len(train), "n_test": len(test), "seed": settings.seed,
             "seconds": round(time.time() - t0, 1), "n_plans_eval": config.stage2.n_plans_eval}
     result = ex.write_results(out_dir, rows, barricade, meta)
-    figures = ex.write_figures(out_dir, test, preds, examples)
+    figures = viz.write_figures(out_dir, test, preds, examples)
     print((Path(out_dir) / "results.md").read_text())
     print("figures:", ", ".join(str(f) for f in figures))
     return result
@@ -111,8 +111,8 @@ def run_main(args) -> int:
     print(f"preprocessed {sum(len(v[0]) for v in data.values())} scenes in {time.time() - t0:.0f} s")
     with threadpool_limits(1):
         params1 = ex.train_stage1(train, val, config, run_dir, settings)
-        cache = ex.Stage1Memo(params1, train, config)     # shared by every ablation
-        val_cache = ex.stage1_cache(params1, val[:settings.n_val], config)
+        cache = ex.Stage1Memo(params1, train, config, settings.batch_size)     # shared by every ablation
+        val_cache = ex.Stage1Memo(params1, val[:settings.n_val], config)
         for ablation in settings.ablations:
             ex.train_stage2(params1, train, val, config, run_dir, settings, ablation, cache, val_cache)
         del cache

@@ -54,9 +54,10 @@ class RunSettings:
 
 # ------------------------------------------------------------------------------------------- data
 
-def load_split(data_dir=None, split="train", av2_dir=None, limit=None) -> list:
-    """Scenarios of one split: ``<data_dir>/<split>/*.npz`` (generated) or ``<av2_dir>/<split>/*/``
-    (real Argoverse 2 scenario folders). Raises ValueError when the folder is missing or empty."""
+def load_split_scenarios(data_dir=None, split="train", av2_dir=None, limit=None) -> list:
+    """The raw ``Scenario``s of one split, from ``--data`` or ``--av2-dir`` (``prepare`` preprocesses
+    them): ``<data_dir>/<split>/*.npz`` (generated) or ``<av2_dir>/<split>/*/`` (real Argoverse 2
+    scenario folders). Raises ValueError when the folder is missing or empty."""
     if av2_dir is not None:
         from goirl_ref.scene.av2 import load_scenario
         folder = Path(av2_dir) / split
@@ -67,7 +68,7 @@ def load_split(data_dir=None, split="train", av2_dir=None, limit=None) -> list:
         items = sorted(folder.glob("*.npz")) if folder.is_dir() else []
         reader = load_scenario_npz
     if not items:
-        raise ValueError(f"load_split: no scenarios in {folder} (generate them with `python -m goirl_ref "
+        raise ValueError(f"load_split_scenarios: no scenarios in {folder} (generate them with `python -m goirl_ref "
                          f"generate --out {data_dir}` or pass --av2-dir)")
     return [reader(p) for p in items[:limit]]
 
@@ -96,35 +97,50 @@ def _grids(scenes):
     return scenes[0].coarse_grid, scenes[0].fine_grid
 
 
-def stage1_cache(params1, scenes, config, batch_size=8, progress=False) -> dict:
-    """Frozen stage-1 outputs for every scene, stacked: {key: (N, ...)} (``model.stage1_outputs``)."""
-    parts = []
-    for i in tqdm(range(0, len(scenes), batch_size), desc="stage-1 outputs", disable=not progress):
-        parts.append(model.stage1_outputs(params1, scenes[i:i + batch_size], config))
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
-def _rows(cache: dict, idx) -> dict:
-    return {k: v[idx] for k, v in cache.items()}
-
-
 class Stage1Memo:
-    """Stage-1 outputs computed on first use and kept: ``rows(idx)`` -> the dict ``_rows`` gives.
+    """The frozen stage-1 outputs (``model.stage1_outputs``) of a list of scenes, each scene encoded
+    on first use and kept: the one stage-1 cache of every experiment.
 
-    Stage 1 is frozen during stage 2, and every ablation visits the scenes in the same order, so
-    a long split is only encoded for the scenes the steps actually draw (each at most once)."""
+    ``rows(idx)`` (int, list, array or slice) -> a dict of arrays stacked over ``idx``, the form
+    ``model.stage2_loss_and_grads`` and ``model.predict_from_stage1`` read; ``all()`` -> the same for
+    every scene; ``fill(progress)`` encodes every scene up front. Scenes not yet encoded are encoded
+    in the order asked for, ``batch_size`` per stage-1 pass (a scene's numbers depend on its batch in
+    the last bits, so a run asks in a fixed order). Stage 1 is frozen during stage 2, and every
+    ablation visits the scenes in the same order, so a long split is only encoded for the scenes the
+    steps actually draw (each at most once)."""
 
-    def __init__(self, params1, scenes, config):
-        self.params1, self.scenes, self.config, self.done = params1, scenes, config, {}
+    def __init__(self, params1, scenes, config, batch_size: int = 8):
+        if batch_size < 1:
+            raise ValueError(f"Stage1Memo: batch_size must be >= 1, got {batch_size}")
+        self.params1, self.scenes, self.config, self.batch_size = params1, scenes, config, int(batch_size)
+        self.done, self._stacked = {}, None
+
+    def __len__(self) -> int:
+        return len(self.scenes)
+
+    def _encode(self, missing, progress=False):
+        for i in tqdm(range(0, len(missing), self.batch_size), desc="stage-1 outputs", disable=not progress):
+            chunk = missing[i:i + self.batch_size]
+            out = model.stage1_outputs(self.params1, [self.scenes[j] for j in chunk], self.config)
+            for j, scene in enumerate(chunk):
+                self.done[scene] = {k: v[j] for k, v in out.items()}
+
+    def fill(self, progress=False) -> "Stage1Memo":
+        """Encode every scene not yet encoded, in scene order; returns self."""
+        self._encode([i for i in range(len(self.scenes)) if i not in self.done], progress)
+        return self
 
     def rows(self, idx) -> dict:
         idx = np.atleast_1d(np.arange(len(self.scenes))[idx])
-        missing = [int(i) for i in dict.fromkeys(idx.tolist()) if int(i) not in self.done]
-        if missing:
-            out = model.stage1_outputs(self.params1, [self.scenes[i] for i in missing], self.config)
-            for j, i in enumerate(missing):
-                self.done[i] = {k: v[j] for k, v in out.items()}
+        self._encode([int(i) for i in dict.fromkeys(idx.tolist()) if int(i) not in self.done])
         return {k: np.stack([self.done[int(i)][k] for i in idx]) for k in self.done[int(idx[0])]}
+
+    def all(self, progress=False) -> dict:
+        """Every scene's outputs stacked ({key: (N, ...)}); kept, and the per-scene rows become views of it."""
+        if self._stacked is None:
+            self._stacked = self.fill(progress).rows(slice(None))
+            self.done = {i: {k: v[i] for k, v in self._stacked.items()} for i in range(len(self.scenes))}
+        return self._stacked
 
 
 # --------------------------------------------------------------------------------------- training
@@ -192,10 +208,10 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
     cfg = config.with_ablation(ablation)
     run_dir = Path(run_dir) / f"stage2_{ablation}"
     params = model.init_goirl(np.random.default_rng([settings.seed, 2]), cfg)[1]
-    cache = Stage1Memo(params1, scenes, cfg) if cache is None else cache
-    rows = cache.rows if isinstance(cache, Stage1Memo) else (lambda idx: _rows(cache, idx))
+    # the training memo encodes each step's new scenes in one pass (batch_size = the step's batch)
+    cache = Stage1Memo(params1, scenes, cfg, settings.batch_size) if cache is None else cache
     val_scenes = val_scenes[:settings.n_val]
-    val_cache = stage1_cache(params1, val_scenes, cfg) if val_cache is None else val_cache
+    val_rows = (Stage1Memo(params1, val_scenes, cfg) if val_cache is None else val_cache).all()
     gt, _ = model.focal_future(scenes, cfg.stage2.t_f)
     val_gt, _ = model.focal_future(val_scenes, cfg.stage2.t_f)
     grids = _grids(scenes)
@@ -204,11 +220,11 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
     def loss_and_grads(p, idx):
         rng = np.random.default_rng([settings.seed, 20, counter["step"]])    # plans depend on the step only
         counter["step"] += 1
-        loss, _, grads = model.stage2_loss_and_grads(p, rows(idx), gt[idx], grids, cfg, rng)
+        loss, _, grads = model.stage2_loss_and_grads(p, cache.rows(idx), gt[idx], grids, cfg, rng)
         return loss, grads
 
     def validate(p):
-        pred, prob, _ = model.predict_from_stage1(p, val_cache, grids, cfg, np.random.default_rng(7),
+        pred, prob, _ = model.predict_from_stage1(p, val_rows, grids, cfg, np.random.default_rng(7),
                                                   n_plans=min(cfg.stage2.n_plans_eval, 200))
         report = _val_metrics(pred, prob, val_gt)
         return {**report, **_keep_best(run_dir, p, report["brier_min_fde6"], counter["step"])}
@@ -250,11 +266,13 @@ def bc_predict_all(params, scenes, config, batch_size=8):
     return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
 
 
-def goirl_predict_all(params2, cache, scenes, config, seed=0, batch_size=8, n_plans=None, progress=False):
+def goirl_predict_all(params2, cache: Stage1Memo, scenes, config, seed=0, batch_size=8, n_plans=None,
+                      progress=False):
+    """GoIRL predictions for every scene, ``batch_size`` scenes per call, from the stage-1 memo of ``scenes``."""
     preds, probs = [], []
     for i in tqdm(range(0, len(scenes), batch_size), desc="GoIRL predict", disable=not progress):
         rng = np.random.default_rng([seed, i])
-        pred, prob, _ = model.predict_from_stage1(params2, _rows(cache, slice(i, i + batch_size)), _grids(scenes),
+        pred, prob, _ = model.predict_from_stage1(params2, cache.rows(slice(i, i + batch_size)), _grids(scenes),
                                                   config, rng, n_plans)
         preds.append(pred)
         probs.append(prob)
@@ -278,7 +296,7 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     hist_valid = np.stack([s.agent_history_valid[0] for s in test_scenes])
     rows, preds = {}, {}
     params1 = load_best(run_dir / "stage1")
-    cache = stage1_cache(params1, test_scenes, config, progress=progress)
+    cache = Stage1Memo(params1, test_scenes, config).fill(progress=progress)
     for ablation in settings.ablations:
         folder = run_dir / f"stage2_{ablation}"
         if not (folder / "best.npz").exists():
@@ -333,7 +351,7 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
         params2 = load_best(run_dir / "stage2_full")
 
         def goirl(scenes):
-            return goirl_predict_all(params2, stage1_cache(params1, scenes, config), scenes, config, seed=settings.seed)
+            return goirl_predict_all(params2, Stage1Memo(params1, scenes, config), scenes, config, seed=settings.seed)
         methods["GoIRL"] = goirl
     if (run_dir / "bc" / "best.npz").exists():
         params_bc = load_best(run_dir / "bc")
@@ -360,56 +378,6 @@ def barricade_table(summary: dict) -> str:
             lines.append(f"| {name} | {r['mass_before']:.3f} | {r['mass_after']:.3f} | {r['relative_drop']:.1%} |")
     return "\n".join(lines) + f"\n\n{summary.get('n_scenes', 0)} test scenes whose ground truth enters a junction arm; " \
         f"the barricade removes {summary.get('da_nodes_removed_mean', 0):.0f} drivable-area nodes on average.\n"
-
-
-def _prediction_panel(ax, scene, pred, prob, gt, title, region=None):
-    """One scene in the agent frame: drivable lattice, an optional hatched barricade, predictions."""
-    from goirl_ref import viz
-    viz.plot_scene_inputs(scene, ax=ax, show_agents=False, show_lanes=False, title="")
-    if region is not None:
-        ax.fill(*region.T, facecolor="none", edgecolor="red", hatch="//", lw=1.5, zorder=4)
-    viz.plot_predictions(pred, prob, ax=ax, history=scene.agent_history[0], ground_truth=gt, annotate=False,
-                         title=title)
-    ax.set_xlim(-30, 50)
-    ax.set_ylim(-40, 40)
-
-
-def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4):
-    """PNG figures: prediction examples per method, and the barricade before/after for GoIRL and BC."""
-    from matplotlib.figure import Figure    # no pyplot: the caller's backend (a notebook's inline one) stays
-
-    fig_dir = Path(out_dir) / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    gt, _ = model.focal_future(test_scenes, preds[next(iter(preds))][0].shape[2])
-    methods = [m for m in preds if "K=1" not in m][:4]
-    fig = Figure(figsize=(3.2 * n_examples, 3.2 * len(methods)))
-    axes = fig.subplots(len(methods), n_examples, squeeze=False)
-    for r, name in enumerate(methods):
-        pred, prob = preds[name]
-        for c in range(min(n_examples, len(test_scenes))):
-            _prediction_panel(axes[r, c], test_scenes[c], pred[c], prob[c], gt[c], name if c == 0 else None)
-    fig.tight_layout()
-    path = fig_dir / "predictions.png"
-    fig.savefig(path, dpi=80)
-    written.append(path)
-    if barricade_examples and "GoIRL" in barricade_examples:
-        names = [n for n in ("GoIRL", "BC (same encoder)") if n in barricade_examples]
-        k = min(3, len(barricade_examples["regions"]))
-        fig = Figure(figsize=(3.0 * 2 * k, 3.2 * len(names)))
-        axes = fig.subplots(len(names), 2 * k, squeeze=False)
-        for r, name in enumerate(names):
-            pb, qb, pa, qa = barricade_examples[name]
-            for j in range(k):
-                for col, (scene, p, q, tag) in enumerate(((barricade_examples["before"][j], pb[j], qb[j], "before"),
-                                                          (barricade_examples["after"][j], pa[j], qa[j], "blocked"))):
-                    _prediction_panel(axes[r, 2 * j + col], scene, p, q, None, f"{name}: {tag}",
-                                      region=barricade_examples["regions"][j])
-        fig.tight_layout()
-        path = fig_dir / "barricade.png"
-        fig.savefig(path, dpi=80)
-        written.append(path)
-    return written
 
 
 def write_results(out_dir, rows, barricade, meta) -> dict:

@@ -10,13 +10,17 @@ inputs.coarse_grid, ax=ax)``. Many lines are drawn as one ``LineCollection`` (no
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.colors import to_rgba
+from matplotlib.figure import Figure    # write_figures: no pyplot, the caller's backend (a notebook's) stays
 
 from goirl_ref.irl.grid import Grid
 from goirl_ref.irl.mdp import END, MOVES, N_ACTIONS
+from goirl_ref.model import focal_future
 
 DRIVABLE_COLOR, DRIVABLE_ALPHA = "#7A7A7A", 0.5
 LANE_COLOR = "#E0E0E0"
@@ -265,3 +269,54 @@ def plot_predictions(pred, prob, ax=None, history=None, ground_truth=None, annot
         ax.plot(*np.asarray(ground_truth).T, color=GROUND_TRUTH_COLOR, lw=2.0, zorder=6)
     ax.autoscale_view()
     return _finish(ax, title)
+
+
+# ------------------------------------------------------------------------ figures of an evaluation
+
+def _prediction_panel(ax, scene, pred, prob, gt, title, region=None):
+    """One scene in the agent frame: drivable lattice, an optional hatched barricade, predictions."""
+    plot_scene_inputs(scene, ax=ax, show_agents=False, show_lanes=False, title="")
+    if region is not None:
+        ax.fill(*region.T, facecolor="none", edgecolor="red", hatch="//", lw=1.5, zorder=4)
+    plot_predictions(pred, prob, ax=ax, history=scene.agent_history[0], ground_truth=gt, annotate=False,
+                     title=title)
+    ax.set_xlim(-30, 50)
+    ax.set_ylim(-40, 40)
+
+
+def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4):
+    """PNG figures of an evaluation (``experiments.evaluate_all`` / ``barricade_experiment`` outputs):
+    ``<out_dir>/figures/predictions.png`` (examples per method) and ``barricade.png`` (before / after
+    for GoIRL and BC). Returns the list of written paths."""
+    fig_dir = Path(out_dir) / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    gt, _ = focal_future(test_scenes, preds[next(iter(preds))][0].shape[2])
+    methods = [m for m in preds if "K=1" not in m][:4]
+    fig = Figure(figsize=(3.2 * n_examples, 3.2 * len(methods)))
+    axes = fig.subplots(len(methods), n_examples, squeeze=False)
+    for r, name in enumerate(methods):
+        pred, prob = preds[name]
+        for c in range(min(n_examples, len(test_scenes))):
+            _prediction_panel(axes[r, c], test_scenes[c], pred[c], prob[c], gt[c], name if c == 0 else None)
+    fig.tight_layout()
+    path = fig_dir / "predictions.png"
+    fig.savefig(path, dpi=80)
+    written.append(path)
+    if barricade_examples and "GoIRL" in barricade_examples:
+        names = [n for n in ("GoIRL", "BC (same encoder)") if n in barricade_examples]
+        k = min(3, len(barricade_examples["regions"]))
+        fig = Figure(figsize=(3.0 * 2 * k, 3.2 * len(names)))
+        axes = fig.subplots(len(names), 2 * k, squeeze=False)
+        for r, name in enumerate(names):
+            pb, qb, pa, qa = barricade_examples[name]
+            for j in range(k):
+                for col, (scene, p, q, tag) in enumerate(((barricade_examples["before"][j], pb[j], qb[j], "before"),
+                                                          (barricade_examples["after"][j], pa[j], qa[j], "blocked"))):
+                    _prediction_panel(axes[r, 2 * j + col], scene, p, q, None, f"{name}: {tag}",
+                                      region=barricade_examples["regions"][j])
+        fig.tight_layout()
+        path = fig_dir / "barricade.png"
+        fig.savefig(path, dpi=80)
+        written.append(path)
+    return written

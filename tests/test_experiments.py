@@ -69,8 +69,8 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
 
 def test_stage1_training_resumes_after_a_crash_exactly(tiny_data, tmp_path, monkeypatch):
     config = TINY
-    scenes, _, _ = ex.prepare(ex.load_split(tiny_data, "train"), config)
-    val, _, _ = ex.prepare(ex.load_split(tiny_data, "val"), config)
+    scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)
+    val, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "val"), config)
     settings = ex.RunSettings(stage1_steps=3, batch_size=2, validate_every=0, checkpoint_every=1, n_val=2)
     ex.train_stage1(scenes, val, config, tmp_path / "straight", settings, progress=False)
 
@@ -99,18 +99,18 @@ def test_stage1_training_resumes_after_a_crash_exactly(tiny_data, tmp_path, monk
 
 def test_missing_split_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="no scenarios in"):
-        ex.load_split(tmp_path, "train")
+        ex.load_split_scenarios(tmp_path, "train")
 
 
 def test_stage1_memo_equals_the_precomputed_cache(tiny_data):
     config = TINY
-    scenes, _, _ = ex.prepare(ex.load_split(tiny_data, "train"), config)
+    scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)
     params1 = model_init(config)
-    full = ex.stage1_cache(params1, scenes, config, batch_size=3)
+    full = ex.Stage1Memo(params1, scenes, config, batch_size=3).all()
     memo = ex.Stage1Memo(params1, scenes, config)
     for idx in ([2, 0], [0, 5, 2], slice(1, 4)):
         got = memo.rows(idx)
-        want = ex._rows(full, idx)
+        want = {k: v[idx] for k, v in full.items()}
         assert set(got) == set(want)
         for k in want:
             np.testing.assert_allclose(got[k], want[k], rtol=1e-12, atol=1e-12, err_msg=k)

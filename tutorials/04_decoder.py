@@ -53,7 +53,7 @@ from goirl_ref.decoder.bezier import bernstein_basis, bezier_times
 from goirl_ref.decoder.loss import stage2_loss_from_outputs
 from goirl_ref.decoder.stage2 import stage2_forward
 from goirl_ref.encoder.stage1 import collate
-from goirl_ref.experiments import _rows, prepare, stage1_cache
+from goirl_ref.experiments import Stage1Memo, prepare
 from goirl_ref.metrics import forecasting_metrics, summarize
 from goirl_ref.model import stage1_loss
 from goirl_ref.scene import synthetic
@@ -79,7 +79,7 @@ t_start = time.perf_counter()
 #
 # **Stage 1** (Sec. 3.6, first phase): AdamW on the MaxEnt NLL of the demonstrations
 # (`model.stage1_loss`). **Stage 2**: the stage-1 outputs are computed once and frozen
-# (`experiments.stage1_cache`); every step samples $L = 32$ plans per scene from the policy and runs
+# (`experiments.Stage1Memo`); every step samples $L = 32$ plans per scene from the policy and runs
 # `model.stage2_loss_and_grads` (forward, the loss of Eq. 12 and the hand-written backward).
 
 # %%
@@ -113,7 +113,8 @@ with threadpool_limits(1):
         loss, grads, _ = stage1_loss(params1, collate([scenes[i] for i in idx]), config.stage1)
         optimizer1.step(grads)
         stage1_losses.append(loss)
-    cache = stage1_cache(params1, scenes, config, batch_size=4)     # frozen stage-1 outputs, all scenes
+    memo = Stage1Memo(params1, scenes, config, batch_size=4)
+    cache = memo.all()                                          # frozen stage-1 outputs, all scenes
 time_stage1 = time.perf_counter() - t0
 print(f"stage 1: {STAGE1_STEPS} steps in {time_stage1:.1f} s; NLL first {stage1_losses[0]:.2f}, "
       f"last {stage1_losses[-1]:.2f}")
@@ -128,7 +129,7 @@ t0 = time.perf_counter()
 with threadpool_limits(1):
     for step in range(STAGE2_STEPS):
         idx = epoch_order(len(scenes), step, 4, seed=2)
-        loss, parts, grads = model.stage2_loss_and_grads(params2, _rows(cache, idx), gt[idx], grids, config,
+        loss, parts, grads = model.stage2_loss_and_grads(params2, memo.rows(idx), gt[idx], grids, config,
                                                          np.random.default_rng([3, step]))
         optimizer2.step(grads)
         stage2_parts.append(parts)
@@ -188,7 +189,7 @@ scene = scenes[example]
 print(f"example scene {example}: {scene.scenario_id}, manoeuvre {maneuvers[example]!r}, "
       f"endpoint spread {spread[example]:.1f} m (median over scenes {np.median(spread):.1f} m)")
 with threadpool_limits(1):
-    trajectories, p_fused, extras = model.predict_from_stage1(params2, _rows(cache, slice(example, example + 1)),
+    trajectories, p_fused, extras = model.predict_from_stage1(params2, memo.rows(slice(example, example + 1)),
                                                                grids, config, np.random.default_rng(11))
 out = extras["stage2"]                              # Stage2Outputs, batch of one scene
 L = out.proposals.shape[1]
@@ -481,7 +482,7 @@ plt.tight_layout()
 
 # %%
 batch = np.arange(4)
-s1_batch = _rows(cache, batch)
+s1_batch = memo.rows(batch)
 rng = np.random.default_rng(21)
 with threadpool_limits(1):
     _, cells, lengths = model.sample_from_policy(s1_batch, config, rng, s2cfg.n_plans_train)

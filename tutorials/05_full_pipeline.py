@@ -296,7 +296,7 @@ print("distinct plan end cells per scene:", [len(np.unique(e, axis=0)) for e in 
 # ## 5. Stage 2: the hierarchical decoder (Sec. 3.5, 3.6)
 #
 # Stage 2 freezes stage 1 (no gradient leaves the decoder), so its outputs are computed once per
-# scene (`experiments.stage1_cache`). Per training step and scene the decoder gets $L = 32$ fresh
+# scene (`experiments.Stage1Memo`). Per training step and scene the decoder gets $L = 32$ fresh
 # plans and, for each, embeds every state from $\mathcal{C}_{coarse}$, $\mathcal{R}$ and its
 # location (Eq. (5)), runs a BiGRU over the plan, and a GRU with soft attention emits $n + 1 = 6$
 # Bézier control points (Eq. (6)-(7)) that become a 30-step proposal (Eq. (8)-(9)).
@@ -314,8 +314,8 @@ print("distinct plan end cells per scene:", [len(np.unique(e, axis=0)) for e in 
 settings2 = ex.RunSettings(stage2_steps=STAGE2_STEPS, lr=1e-2, validate_every=STAGE2_STEPS // 4, n_val=N_VAL)
 t0 = time.process_time()
 with threadpool_limits(1):
-    cache = ex.stage1_cache(params1, train, config)
-    val_cache = ex.stage1_cache(params1, val, config)
+    cache = ex.Stage1Memo(params1, train, config).fill()
+    val_cache = ex.Stage1Memo(params1, val, config)
     params2 = ex.train_stage2(params1, train, val, config, RUN_DIR, settings2, "full", cache, val_cache,
                               progress=False)
 print(f"stage 2: {STAGE2_STEPS} steps in {time.process_time() - t0:.0f} s CPU")
@@ -342,7 +342,7 @@ assert last < 0.5 * first
 # %%
 grids = (test[0].coarse_grid, test[0].fine_grid)
 with threadpool_limits(1):
-    s1_show = ex.stage1_cache(params1, show, config)
+    s1_show = ex.Stage1Memo(params1, show, config).all()
     pred, p, extras = model.predict_from_stage1(params2, s1_show, grids, config, np.random.default_rng(1))
 out2 = extras["stage2"]
 K, L = config.stage2.n_modes, config.stage2.n_plans_eval
@@ -399,7 +399,7 @@ history = model.focal_history(test)
 history_valid = np.stack([s.agent_history_valid[0] for s in test])
 t0 = time.process_time()
 with threadpool_limits(1):
-    test_cache = ex.stage1_cache(params1, test, config)
+    test_cache = ex.Stage1Memo(params1, test, config)
     pred_goirl, prob_goirl = ex.goirl_predict_all(params2, test_cache, test, config, seed=0)
     pred_init, prob_init = ex.goirl_predict_all(params2_init, test_cache, test, config, seed=0)
 print(f"predicted {len(test)} test scenes twice in {time.process_time() - t0:.0f} s CPU")

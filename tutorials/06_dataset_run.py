@@ -63,6 +63,7 @@ from goirl_ref import __main__ as cli
 from goirl_ref import commands
 from goirl_ref import experiments as ex
 from goirl_ref import model
+from goirl_ref import viz
 from goirl_ref.scene.dataset import generate_dataset
 
 FAST = os.environ.get("GOIRL_FAST") == "1"
@@ -121,18 +122,18 @@ assert abs(sum(report["maneuvers"].values()) - 1.0) < 1e-3
 # following with the `experiments` functions. The cell after it makes the same calls in the same
 # order, with the small settings above; with `GOIRL_FULL_RUN=1` it calls the command itself.
 #
-# 1. `load_split` + `prepare` for train / val / test: read the `.npz` scenes and preprocess them,
+# 1. `load_split_scenarios` + `prepare` for train / val / test: read the `.npz` scenes and preprocess them,
 #    keeping the scenes with a fully observed 3-s future;
 # 2. `train_stage1`: encoder + reward head with the MaxEnt objective (Sec. 3.4, 3.6), best
 #    validation NLL kept;
-# 3. `stage1_cache` + `train_stage2` for every ablation: the decoder on the frozen stage 1, best
+# 3. `Stage1Memo` + `train_stage2` for every ablation: the decoder on the frozen stage 1, best
 #    validation brier-minFDE$_6$ kept;
 # 4. `train_bc`: the same encoder with a LaneGCN-style regression head, trained end to end with the
 #    WTA + hinge loss: the supervised counterpart the paper argues against (App. D);
 # 5. `evaluate_all`: every model plus nearest neighbour and constant velocity on the test split;
 #    `barricade_experiment`: block the junction arm each test ground truth enters and measure the
 #    probability mass of predictions still entering it;
-# 6. `write_results` (results.json, results.md) and `write_figures` (figures/*.png).
+# 6. `write_results` (results.json, results.md) and `viz.write_figures` (figures/*.png).
 #
 # Every stage writes a checkpoint, a log and `best.npz` into its own folder of the run
 # (`stage1/`, `stage2_<ablation>/`, `bc/`). In the small run stage 1 and BC learn with
@@ -154,13 +155,13 @@ else:
     with threadpool_limits(1):
         data = {}
         for split in ("train", "val", "test"):
-            scenes, kept, skipped = ex.prepare(ex.load_split(DATA_DIR, split), config)
+            scenes, kept, skipped = ex.prepare(ex.load_split_scenarios(DATA_DIR, split), config)
             print(f"{split}: kept {len(scenes)} scenes, skipped {skipped}")
             data[split] = (scenes, kept)
         (train, _), (val, _), (test, test_scenarios) = data["train"], data["val"], data["test"]
         params1 = ex.train_stage1(train, val, config, RUN_DIR, settings, progress=False)
-        cache = ex.Stage1Memo(params1, train, config)         # stage-1 outputs, shared by every ablation
-        val_cache = ex.stage1_cache(params1, val[:settings.n_val], config)
+        cache = ex.Stage1Memo(params1, train, config, settings.batch_size)     # shared by every ablation
+        val_cache = ex.Stage1Memo(params1, val[:settings.n_val], config)
         for ablation in settings.ablations:
             ex.train_stage2(params1, train, val, config, RUN_DIR, dataclasses.replace(settings, lr=1e-2),
                             ablation, cache, val_cache, progress=False)
@@ -172,7 +173,7 @@ else:
                 "n_test": len(test), "seed": settings.seed, "seconds": round(time.process_time() - t_eval, 1),
                 "n_plans_eval": config.stage2.n_plans_eval}
         ex.write_results(RUN_DIR / "results", rows, barricade, meta)
-        figures = ex.write_figures(RUN_DIR / "results", test, preds, examples)
+        figures = viz.write_figures(RUN_DIR / "results", test, preds, examples)
 print(f"run finished in {time.process_time() - t0:.0f} s CPU")
 print("\n".join(sorted(str(p.relative_to(RUN_DIR)) for p in RUN_DIR.rglob("*") if p.is_file())))
 
@@ -261,13 +262,13 @@ assert result["barricade"]["n_scenes"] == 0 or (results_dir / "figures" / "barri
 
 # %%
 config = model.GoIRLConfig.from_json((RUN_DIR / "config.json").read_text())
-probe = ex.prepare(ex.load_split(DATA_DIR, "test", limit=8), config)[0]
+probe = ex.prepare(ex.load_split_scenarios(DATA_DIR, "test", limit=8), config)[0]
 with threadpool_limits(1):
     params1 = ex.load_best(RUN_DIR / "stage1")
     for ablation in settings.ablations:
         cfg = config.with_ablation(ablation)
         folder = RUN_DIR / f"stage2_{ablation}"
-        pred, prob = ex.goirl_predict_all(ex.load_best(folder), ex.stage1_cache(params1, probe, cfg), probe, cfg)
+        pred, prob = ex.goirl_predict_all(ex.load_best(folder), ex.Stage1Memo(params1, probe, cfg), probe, cfg)
         assert pred.shape == (len(probe), 6, 30, 2) and np.all(np.isfinite(pred)), ablation
         assert np.all(prob >= 0) and np.allclose(prob.sum(axis=1), 1.0, atol=1e-12), ablation
         print(f"GoIRL {ablation:12s} p of the most probable mode: {prob.max(axis=1).round(2)}")

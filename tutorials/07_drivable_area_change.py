@@ -203,8 +203,8 @@ def blocked_cells(region):
 
 
 with threadpool_limits(1):
-    s1_before = ex.stage1_cache(params1, test_scenes, config)
-    s1_after = ex.stage1_cache(params1, blocked_scenes, config)
+    s1_before = ex.Stage1Memo(params1, test_scenes, config).all()
+    s1_after = ex.Stage1Memo(params1, blocked_scenes, config).all()
 masks = np.stack([blocked_cells(r) for r in regions])                               # N,25,25
 
 
