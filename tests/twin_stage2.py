@@ -160,7 +160,7 @@ def huber(pred, target, torch):
 
 
 def loss(out, gt, config, torch):
-    """Sec. 3.6 loss -> (total, parts dict of tensors, winner)."""
+    """Eq. (12) loss (Sec. 3.6) -> (total, parts dict of tensors, winner)."""
     gt = torch.tensor(np.asarray(gt))
     traj, modes = out["trajectories"], out["modes"]
     b_, k_ = modes.shape[:2]

@@ -59,7 +59,8 @@ def init_refine(rng, f_fine, f_agent, n_points, t_f, d_loc, d_refine, n_blocks):
 
 def refine_forward(modes, history, fine_features, fine_grid, agent_feature, params, *, n_blocks,
                    position_scale):
-    """Offsets and classification probabilities for the K modes.
+    """Eq. (10) ``Y_k = \\bar Y_k + Delta Y_k``: offsets and classification probabilities for the K modes
+    (module docstring; backward: ``refine_backward``).
 
     Inputs:
         modes: (B, K, t_f, 2) proposals ``\\bar Y``; history: (B, T_obs, 2) focal history ``X``.

@@ -39,7 +39,7 @@ from goirl_ref.nn import (
     layer_norm_forward, layer_norm_backward, relu_forward, relu_backward, mlp_forward, mlp_backward,
     init_linear, init_layer_norm, init_mlp, subparams, accumulate,
 )
-from goirl_ref.encoder.lane import laneconv_stack_forward, laneconv_stack_backward, _n_layers
+from goirl_ref.encoder.lane import laneconv_stack_forward, laneconv_stack_backward, count_layers
 from goirl_ref.encoder.drivable import pointda_stack_forward, pointda_stack_backward
 
 STEPS = ("a2l", "l2l", "d2l", "l2d", "d2d", "l2a", "a2a")     # Fig. 6, in order
@@ -202,7 +202,7 @@ def attention_stack_forward(h, target_pos, g, source_pos, edges, params, self_at
     """``layers.0 ..`` attention layers; with ``self_attention`` (A2A) the sources are the current h."""
     src, dst = edges
     caches = []
-    for i in range(_n_layers(params)):
+    for i in range(count_layers(params)):
         h, c = attention_forward(h, target_pos, h if self_attention else g, source_pos, src, dst,
                                  subparams(params, f"layers.{i}"))
         caches.append(c)

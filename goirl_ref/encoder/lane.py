@@ -136,7 +136,8 @@ def laneconv_backward(dout, cache):
 
 # ------------------------------------------------------------------------------ stacks of layers
 
-def _n_layers(params, prefix="layers"):
+def count_layers(params, prefix="layers"):
+    """Number of ``<prefix>.<i>.*`` layers in a parameter dict (``laneconv_stack_*``, the L2L fusion step)."""
     ids = {int(k.split(".")[1]) for k in params if k.startswith(prefix + ".")}
     return max(ids) + 1 if ids else 0
 
@@ -149,7 +150,7 @@ def laneconv_stack_forward(U, relations, params):
     Inputs: U (N_l, F); relations; params with ``layers.{i}.*`` keys. Returns: (U', list of caches).
     """
     caches = []
-    for i in range(_n_layers(params)):
+    for i in range(count_layers(params)):
         U, c = laneconv_forward(U, relations, subparams(params, f"layers.{i}"))
         caches.append(c)
     return U, caches

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from .mdp import END, action_major, action_of_step, check_count, check_reward_maps
-from .svf import _expected_svf
+from .svf import expected_svf_flat
 from .value_iteration import SoftValueIteration, soft_value_iteration
 
 
@@ -174,6 +174,6 @@ def maxent_nll(reward, goal_reward, demo_cells, demo_lengths, n_iters, horizon, 
 
     vi = soft_value_iteration(reward, goal_reward, n_iters, time_dependent=time_dependent)
     nll = -_plan_log_prob(vi, cells, lengths, actions, horizon)
-    svf, goal_svf = _expected_svf(action_major(vi.policy), time_dependent, cells[:, 0], horizon, reward.shape)
+    svf, goal_svf = expected_svf_flat(action_major(vi.policy), time_dependent, cells[:, 0], horizon, reward.shape)
     mu_demo, mu_demo_goal = demo_visitation(cells, lengths, (height, width))
     return nll, svf - mu_demo, goal_svf - mu_demo_goal

@@ -33,8 +33,9 @@ import numpy as np
 from .mdp import END, N_ACTIONS, check_count, check_policy, check_start, flat_shift, shift_maps
 
 
-def _expected_svf(flat_policy, time_dependent, start, horizon, grid_shape):
-    """Unchecked core of ``expected_svf`` on the action-major flat layout (``mdp`` docstring).
+def expected_svf_flat(flat_policy, time_dependent, start, horizon, grid_shape):
+    """Unchecked core of ``expected_svf`` on the action-major flat layout (``mdp`` docstring); public
+    for ``maxent_nll``, which already holds the policy in this layout.
 
     flat_policy: (9, B*H*W) or (T, 9, B*H*W) (``mdp.action_major``); grid_shape (B, H, W).
     Stationary shortcut: ``pi`` does not depend on t, so ``svf = (sum_{t<horizon-1} D_t) (1 - pi(END))``
@@ -90,4 +91,4 @@ def expected_svf(policy, start, horizon):
     flat_policy, time_dependent = check_policy(policy, where, horizon)
     grid_shape = np.shape(policy)[-4:-3] + np.shape(policy)[-2:]                 # B, H, W
     start = check_start(start, grid_shape[0], grid_shape[1:], where)
-    return _expected_svf(flat_policy, time_dependent, start, horizon, grid_shape)
+    return expected_svf_flat(flat_policy, time_dependent, start, horizon, grid_shape)
