@@ -1,4 +1,8 @@
-"""Command line of goirl-ref: ``python -m goirl_ref {demo,generate,train,evaluate,benchmark} --help``."""
+"""Command line of goirl-ref: ``python -m goirl_ref {demo,generate,train,evaluate,benchmark} --help``.
+
+A ``ValueError`` (bad input: a missing folder, a malformed file, a config that does not fit) prints one
+line, ``goirl_ref <command>: error: <message>``, to stderr and exits with status 2; ``--debug`` (before
+or after the command) shows the traceback instead."""
 from __future__ import annotations
 
 import argparse
@@ -13,23 +17,34 @@ def _add_data_args(p, default_data="data/synthetic"):
                         "scenario) to use instead of --data")
 
 
+DEBUG_HELP = "on an error, show the full traceback instead of one line"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m goirl_ref", description=__doc__)
+    from goirl_ref.model import ABLATIONS
+    parser = argparse.ArgumentParser(prog="python -m goirl_ref", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
+    debug = argparse.ArgumentParser(add_help=False)        # --debug also after the command
+    debug.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("demo", help="generate a small set, train both stages briefly, evaluate, write "
-                                    "figures and a results table (a few minutes on 2 cores)")
+    def add_command(name, **kwargs):
+        return sub.add_parser(name, parents=[debug], **kwargs)
+
+    p = add_command("demo", help="generate a small set, train both stages briefly, evaluate, write "
+                                 "figures and a results table (a few minutes on 2 cores)")
     p.add_argument("--out", default="runs/demo", help="output folder")
     p.add_argument("--seed", type=int, default=0)
 
-    p = sub.add_parser("generate", help="write synthetic train/val/test splits and a realism report")
+    p = add_command("generate", help="write synthetic train/val/test splits and a realism report")
     p.add_argument("--out", default="data/synthetic")
     p.add_argument("--n-train", type=int, default=2000)
     p.add_argument("--n-val", type=int, default=300)
     p.add_argument("--n-test", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
 
-    p = sub.add_parser("train", help="train stage 1 (encoders + reward, MaxEnt) or stage 2 (decoder)")
+    p = add_command("train", help="train stage 1 (encoders + reward, MaxEnt) or stage 2 (decoder)")
     _add_data_args(p)
     p.add_argument("--stage", choices=("1", "2", "bc"), required=True,
                    help="1: encoders + reward head (MaxEnt); 2: decoder on the frozen stage 1; bc: the "
@@ -39,12 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ablation", default="full",
-                   choices=("full", "no_refine", "no_bezier", "no_recurrent", "no_p_mcmc"),
+    p.add_argument("--ablation", default="full", choices=tuple(ABLATIONS),
                    help="stage 2 only: the switches of the paper's Table 4")
 
-    p = sub.add_parser("run", help="the scaled-down dataset run: stage 1, stage 2 for every ablation of "
-                                   "Table 4, BC, evaluation on test, the barricade experiment")
+    p = add_command("run", help="the scaled-down dataset run: stage 1, stage 2 for every ablation of "
+                                "Table 4, BC, evaluation on test, the barricade experiment")
     _add_data_args(p)
     p.add_argument("--run", default="runs/dataset")
     p.add_argument("--config", default="small", choices=("small", "paper"))
@@ -52,20 +66,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
 
-    p = sub.add_parser("evaluate", help="metrics of GoIRL and the baselines: JSON + markdown + figures")
+    p = add_command("evaluate", help="metrics of GoIRL and the baselines: JSON + markdown + figures")
     _add_data_args(p)
     p.add_argument("--run", default="runs/default")
     p.add_argument("--split", default="test", choices=("val", "test"))
     p.add_argument("--out", default=None, help="results folder (default: <run>/results)")
     p.add_argument("--seed", type=int, default=0)
 
-    p = sub.add_parser("benchmark", help="run the NumPy-vs-torch benchmarks in benchmarks/")
+    p = add_command("benchmark", help="run the NumPy-vs-torch benchmarks in benchmarks/")
     p.add_argument("names", nargs="*", default=[], help="irl, stage1, stage2 (default: all)")
     return parser
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    try:
+        return run_command(args)
+    except ValueError as exc:
+        if args.debug:
+            raise
+        message = " ".join(str(exc).split())                 # one line, whatever the message holds
+        print(f"goirl_ref {args.command}: error: {message}", file=sys.stderr)
+        return 2
+
+
+def run_command(args) -> int:
+    """Run the parsed command (errors propagate; ``main`` turns a ValueError into one line)."""
     if args.command == "generate":
         from goirl_ref.scene.dataset import generate_main
         return generate_main(args) or 0

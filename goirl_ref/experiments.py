@@ -67,6 +67,10 @@ def load_split_scenarios(data_dir=None, split="train", av2_dir=None, limit=None)
         folder = Path(data_dir) / split
         items = sorted(folder.glob("*.npz")) if folder.is_dir() else []
         reader = load_scenario_npz
+    if not items and av2_dir is not None:
+        raise ValueError(f"load_split_scenarios: no scenarios in {folder} (--av2-dir expects "
+                         f"<dir>/{split}/<scenario_id>/ folders, each with scenario_<id>.parquet and "
+                         f"log_map_archive_*.json)")
     if not items:
         raise ValueError(f"load_split_scenarios: no scenarios in {folder} (generate them with `python -m goirl_ref "
                          f"generate --out {data_dir}` or pass --av2-dir)")

@@ -1,0 +1,54 @@
+"""The command line (``goirl_ref.__main__``): bad input gives one line on stderr and status 2, the
+traceback only with --debug, and the "no scenarios" hint fits the flag that was used."""
+import subprocess
+import sys
+
+import pytest
+
+from goirl_ref.__main__ import build_parser, main
+from goirl_ref.model import ABLATIONS
+
+
+def train_argv(tmp_path, *source):
+    return ["train", "--stage", "1", "--run", str(tmp_path / "run"), *source]
+
+
+def test_missing_data_prints_one_line_and_exits_2(tmp_path, capsys):
+    assert main(train_argv(tmp_path, "--data", str(tmp_path / "nothing"))) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("goirl_ref train: error: ")
+    assert "no scenarios in" in lines[0] and "generate --out" in lines[0] and "Traceback" not in captured.err
+
+
+def test_missing_av2_dir_hint_speaks_of_av2_folders(tmp_path, capsys):
+    assert main(train_argv(tmp_path, "--av2-dir", str(tmp_path / "av2"))) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("goirl_ref train: error: ") and len(err.splitlines()) == 1
+    assert "no scenarios in" in err and "--av2-dir expects" in err and "scenario_<id>.parquet" in err
+    assert "generate" not in err
+
+
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_debug_shows_the_traceback(tmp_path, where):
+    argv = train_argv(tmp_path, "--data", str(tmp_path / "nothing"))
+    argv = ["--debug", *argv] if where == "before" else [*argv, "--debug"]
+    with pytest.raises(ValueError, match="no scenarios in"):
+        main(argv)
+
+
+def test_the_process_exits_with_status_2_and_one_line(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "goirl_ref", *train_argv(tmp_path, "--data", str(tmp_path))],
+                         capture_output=True, text=True)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [res.stderr.strip()]
+    assert res.stderr.startswith("goirl_ref train: error: load_split_scenarios: no scenarios in ")
+
+
+def test_ablation_choices_are_the_models():
+    args = build_parser().parse_args(["train", "--stage", "2", "--ablation", "no_bezier"])
+    assert args.ablation == "no_bezier" and not args.debug
+    train = build_parser()._subparsers._group_actions[0].choices["train"]
+    ablation = next(a for a in train._actions if a.dest == "ablation")
+    assert tuple(ablation.choices) == tuple(ABLATIONS)
