@@ -8,21 +8,7 @@ from goirl_ref.encoder.drivable import (
     da_encoder_backward,
 )
 from gradcheck import assert_close, readonly, rel_error
-
-
-def lattice(rng, n_side=4, dilations=(1, 2), drop=2):
-    """A small DA lattice (n_side^2 nodes minus a few) with 8-neighbour edges at the given dilations."""
-    r, c = np.divmod(np.arange(n_side * n_side), n_side)
-    keep = np.sort(rng.choice(r.size, size=r.size - drop, replace=False))
-    cells = np.stack([r[keep], c[keep]], axis=1)
-    delta = cells[None, :, :] - cells[:, None, :]                               # i, j, 2 : x_j - x_i
-    cheb = np.abs(delta).max(axis=-1)
-    ok = np.zeros_like(cheb, dtype=bool)
-    for d in dilations:
-        ok |= (cheb == d) & ((np.abs(delta) == d) | (delta == 0)).all(axis=-1)
-    dst, src = np.nonzero(ok)
-    positions = cells[:, ::-1] + 0.5 + 0.01 * rng.standard_normal(cells.shape)
-    return positions, np.stack([src, dst])
+from helpers import lattice
 
 
 @pytest.mark.parametrize("edge_norm", [False, True])

@@ -9,8 +9,7 @@ from goirl_ref.encoder.fusion import (
     fusion_backward,
 )
 from gradcheck import assert_close, readonly, rel_error
-from test_encoder_lane import random_lane_graph
-from test_encoder_drivable import lattice
+from helpers import lattice, random_lane_graph
 
 
 def test_radius_edges_equal_brute_force(rng):

@@ -8,19 +8,8 @@ from goirl_ref.encoder.lane import (
     lane_relations, init_laneconv, laneconv_forward, laneconv_backward, init_lane_encoder,
     lane_encoder_forward, lane_encoder_backward,
 )
-from goirl_ref.scene.preprocess import dilated_powers
 from gradcheck import assert_close, readonly, rel_error
-
-
-def random_lane_graph(rng, n, dilations=(1, 2)):
-    """Two chains of lane nodes (pre = the previous node of the chain) with left / right links."""
-    u = np.arange(1, n)
-    u = u[u != n // 2]                                       # break the chain: two lanes
-    pre = sparse.csr_matrix((np.ones(u.size), (u, u - 1)), shape=(n, n))
-    powers = dilated_powers(pre, dilations)
-    rows = rng.choice(n, size=n // 2, replace=False)
-    left = sparse.csr_matrix((np.ones(rows.size), (rows, (rows + n // 2) % n)), shape=(n, n))
-    return lane_relations(powers, [p.T.tocsr() for p in powers], left, left.T.tocsr(), n)
+from helpers import random_lane_graph
 
 
 def test_laneconv_vs_torch(torch, rng):

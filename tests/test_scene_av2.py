@@ -13,7 +13,7 @@ from goirl_ref.scene.av2 import (
     NUM_CENTERLINE_INTERP_PTS, load_map, load_scenario, resample_polyline, save_map, save_scenario,
 )
 from goirl_ref.scene.scenario import MapData, load_scenario_npz, save_scenario_npz, validate_scenario
-from test_scene_scenario import assert_scenarios_equal, make_scenario
+from helpers import assert_scenarios_equal, make_scenario
 
 SAMPLE_ROOT = Path(__file__).resolve().parents[2] / "shared" / "av2_sample"
 SAMPLE_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"

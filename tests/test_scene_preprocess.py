@@ -1,6 +1,6 @@
 """Scene preprocessing on hand-built scenes with known geometry.
 
-``road_scene`` is a straight two-lane road along +x (lanes A -> B at y = 0, C -> D at y = 3.5, each
+``road_scene`` (tests/helpers.py) is a straight two-lane road along +x (lanes A -> B at y = 0, C -> D at y = 3.5, each
 40 m + 40 m) crossed by a north-bound lane E1 -> E2 (intersection) -> E3 at x = 10, optionally moved
 by a rigid transform (theta, shift) so the agent frame has something to undo.
 """
@@ -14,60 +14,7 @@ from goirl_ref.irl.grid import Grid
 from goirl_ref.scene.preprocess import (EIGHT_NEIGHBOURS, PreprocessConfig, adaptor_indices,
                                         benchmark_preprocess, dilated_powers, preprocess,
                                         resample_polylines)
-from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
-
-
-def _box(x0, x1, y0, y1):
-    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
-
-
-def _lane(id_, start, end, pre=(), suc=(), left=None, right=None, inter=False):
-    c = np.array([start, end], dtype=np.float64)
-    normal = np.array([-(end[1] - start[1]), end[0] - start[0]]) / np.hypot(end[0] - start[0], end[1] - start[1])
-    return LaneSegment(id_, c, c + 1.75 * normal, c - 1.75 * normal, list(pre), list(suc), left, right, inter)
-
-
-def road_scene(theta=0.0, shift=(0.0, 0.0), lanes=True, drivable=None, blocked=(), future=None,
-               focal_speed=1.0):
-    """Focal drives along +y=0 with ``focal_speed`` m per step, present at (0, 0); 20 + 30 steps at 10 Hz."""
-    n_obs, n_fut = 20, 30
-    t = np.arange(n_obs + n_fut) - (n_obs - 1)
-    focal = np.stack([focal_speed * t, np.zeros_like(t, dtype=float)], axis=1)
-    if future is not None:
-        focal[n_obs:] = future
-    other = np.stack([5.0 + 0.8 * t, np.full(t.shape, 3.5)], axis=1)          # on lane C/D
-    far = np.stack([200.0 + t, np.zeros(t.shape)], axis=1)                      # beyond the radius
-    gone = np.stack([-3.0 + t, np.full(t.shape, -1.0)], axis=1)                 # not observed at present
-    positions = np.stack([other, focal, far, gone]).astype(np.float64)
-    valid = np.ones(positions.shape[:2], dtype=bool)
-    valid[3, n_obs - 3:] = False
-    valid[1, 2] = False                                                          # a gap in the focal history
-    lane_list = [
-        _lane(1, (-40, 0), (0, 0), suc=[2], left=3), _lane(2, (0, 0), (40, 0), pre=[1], left=4),
-        _lane(3, (-40, 3.5), (0, 3.5), suc=[4], right=1), _lane(4, (0, 3.5), (40, 3.5), pre=[3], right=2),
-        _lane(5, (10, -40), (10, -6), suc=[6]), _lane(6, (10, -6), (10, 10), pre=[5], suc=[7], inter=True),
-        _lane(7, (10, 10), (10, 40), pre=[6], suc=[999]),                       # 999: a dangling id
-    ] if lanes else []
-    if drivable is None:
-        drivable = [_box(-50, 50, -2, 6), _box(8, 12, -50, 50)]
-    c, s = np.cos(theta), np.sin(theta)
-    rot = np.array([[c, -s], [s, c]])
-
-    def move(xy):
-        return np.asarray(xy, dtype=np.float64) @ rot.T + np.asarray(shift)
-
-    for lane in lane_list:
-        lane.centerline, lane.left_boundary, lane.right_boundary = (
-            move(lane.centerline), move(lane.left_boundary), move(lane.right_boundary))
-    headings = np.full(valid.shape, theta)
-    headings[1] = theta + 0.3                      # a wrong recorded heading: the displacement must win
-    return Scenario(
-        scenario_id="road", positions=move(positions), valid=valid, headings=headings,
-        velocities=np.zeros_like(positions), track_ids=["other", "focal", "far", "gone"],
-        object_types=["vehicle"] * 4, track_categories=np.array([2, 3, 1, 0]), focal_index=1,
-        n_observed=n_obs, timestamps=0.1 * np.arange(n_obs + n_fut),
-        map=MapData({l.id: l for l in lane_list}, [move(p) for p in drivable]),
-        blocked_regions=[move(p) for p in blocked])
+from helpers import box, road_scene
 
 
 def test_frame_transform_and_agents():
@@ -157,21 +104,21 @@ def test_left_right_neighbours():
 
 
 def test_drivable_lattice_rectangle_and_barricade():
-    rect = [_box(-10, 10, -5, 5)]
+    rect = [box(-10, 10, -5, 5)]
     free = preprocess(road_scene(drivable=rect))
     assert len(free.da_nodes) == 200
     assert free.da_nodes[:, 0].min() == -9.5 and free.da_nodes[:, 1].max() == 4.5
-    blocked = preprocess(road_scene(drivable=rect, blocked=[_box(0, 4, -2, 2)]))
+    blocked = preprocess(road_scene(drivable=rect, blocked=[box(0, 4, -2, 2)]))
     assert len(blocked.da_nodes) == 184
     removed = {tuple(p) for p in free.da_nodes} - {tuple(p) for p in blocked.da_nodes}
     assert removed == {(x, y) for x in (0.5, 1.5, 2.5, 3.5) for y in (-1.5, -0.5, 0.5, 1.5)}
     # a rotated + shifted world gives the same lattice in the agent frame
-    moved = preprocess(road_scene(theta=0.9, shift=(-30.0, 12.0), drivable=rect, blocked=[_box(0, 4, -2, 2)]))
+    moved = preprocess(road_scene(theta=0.9, shift=(-30.0, 12.0), drivable=rect, blocked=[box(0, 4, -2, 2)]))
     np.testing.assert_allclose(moved.da_nodes, blocked.da_nodes)
 
 
 def test_drivable_edges_symmetric_eight_neighbour():
-    inputs = preprocess(road_scene(drivable=[_box(-10, 10, -5, 5)], blocked=[_box(0, 4, -2, 2)]))
+    inputs = preprocess(road_scene(drivable=[box(-10, 10, -5, 5)], blocked=[box(0, 4, -2, 2)]))
     src, dst = inputs.da_edges
     triples = set(zip(src.tolist(), dst.tolist(), inputs.da_edge_dilation.tolist()))
     assert len(triples) == src.size                                                  # no duplicates
@@ -183,7 +130,7 @@ def test_drivable_edges_symmetric_eight_neighbour():
     assert {tuple(u) for u in unit} == {tuple(u) for u in EIGHT_NEIGHBOURS}
     np.testing.assert_allclose(inputs.da_nodes[dst] - inputs.da_nodes[src], step[:, ::-1].astype(float))
     # full 20 x 10 rectangle: 2 [(a-d) b + a (b-d) + 2 (a-d)(b-d)] directed edges at dilation d
-    full = preprocess(road_scene(drivable=[_box(-10, 10, -5, 5)]))
+    full = preprocess(road_scene(drivable=[box(-10, 10, -5, 5)]))
     counts = np.bincount(full.da_edge_dilation, minlength=4)
     expected = [2 * ((20 - d) * 10 + 20 * (10 - d) + 2 * (20 - d) * (10 - d)) if d < 10
                 else 2 * (20 - d) * 10 for d in (1, 2, 4, 8)]
@@ -191,7 +138,7 @@ def test_drivable_edges_symmetric_eight_neighbour():
 
 
 def test_adaptor_nearest_node():
-    inputs = preprocess(road_scene(drivable=[_box(-10, 10, -5, 5)]))
+    inputs = preprocess(road_scene(drivable=[box(-10, 10, -5, 5)]))
     index = inputs.adaptor_index
     assert index.shape == (100 * 100,)
     # the 200 lattice cells + the 2 (20 + 10) cells 1 m outside the edges; corners (1.41 m) and beyond: -1
@@ -265,7 +212,7 @@ def test_dilated_powers_odd_dilation(rng):
 
 def test_vectorised_lattice_timing():
     """A 50 x 40 = 2000-node lattice with its lane graph: print the time (no timing assert)."""
-    scenario = road_scene(drivable=[_box(-25, 25, -20, 20)])
+    scenario = road_scene(drivable=[box(-25, 25, -20, 20)])
     start = time.perf_counter()
     inputs = preprocess(scenario)
     elapsed = time.perf_counter() - start

@@ -6,70 +6,9 @@ import numpy as np
 import pytest
 
 from goirl_ref.scene.scenario import (
-    LaneSegment, MapData, Scenario, block, load_scenario_npz, save_scenario_npz, slice_time,
-    validate_scenario,
+    MapData, block, load_scenario_npz, save_scenario_npz, slice_time, validate_scenario,
 )
-
-
-def make_scenario(n_agents=4, n_steps=8, n_observed=3) -> Scenario:
-    """A small hand-built scene: agent 0 focal, the last agent the AV, a few invalid cells, three lanes
-    (one with a dangling successor id 999), one drivable area and one blocked region."""
-    t = np.arange(n_steps, dtype=np.float64)
-    a = np.arange(n_agents, dtype=np.float64)[:, None]
-    positions = np.stack([10.0 + 1.5 * t + 0.25 * a, -3.0 + 0.5 * t * a], axis=-1)       # N,T,2
-    valid = np.ones((n_agents, n_steps), dtype=bool)
-    valid[1, : n_observed - 1] = False            # appears at the present step
-    valid[2, n_observed + 1:] = False             # leaves in the future
-    positions[~valid] = 0.0
-    lanes = {
-        7: LaneSegment(7, np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]),
-                       np.array([[0.0, 1.75], [10.0, 1.75], [20.0, 1.75]]),
-                       np.array([[0.0, -1.75], [10.0, -1.75], [20.0, -1.75]]),
-                       predecessors=[], successors=[8, 9], left_neighbor=None, right_neighbor=None),
-        8: LaneSegment(8, np.array([[20.0, 0.0], [30.0, 0.5]]), np.array([[20.0, 1.75], [30.0, 2.25]]),
-                       np.array([[20.0, -1.75], [30.0, -1.25]]), predecessors=[7], successors=[999],
-                       left_neighbor=9, is_intersection=True),
-        9: LaneSegment(9, np.array([[20.0, 0.0], [25.0, 5.0], [27.0, 12.0]]),
-                       np.array([[19.0, 1.0], [24.0, 6.0], [26.0, 12.5]]),
-                       np.array([[21.0, -1.0], [26.0, 4.0], [28.0, 11.5]]), predecessors=[7], successors=[],
-                       right_neighbor=8, is_intersection=True, lane_type="BIKE"),
-    }
-    drivable = [np.array([[-1.0, -3.0], [31.0, -3.0], [31.0, 14.0], [-1.0, 14.0]])]
-    return Scenario(
-        scenario_id="toy-scene-1", positions=positions, valid=valid,
-        headings=np.tile(np.linspace(0.0, 0.3, n_steps), (n_agents, 1)) * valid,
-        velocities=np.stack([np.full((n_agents, n_steps), 15.0), 5.0 * a * np.ones(n_steps)], axis=-1)
-        * valid[..., None],
-        track_ids=[f"track-{i}" for i in range(n_agents - 1)] + ["AV"],
-        object_types=["vehicle", "pedestrian", "cyclist", "vehicle"][:n_agents - 1] + ["vehicle"],
-        track_categories=np.array([3] + [2] * (n_agents - 2) + [1], dtype=np.int64),
-        focal_index=0, n_observed=n_observed, timestamps=100.0 + 0.1 * t,
-        map=MapData(lanes=lanes, drivable_areas=drivable), av_index=n_agents - 1, city="toytown",
-        blocked_regions=[np.array([[12.0, -1.0], [14.0, -1.0], [14.0, 1.0], [12.0, 1.0]])])
-
-
-def assert_scenarios_equal(a: Scenario, b: Scenario, exact=True):
-    """Every field equal (bitwise when ``exact``; else positions etc. within 1e-9 m)."""
-    close = np.array_equal if exact else (lambda x, y: x.shape == y.shape and np.allclose(x, y, rtol=0, atol=1e-9))
-    assert (a.scenario_id, a.city, a.track_ids, a.object_types) == (b.scenario_id, b.city, b.track_ids, b.object_types)
-    assert (a.focal_index, a.av_index, a.n_observed) == (b.focal_index, b.av_index, b.n_observed)
-    assert np.array_equal(a.valid, b.valid) and np.array_equal(a.track_categories, b.track_categories)
-    for name in ("positions", "headings", "velocities"):
-        x, y = getattr(a, name), getattr(b, name)
-        assert close(x[a.valid], y[b.valid]), name
-        if exact:
-            assert x.dtype == y.dtype == np.float64 and np.array_equal(x, y), name
-    assert close(a.timestamps, b.timestamps) if exact else np.allclose(a.timestamps, b.timestamps, rtol=1e-12, atol=0)
-    assert list(a.map.lanes) == list(b.map.lanes)
-    for lane_id, la in a.map.lanes.items():
-        lb = b.map.lanes[lane_id]
-        for name in ("centerline", "left_boundary", "right_boundary"):
-            assert close(getattr(la, name), getattr(lb, name)), (lane_id, name)
-        fields = ("predecessors", "successors", "left_neighbor", "right_neighbor", "is_intersection", "lane_type")
-        assert [getattr(la, f) for f in fields] == [getattr(lb, f) for f in fields], lane_id
-        assert all(type(i) is int for i in lb.predecessors + lb.successors)
-    for pa_, pb_ in ((a.map.drivable_areas, b.map.drivable_areas), (a.blocked_regions, b.blocked_regions)):
-        assert len(pa_) == len(pb_) and all(close(p, q) for p, q in zip(pa_, pb_))
+from helpers import assert_scenarios_equal, make_scenario
 
 
 # --------------------------------------------------------------------------------------------- validate

@@ -13,7 +13,7 @@ from goirl_ref import viz  # noqa: E402
 from goirl_ref.irl.grid import Grid  # noqa: E402
 from goirl_ref.scene.preprocess import preprocess  # noqa: E402
 from goirl_ref.scene.scenario import block  # noqa: E402
-from test_scene_preprocess import _box, road_scene  # noqa: E402
+from helpers import box, road_scene  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -34,7 +34,7 @@ def _line_collections(ax):
 
 
 def test_plot_scenario(tmp_path):
-    scenario = block(road_scene(theta=0.5), _box(5, 9, -2, 2))
+    scenario = block(road_scene(theta=0.5), box(5, 9, -2, 2))
     ax = viz.plot_scenario(scenario)
     polys = [c for c in ax.collections if isinstance(c, PolyCollection) and not isinstance(c, LineCollection)]
     assert len(polys) == 2                                             # drivable areas + barricade
