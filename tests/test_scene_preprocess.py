@@ -1,8 +1,8 @@
 """Scene preprocessing on hand-built scenes with known geometry.
 
-``road_scene`` (tests/helpers.py) is a straight two-lane road along +x (lanes A -> B at y = 0, C -> D at y = 3.5, each
-40 m + 40 m) crossed by a north-bound lane E1 -> E2 (intersection) -> E3 at x = 10, optionally moved
-by a rigid transform (theta, shift) so the agent frame has something to undo.
+``road_scene`` (tests/helpers.py) is a straight two-lane road along +x (lanes A -> B at y = 0, C -> D
+at y = 3.5, each 40 m + 40 m) crossed by a north-bound lane E1 -> E2 (intersection) -> E3 at x = 10,
+optionally moved by a rigid transform (theta, shift) so the agent frame has something to undo.
 """
 import time
 
