@@ -102,16 +102,14 @@ def _grids(scenes):
 
 
 class Stage1Memo:
-    """The frozen stage-1 outputs (``model.stage1_outputs``) of a list of scenes, each scene encoded
-    on first use and kept: the one stage-1 cache of every experiment.
+    """The one stage-1 cache of every experiment: the frozen ``model.stage1_outputs`` of a list of scenes.
 
     ``rows(idx)`` (int, list, array or slice) -> a dict of arrays stacked over ``idx``, the form
     ``model.stage2_loss_and_grads`` and ``model.predict_from_stage1`` read; ``all()`` -> the same for
     every scene; ``fill(progress)`` encodes every scene up front. Scenes not yet encoded are encoded
-    in the order asked for, ``batch_size`` per stage-1 pass (a scene's numbers depend on its batch in
-    the last bits, so a run asks in a fixed order). Stage 1 is frozen during stage 2, and every
-    ablation visits the scenes in the same order, so a long split is only encoded for the scenes the
-    steps actually draw (each at most once)."""
+    in the order asked for, ``batch_size`` per stage-1 pass (a scene's last bits depend on its batch).
+    Stage 1 is frozen during stage 2 and every ablation visits the scenes in the same order, so a long
+    split is only encoded for the scenes the steps actually draw (each at most once)."""
 
     def __init__(self, params1, scenes, config, batch_size: int = 8):
         if batch_size < 1:
@@ -119,8 +117,15 @@ class Stage1Memo:
         self.params1, self.scenes, self.config, self.batch_size = params1, scenes, config, int(batch_size)
         self.done, self._stacked = {}, None
 
-    def __len__(self) -> int:
-        return len(self.scenes)
+    @classmethod
+    def of_outputs(cls, outputs: dict) -> "Stage1Memo":
+        """A memo holding given stacked stage-1 outputs ({key: (N, ...)}, e.g. edited ones): nothing to encode."""
+        return cls(None, [None] * len(next(iter(outputs.values()))), None)._keep(outputs)
+
+    def _keep(self, stacked) -> "Stage1Memo":
+        self._stacked = stacked
+        self.done = {i: {k: v[i] for k, v in stacked.items()} for i in range(len(self.scenes))}
+        return self
 
     def _encode(self, missing, progress=False):
         for i in tqdm(range(0, len(missing), self.batch_size), desc="stage-1 outputs", disable=not progress):
@@ -142,8 +147,7 @@ class Stage1Memo:
     def all(self, progress=False) -> dict:
         """Every scene's outputs stacked ({key: (N, ...)}); kept, and the per-scene rows become views of it."""
         if self._stacked is None:
-            self._stacked = self.fill(progress).rows(slice(None))
-            self.done = {i: {k: v[i] for k, v in self._stacked.items()} for i in range(len(self.scenes))}
+            self._keep(self.fill(progress).rows(slice(None)))
         return self._stacked
 
 
@@ -162,10 +166,9 @@ def _keep_best(run_dir: Path, params: dict, score: float, step: int) -> dict:
 
 
 def load_best(run_dir) -> dict:
-    run_dir = Path(run_dir)
-    path = run_dir / "best.npz" if (run_dir / "best.npz").exists() else None
-    if path is None:
-        raise ValueError(f"{run_dir}: no best.npz (train this stage first)")
+    path = Path(run_dir) / "best.npz"
+    if not path.exists():
+        raise ValueError(f"{path.parent}: no best.npz (train this stage first)")
     return nn.load_npz(path)
 
 

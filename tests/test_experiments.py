@@ -120,3 +120,16 @@ def test_stage1_memo_equals_the_precomputed_cache(tiny_data):
 def model_init(config):
     from goirl_ref.model import init_goirl
     return init_goirl(np.random.default_rng(0), config)[0]
+
+
+def test_stage1_memo_of_given_outputs_encodes_nothing(tiny_data):
+    config = TINY
+    scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)
+    full = ex.Stage1Memo(model_init(config), scenes, config).all()
+    edited = {**full, "reward": full["reward"] - 1.0}
+    memo = ex.Stage1Memo.of_outputs(edited)
+    assert memo.params1 is None and memo.all() is edited
+    for idx in ([3, 1], slice(0, 2)):
+        got = memo.rows(idx)
+        for k in full:
+            np.testing.assert_array_equal(got[k], edited[k][idx], err_msg=k)

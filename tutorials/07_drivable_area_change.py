@@ -391,7 +391,8 @@ with threadpool_limits(1):
     visits = {name: expected_visits(c) for name, c in
               (("recorded", s1_before), ("blocked", s1_after), ("counterfactual", counterfactual))}
     _, plans_cf, _ = model.sample_from_policy(counterfactual, config, np.random.default_rng(5), L)
-    pred_cf, prob_cf = ex.goirl_predict_all(params2, counterfactual, test_scenes, config, seed=settings.seed)
+    pred_cf, prob_cf = ex.goirl_predict_all(params2, ex.Stage1Memo.of_outputs(counterfactual), test_scenes, config,
+                                            seed=settings.seed)
 plan_share_cf = masks[rows, plans_cf[..., 0], plans_cf[..., 1]].any(axis=2).mean(axis=1)
 mass_cf = masses(pred_cf, prob_cf)
 for name, v in visits.items():
