@@ -150,7 +150,7 @@ def bc_forward(params: dict, scenes, config):
     s2 = config.stage2
     batch = collate(scenes)
     outputs1, c_enc = stage1_forward(nn.subparams(params, "encoder"), batch, config.stage1)
-    h, c_block = nn.residual_block_forward(outputs1["target_feature"], nn.subparams(params, "head.block"))
+    h, c_block = nn.residual_block_forward(outputs1.target_feature, nn.subparams(params, "head.block"))
     flat, c_reg = nn.linear_forward(h, nn.subparams(params, "head.reg"))
     logits, c_cls = nn.linear_forward(h, nn.subparams(params, "head.cls"))
     p_cls, c_soft = nn.softmax_forward(logits)

@@ -112,7 +112,7 @@ def stage1_loss(params, batch: Stage1Batch, config: Stage1Config = SMALL):
     Returns: (loss float, grads dict with the keys of params, outputs dict).
     """
     outputs, cache = stage1_forward(params, batch, config)
-    nll, d_reward, d_goal = maxent_nll(outputs["reward"], outputs["goal_reward"], batch.demo_cells,
+    nll, d_reward, d_goal = maxent_nll(outputs.reward, outputs.goal_reward, batch.demo_cells,
                                        batch.demo_lengths, config.n_iters, config.horizon,
                                        time_dependent=config.time_dependent)
     B = batch.n_scenes
@@ -132,7 +132,7 @@ def stage1_validation(params, batches, config: Stage1Config = SMALL) -> dict:
     nll_all, mass_all = [], []
     for batch in batches:                                      # mini-batches, not scenes
         outputs, _ = stage1_forward(params, batch, config)
-        vi = soft_value_iteration(outputs["reward"], outputs["goal_reward"], config.n_iters,
+        vi = soft_value_iteration(outputs.reward, outputs.goal_reward, config.n_iters,
                                   time_dependent=config.time_dependent)
         nll_all.append(-plan_log_prob(vi, batch.demo_cells, batch.demo_lengths, config.horizon))
         _, goal_svf = expected_svf(vi.policy, batch.demo_cells[:, 0], config.horizon)
@@ -160,7 +160,7 @@ def stage1_outputs(params1: dict, scenes, config: GoIRLConfig) -> dict:
     agent's coarse cell (``demo_cells[:, 0]``), ``history`` (B, T_obs, 2)."""
     batch = collate(scenes)
     outputs1, _ = stage1_forward(params1, batch, config.stage1)
-    out = {k: outputs1[k] for k in STAGE1_KEYS}
+    out = {k: getattr(outputs1, k) for k in STAGE1_KEYS}
     out["start"] = batch.demo_cells[:, 0]
     out["history"] = focal_history(scenes)
     return out

@@ -80,12 +80,12 @@ def test_stage1_forward_and_gradients_equal_torch_twin(torch, rng, config, batch
     t_loss.backward()
     assert_close(loss, t_loss.item(), rtol=RTOL, name="loss")
     for k, v in t_out.items():
-        assert_close(outputs[k], v.detach().numpy(), rtol=RTOL, name=k)
+        assert_close(getattr(outputs, k), v.detach().numpy(), rtol=RTOL, name=k)
     assert set(grads) == set(params)
     for k in params:
         assert_close(grads[k], tgrad(P, k), rtol=RTOL, name=k)
-    assert outputs["C_fine"].shape == (3, config.da_feature, 16, 16)
-    assert outputs["reward"].shape == (3, 4, 4) and outputs["C_L"].shape[0] == len(batch.lane_nodes)
+    assert outputs.C_fine.shape == (3, config.da_feature, 16, 16)
+    assert outputs.reward.shape == (3, 4, 4) and outputs.C_L.shape[0] == len(batch.lane_nodes)
     assert np.count_nonzero(grads["fusion.a2l.layers.0.query.weight"]) > 0     # A2L edges exist
 
 
@@ -93,7 +93,7 @@ def test_stage1_backward_of_every_output_equals_twin(torch, rng, config, batch):
     """Random upstream gradients on all eight outputs (what stage 2 or a user would send back)."""
     params = init_stage1(rng, config)
     outputs, cache = stage1_forward(params, batch, config)
-    d = {k: rng.standard_normal(v.shape) for k, v in outputs.items()}
+    d = {k: rng.standard_normal(v.shape) for k, v in outputs._asdict().items()}
     grads = stage1_backward(d, cache)
     P = twin.to_torch(params, torch)
     t_out = twin.stage1_forward(P, batch, config, torch)
@@ -153,7 +153,7 @@ def test_stationary_variant_backpropagates_the_paper_gradient(torch, rng, config
     P = twin.to_torch(params, torch)
     t_loss, t_out = twin.stage1_loss(P, batch, cfg, torch)
     assert_close(loss, t_loss.item(), rtol=RTOL, name="stationary nll")
-    _, d_reward, d_goal = maxent_nll(outputs["reward"], outputs["goal_reward"], batch.demo_cells,
+    _, d_reward, d_goal = maxent_nll(outputs.reward, outputs.goal_reward, batch.demo_cells,
                                      batch.demo_lengths, 8, cfg.horizon, time_dependent=False)
     B = batch.n_scenes
     (torch.sum(t_out["reward"] * torch.tensor(d_reward / B))
@@ -169,7 +169,7 @@ def test_scene_without_lanes_alone(torch, rng, config):
     assert len(batch.lane_nodes) == 0
     params = init_stage1(rng, config)
     loss, grads, outputs = stage1_loss(params, batch, config)
-    assert np.isfinite(loss) and outputs["C_L"].shape == (0, config.feature)
+    assert np.isfinite(loss) and outputs.C_L.shape == (0, config.feature)
     assert np.all(grads["lane.psi_v.0.weight"] == 0) and np.all(grads["fusion.l2a.layers.0.query.weight"] == 0)
     P = twin.to_torch(params, torch)
     t_loss, _ = twin.stage1_loss(P, batch, config, torch)
@@ -186,9 +186,9 @@ def test_scene_without_lanes_or_drivable_area(rng, config):
     assert len(scenes[0].da_nodes) == 0 and np.all(batch.adaptor_index[0] == -1)
     params = init_stage1(rng, config)
     loss, grads, outputs = stage1_loss(params, batch, config)
-    assert np.isfinite(loss) and np.all(outputs["C_fine"][0] == 0)
+    assert np.isfinite(loss) and np.all(outputs.C_fine[0] == 0)
     # zero input: the reward varies only through the convs' zero padding at the low borders
-    assert np.ptp(outputs["reward"][0][1:, 1:]) == 0 and np.ptp(outputs["reward"][1][1:, 1:]) > 0
+    assert np.ptp(outputs.reward[0][1:, 1:]) == 0 and np.ptp(outputs.reward[1][1:, 1:]) > 0
 
 
 def test_agent_at_the_grid_border(torch, rng, config):
@@ -238,7 +238,7 @@ def test_validation_numbers(rng, config):
     for batch in batches:
         loss, _, out = stage1_loss(params, batch, config)
         nll.append(loss * batch.n_scenes)
-        vi = soft_value_iteration(out["reward"], out["goal_reward"], config.n_iters, time_dependent=True)
+        vi = soft_value_iteration(out.reward, out.goal_reward, config.n_iters, time_dependent=True)
         _, goal_svf = expected_svf(vi.policy, batch.demo_cells[:, 0], config.horizon)
         for b in range(batch.n_scenes):                        # test oracle: loop over scenes
             r, c = batch.demo_cells[b, batch.demo_lengths[b] - 1]

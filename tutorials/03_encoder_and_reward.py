@@ -166,10 +166,10 @@ params = init_stage1(np.random.default_rng(0), stage1)
 with threadpool_limits(1):
     outputs, _ = stage1_forward(params, collate([inputs]), stage1)
 print(f"{count_parameters(params):,} parameters")
-for name, value in outputs.items():
+for name, value in outputs._asdict().items():
     print(f"  {name:15s} {value.shape}")
-assert outputs["C_fine"].shape == (1, stage1.da_feature, 100, 100)
-assert outputs["reward"].shape == outputs["goal_reward"].shape == (1, 25, 25)
+assert outputs.C_fine.shape == (1, stage1.da_feature, 100, 100)
+assert outputs.reward.shape == outputs.goal_reward.shape == (1, 25, 25)
 
 # %% [markdown]
 # The adaptor (Sec. 3.3 and App. A.1, "Feature Adaptor") gives every fine cell the fused feature
@@ -177,7 +177,7 @@ assert outputs["reward"].shape == outputs["goal_reward"].shape == (1, 25, 25)
 # cells, against the library's gather:
 
 # %%
-C_D, C_fine = outputs["C_D"], outputs["C_fine"][0]                       # (N_d, F_d), (F_d, H, W)
+C_D, C_fine = outputs.C_D, outputs.C_fine[0]                           # (N_d, F_d), (F_d, H, W)
 loop_C_fine = np.zeros_like(C_fine)
 for cell, node in enumerate(inputs.adaptor_index):                       # row-major cell r * W + c
     if node >= 0:
@@ -229,12 +229,12 @@ def policy_maps(params, scenes, n_plans=30, seed=0):
     batch = collate(scenes)
     with threadpool_limits(1):
         outputs, _ = stage1_forward(params, batch, stage1)
-        vi = soft_value_iteration(outputs["reward"], outputs["goal_reward"], stage1.n_iters,
+        vi = soft_value_iteration(outputs.reward, outputs.goal_reward, stage1.n_iters,
                                   time_dependent=stage1.time_dependent)
         start = batch.demo_cells[:, 0]
         svf, goal_svf = expected_svf(vi.policy, start, stage1.horizon)
         plans, lengths = sample_plans(vi.policy, start, stage1.horizon, n_plans, np.random.default_rng(seed))
-    return dict(outputs=outputs, reward=outputs["reward"], goal_reward=outputs["goal_reward"],
+    return dict(outputs=outputs, reward=outputs.reward, goal_reward=outputs.goal_reward,
                 first_policy=vi.policy[0], svf=svf, goal_svf=goal_svf, plans=plans, lengths=lengths)
 
 
@@ -332,7 +332,7 @@ assert val_after["held-out"]["nll"] < val_before["held-out"]["nll"]
 # %%
 after = policy_maps(params, [inputs])
 show_policy_maps(after, inputs, label="trained: ")
-show_fine_channels(after["outputs"]["C_fine"][0], mask, "trained C_fine")
+show_fine_channels(after["outputs"].C_fine[0], mask, "trained C_fine")
 print(f"E[number of moves] {before['svf'].sum():.2f} -> {after['svf'].sum():.2f}")
 
 # %% [markdown]

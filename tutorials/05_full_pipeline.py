@@ -159,19 +159,19 @@ batch = collate(train[:4])
 with threadpool_limits(1):
     loss, grads, outputs = stage1_loss(params1_init, batch, config.stage1)
 for name in ("C_A", "target_feature", "C_fine", "C_coarse", "reward", "goal_reward"):
-    print(f"{name:15s} {outputs[name].shape}")
+    print(f"{name:15s} {getattr(outputs, name).shape}")
 print(f"MaxEnt NLL of the 4 demonstrations at initialisation: {loss:.2f} nats per scene")
 
 s1 = config.stage1
-nll, d_reward, d_goal = maxent_nll(outputs["reward"], outputs["goal_reward"], batch.demo_cells,
+nll, d_reward, d_goal = maxent_nll(outputs.reward, outputs.goal_reward, batch.demo_cells,
                                    batch.demo_lengths, s1.n_iters, s1.horizon, time_dependent=s1.time_dependent)
-vi = soft_value_iteration(outputs["reward"], outputs["goal_reward"], s1.n_iters, time_dependent=s1.time_dependent)
+vi = soft_value_iteration(outputs.reward, outputs.goal_reward, s1.n_iters, time_dependent=s1.time_dependent)
 svf, goal_svf = expected_svf(vi.policy, batch.demo_cells[:, 0], s1.horizon)          # E[mu]
 mu_demo, mu_demo_goal = demo_visitation(batch.demo_cells, batch.demo_lengths, (25, 25))   # mu_D
 assert np.allclose(svf - mu_demo, d_reward) and np.allclose(goal_svf - mu_demo_goal, d_goal)
 assert np.isclose(nll.mean(), loss)
 assert set(grads) == set(params1_init)
-assert np.all(outputs["reward"] <= 0) and np.all(outputs["goal_reward"] <= 0)   # logsigmoid head
+assert np.all(outputs.reward <= 0) and np.all(outputs.goal_reward <= 0)   # logsigmoid head
 np.testing.assert_allclose(d_goal.sum(axis=(1, 2)), 0.0, atol=1e-9)   # one plan end, expected and observed
 print("expected moves per plan E[sum mu]:", svf.sum(axis=(1, 2)).round(2),
       "| demonstration moves:", mu_demo.sum(axis=(1, 2)))

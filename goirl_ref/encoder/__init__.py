@@ -12,6 +12,6 @@ Data flow (each module one paper idea, each a pure ``*_forward`` / ``*_backward`
                  (the MaxEnt loss and validation: ``goirl_ref.model``)
 """
 from .stage1 import (  # noqa: F401
-    Stage1Config, SMALL, PAPER, Stage1Batch, init_stage1, collate, stage1_forward, stage1_backward,
+    Stage1Config, SMALL, PAPER, Stage1Batch, Stage1Outputs, init_stage1, collate, stage1_forward, stage1_backward,
     count_parameters,
 )

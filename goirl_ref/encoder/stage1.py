@@ -36,7 +36,7 @@ from goirl_ref.encoder.fusion import init_fusion, build_fusion_graph, fusion_for
 from goirl_ref.encoder.adaptor import adaptor_forward, adaptor_backward
 from goirl_ref.encoder.reward import n_downsamples, init_reward_head, reward_head_forward, reward_head_backward
 
-OUTPUT_KEYS = ("C_A", "C_L", "C_D", "target_feature", "C_fine", "C_coarse", "reward", "goal_reward")
+OUTPUT_KEYS = ("C_A", "C_L", "C_D", "target_feature", "C_fine", "C_coarse", "reward", "goal_reward")   # Stage1Outputs
 
 
 @dataclass(frozen=True)
@@ -224,6 +224,19 @@ def check_batch(batch: Stage1Batch, config: Stage1Config):
 
 # ---------------------------------------------------------------------------------- forward / backward
 
+class Stage1Outputs(NamedTuple):
+    """What ``stage1_forward`` returns (like ``decoder.Stage2Outputs``); ``stage1_backward`` takes a dict
+    of gradients keyed by these field names (``OUTPUT_KEYS``)."""
+    C_A: np.ndarray               # (N_a, F) fused agent features
+    C_L: np.ndarray               # (N_l, F) fused lane features
+    C_D: np.ndarray               # (N_d, F_d) fused DA features
+    target_feature: np.ndarray    # (B, F) row of each scene's target agent in C_A
+    C_fine: np.ndarray            # (B, F_d, H, W)
+    C_coarse: np.ndarray          # (B, F_c, h, w)
+    reward: np.ndarray            # (B, h, w) R
+    goal_reward: np.ndarray       # (B, h, w) R_goal
+
+
 class Stage1Cache(NamedTuple):
     agent: tuple
     lane: tuple
@@ -240,9 +253,9 @@ class Stage1Cache(NamedTuple):
 def stage1_forward(params, batch: Stage1Batch, config: Stage1Config = SMALL):
     """The whole encoder + reward head. Backward: ``stage1_backward``.
 
-    Returns (outputs, cache), outputs a dict: ``C_A`` (N_a, F), ``C_L`` (N_l, F), ``C_D`` (N_d, F_d)
-    (fused), ``target_feature`` (B, F) (row of each scene's target agent in C_A), ``C_fine``
-    (B, F_d, H, W), ``C_coarse`` (B, F_c, h, w), ``reward`` and ``goal_reward`` (B, h, w).
+    Returns (Stage1Outputs, cache): ``C_A`` (N_a, F), ``C_L`` (N_l, F), ``C_D`` (N_d, F_d) (fused),
+    ``target_feature`` (B, F) (row of each scene's target agent in C_A), ``C_fine`` (B, F_d, H, W),
+    ``C_coarse`` (B, F_c, h, w), ``reward`` and ``goal_reward`` (B, h, w).
     """
     check_batch(batch, config)
     relations = lane_relations(batch.lane_pre, batch.lane_suc, batch.lane_left, batch.lane_right,
@@ -258,8 +271,8 @@ def stage1_forward(params, batch: Stage1Batch, config: Stage1Config = SMALL):
     (C_coarse, reward, goal), head = reward_head_forward(C_fine, subparams(params, "reward"), config.reward_groups)
     check_finite("stage 1 reward", reward)
     check_finite("stage 1 goal_reward", goal)
-    outputs = dict(C_A=A, C_L=L, C_D=D, target_feature=A[batch.target_rows], C_fine=C_fine, C_coarse=C_coarse,
-                   reward=reward, goal_reward=goal)
+    outputs = Stage1Outputs(C_A=A, C_L=L, C_D=D, target_feature=A[batch.target_rows], C_fine=C_fine,
+                            C_coarse=C_coarse, reward=reward, goal_reward=goal)
     shapes = {k: np.shape(v) for k, v in params.items()}
     return outputs, Stage1Cache(agent, lane, drivable, fusion, adaptor, head, batch.target_rows,
                                 len(A), A.shape[1], shapes)
