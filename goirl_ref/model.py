@@ -6,14 +6,12 @@
       --irl.sample_plans-->  L plans from the agent's coarse cell             (the paper's "MCMC")
       --decoder.stage2_forward-->  K trajectories Y, probabilities P         (Sec. 3.5)
 
-Training has two stages (Sec. 3.6): ``stage1_loss`` (``encoder.stage1``) trains the encoders and the
-reward head with the MaxEnt objective; ``stage2_loss_and_grads`` below freezes them (no gradient
+Training has two stages (Sec. 3.6): ``stage1_loss`` trains the encoders and the reward head with the
+MaxEnt objective (``stage1_validation`` scores it); ``stage2_loss_and_grads`` freezes them (no gradient
 leaves the decoder) and trains the decoder with ``L_P + L_T + L_G + 3 L_cls``.
 
-``BehaviourCloning`` is the paper's BC counterpart: the *same* stage-1 encoder with a LaneGCN-style
-regression head (K trajectories + scores, WTA Huber + hinge), trained end to end with the same
-manual backprop. It sees the drivable area through the encoder (DA nodes fused into lanes and
-agents) but has no planning step, which is what the barricade experiment probes.
+The behaviour-cloning counterpart (the same stage-1 encoder with a regression head) lives in
+``goirl_ref.baselines``.
 
 This is the only module that knows every stage.
 """
@@ -24,12 +22,12 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from goirl_ref import nn
 from goirl_ref.decoder.stage2 import (Stage2Config, Stage2Inputs, init_stage2, stage2_backward, stage2_forward,
                                       stage2_loss_from_outputs)
-from goirl_ref.encoder.stage1 import (PAPER, SMALL, Stage1Config, collate, init_stage1, stage1_backward,
-                                      stage1_forward)
-from goirl_ref.irl import sample_plans, soft_value_iteration
+from goirl_ref.encoder.stage1 import (PAPER, SMALL, Stage1Batch, Stage1Config, collate, init_stage1,
+                                      stage1_backward, stage1_forward)
+from goirl_ref.irl import expected_svf, maxent_nll, plan_log_prob, sample_plans, soft_value_iteration
+from goirl_ref.nn import check_finite
 from goirl_ref.scene.preprocess import PreprocessConfig
 
 # The decoder at a size that trains in minutes on 2 cores (DESIGN: documented small default); the
@@ -103,6 +101,52 @@ def focal_future(scenes, t_f: int):
     return fut, ok
 
 
+# ---------------------------------------------------------------------------------------- stage 1
+
+def stage1_loss(params, batch: Stage1Batch, config: Stage1Config = SMALL):
+    """Mean MaxEnt NLL over the batch, its gradient for every parameter, and the forward outputs.
+
+    ``loss = (1/B) sum_b nll_b``; ``maxent_nll`` gives ``d nll_b / dR_b = E[mu_b] - mu_D,b`` (Eq. 3) and
+    the same for ``R_goal``; divided by B they enter ``stage1_backward``.
+
+    Returns: (loss float, grads dict with the keys of params, outputs dict).
+    """
+    outputs, cache = stage1_forward(params, batch, config)
+    nll, d_reward, d_goal = maxent_nll(outputs.reward, outputs.goal_reward, batch.demo_cells,
+                                       batch.demo_lengths, config.n_iters, config.horizon,
+                                       time_dependent=config.time_dependent)
+    B = batch.n_scenes
+    grads = stage1_backward({"reward": d_reward / B, "goal_reward": d_goal / B}, cache)
+    loss = float(np.mean(nll))
+    check_finite("stage 1 loss", np.asarray(loss))
+    return loss, grads, outputs
+
+
+def stage1_validation(params, batches, config: Stage1Config = SMALL) -> dict:
+    """Mean NLL and goal accuracy over mini-batches (forward only).
+
+    ``goal_mass_within_1``: the share of ``goal_svf`` (the plan-end distribution) within one coarse
+    cell (Chebyshev distance <= 1, a 3 x 3 block) of the demonstration's final cell, averaged over
+    scenes. Returns {"nll", "goal_mass_within_1", "n_scenes"}.
+    """
+    nll_all, mass_all = [], []
+    for batch in batches:                                      # mini-batches, not scenes
+        outputs, _ = stage1_forward(params, batch, config)
+        vi = soft_value_iteration(outputs.reward, outputs.goal_reward, config.n_iters,
+                                  time_dependent=config.time_dependent)
+        nll_all.append(-plan_log_prob(vi, batch.demo_cells, batch.demo_lengths, config.horizon))
+        _, goal_svf = expected_svf(vi.policy, batch.demo_cells[:, 0], config.horizon)
+        end = batch.demo_cells[np.arange(batch.n_scenes), batch.demo_lengths - 1]        # B, 2
+        rows = np.arange(goal_svf.shape[1])[None, :, None]
+        cols = np.arange(goal_svf.shape[2])[None, None, :]
+        near = (np.abs(rows - end[:, 0, None, None]) <= 1) & (np.abs(cols - end[:, 1, None, None]) <= 1)
+        mass_all.append((goal_svf * near).sum(axis=(1, 2)))
+    if not nll_all:
+        raise ValueError("stage1_validation: got no batches")
+    nll, mass = np.concatenate(nll_all), np.concatenate(mass_all)
+    return {"nll": float(nll.mean()), "goal_mass_within_1": float(mass.mean()), "n_scenes": int(nll.size)}
+
+
 # ------------------------------------------------------------------------------------------ GoIRL
 
 STAGE1_KEYS = ("target_feature", "C_fine", "C_coarse", "reward", "goal_reward")
@@ -116,7 +160,7 @@ def stage1_outputs(params1: dict, scenes, config: GoIRLConfig) -> dict:
     agent's coarse cell (``demo_cells[:, 0]``), ``history`` (B, T_obs, 2)."""
     batch = collate(scenes)
     outputs1, _ = stage1_forward(params1, batch, config.stage1)
-    out = {k: outputs1[k] for k in STAGE1_KEYS}
+    out = {k: getattr(outputs1, k) for k in STAGE1_KEYS}
     out["start"] = batch.demo_cells[:, 0]
     out["history"] = focal_history(scenes)
     return out
@@ -177,69 +221,3 @@ def init_goirl(rng, config: GoIRLConfig):
     s1 = config.stage1
     params2 = init_stage2(rng, config.stage2, s1.feature, s1.reward_channels, s1.da_feature)
     return params1, params2
-
-
-# ------------------------------------------------------------------------------- behaviour cloning
-
-def init_bc(rng, config: GoIRLConfig) -> dict:
-    """BC parameters: ``encoder.*`` (a stage-1 encoder) and ``head.*`` (LaneGCN-style regression head:
-    a residual block, a linear layer to K * t_f * 2 coordinates and a linear layer to K scores)."""
-    s1, s2 = config.stage1, config.stage2
-    params = {f"encoder.{k}": v for k, v in init_stage1(rng, s1).items()}
-    parts = {"block": nn.init_residual_block(rng, s1.feature, config.bc_hidden),
-             "reg": nn.init_linear(rng, config.bc_hidden, s2.n_modes * s2.t_f * 2),
-             "cls": nn.init_linear(rng, config.bc_hidden, s2.n_modes)}
-    params.update({f"head.{name}.{k}": v for name, sub in parts.items() for k, v in sub.items()})
-    return params
-
-
-def bc_forward(params: dict, scenes, config: GoIRLConfig):
-    """BC forward: (trajectories (B, K, t_f, 2) in metres, p_cls (B, K)), cache.
-
-    ``h = LinearRes(C_A[target])``; ``Y = reshape(W_reg h + b_reg)``; ``P_cls = softmax(W_cls h + b_cls)``."""
-    s2 = config.stage2
-    batch = collate(scenes)
-    outputs1, c_enc = stage1_forward(nn.subparams(params, "encoder"), batch, config.stage1)
-    h, c_block = nn.residual_block_forward(outputs1["target_feature"], nn.subparams(params, "head.block"))
-    flat, c_reg = nn.linear_forward(h, nn.subparams(params, "head.reg"))
-    logits, c_cls = nn.linear_forward(h, nn.subparams(params, "head.cls"))
-    p_cls, c_soft = nn.softmax_forward(logits)
-    trajectories = flat.reshape(len(scenes), s2.n_modes, s2.t_f, 2)
-    return (trajectories, p_cls), (c_enc, c_block, c_reg, c_cls, c_soft)
-
-
-def bc_loss_and_grads(params: dict, scenes, config: GoIRLConfig):
-    """WTA loss ``L_T + L_G + 3 L_cls`` (the GoIRL stage-2 loss without the proposal term) and its
-    gradient for every BC parameter (head and encoder)."""
-    s2 = config.stage2
-    (traj, p_cls), (c_enc, c_block, c_reg, c_cls, c_soft) = bc_forward(params, scenes, config)
-    gt, ok = focal_future(scenes, s2.t_f)
-    if not np.all(ok):
-        raise ValueError("bc_loss_and_grads: every training scene needs a fully observed focal future")
-    b_ = len(scenes)
-    rows = np.arange(b_)
-    winner = np.argmin(np.linalg.norm(traj[:, :, -1] - gt[:, None, -1], axis=-1), axis=1)
-    l_t, c_t = nn.huber_distance_forward(traj[rows, winner], gt)
-    l_g, c_g = nn.huber_distance_forward(traj[rows, winner][:, -1:], gt[:, -1:])
-    hinge, c_h = nn.hinge_forward(p_cls, winner, margin=s2.margin)
-    ones = np.full(b_, 1.0 / b_)
-    dtraj = np.zeros_like(traj)
-    dtraj[rows, winner] = s2.alpha * nn.huber_distance_backward(ones, c_t)
-    dtraj[rows, winner, -1:] += s2.beta * nn.huber_distance_backward(ones, c_g)
-    dlogits = nn.softmax_backward(s2.gamma * nn.hinge_backward(ones, c_h), c_soft)
-    grads = {}
-    dh_reg, g = nn.linear_backward(dtraj.reshape(b_, -1), c_reg)
-    nn.accumulate(grads, g, "head.reg")
-    dh_cls, g = nn.linear_backward(dlogits, c_cls)
-    nn.accumulate(grads, g, "head.cls")
-    dfeat, g = nn.residual_block_backward(dh_reg + dh_cls, c_block)
-    nn.accumulate(grads, g, "head.block")
-    nn.accumulate(grads, stage1_backward({"target_feature": dfeat}, c_enc), "encoder")
-    loss = float(l_t.mean() * s2.alpha + l_g.mean() * s2.beta + s2.gamma * hinge.mean())
-    parts = {"trajectory": float(l_t.mean()), "goal": float(l_g.mean()), "cls": float(hinge.mean()), "total": loss}
-    return loss, parts, grads
-
-
-def bc_predict(params: dict, scenes, config: GoIRLConfig):
-    (traj, p_cls), _ = bc_forward(params, scenes, config)
-    return traj, p_cls

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from goirl_ref import commands, experiments as ex, nn
+from goirl_ref import commands, experiments as ex, model, nn
 from goirl_ref.model import GoIRLConfig
 from goirl_ref.scene.synthetic.dataset import generate_dataset
 from goirl_ref.scene.preprocess import PreprocessConfig
@@ -69,12 +69,12 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
 
 def test_stage1_training_resumes_after_a_crash_exactly(tiny_data, tmp_path, monkeypatch):
     config = TINY
-    scenes, _, _ = ex.prepare(ex.load_split(tiny_data, "train"), config)
-    val, _, _ = ex.prepare(ex.load_split(tiny_data, "val"), config)
+    scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)
+    val, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "val"), config)
     settings = ex.RunSettings(stage1_steps=3, batch_size=2, validate_every=0, checkpoint_every=1, n_val=2)
     ex.train_stage1(scenes, val, config, tmp_path / "straight", settings, progress=False)
 
-    real = ex.stage1_loss
+    real = model.stage1_loss
     calls = {"n": 0}
 
     def crash_on_second(*a, **k):
@@ -83,10 +83,10 @@ def test_stage1_training_resumes_after_a_crash_exactly(tiny_data, tmp_path, monk
             raise RuntimeError("simulated crash")
         return real(*a, **k)
 
-    monkeypatch.setattr(ex, "stage1_loss", crash_on_second)
+    monkeypatch.setattr(model, "stage1_loss", crash_on_second)
     with pytest.raises(RuntimeError, match="simulated crash"):
         ex.train_stage1(scenes, val, config, tmp_path / "crashed", settings, progress=False)
-    monkeypatch.setattr(ex, "stage1_loss", real)
+    monkeypatch.setattr(model, "stage1_loss", real)
     saved = nn.load_npz(tmp_path / "crashed" / "stage1" / "checkpoint.npz")
     assert int(saved["step"]) == 1                                  # nothing checkpointed was lost
     ex.train_stage1(scenes, val, config, tmp_path / "crashed", settings, progress=False)
@@ -99,18 +99,18 @@ def test_stage1_training_resumes_after_a_crash_exactly(tiny_data, tmp_path, monk
 
 def test_missing_split_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="no scenarios in"):
-        ex.load_split(tmp_path, "train")
+        ex.load_split_scenarios(tmp_path, "train")
 
 
 def test_stage1_memo_equals_the_precomputed_cache(tiny_data):
     config = TINY
-    scenes, _, _ = ex.prepare(ex.load_split(tiny_data, "train"), config)
+    scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)
     params1 = model_init(config)
-    full = ex.stage1_cache(params1, scenes, config, batch_size=3)
+    full = ex.Stage1Memo(params1, scenes, config, batch_size=3).all()
     memo = ex.Stage1Memo(params1, scenes, config)
     for idx in ([2, 0], [0, 5, 2], slice(1, 4)):
         got = memo.rows(idx)
-        want = ex._rows(full, idx)
+        want = {k: v[idx] for k, v in full.items()}
         assert set(got) == set(want)
         for k in want:
             np.testing.assert_allclose(got[k], want[k], rtol=1e-12, atol=1e-12, err_msg=k)
@@ -120,3 +120,16 @@ def test_stage1_memo_equals_the_precomputed_cache(tiny_data):
 def model_init(config):
     from goirl_ref.model import init_goirl
     return init_goirl(np.random.default_rng(0), config)[0]
+
+
+def test_stage1_memo_of_given_outputs_encodes_nothing(tiny_data):
+    config = TINY
+    scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)
+    full = ex.Stage1Memo(model_init(config), scenes, config).all()
+    edited = {**full, "reward": full["reward"] - 1.0}
+    memo = ex.Stage1Memo.of_outputs(edited)
+    assert memo.params1 is None and memo.all() is edited
+    for idx in ([3, 1], slice(0, 2)):
+        got = memo.rows(idx)
+        for k in full:
+            np.testing.assert_array_equal(got[k], edited[k][idx], err_msg=k)

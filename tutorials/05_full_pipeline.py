@@ -21,7 +21,7 @@
 # |---|---|---|
 # | 1. scenes: context $\mathcal{C} = \{\mathcal{X}, \mathcal{O}, \mathcal{M}\}$ and future $\mathcal{Y}$ | Sec. 3.1 | `scene.synthetic.make_scenarios` |
 # | 2. agent-centric frame, lane graph, drivable-area lattice, grids | Sec. 3.3, Sec. 4.1, App. A.1 | `scene.preprocess.preprocess`, `experiments.prepare` |
-# | 3. stage 1: encoder + feature adaptor + reward head, trained by MaxEnt IRL | Sec. 3.3, 3.4, 3.6 | `encoder.stage1.stage1_loss`, `experiments.train_stage1` |
+# | 3. stage 1: encoder + feature adaptor + reward head, trained by MaxEnt IRL | Sec. 3.3, 3.4, 3.6 | `model.stage1_loss`, `experiments.train_stage1` |
 # | 4. the MaxEnt policy and $L$ sampled plans | Sec. 3.4 (Alg. 1), Sec. 3.5 | `model.stage1_outputs`, `model.sample_from_policy` |
 # | 5. stage 2: the hierarchical decoder on the frozen stage 1 | Sec. 3.5, 3.6 | `experiments.train_stage2` |
 # | 6. $K$ predictions with probabilities | Sec. 3.5 | `model.predict_from_stage1`, `viz.plot_predictions` |
@@ -55,9 +55,10 @@ warnings.filterwarnings("ignore", message="IProgress not found")   # tqdm withou
 from goirl_ref import experiments as ex
 from goirl_ref import model, viz
 from goirl_ref.baselines import constant_velocity, constant_velocity_multimodal
-from goirl_ref.encoder.stage1 import collate, stage1_loss, stage1_validation
+from goirl_ref.encoder.stage1 import collate
 from goirl_ref.irl import END, MOVES, demo_visitation, expected_svf, maxent_nll, soft_value_iteration
 from goirl_ref.metrics import forecasting_metrics, metric_table, summarize
+from goirl_ref.model import stage1_loss, stage1_validation
 from goirl_ref.scene import synthetic
 from goirl_ref.scene.preprocess import preprocess
 
@@ -158,19 +159,19 @@ batch = collate(train[:4])
 with threadpool_limits(1):
     loss, grads, outputs = stage1_loss(params1_init, batch, config.stage1)
 for name in ("C_A", "target_feature", "C_fine", "C_coarse", "reward", "goal_reward"):
-    print(f"{name:15s} {outputs[name].shape}")
+    print(f"{name:15s} {getattr(outputs, name).shape}")
 print(f"MaxEnt NLL of the 4 demonstrations at initialisation: {loss:.2f} nats per scene")
 
 s1 = config.stage1
-nll, d_reward, d_goal = maxent_nll(outputs["reward"], outputs["goal_reward"], batch.demo_cells,
+nll, d_reward, d_goal = maxent_nll(outputs.reward, outputs.goal_reward, batch.demo_cells,
                                    batch.demo_lengths, s1.n_iters, s1.horizon, time_dependent=s1.time_dependent)
-vi = soft_value_iteration(outputs["reward"], outputs["goal_reward"], s1.n_iters, time_dependent=s1.time_dependent)
+vi = soft_value_iteration(outputs.reward, outputs.goal_reward, s1.n_iters, time_dependent=s1.time_dependent)
 svf, goal_svf = expected_svf(vi.policy, batch.demo_cells[:, 0], s1.horizon)          # E[mu]
 mu_demo, mu_demo_goal = demo_visitation(batch.demo_cells, batch.demo_lengths, (25, 25))   # mu_D
 assert np.allclose(svf - mu_demo, d_reward) and np.allclose(goal_svf - mu_demo_goal, d_goal)
 assert np.isclose(nll.mean(), loss)
 assert set(grads) == set(params1_init)
-assert np.all(outputs["reward"] <= 0) and np.all(outputs["goal_reward"] <= 0)   # logsigmoid head
+assert np.all(outputs.reward <= 0) and np.all(outputs.goal_reward <= 0)   # logsigmoid head
 np.testing.assert_allclose(d_goal.sum(axis=(1, 2)), 0.0, atol=1e-9)   # one plan end, expected and observed
 print("expected moves per plan E[sum mu]:", svf.sum(axis=(1, 2)).round(2),
       "| demonstration moves:", mu_demo.sum(axis=(1, 2)))
@@ -295,7 +296,7 @@ print("distinct plan end cells per scene:", [len(np.unique(e, axis=0)) for e in 
 # ## 5. Stage 2: the hierarchical decoder (Sec. 3.5, 3.6)
 #
 # Stage 2 freezes stage 1 (no gradient leaves the decoder), so its outputs are computed once per
-# scene (`experiments.stage1_cache`). Per training step and scene the decoder gets $L = 32$ fresh
+# scene (`experiments.Stage1Memo`). Per training step and scene the decoder gets $L = 32$ fresh
 # plans and, for each, embeds every state from $\mathcal{C}_{coarse}$, $\mathcal{R}$ and its
 # location (Eq. (5)), runs a BiGRU over the plan, and a GRU with soft attention emits $n + 1 = 6$
 # Bézier control points (Eq. (6)-(7)) that become a 30-step proposal (Eq. (8)-(9)).
@@ -313,8 +314,8 @@ print("distinct plan end cells per scene:", [len(np.unique(e, axis=0)) for e in 
 settings2 = ex.RunSettings(stage2_steps=STAGE2_STEPS, lr=1e-2, validate_every=STAGE2_STEPS // 4, n_val=N_VAL)
 t0 = time.process_time()
 with threadpool_limits(1):
-    cache = ex.stage1_cache(params1, train, config)
-    val_cache = ex.stage1_cache(params1, val, config)
+    cache = ex.Stage1Memo(params1, train, config).fill()
+    val_cache = ex.Stage1Memo(params1, val, config)
     params2 = ex.train_stage2(params1, train, val, config, RUN_DIR, settings2, "full", cache, val_cache,
                               progress=False)
 print(f"stage 2: {STAGE2_STEPS} steps in {time.process_time() - t0:.0f} s CPU")
@@ -341,7 +342,7 @@ assert last < 0.5 * first
 # %%
 grids = (test[0].coarse_grid, test[0].fine_grid)
 with threadpool_limits(1):
-    s1_show = ex.stage1_cache(params1, show, config)
+    s1_show = ex.Stage1Memo(params1, show, config).all()
     pred, p, extras = model.predict_from_stage1(params2, s1_show, grids, config, np.random.default_rng(1))
 out2 = extras["stage2"]
 K, L = config.stage2.n_modes, config.stage2.n_plans_eval
@@ -398,7 +399,7 @@ history = model.focal_history(test)
 history_valid = np.stack([s.agent_history_valid[0] for s in test])
 t0 = time.process_time()
 with threadpool_limits(1):
-    test_cache = ex.stage1_cache(params1, test, config)
+    test_cache = ex.Stage1Memo(params1, test, config)
     pred_goirl, prob_goirl = ex.goirl_predict_all(params2, test_cache, test, config, seed=0)
     pred_init, prob_init = ex.goirl_predict_all(params2_init, test_cache, test, config, seed=0)
 print(f"predicted {len(test)} test scenes twice in {time.process_time() - t0:.0f} s CPU")

@@ -34,7 +34,7 @@
 # drivable-area graph, fusion; each model trains its own copy). GoIRL adds the feature adaptor, the
 # reward head, value iteration, plan sampling and the hierarchical decoder (Sec. 3.3-3.5); the BC
 # baseline adds a LaneGCN-style regression head on the target agent's feature
-# (`goirl_ref.model.bc_forward`). Both get the barricade as input, since preprocessing drops the DA
+# (`goirl_ref.baselines.bc_forward`). Both get the barricade as input, since preprocessing drops the DA
 # nodes inside it; only GoIRL plans on it.
 #
 # This notebook
@@ -203,8 +203,8 @@ def blocked_cells(region):
 
 
 with threadpool_limits(1):
-    s1_before = ex.stage1_cache(params1, test_scenes, config)
-    s1_after = ex.stage1_cache(params1, blocked_scenes, config)
+    s1_before = ex.Stage1Memo(params1, test_scenes, config).all()
+    s1_after = ex.Stage1Memo(params1, blocked_scenes, config).all()
 masks = np.stack([blocked_cells(r) for r in regions])                               # N,25,25
 
 
@@ -391,7 +391,8 @@ with threadpool_limits(1):
     visits = {name: expected_visits(c) for name, c in
               (("recorded", s1_before), ("blocked", s1_after), ("counterfactual", counterfactual))}
     _, plans_cf, _ = model.sample_from_policy(counterfactual, config, np.random.default_rng(5), L)
-    pred_cf, prob_cf = ex.goirl_predict_all(params2, counterfactual, test_scenes, config, seed=settings.seed)
+    pred_cf, prob_cf = ex.goirl_predict_all(params2, ex.Stage1Memo.of_outputs(counterfactual), test_scenes, config,
+                                            seed=settings.seed)
 plan_share_cf = masks[rows, plans_cf[..., 0], plans_cf[..., 1]].any(axis=2).mean(axis=1)
 mass_cf = masses(pred_cf, prob_cf)
 for name, v in visits.items():
