@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from goirl_ref.scene import provenance
+
 
 def _add_data_args(p, default_data="data/synthetic"):
     p.add_argument("--data", default=default_data,
@@ -28,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-val", type=int, default=300)
     p.add_argument("--n-test", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
+    provenance.add_allow_stale(p)
 
     p = sub.add_parser("train", help="train stage 1 (encoders + reward, MaxEnt) or stage 2 (decoder)")
     _add_data_args(p)
@@ -42,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ablation", default="full",
                    choices=("full", "no_refine", "no_bezier", "no_recurrent", "no_p_mcmc"),
                    help="stage 2 only: the switches of the paper's Table 4")
+    provenance.add_allow_stale(p)
 
     p = sub.add_parser("run", help="the scaled-down dataset run: stage 1, stage 2 for every ablation of "
                                    "Table 4, BC, evaluation on test, the barricade experiment")
@@ -51,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None, help="steps of every training (default: RunSettings)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
+    provenance.add_allow_stale(p)
 
     p = sub.add_parser("evaluate", help="metrics of GoIRL and the baselines: JSON + markdown + figures")
     _add_data_args(p)
@@ -58,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="test", choices=("val", "test"))
     p.add_argument("--out", default=None, help="results folder (default: <run>/results)")
     p.add_argument("--seed", type=int, default=0)
+    provenance.add_allow_stale(p)
 
     p = sub.add_parser("benchmark", help="run the NumPy-vs-torch benchmarks in benchmarks/")
     p.add_argument("names", nargs="*", default=[], help="irl, stage1, stage2 (default: all)")
@@ -66,6 +72,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    try:
+        return _dispatch(args)
+    except provenance.StaleDataError as exc:       # a data folder made differently: say so, no traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _dispatch(args) -> int:
     if args.command == "generate":
         from goirl_ref.scene.dataset import generate_main
         return generate_main(args) or 0

@@ -16,6 +16,7 @@ from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex
 from goirl_ref.model import GoIRLConfig
+from goirl_ref.scene import provenance
 
 DEMO_SETTINGS = ex.RunSettings(stage1_steps=40, stage2_steps=60, bc_steps=40, batch_size=4, validate_every=20,
                                n_val=16, ablations=("full",))
@@ -58,6 +59,7 @@ def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
 
 
 def train_main(args) -> int:
+    provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
     run_dir = Path(args.run)
     config = _config_for(run_dir, args.config)
     settings = _settings(args, ex.RunSettings())
@@ -90,6 +92,7 @@ def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True):
 
 
 def evaluate_main(args) -> int:
+    provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
     run_dir = Path(args.run)
     config = _config_for(run_dir)
     settings = _settings(args, ex.RunSettings())
@@ -102,6 +105,7 @@ def evaluate_main(args) -> int:
 
 def run_main(args) -> int:
     """The scaled-down dataset run: stage 1, stage 2 for every ablation, BC, evaluation, barricade."""
+    provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
     run_dir = Path(args.run)
     config = _config_for(run_dir, args.config)
     settings = _settings(args, ex.RunSettings())

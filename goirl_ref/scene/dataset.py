@@ -1,7 +1,8 @@
 """The scaled-down synthetic dataset: train / val / test splits of ``.npz`` scenes + a realism report.
 
 ``generate_dataset`` writes ``<out>/<split>/scene_000123.npz`` (one ``Scenario`` per file, written with
-``save_scenario_npz``) and ``<out>/manifest.json`` (seed, counts, generator settings, versions). Scenes
+``save_scenario_npz``) and ``<out>/manifest.json`` (seed, counts, generator settings, versions, code and
+content fingerprints: ``provenance``). Scenes
 are made in chunks of ``chunk_size``; chunk c of a split is drawn from
 ``np.random.default_rng([seed, split_code, c])`` with ``make_scenarios``, so every file is a function of
 (seed, split, index) alone: an interrupted run resumes by skipping the chunks whose files all load,
@@ -23,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from goirl_ref import __version__
+from goirl_ref.scene import provenance
 from goirl_ref.scene.scenario import Scenario, load_scenario_npz, save_scenario_npz
 from goirl_ref.scene.synthetic import LAYOUT_WEIGHTS, LAYOUTS, make_scenarios
 from goirl_ref.scene.recording import MANEUVERS, classify_futures
@@ -61,11 +63,13 @@ def _loads(path: Path) -> bool:
 
 def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int = DEFAULT_SIZES["val"],
                      n_test: int = DEFAULT_SIZES["test"], seed: int = 0, progress: bool = True, chunk_size: int = 48,
-                     n_observed: int = 20, n_future: int = 30, report: bool = True, **options) -> dict:
+                     n_observed: int = 20, n_future: int = 30, report: bool = True, allow_stale: bool = False,
+                     **options) -> dict:
     """Write the three splits into ``out_dir`` (resumable) and return the manifest.
 
     ``options``: ``TrafficConfig`` fields. A folder holding a manifest with other settings (seed, chunk
-    size, lengths, options, generator version) is refused with ValueError rather than mixed. With
+    size, lengths, options, generator version) or made by other generator code is refused with
+    ``provenance.StaleDataError`` (a ValueError) rather than mixed, unless ``allow_stale``. With
     ``report`` the realism report of the test split (or of the largest non-empty split) is written to
     ``realism_report.json`` / ``.md``.
     """
@@ -75,13 +79,10 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
         raise ValueError(f"generate_dataset: counts must be >= 0 and chunk_size >= 1, got {counts}, {chunk_size}")
     settings = _settings(seed, chunk_size, n_observed, n_future, options)
     manifest_path = out_dir / "manifest.json"
-    if manifest_path.exists():
-        old = json.loads(manifest_path.read_text())
-        if old.get("settings") != settings:
-            raise ValueError(f"{manifest_path}: the folder holds a dataset with other settings "
-                             f"({old.get('settings')}); delete it or choose another output folder")
+    stale = provenance.refuse_other_dataset(manifest_path, settings, allow_stale)
     out_dir.mkdir(parents=True, exist_ok=True)
-    manifest = dict(settings=settings, counts=counts, package_version=__version__, complete=False)
+    manifest = dict(settings=settings, counts=counts, package_version=__version__, **provenance.made_by(),
+                    complete=False, **(dict(stale=stale) if stale else {}))
     manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
     written = skipped = 0
     for split in SPLITS:
@@ -103,7 +104,8 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
                     os.replace(tmp, path)
                     written += 1
                 bar.update(len(paths))
-    manifest.update(complete=True, written=written, skipped=skipped)
+    manifest.update(complete=True, written=written, skipped=skipped,
+                    content_fingerprints=provenance.split_fingerprints(out_dir, counts))
     if report:
         split = "test" if counts["test"] else max(SPLITS, key=lambda k: counts[k])
         if counts[split]:
@@ -196,8 +198,10 @@ def write_report(report: dict, out_dir) -> None:
 
 def generate_main(args) -> int:
     """``python -m goirl_ref generate``: ``args`` has ``out``, ``n_train``, ``n_val``, ``n_test``, ``seed``."""
-    manifest = generate_dataset(args.out, args.n_train, args.n_val, args.n_test, args.seed, progress=True)
+    manifest = generate_dataset(args.out, args.n_train, args.n_val, args.n_test, args.seed, progress=True,
+                                allow_stale=getattr(args, "allow_stale", False))
     print(f"wrote {manifest['written']} scenes, kept {manifest['skipped']} existing ones in {args.out}")
+    print(provenance.describe(manifest))
     report_file = Path(args.out) / "realism_report.md"
     if report_file.exists():
         print(report_file.read_text())
