@@ -1,0 +1,219 @@
+"""The README's result tables from an empty folder: generate the data once, `run` once per training seed,
+aggregate mean +- spread per metric and method.
+
+    python benchmarks/readme_results.py --out DIR [--seeds 0 1 2] [--data-seed 0] [--fast]
+
+Steps (each is the documented command, run in this process; the run folders are DIR/runs/seed_<k>):
+
+    python -m goirl_ref generate --out DIR/data --seed <data seed>
+    python -m goirl_ref run --data DIR/data --run DIR/runs/seed_<k> --seed <k>      for every seed k
+
+The data seed is one setting: every training seed trains on the same generated data, so the spread is
+the spread over training seeds (initialisation, batch order, plan sampling) alone. Resumable: a seed
+whose ``results/results.json`` exists is not rerun (its wall time is kept from when it ran, in
+DIR/readme_results_steps.json), and ``generate`` resumes (refusing a folder made by other code).
+
+Writes DIR/readme_results.md (the markdown for the README: data fingerprints, commands, git commit,
+package versions, CPU, cores, load average, wall time per step, the main and barricade tables with
+mean +- sample standard deviation and min-max over the seeds) and DIR/readme_results.json (the same
+numbers, plus every per-seed value). ``--fast`` uses the demo's sizes (96 / 16 / 32 scenes, 20 steps
+per training): a check of the tooling, not the README's numbers.
+"""
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+MAIN_COLUMNS = (("minADE6", "k6", "min_ade"), ("minFDE6", "k6", "min_fde"), ("MR6", "k6", "miss"),
+                ("brier-minFDE6", "k6", "brier_min_fde"), ("Brier6", "k6", "brier"), ("minFDE1", "k1", "min_fde"))
+BARRICADE_COLUMNS = (("mass before", "mass_before"), ("mass after", "mass_after"), ("relative drop", "relative_drop"))
+FAST = dict(n_train=96, n_val=16, n_test=32, steps=20)
+PACKAGES = ("numpy", "scipy", "scikit-learn", "matplotlib", "pyarrow", "threadpoolctl")
+
+
+# ------------------------------------------------------------------------------------ the machine
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def load_average() -> list:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def git_commit() -> str:
+    def git(*args):
+        return subprocess.run(["git", "-C", str(REPO), *args], capture_output=True, text=True).stdout.strip()
+    commit = git("rev-parse", "HEAD") or "unknown"
+    return commit + (" (with uncommitted changes)" if git("status", "--porcelain", "--untracked-files=no") else "")
+
+
+def versions() -> dict:
+    import goirl_ref
+    out = {"goirl-ref": goirl_ref.__version__, "python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+# -------------------------------------------------------------------------------------- the steps
+
+def run_step(name: str, argv: list, steps: dict, steps_file: Path, extra=None) -> None:
+    """Run ``python -m goirl_ref <argv>`` in this process; record wall time and load in ``steps``."""
+    from goirl_ref.__main__ import main as goirl_main
+    print(f"== {name}: python -m goirl_ref {' '.join(argv)}", flush=True)
+    load0, t0 = load_average(), time.time()
+    code = goirl_main(argv)
+    if code:
+        raise SystemExit(f"readme_results: step {name} (python -m goirl_ref {' '.join(argv)}) failed with exit "
+                         f"code {code}")
+    record = dict(command="python -m goirl_ref " + " ".join(argv), seconds=round(time.time() - t0, 1),
+                  load_start=load0, load_end=load_average(), finished=time.strftime("%Y-%m-%d %H:%M:%S"),
+                  **(extra() if extra else {}))
+    if name == "generate" and record.get("written") == 0 and "generate" in steps:
+        steps["generate"]["resume_check_seconds"] = record["seconds"]     # keep the time of the real work
+    else:
+        steps[name] = record
+    steps_file.write_text(json.dumps(steps, indent=1) + "\n")
+
+
+def stats(values) -> dict:
+    """mean, sample standard deviation (None for one value), min, max, n and the values."""
+    x = np.asarray(values, dtype=np.float64)
+    return dict(mean=float(x.mean()), std=float(x.std(ddof=1)) if len(x) > 1 else None,
+                min=float(x.min()), max=float(x.max()), n=len(x), values=x.tolist())
+
+
+def aggregate(per_seed: dict) -> dict:
+    """``{seed: results.json dict}`` -> {"main": {method: {column: stats}}, "barricade": {...}}."""
+    results = list(per_seed.values())
+    main, barricade = {}, {}
+    for method in dict.fromkeys(m for r in results for m in r["metrics"]):
+        rows = [r["metrics"][method] for r in results if method in r["metrics"]]
+        main[method] = {col: stats([row[k][key] for row in rows]) for col, k, key in MAIN_COLUMNS}
+    for method in dict.fromkeys(m for r in results for m, v in r["barricade"].items() if isinstance(v, dict)):
+        rows = [r["barricade"][method] for r in results if method in r["barricade"]]
+        barricade[method] = {col: stats([row[key] for row in rows]) for col, key in BARRICADE_COLUMNS}
+    scenes = stats([r["barricade"].get("n_scenes", 0) for r in results])
+    removed = stats([r["barricade"].get("da_nodes_removed_mean", 0.0) for r in results])
+    return dict(main=main, barricade=barricade, barricade_scenes=scenes, barricade_removed_nodes=removed)
+
+
+def cell(s: dict, percent=False) -> str:
+    f = (lambda v: f"{100 * v:.1f}%") if percent else (lambda v: f"{v:.3f}")
+    if s["std"] is None:
+        return f"{f(s['mean'])} (1 seed)"
+    return f"{f(s['mean'])} ± {f(s['std'])} ({f(s['min'])}-{f(s['max'])})"
+
+
+def markdown(report: dict) -> str:
+    meta, agg = report["meta"], report["tables"]
+    fps = meta["data"]["content_fingerprints"]
+    n_seeds = len(meta["seeds"])
+    lines = ["# README results", "", f"Made by `{meta['command']}`" + (" (--fast: smoke-test sizes, NOT the "
+             "README's settings)" if meta["fast"] else "") + ", which ran:", "", "```"]
+    lines += [step["command"] for step in meta["steps"].values()] + ["```", ""]
+    counts = meta["data"]["counts"]
+    lines += [f"- data: seed {meta['data_seed']} for every training seed (only the training seed varies); "
+              f"{counts.get('train')} / {counts.get('val')} / {counts.get('test')} train / val / test scenes; "
+              "content fingerprints " + ", ".join(f"{k} `{v}`" for k, v in fps.items())
+              + f"; generator code `{meta['data']['code_fingerprint']}`",
+              f"- training seeds: {', '.join(str(s) for s in meta['seeds'])}",
+              f"- code: git commit `{meta['git_commit']}`; " + ", ".join(f"{k} {v}" for k, v in meta["versions"].items()),
+              f"- machine: {meta['cpu']}, {meta['cores']} cores; load average (1 / 5 / 15 min) "
+              f"{' / '.join(map(str, meta['load_start']))} at the start, {' / '.join(map(str, meta['load_end']))} "
+              "at the end", "", "| step | wall time (min) | load at start | load at end |", "|---|---|---|---|"]
+    for name, step in meta["steps"].items():
+        minutes = f"{step['seconds'] / 60:.1f}" if "seconds" in step else "not recorded"
+        lines.append(f"| {name} | {minutes} | {step.get('load_start', ['?'])[0]} | {step.get('load_end', ['?'])[0]} |")
+    spread = f"mean ± sample standard deviation (min-max) over {n_seeds} training seeds"
+    lines += ["", f"Metrics on the test split ({spread}; Argoverse 1 definitions, miss = minFDE > 2 m):", "",
+              "| method | " + " | ".join(c[0] for c in MAIN_COLUMNS) + " |", "|---" * (len(MAIN_COLUMNS) + 1) + "|"]
+    for method, row in agg["main"].items():
+        lines.append(f"| {method} | " + " | ".join(cell(row[c[0]]) for c in MAIN_COLUMNS) + " |")
+    lines += ["", f"Barricade: probability mass entering the blocked region ({spread}):", "",
+              "| method | " + " | ".join(c[0] for c in BARRICADE_COLUMNS) + " |", "|---" * (len(BARRICADE_COLUMNS) + 1) + "|"]
+    for method, row in agg["barricade"].items():
+        lines.append(f"| {method} | " + " | ".join(cell(row[c[0]], percent=c[1] == "relative_drop")
+                                                   for c in BARRICADE_COLUMNS) + " |")
+    lines += ["", f"{agg['barricade_scenes']['mean']:.0f} test scenes whose ground truth enters a junction arm; "
+              f"the barricade removes {agg['barricade_removed_nodes']['mean']:.0f} drivable-area nodes on average.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True, help="output folder (data/, runs/seed_<k>/, readme_results.*)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds")
+    parser.add_argument("--data-seed", type=int, default=0, help="seed of the generated data")
+    parser.add_argument("--fast", action="store_true", help=f"small sizes {FAST}: a check, not README numbers")
+    for name in ("n-train", "n-val", "n-test", "steps"):
+        parser.add_argument(f"--{name}", type=int, default=None, help="override (default: the README's)")
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    args = parser.parse_args(argv)
+    sizes = {k: getattr(args, k) if getattr(args, k) is not None else (FAST[k] if args.fast else None) for k in FAST}
+    out = Path(args.out)
+    data = out / "data"
+    out.mkdir(parents=True, exist_ok=True)
+    steps_file = out / "readme_results_steps.json"
+    steps = json.loads(steps_file.read_text()) if steps_file.exists() else {}
+    load_start, t0 = load_average(), time.time()
+
+    def manifest():
+        return json.loads((data / "manifest.json").read_text())
+
+    generate = ["generate", "--out", str(data), "--seed", str(args.data_seed)]
+    generate += [a for k in ("n_train", "n_val", "n_test") if sizes[k] is not None
+                 for a in (f"--{k.replace('_', '-')}", str(sizes[k]))]
+    run_step("generate", generate, steps, steps_file, extra=lambda: dict(written=manifest()["written"]))
+    fingerprints = manifest()["content_fingerprints"]
+    per_seed = {}
+    for seed in args.seeds:
+        name, run_dir = f"run seed {seed}", out / "runs" / f"seed_{seed}"
+        results = run_dir / "results" / "results.json"
+        if results.exists():
+            made_on = steps.get(name, {}).get("data_fingerprints")
+            if made_on is not None and made_on != fingerprints:
+                raise ValueError(f"{results}: made on other data ({made_on}, now {fingerprints}); delete {run_dir}")
+            print(f"== {name}: {results} exists, not rerun", flush=True)
+            steps.setdefault(name, dict(command=f"python -m goirl_ref run --data {data} --run {run_dir} --seed {seed}"))
+        else:
+            run = ["run", "--data", str(data), "--run", str(run_dir), "--seed", str(seed)]
+            run += ["--steps", str(sizes["steps"])] if sizes["steps"] is not None else []
+            run_step(name, run, steps, steps_file, extra=lambda: dict(data_fingerprints=fingerprints))
+        per_seed[seed] = json.loads(results.read_text())
+    m = manifest()
+    meta = dict(command="python benchmarks/readme_results.py " + " ".join(argv), fast=args.fast, seeds=args.seeds,
+                data_seed=args.data_seed, sizes=sizes, git_commit=git_commit(), versions=versions(),
+                cpu=cpu_model(), cores=os.cpu_count(), load_start=load_start, load_end=load_average(),
+                seconds=round(time.time() - t0, 1),
+                steps={k: v for k, v in steps.items() if k == "generate" or k in {f"run seed {s}" for s in args.seeds}},
+                data={k: m.get(k) for k in ("counts", "content_fingerprints", "code_fingerprint", "package_version",
+                                            "settings")})
+    report = dict(meta=meta, tables=aggregate(per_seed),
+                  per_seed={str(s): dict(metrics=r["metrics"], barricade=r["barricade"]) for s, r in per_seed.items()})
+    (out / "readme_results.json").write_text(json.dumps(report, indent=1) + "\n")
+    (out / "readme_results.md").write_text(markdown(report))
+    print((out / "readme_results.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,102 @@
+"""benchmarks/readme_results.py: generate + one run per training seed + mean / spread tables, resumable."""
+import functools
+import importlib.util
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from goirl_ref import commands, experiments as ex
+from goirl_ref.model import GoIRLConfig
+from goirl_ref.scene import dataset
+from goirl_ref.scene.preprocess import PreprocessConfig
+
+REPO = Path(__file__).resolve().parents[1]
+# the tiny sizes of test_experiments: a 40 x 40 m grid (10 x 10 MDP, horizon 10), 50 evaluation plans
+BASE = GoIRLConfig()
+TINY = replace(BASE, preprocess=PreprocessConfig(grid_size=40, horizon=10),
+               stage1=replace(BASE.stage1, fine_size=40, coarse_size=10, horizon=10, n_iters=10),
+               stage2=replace(BASE.stage2, n_plans_eval=50))
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("readme_results", REPO / "benchmarks" / "readme_results.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _results(values: dict, mass: float) -> dict:
+    summary = dict(min_ade=values["ade"], min_fde=values["fde"], miss=0.5, brier_min_fde=values["fde"] + 0.1,
+                   brier=0.1)
+    return {"metrics": {"GoIRL": {"k6": summary, "k1": {**summary, "min_fde": 9.0}}},
+            "barricade": {"n_scenes": 3, "da_nodes_removed_mean": 70.0,
+                          "GoIRL": {"mass_before": mass, "mass_after": mass / 2, "relative_drop": 0.5}}}
+
+
+def test_aggregate_is_the_mean_and_sample_std_over_seeds():
+    rr = _script()
+    per_seed = {0: _results(dict(ade=1.0, fde=2.0), 0.2), 1: _results(dict(ade=2.0, fde=2.0), 0.4),
+                2: _results(dict(ade=4.0, fde=2.0), 0.9)}
+    agg = rr.aggregate(per_seed)
+    ade = agg["main"]["GoIRL"]["minADE6"]
+    assert ade["mean"] == pytest.approx(7 / 3, rel=1e-12)
+    assert ade["std"] == pytest.approx(np.sqrt(7 / 3), rel=1e-12)        # ddof = 1: (16 + 1 + 25) / 9 / 2
+    assert (ade["min"], ade["max"], ade["n"], ade["values"]) == (1.0, 4.0, 3, [1.0, 2.0, 4.0])
+    assert agg["main"]["GoIRL"]["minFDE6"]["std"] == 0.0 and agg["main"]["GoIRL"]["minFDE1"]["mean"] == 9.0
+    assert agg["barricade"]["GoIRL"]["mass before"]["mean"] == pytest.approx(0.5, rel=1e-12)
+    assert rr.cell(ade) == "2.333 ± 1.528 (1.000-4.000)"
+    assert rr.cell(agg["barricade"]["GoIRL"]["relative drop"], percent=True) == "50.0% ± 0.0% (50.0%-50.0%)"
+    assert rr.cell(rr.stats([1.5])) == "1.500 (1 seed)"
+
+
+def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path, monkeypatch):
+    rr = _script()
+    settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, bc_steps=2, batch_size=2, validate_every=2,
+                              n_val=2, ablations=("full",))
+    monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
+    monkeypatch.setattr(ex, "write_figures", lambda *a, **kw: [])         # figures: tested in test_experiments
+    monkeypatch.setattr(dataset, "generate_dataset", functools.partial(dataset.generate_dataset, chunk_size=4))
+    out = tmp_path / "out"
+    for seed in (0, 1):                                   # `run` reads its config from the run folder
+        (out / "runs" / f"seed_{seed}").mkdir(parents=True)
+        (out / "runs" / f"seed_{seed}" / "config.json").write_text(TINY.to_json())
+    argv = ["--out", out, "--seeds", 0, 1, "--data-seed", 5, "--n-train", 8, "--n-val", 4, "--n-test", 6]
+    assert rr.main(argv) == 0
+    report = json.loads((out / "readme_results.json").read_text())
+    per_seed = [json.loads((out / "runs" / f"seed_{s}" / "results" / "results.json").read_text()) for s in (0, 1)]
+    main_table, barricade = report["tables"]["main"], report["tables"]["barricade"]
+    assert set(main_table) == set(per_seed[0]["metrics"]) and set(barricade) == {"GoIRL", "BC (same encoder)"}
+    for method, row in main_table.items():
+        for column, k, key in rr.MAIN_COLUMNS:
+            values = [r["metrics"][method][k][key] for r in per_seed]
+            assert row[column]["values"] == values
+            assert row[column]["mean"] == pytest.approx(np.mean(values), rel=1e-12, abs=1e-15)
+            assert row[column]["std"] == pytest.approx(np.std(values, ddof=1), rel=1e-12, abs=1e-15)
+    for method, row in barricade.items():
+        values = [r["barricade"][method]["mass_after"] for r in per_seed]
+        assert row["mass after"]["mean"] == pytest.approx(np.mean(values), rel=1e-12, abs=1e-15)
+    # one data set for both seeds: the baselines do not move, GoIRL does (its seed is the training seed)
+    assert main_table["constant velocity (K=1)"]["minFDE6"]["std"] == 0.0
+    assert main_table["nearest neighbour"]["minADE6"]["std"] == 0.0
+    assert any(main_table["GoIRL"][c[0]]["std"] > 0 for c in rr.MAIN_COLUMNS)
+    manifest = json.loads((out / "data" / "manifest.json").read_text())
+    meta = report["meta"]
+    assert meta["data"]["content_fingerprints"] == manifest["content_fingerprints"]
+    assert manifest["counts"] == dict(train=8, val=4, test=6) and manifest["settings"]["seed"] == 5
+    assert set(meta["steps"]) == {"generate", "run seed 0", "run seed 1"}
+    assert all(step["seconds"] >= 0 and len(step["load_start"]) == 3 for step in meta["steps"].values())
+    assert meta["steps"]["run seed 1"]["command"].endswith("--seed 1")
+    md = (out / "readme_results.md").read_text()
+    assert manifest["content_fingerprints"]["test"] in md and meta["cpu"] in md and meta["git_commit"] in md
+    assert f"| GoIRL | {rr.cell(main_table['GoIRL']['minADE6'])} |" in md
+    assert "over 2 training seeds" in md
+    # resume: both seeds have results.json, so no training runs again and the tables are the same
+    monkeypatch.setattr(commands, "run_main", lambda args: pytest.fail("a finished seed was rerun"))
+    assert rr.main(argv) == 0
+    again = json.loads((out / "readme_results.json").read_text())
+    assert again["tables"] == report["tables"]
+    assert again["meta"]["steps"]["run seed 0"]["seconds"] == meta["steps"]["run seed 0"]["seconds"]
+    assert again["meta"]["steps"]["generate"]["seconds"] == meta["steps"]["generate"]["seconds"]
