@@ -143,8 +143,11 @@ def markdown(report: dict) -> str:
     for name, step in meta["steps"].items():
         minutes = f"{step['seconds'] / 60:.1f}" if "seconds" in step else "not recorded"
         lines.append(f"| {name} | {minutes} | {step.get('load_start', ['?'])[0]} | {step.get('load_end', ['?'])[0]} |")
-    spread = f"mean ± sample standard deviation (min-max) over {n_seeds} training seeds"
-    lines += ["", f"Metrics on the test split ({spread}; Argoverse 1 definitions, miss = minFDE > 2 m):", "",
+    spread = (f"mean ± sample standard deviation (min-max) over {n_seeds} training seeds" if n_seeds > 1
+              else "one training seed: no spread")
+    used = " / ".join("/".join(map(str, meta["scenes_used"][k])) + f" {k}" for k in ("train", "test"))
+    used += " scenes kept by preprocessing"
+    lines += ["", f"Metrics on the test split ({used}; {spread}; Argoverse 1 definitions, miss = minFDE > 2 m):", "",
               "| method | " + " | ".join(c[0] for c in MAIN_COLUMNS) + " |", "|---" * (len(MAIN_COLUMNS) + 1) + "|"]
     for method, row in agg["main"].items():
         lines.append(f"| {method} | " + " | ".join(cell(row[c[0]]) for c in MAIN_COLUMNS) + " |")
@@ -204,6 +207,7 @@ def main(argv=None) -> int:
                 data_seed=args.data_seed, sizes=sizes, git_commit=git_commit(), versions=versions(),
                 cpu=cpu_model(), cores=os.cpu_count(), load_start=load_start, load_end=load_average(),
                 seconds=round(time.time() - t0, 1),
+                scenes_used={k: sorted({r["meta"].get(f"n_{k}") for r in per_seed.values()}) for k in ("train", "test")},
                 steps={k: v for k, v in steps.items() if k == "generate" or k in {f"run seed {s}" for s in args.seeds}},
                 data={k: m.get(k) for k in ("counts", "content_fingerprints", "code_fingerprint", "package_version",
                                             "settings")})

@@ -93,6 +93,8 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
     assert manifest["content_fingerprints"]["test"] in md and meta["cpu"] in md and meta["git_commit"] in md
     assert f"| GoIRL | {rr.cell(main_table['GoIRL']['minADE6'])} |" in md
     assert "over 2 training seeds" in md
+    assert meta["scenes_used"]["test"] == [per_seed[0]["meta"]["n_test"]] and per_seed[0]["meta"]["n_test"] > 0
+    assert f"{per_seed[0]['meta']['n_test']} test scenes kept by preprocessing" in md
     # resume: both seeds have results.json, so no training runs again and the tables are the same
     monkeypatch.setattr(commands, "run_main", lambda args: pytest.fail("a finished seed was rerun"))
     assert rr.main(argv) == 0
