@@ -14,9 +14,11 @@ from goirl_ref.scene import dataset
 from goirl_ref.scene.preprocess import PreprocessConfig
 
 REPO = Path(__file__).resolve().parents[1]
-# the tiny sizes of test_experiments: a 40 x 40 m grid (10 x 10 MDP, horizon 10), 50 evaluation plans
+# the tiny sizes of test_experiments (a 40 x 40 m grid: 10 x 10 MDP, horizon 10; 50 evaluation plans), and a
+# 2-m drivable-area lattice within 40 m (half the CPU time of the 1-m lattice within 80 m)
 BASE = GoIRLConfig()
-TINY = replace(BASE, preprocess=PreprocessConfig(grid_size=40, horizon=10),
+TINY = replace(BASE, preprocess=PreprocessConfig(grid_size=40, horizon=10, da_resolution=2.0, lane_radius=40.0,
+                                                 agent_radius=40.0),
                stage1=replace(BASE.stage1, fine_size=40, coarse_size=10, horizon=10, n_iters=10),
                stage2=replace(BASE.stage2, n_plans_eval=50))
 
