@@ -1,5 +1,7 @@
-"""The README's result tables from an empty folder: generate the data once, `run` once per training seed,
-aggregate mean +- spread per metric and method.
+"""The README's result tables from an empty folder: one `generate`, one `run` per training seed, mean +- spread.
+
+The data is generated once, `run` trains and evaluates once per training seed, and every metric of
+every method is aggregated over the seeds.
 
     python benchmarks/readme_results.py --out DIR [--seeds 0 1 2] [--data-seed 0] [--fast]
 
