@@ -1,4 +1,4 @@
-"""Command line of goirl-ref: ``python -m goirl_ref {demo,generate,train,evaluate,benchmark} --help``."""
+"""Command line of goirl-ref: ``python -m goirl_ref {demo,generate,train,evaluate,run,convert-sensor-logs,evaluate-real,benchmark} --help``."""
 from __future__ import annotations
 
 import argparse
@@ -11,6 +11,12 @@ def _add_data_args(p, default_data="data/synthetic"):
     p.add_argument("--av2-dir", default=None,
                    help="folder of real Argoverse 2 scenarios (train/ val/ test/ with one folder per "
                         "scenario) to use instead of --data")
+
+
+def _add_window_args(p):
+    p.add_argument("--n-observed", type=int, default=20)
+    p.add_argument("--n-future", type=int, default=30)
+    p.add_argument("--stride", type=int, default=10, help="sweeps between window starts")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,6 +65,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="results folder (default: <run>/results)")
     p.add_argument("--seed", type=int, default=0)
 
+    p = sub.add_parser("convert-sensor-logs", help="Argoverse 2 sensor logs -> AV2 motion-forecasting scenario "
+                                                   "folders OUT_DIR/test/<id>/ (read them with --av2-dir OUT_DIR)")
+    p.add_argument("in_dir", help="one sensor log or a folder of them")
+    p.add_argument("out_dir")
+    _add_window_args(p)
+
+    p = sub.add_parser("evaluate-real", help="metrics of a trained run on real Argoverse 2 sensor-log windows")
+    p.add_argument("--run", required=True, help="trained run folder (demo or run)")
+    p.add_argument("--logs", required=True, help="one sensor log or a folder of them")
+    p.add_argument("--out", required=True, help="results folder (results.json, results.md)")
+    p.add_argument("--data", default=None, help="the run's generated data (default: <run>/data)")
+    p.add_argument("--seed", type=int, default=0)
+    _add_window_args(p)
+
     p = sub.add_parser("benchmark", help="run the NumPy-vs-torch benchmarks in benchmarks/")
     p.add_argument("names", nargs="*", default=[], help="irl, stage1, stage2 (default: all)")
     return parser
@@ -72,6 +92,12 @@ def main(argv=None) -> int:
     if args.command in ("train", "evaluate", "demo", "run"):
         from goirl_ref import commands
         return getattr(commands, f"{args.command}_main")(args) or 0
+    if args.command == "convert-sensor-logs":
+        from goirl_ref.scene.av2_sensor import convert_main
+        return convert_main(args)
+    if args.command == "evaluate-real":
+        from goirl_ref.real_eval import evaluate_real_main
+        return evaluate_real_main(args)
     if args.command == "benchmark":
         import runpy
         from pathlib import Path
