@@ -263,3 +263,70 @@ assert np.all(np.abs(np.diff(demo, axis=0)).max(axis=1) == 1)                   
 timing = benchmark_preprocess(list(scenes.values()) + ([real] if real is not None else []),
                               repeats=1 if FAST else 3)
 assert timing["total_ms"].shape == (len(scenes) + (real is not None),)
+
+# %% [markdown]
+# ## 6. Real traffic: an Argoverse 2 sensor log
+#
+# Argoverse 2 *sensor* logs annotate every tracked object as a 3-D box in the ego vehicle's frame at
+# each 10 Hz LiDAR sweep, with the ego pose in the city frame beside it. `goirl_ref.scene.av2_sensor`
+# moves the boxes to the city frame (`p_city = R(q_ego) p_ego + t_ego`, heading = yaw of
+# `R(q_ego) R(q_obj)`, the ego pose interpolated at the sweep time) and cuts the log into 5 s
+# forecasting windows: one `Scenario` per (vehicle track observed over the whole window, window start),
+# the ego as track "AV". `python -m goirl_ref convert-sensor-logs` writes them as AV2 scenario folders.
+# The logs live outside the repository (CC BY-NC-SA 4.0); this section is skipped when they are absent.
+
+# %%
+SENSOR_LOGS = Path("../../shared/av2_sensor_logs")
+log_dirs = sorted(p for p in SENSOR_LOGS.glob("*") if (p / "city_SE3_egovehicle.feather").is_file())
+if log_dirs:
+    from goirl_ref.scene.av2 import load_map
+    from goirl_ref.scene.av2_sensor import load_sensor_log, read_log_tracks
+
+    log = read_log_tracks(log_dirs[0])
+    log_map = load_map(log["map_path"])
+    fig, ax = plt.subplots(figsize=(8, 8))
+    viz.plot_drivable_areas(log_map.drivable_areas, ax)
+    for lane in log_map.lanes.values():
+        ax.plot(*lane.centerline.T, color=viz.LANE_COLOR, lw=0.8, zorder=1)
+    kinds = {"vehicle": "tab:blue", "bus": "tab:purple", "pedestrian": "tab:green"}
+    for i, kind in enumerate(log["object_types"]):
+        xy = np.where(log["valid"][i, :, None], log["positions"][i], np.nan)
+        is_av = log["track_ids"][i] == "AV"
+        ax.plot(*xy.T, color="k" if is_av else kinds.get(kind, "tab:gray"), lw=3 if is_av else 1, zorder=3)
+    seen = log["positions"][log["valid"]]
+    ax.set_aspect("equal"), ax.set_xlim(seen[:, 0].min() - 20, seen[:, 0].max() + 20)
+    ax.set_ylim(seen[:, 1].min() - 20, seen[:, 1].max() + 20)
+    ax.set_title(f"log {log['log_id'][:8]} ({log['city']}): {len(log['track_ids'])} tracks over "
+                 f"{(log['sweep_times'][-1] - log['sweep_times'][0]) / 1e9:.1f} s; the ego (AV) in black")
+    print(f"{len(log['sweep_times'])} sweeps; types:",
+          {k: log["object_types"].count(k) for k in sorted(set(log["object_types"]))})
+    assert log["track_ids"][0] == "AV" and log["valid"][0].all()
+else:
+    log = None
+    print(f"no sensor logs at {SENSOR_LOGS.resolve()}: section skipped")
+
+# %% [markdown]
+# One window of that log, with the focal vehicle that moves farthest, and the constant-velocity
+# baseline's six modes (CV-6: speed x yaw rate) in green. The same preprocessing as for synthetic
+# scenes runs on it; GoIRL's prediction needs a trained model (tutorials 05 and 06).
+
+# %%
+if log is not None:
+    from goirl_ref.baselines import constant_velocity_multimodal
+    from goirl_ref.metrics import forecasting_metrics
+
+    windows = load_sensor_log(log_dirs[0], n_observed=20, n_future=30, stride=50)
+    travel = [np.linalg.norm(w.positions[w.focal_index, -1] - w.positions[w.focal_index, 0]) for w in windows]
+    window = windows[int(np.argmax(travel))]
+    scene = preprocess(window, PreprocessConfig())
+    pred, prob = constant_velocity_multimodal(scene.agent_history[:1], 30, valid=scene.agent_history_valid[:1])
+    fig, axes = plt.subplots(1, 2, figsize=(15, 7))
+    viz.plot_scenario(window, ax=axes[0], title=f"window {window.scenario_id[37:40]}: "
+                                                f"{window.n_agents} agents, focal {window.track_ids[window.focal_index][:8]}")
+    viz.plot_scenario(window, ax=axes[1], title="CV-6 (green) against the ground truth (magenta)")
+    viz.plot_predictions(scene.to_world_frame(pred[0]), prob[0], ax=axes[1])
+    centre = window.positions[window.focal_index, window.n_observed - 1]
+    axes[1].set_xlim(centre[0] - 40, centre[0] + 40), axes[1].set_ylim(centre[1] - 40, centre[1] + 40)
+    fde = forecasting_metrics(pred, prob, scene.focal_future[None, :30], k=6)["min_fde"][0]
+    print(f"{len(windows)} windows at stride 50; focal travels {max(travel):.1f} m; CV-6 minFDE6 {fde:.2f} m")
+    assert window.valid[window.focal_index].all() and np.isfinite(fde)
