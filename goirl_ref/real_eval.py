@@ -43,7 +43,8 @@ def evaluate_real(run_dir, logs_dir, out_dir, data_dir=None, n_observed=20, n_fu
     """
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     if not (run_dir / "config.json").is_file():
-        raise ValueError(f"{run_dir}: not a run folder (no config.json; train with `python -m goirl_ref demo` or `run`)")
+        raise ValueError(f"{run_dir}: not a run folder (no config.json; train one with `python -m goirl_ref demo` "
+                         f"or `run`)")
     data_dir = Path(data_dir) if data_dir is not None else run_dir / "data"
     if not (data_dir / "train").is_dir():
         raise ValueError(f"{data_dir}: no train/ split to fit the nearest neighbour on (pass --data)")
@@ -88,7 +89,8 @@ def results_markdown(result: dict) -> str:
           "## All windows", "", metric_table(result["metrics"])]
     if result.get("metrics_moving"):
         md += [f"## Moving focal agent (more than {m['moving_distance_m']:g} m from the present to the last "
-               f"future step: {m['n_moving']} of {m['n_evaluated']} windows)", "", metric_table(result["metrics_moving"])]
+               f"future step: {m['n_moving']} of {m['n_evaluated']} windows)", "",
+               metric_table(result["metrics_moving"])]
     return "\n".join(md)
 
 

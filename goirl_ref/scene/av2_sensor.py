@@ -34,6 +34,7 @@ Choices where the issue is silent:
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -347,8 +348,8 @@ def load_sensor_log(folder, n_observed: int = 20, n_future: int = 30, stride: in
                 focal_index=int(focal), n_observed=start + n_observed,
                 timestamps=log["sweep_times"] / 1e9, map=map_data, av_index=av_index, city=log["city"])
             s = slice_time(whole, n_observed, n_future, drop_empty=True)
-            s.timestamps = window_timestamps(log["sweep_times"][start], length)
-            scenarios.append(validate_scenario(s))
+            scenarios.append(validate_scenario(replace(s, timestamps=window_timestamps(log["sweep_times"][start],
+                                                                                       length))))
     return scenarios
 
 
