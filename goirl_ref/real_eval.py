@@ -78,14 +78,18 @@ def results_markdown(result: dict) -> str:
     """The markdown report of ``evaluate_real``'s result dict."""
     m = result["meta"]
     logs = ", ".join(f"{k[:8]}: {v}" for k, v in m["windows_per_log"].items())
+    length = m["n_observed"] + m["n_future"]
+    overlap = (f"consecutive windows of one log share {length - m['stride']} of their {length} steps and their agents;"
+               if m["stride"] < length else "windows of one log share their agents (not their time steps) and")
     md = ["# goirl-ref on real traffic (Argoverse 2 sensor logs)", "", f"Command: `{m['command']}`", "",
           f"Run: `{m['run']}` (nearest neighbour fit on its {m['n_train']} training scenes); logs: `{m['logs']}`.", "",
           f"Windows: {m['n_windows']} ({logs}; {m['n_observed']} observed + {m['n_future']} future steps at 10 Hz, "
           f"a new window every {m['stride']} sweeps), of which {m['n_evaluated']} are evaluated"
           + (f" (skipped: {m['skipped']})" if m["skipped"] else "") + ".",
-          "", "**Overlapping windows are correlated**: windows of one log share most of their time steps and "
-          "agents, and every focal track appears in several windows, so the effective sample size is far "
-          "smaller than the number of windows (two logs of ~15.5 s).", "",
+          "", ("**Overlapping windows are correlated**: " if m["stride"] < length else "**The windows are correlated**: ")
+          + overlap + " every focal track is the focal agent of "
+          "several windows, so the effective sample size is far smaller than the number of windows "
+          "(two logs of ~15.5 s).", "",
           "## All windows", "", metric_table(result["metrics"])]
     if result.get("metrics_moving"):
         md += [f"## Moving focal agent (more than {m['moving_distance_m']:g} m from the present to the last "

@@ -14,8 +14,11 @@ def test_results_markdown_states_counts_and_correlation():
             "n_moving": 230, "moving_distance_m": 5.0}
     md = results_markdown({"meta": meta, "metrics": {"CV-1": ROW}, "metrics_moving": {"CV-1": ROW}})
     assert "Windows: 986 (3bffdcff: 678, adcf7d18: 308;" in md and "980 are evaluated" in md
-    assert "**Overlapping windows are correlated**" in md and "230 of 980 windows" in md
+    assert "**Overlapping windows are correlated**: consecutive windows of one log share 40 of their 50 steps" in md
+    assert "230 of 980 windows" in md
     assert md.count("| CV-1 | 1.000 | 2.000 | 0.500 | 2.500 | 0.500 | 4.000 |") == 2
+    md = results_markdown({"meta": {**meta, "stride": 50}, "metrics": {"CV-1": ROW}})
+    assert "windows of one log share their agents (not their time steps)" in md and "Moving" not in md
 
 
 def test_evaluate_real_names_a_folder_that_is_not_a_run(tmp_path):
