@@ -1,4 +1,4 @@
-"""Command line of goirl-ref: ``python -m goirl_ref {demo,generate,train,evaluate,benchmark} --help``.
+"""Command line of goirl-ref: ``python -m goirl_ref {demo,generate,train,evaluate,run,convert-sensor-logs,evaluate-real,benchmark} --help``.
 
 A ``ValueError`` (bad input: a missing folder, a malformed file, a config that does not fit) prints one
 line, ``goirl_ref <command>: error: <message>``, to stderr and exits with status 2; ``--debug`` (before
@@ -20,6 +20,12 @@ def _add_data_args(p, default_data="data/synthetic"):
 
 
 DEBUG_HELP = "on an error, show the full traceback instead of one line"
+
+
+def _add_window_args(p):
+    p.add_argument("--n-observed", type=int, default=20)
+    p.add_argument("--n-future", type=int, default=30)
+    p.add_argument("--stride", type=int, default=10, help="sweeps between window starts")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,6 +85,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     provenance.add_allow_stale(p)
 
+    p = add_command("convert-sensor-logs", help="Argoverse 2 sensor logs -> AV2 motion-forecasting scenario "
+                                                "folders OUT_DIR/test/<id>/ (read them with --av2-dir OUT_DIR)")
+    p.add_argument("in_dir", help="one sensor log or a folder of them")
+    p.add_argument("out_dir")
+    _add_window_args(p)
+
+    p = add_command("evaluate-real", help="metrics of a trained run on real Argoverse 2 sensor-log windows")
+    p.add_argument("--run", required=True, help="trained run folder (demo or run)")
+    p.add_argument("--logs", required=True, help="one sensor log or a folder of them")
+    p.add_argument("--out", required=True, help="results folder (results.json, results.md)")
+    p.add_argument("--data", default=None, help="the run's generated data (default: <run>/data)")
+    p.add_argument("--seed", type=int, default=0)
+    _add_window_args(p)
+
     p = add_command("benchmark", help="run the NumPy-vs-torch benchmarks in benchmarks/")
     p.add_argument("names", nargs="*", default=[], help="irl, stage1, stage2 (default: all)")
     return parser
@@ -104,6 +124,12 @@ def run_command(args) -> int:
     if args.command in ("train", "evaluate", "demo", "run"):
         from goirl_ref import commands
         return getattr(commands, f"{args.command}_main")(args) or 0
+    if args.command == "convert-sensor-logs":
+        from goirl_ref.scene.av2_sensor import convert_main
+        return convert_main(args)
+    if args.command == "evaluate-real":
+        from goirl_ref.real_eval import evaluate_real_main
+        return evaluate_real_main(args)
     if args.command == "benchmark":
         import runpy
         from pathlib import Path
