@@ -23,7 +23,7 @@ import numpy as np
 
 from goirl_ref import baselines, model, nn
 from goirl_ref.baselines import NearestNeighbour, constant_velocity, constant_velocity_multimodal
-from goirl_ref.metrics import forecasting_metrics, metric_table, summarize
+from goirl_ref.metrics import forecasting_metrics, metric_table, mode_spread, summarize
 from goirl_ref.scene.barricade import arm_barricade, mass_entering
 from goirl_ref.scene.preprocess import preprocess
 from goirl_ref.scene.npz import load_scenario_npz
@@ -125,7 +125,7 @@ class Stage1Memo:
 
     def _keep(self, stacked) -> "Stage1Memo":
         self._stacked = stacked
-        self.done = {i: {k: v[i] for k, v in stacked.items()} for i in range(len(self.scenes))}
+        self.done = {i: {k: v[i] for k, v in stacked.items()} for i in range(len(self.scenes))}  # lists too
         return self
 
     def _encode(self, missing, progress=False):
@@ -143,7 +143,9 @@ class Stage1Memo:
     def rows(self, idx) -> dict:
         idx = np.atleast_1d(np.arange(len(self.scenes))[idx])
         self._encode([int(i) for i in dict.fromkeys(idx.tolist()) if int(i) not in self.done])
-        return {k: np.stack([self.done[int(i)][k] for i in idx]) for k in self.done[int(idx[0])]}
+        first = self.done[int(idx[0])]            # arrays are stacked; ragged entries (agent_context) listed
+        return {k: (np.stack if isinstance(first[k], np.ndarray) else list)([self.done[int(i)][k] for i in idx])
+                for k in first}
 
     def all(self, progress=False) -> dict:
         """Every scene's outputs stacked ({key: (N, ...)}); kept, and the per-scene rows become views of it."""
@@ -205,17 +207,17 @@ def log_steps(run_dir: Path) -> list:
 
 
 def _val_metrics(pred, prob, gt) -> dict:
-    """K = 6 validation metrics (``min_ade6``, ``min_fde6``, ``mr6``, ``brier_min_fde6``)."""
+    """K = 6 validation metrics (``min_ade6``, ``min_fde6``, ``mr6``, ``brier_min_fde6``, ``spread6``)."""
     s = summarize(forecasting_metrics(pred, prob, gt, k=6))
     return {"min_ade6": s["min_ade"], "min_fde6": s["min_fde"], "mr6": s["miss"],
-            "brier_min_fde6": s["brier_min_fde"]}
+            "brier_min_fde6": s["brier_min_fde"], "spread6": float(mode_spread(pred, prob).mean())}
 
 
 def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSettings, ablation="full",
                  cache=None, val_cache=None, progress=True) -> dict:
     cfg = config.with_ablation(ablation)
     run_dir = Path(run_dir) / f"stage2_{ablation}"
-    params = model.init_goirl(np.random.default_rng([settings.seed, 2]), cfg)[1]
+    params = model.init_stage2_for(np.random.default_rng([settings.seed, 2]), cfg, params1)
     # the training memo encodes each step's new scenes in one pass (batch_size = the step's batch)
     cache = Stage1Memo(params1, scenes, cfg, settings.batch_size) if cache is None else cache
     val_scenes = val_scenes[:settings.n_val]
@@ -234,7 +236,7 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
     def validate(p):
         pred, prob, _ = model.predict_from_stage1(p, val_rows, grids, cfg, np.random.default_rng(7),
                                                   n_plans=min(cfg.stage2.n_plans_eval, 200))
-        report = _val_metrics(pred, prob, val_gt)
+        report = {**_val_metrics(pred, prob, val_gt), **model.demonstration_fde(p, val_rows, val_gt, grids, cfg)}
         return {**report, **_keep_best(run_dir, p, report["brier_min_fde6"], counter["step"])}
 
     train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed + 2),
@@ -290,7 +292,7 @@ def goirl_predict_all(params2, cache: Stage1Memo, scenes, config, seed=0, batch_
 # ------------------------------------------------------------------------------------- evaluation
 
 def _both_k(pred, prob, gt) -> dict:
-    return {"k6": summarize(forecasting_metrics(pred, prob, gt, k=6)),
+    return {"k6": {**summarize(forecasting_metrics(pred, prob, gt, k=6)), "spread": float(mode_spread(pred, prob).mean())},
             "k1": summarize(forecasting_metrics(pred, prob, gt, k=1))}
 
 
@@ -314,6 +316,7 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
                                        progress=progress)
         name = "GoIRL" if ablation == "full" else f"GoIRL ({ablation.replace('_', ' ')})"
         rows[name], preds[name] = _both_k(pred, prob, gt), (pred, prob)
+        rows[name]["demo"] = model.demonstration_fde(load_best(folder), cache.all(), gt, _grids(test_scenes), cfg)
     if (run_dir / "bc" / "best.npz").exists():
         pred, prob = bc_predict_all(load_best(run_dir / "bc"), test_scenes, config)
         rows["BC (same encoder)"], preds["BC (same encoder)"] = _both_k(pred, prob, gt), (pred, prob)

@@ -105,11 +105,23 @@ def summarize(metrics: dict) -> dict:
 
 
 def metric_table(rows: dict, ks=(6, 1)) -> str:
-    """A markdown table from ``{method: {"k6": summary, "k1": summary}}`` (summaries from ``summarize``)."""
+    """A markdown table from ``{method: {"k6": summary, "k1": summary}}`` (summaries from ``summarize``).
+
+    Two optional columns appear when any row has them: ``spread6`` (``r["k6"]["spread"]``, the mean
+    pairwise endpoint distance of the six modes, ``mode_spread``) and ``demo FDE`` (``r["demo"]["demo_fde"]``,
+    GoIRL's decoded demonstration plan, ``model.demonstration_fde``); other rows show "-"."""
+    spread = any("spread" in r["k6"] for r in rows.values())
+    demo = any("demo" in r for r in rows.values())
     head = "| method | minADE6 | minFDE6 | MR6 | brier-minFDE6 | Brier6 | minFDE1 |"
-    lines = [head, "|" + "---|" * 7]
+    head += " spread6 |" * spread + " demo FDE |" * demo
+    lines = [head, "|" + "---|" * (7 + spread + demo)]
     for name, r in rows.items():
         s6, s1 = r["k6"], r["k1"]
-        lines.append(f"| {name} | {s6['min_ade']:.3f} | {s6['min_fde']:.3f} | {s6['miss']:.3f} | "
-                     f"{s6['brier_min_fde']:.3f} | {s6['brier']:.3f} | {s1['min_fde']:.3f} |")
+        line = (f"| {name} | {s6['min_ade']:.3f} | {s6['min_fde']:.3f} | {s6['miss']:.3f} | "
+                f"{s6['brier_min_fde']:.3f} | {s6['brier']:.3f} | {s1['min_fde']:.3f} |")
+        if spread:
+            line += f" {s6['spread']:.3f} |" if "spread" in s6 else " - |"
+        if demo:
+            line += f" {r['demo']['demo_fde']:.3f} |" if "demo" in r else " - |"
+        lines.append(line)
     return "\n".join(lines) + "\n"

@@ -7,8 +7,12 @@
       --decoder.stage2_forward-->  K trajectories Y, probabilities P         (Sec. 3.5)
 
 Training has two stages (Sec. 3.6): ``stage1_loss`` trains the encoders and the reward head with the
-MaxEnt objective (``stage1_validation`` scores it); ``stage2_loss_and_grads`` freezes them (no gradient
-leaves the decoder) and trains the decoder with ``L_P + L_T + L_G + 3 L_cls``.
+MaxEnt objective (``stage1_validation`` scores it); ``stage2_loss_and_grads`` keeps everything the reward
+depends on fixed and trains the decoder with ``L_P + L_T + L_G + 3 L_cls`` (Eq. 12) and, with
+``Stage2Config.train_agent_fusion``, the L2A / A2A fusion steps that produce ``h_0``
+(``encoder.agent_context``: stage 1 gives them no gradient). ``decode_demonstration`` is the
+plan-faithfulness diagnostic: how far from the truth does the decoder end when handed the
+demonstration plan itself?
 
 The behaviour-cloning counterpart (the same stage-1 encoder with a regression head) lives in
 ``goirl_ref.baselines``.
@@ -24,10 +28,13 @@ import numpy as np
 
 from goirl_ref.decoder.stage2 import (Stage2Config, Stage2Inputs, init_stage2, stage2_backward, stage2_forward,
                                       stage2_loss_from_outputs)
+from goirl_ref.encoder.agent_context import (agent_contexts, agent_feature_backward, agent_feature_forward,
+                                             agent_fusion_params)
 from goirl_ref.encoder.stage1 import (PAPER, SMALL, Stage1Batch, Stage1Config, collate, init_stage1,
                                       stage1_backward, stage1_forward)
 from goirl_ref.irl import expected_svf, maxent_nll, plan_log_prob, sample_plans, soft_value_iteration
 from goirl_ref.nn import check_finite
+from goirl_ref.nn import subparams as nn_subparams
 from goirl_ref.scene.preprocess import PreprocessConfig
 
 # The decoder at a size that trains in minutes on 2 cores (DESIGN: documented small default); the
@@ -37,12 +44,22 @@ STAGE2_SMALL = Stage2Config(d_state_coarse=16, d_state_reward=8, d_state_loc=8, 
                             n_res_blocks=1, n_plans_train=32, n_plans_eval=600)
 STAGE2_PAPER = Stage2Config()
 
-ABLATIONS = {                     # the switches of the paper's Table 4
-    "full": {},
-    "no_refine": {"refine": False},
+# The paper's decoder exactly: none of the miniature's levers (``Stage2Config`` docstring). The agent
+# fusion stays trained: the paper does not say stage 2 freezes it (README "Choices").
+PAPER_SWITCHES = {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False, "demo_plan_weight": 0.0}
+
+ABLATIONS = {
+    "full": {},                                        # the miniature's defaults
+    "paper": PAPER_SWITCHES,                           # the paper's decoder (with --config paper: its widths too)
+    "no_refine": {"refine": False},                    # Table 4 of the paper ...
     "no_bezier": {"bezier": False},
     "no_recurrent": {"recurrent": False},
     "no_p_mcmc": {"use_p_mcmc": False},
+    "no_plan_anchor": {"plan_anchor": False},          # ... and one row per miniature lever
+    "no_demo_plan": {"demo_plan_weight": 0.0},
+    "no_proposal_wta": {"proposal_wta": False},
+    "random_init_refine": {"zero_init_refine": False},
+    "frozen_agent_fusion": {"train_agent_fusion": False},
 }
 
 
@@ -157,13 +174,32 @@ def stage1_outputs(params1: dict, scenes, config: GoIRLConfig) -> dict:
 
     Returns a dict of batched arrays: ``target_feature`` (B, F), ``C_fine`` (B, F_d, 100, 100),
     ``C_coarse`` (B, F_c, 25, 25), ``reward`` / ``goal_reward`` (B, 25, 25), and ``start`` (B, 2) the
-    agent's coarse cell (``demo_cells[:, 0]``), ``history`` (B, T_obs, 2)."""
+    agent's coarse cell (``demo_cells[:, 0]``), ``history`` (B, T_obs, 2), the demonstration plan
+    ``demo_cells`` (B, H, 2) / ``demo_lengths`` (B,), and ``agent_context``: a list of B
+    ``encoder.agent_context.AgentContext`` (what L2A + A2A read)."""
     batch = collate(scenes)
     outputs1, _ = stage1_forward(params1, batch, config.stage1)
     out = {k: getattr(outputs1, k) for k in STAGE1_KEYS}
     out["start"] = batch.demo_cells[:, 0]
     out["history"] = focal_history(scenes)
+    out["demo_cells"], out["demo_lengths"] = batch.demo_cells, batch.demo_lengths
+    out["agent_context"] = agent_contexts(params1, batch, outputs1)
     return out
+
+
+def decoder_params(params2: dict) -> dict:
+    """The decoder's own parameters (``stage2_forward``'s keys): ``params2`` without ``agent_fusion.*``."""
+    return {k: v for k, v in params2.items() if not k.startswith("agent_fusion.")}
+
+
+def agent_feature(params2: dict, s1out: dict, config: GoIRLConfig):
+    """``h_0``'s input: stage 1's ``target_feature``, or L2A + A2A re-run with the stage-2 weights
+    ``agent_fusion.*`` (``Stage2Config.train_agent_fusion``). Returns (B, F) and the cache (or None)."""
+    if not config.stage2.train_agent_fusion:
+        return s1out["target_feature"], None
+    s1 = config.stage1
+    return agent_feature_forward(nn_subparams(params2, "agent_fusion"), s1out["agent_context"], s1.radius_l2a,
+                                 s1.radius_a2a)
 
 
 def sample_from_policy(s1out: dict, config: GoIRLConfig, rng, n_plans: int):
@@ -176,22 +212,34 @@ def sample_from_policy(s1out: dict, config: GoIRLConfig, rng, n_plans: int):
     return vi, cells, lengths
 
 
-def stage2_inputs(s1out: dict, plan_cells, plan_lengths, grids) -> Stage2Inputs:
-    """``grids`` = (coarse_grid, fine_grid) of the scenes (identical for every scene of a config)."""
+def stage2_inputs(s1out: dict, plan_cells, plan_lengths, grids, agent_feature=None, demo=False) -> Stage2Inputs:
+    """``grids`` = (coarse_grid, fine_grid) of the scenes (identical for every scene of a config);
+    ``agent_feature`` (B, F) replaces stage 1's ``target_feature``; ``demo`` passes the demonstration plan."""
+    feature = s1out["target_feature"] if agent_feature is None else agent_feature
+    demo_cells, demo_lengths = (s1out["demo_cells"], s1out["demo_lengths"]) if demo else (None, None)
     return Stage2Inputs(plan_cells, plan_lengths, s1out["C_coarse"], s1out["reward"], s1out["C_fine"],
-                        s1out["target_feature"], s1out["history"], grids[0], grids[1])
+                        feature, s1out["history"], grids[0], grids[1], demo_cells, demo_lengths)
 
 
 def stage2_loss_and_grads(params2: dict, s1out: dict, gt, grids, config: GoIRLConfig, rng):
-    """One stage-2 training step on frozen stage-1 outputs (``stage1_outputs``; no gradient leaves
-    the decoder). Plans: ``config.stage2.n_plans_train`` per scene, fewer than at evaluation, since
-    the decoder back-propagates through every plan.
+    """One stage-2 training step on frozen stage-1 outputs (``stage1_outputs``; no gradient reaches
+    anything the reward depends on). Plans: ``config.stage2.n_plans_train`` per scene, fewer than at
+    evaluation, since the decoder back-propagates through every plan; with ``demo_plan_weight > 0`` the
+    demonstration plan is decoded too (teacher forcing). With ``train_agent_fusion`` the gradient of the
+    agent feature continues into ``agent_fusion.*`` (L2A + A2A).
 
     Returns (loss, parts dict, grads with the keys of params2)."""
     _, cells, lengths = sample_from_policy(s1out, config, rng, config.stage2.n_plans_train)
-    outputs2, cache2 = stage2_forward(params2, stage2_inputs(s1out, cells, lengths, grids), config.stage2, rng)
+    feature, cache_a = agent_feature(params2, s1out, config)
+    inputs = stage2_inputs(s1out, cells, lengths, grids, feature, demo=config.stage2.demo_plan_weight > 0)
+    outputs2, cache2 = stage2_forward(decoder_params(params2), inputs, config.stage2, rng)
     loss, parts, d_outputs = stage2_loss_from_outputs(outputs2, gt, config.stage2)
-    grads, _ = stage2_backward(d_outputs, cache2)
+    grads, d_inputs = stage2_backward(d_outputs, cache2)
+    if cache_a is not None:
+        grads.update({f"agent_fusion.{k}": v for k, v in
+                      agent_feature_backward(d_inputs["agent_feature"], cache_a).items()})
+        for k in params2:                               # a step whose scenes have no edges of a layer
+            grads.setdefault(k, np.zeros_like(params2[k]))
     return loss, parts, grads
 
 
@@ -201,9 +249,40 @@ def predict_from_stage1(params2: dict, s1out: dict, grids, config: GoIRLConfig, 
     Returns (trajectories (B, K, t_f, 2), p (B, K), extras: policy, plans and the Stage2Outputs)."""
     n_plans = config.stage2.n_plans_eval if n_plans is None else n_plans
     vi, cells, lengths = sample_from_policy(s1out, config, rng, n_plans)
-    outputs2, _ = stage2_forward(params2, stage2_inputs(s1out, cells, lengths, grids), config.stage2)
+    feature, _ = agent_feature(params2, s1out, config)
+    outputs2, _ = stage2_forward(decoder_params(params2), stage2_inputs(s1out, cells, lengths, grids, feature),
+                                 config.stage2)
     extras = {"policy": vi.policy, "plan_cells": cells, "plan_lengths": lengths, "stage2": outputs2}
     return outputs2.trajectories, outputs2.p, extras
+
+
+def decode_demonstration(params2: dict, s1out: dict, grids, config: GoIRLConfig):
+    """Plan faithfulness: decode the demonstration plan itself, handed to stage 2 as all of its plans
+    (L = K copies, so K-means sees one distinct proposal and every mode is that plan's trajectory).
+
+    Returns (trajectories (B, t_f, 2) the refined decoded demonstration, proposals (B, t_f, 2) before
+    refinement). Its FDE to the ground truth (``demonstration_fde``) is how closely the decoder follows
+    a plan known to be right; the demonstration's last cell centre lies within half a diagonal cell
+    (2.8 m on the 4-m grid) of the true endpoint when the future stays on the grid."""
+    k = config.stage2.n_modes
+    cells = np.repeat(s1out["demo_cells"][:, None], k, axis=1)
+    lengths = np.repeat(s1out["demo_lengths"][:, None], k, axis=1)
+    feature, _ = agent_feature(params2, s1out, config)
+    outputs2, _ = stage2_forward(decoder_params(params2), stage2_inputs(s1out, cells, lengths, grids, feature),
+                                 config.stage2)
+    return outputs2.trajectories[:, 0], outputs2.proposals[:, 0]
+
+
+def demonstration_fde(params2: dict, s1out: dict, gt, grids, config: GoIRLConfig) -> dict:
+    """Mean FDE (m) to the ground truth ``gt`` (B, t_f, 2) of the decoded demonstration plan:
+    ``demo_fde`` (refined), ``demo_fde_proposal`` (before refinement) and ``demo_plan_end`` (the
+    demonstration's last cell centre, what a perfectly plan-following decoder could reach)."""
+    traj, prop = decode_demonstration(params2, s1out, grids, config)
+    last = s1out["demo_cells"][np.arange(len(gt)), s1out["demo_lengths"] - 1]
+    end = grids[0].center_of(last)
+    return {"demo_fde": float(np.linalg.norm(traj[:, -1] - gt[:, -1], axis=-1).mean()),
+            "demo_fde_proposal": float(np.linalg.norm(prop[:, -1] - gt[:, -1], axis=-1).mean()),
+            "demo_plan_end": float(np.linalg.norm(end - gt[:, -1], axis=-1).mean())}
 
 
 def predict(params1: dict, params2: dict, scenes, config: GoIRLConfig, rng, n_plans: int | None = None):
@@ -216,8 +295,17 @@ def predict(params1: dict, params2: dict, scenes, config: GoIRLConfig, rng, n_pl
 
 
 def init_goirl(rng, config: GoIRLConfig):
-    """Fresh (params1, params2)."""
+    """Fresh (params1, params2); with ``train_agent_fusion`` params2 holds ``agent_fusion.*``, a copy of
+    params1's L2A / A2A (``init_stage2_for`` re-copies them from a trained stage 1)."""
     params1 = init_stage1(rng, config.stage1)
+    return params1, init_stage2_for(rng, config, params1)
+
+
+def init_stage2_for(rng, config: GoIRLConfig, params1: dict) -> dict:
+    """Fresh decoder parameters (``init_stage2``) plus, with ``train_agent_fusion``, ``agent_fusion.*``
+    started from ``params1``'s L2A / A2A weights (the agent feature stage 1 produces)."""
     s1 = config.stage1
     params2 = init_stage2(rng, config.stage2, s1.feature, s1.reward_channels, s1.da_feature)
-    return params1, params2
+    if config.stage2.train_agent_fusion:
+        params2.update({f"agent_fusion.{k}": v for k, v in agent_fusion_params(params1).items()})
+    return params2

@@ -72,9 +72,40 @@ def wta_loss(trajectories, gt, config, *, modes=None, p_cls=None):
     return loss, parts, d_outputs
 
 
+def best_proposal_loss(proposals, gt):
+    """``L_reg^P`` with ``Stage2Config.proposal_wta``: winner-takes-all over the L proposals themselves,
+    ``l* = argmin_l ||\bar y^l_{t_f} - y^GT_{t_f}||``, ``L = (1/t_f) sum_t Huber(||\bar y^{l*}_t - y^GT_t||)``,
+    batch mean. Inputs: proposals (B, L, t_f, 2), gt (B, t_f, 2). Returns (loss, dproposals)."""
+    b_ = proposals.shape[0]
+    rows = np.arange(b_)
+    best = np.argmin(np.linalg.norm(proposals[:, :, -1] - gt[:, None, -1], axis=-1), axis=1)
+    l_p, c_p = nn.huber_distance_forward(proposals[rows, best], gt)
+    dproposals = np.zeros_like(proposals)
+    dproposals[rows, best] = nn.huber_distance_backward(np.full(b_, 1.0 / b_), c_p)
+    return float(l_p.mean()), dproposals
+
+
 def stage2_loss_from_outputs(outputs, gt, config):
     """Eq. (12) of a ``stage2_forward``'s ``Stage2Outputs`` -> (loss, parts, d_outputs for ``stage2_backward``).
 
     ``wta_loss`` with ``modes = outputs.modes`` and ``p_cls = outputs.p_cls`` (None with refine=False).
+    The miniature's switches (``Stage2Config``): ``proposal_wta`` takes ``L_reg^P`` from the best of
+    the L proposals (``best_proposal_loss``) instead of the winning cluster mean; a forward that decoded
+    the demonstration plan adds ``demo_plan_weight * (1/t_f) sum_t Huber(||\bar y^{demo}_t - y^GT_t||)``
+    (teacher forcing: the decoder learns to follow the plan that produced the truth), ``parts["demo"]``.
     """
-    return wta_loss(outputs.trajectories, gt, config, modes=outputs.modes, p_cls=outputs.p_cls)
+    c = config
+    gt = np.asarray(gt, dtype=DTYPE)
+    loss, parts, d_outputs = wta_loss(outputs.trajectories, gt, c, modes=None if c.proposal_wta else outputs.modes,
+                                      p_cls=outputs.p_cls)
+    if c.proposal_wta:
+        parts["proposal"], d_outputs["proposals"] = best_proposal_loss(outputs.proposals, gt)
+        loss += parts["proposal"]
+    if outputs.demo_proposal is not None and c.demo_plan_weight > 0:
+        b_ = gt.shape[0]
+        l_d, c_d = nn.huber_distance_forward(outputs.demo_proposal, gt)
+        parts["demo"] = float(l_d.mean())
+        d_outputs["demo_proposal"] = c.demo_plan_weight * nn.huber_distance_backward(np.full(b_, 1.0 / b_), c_d)
+        loss += c.demo_plan_weight * parts["demo"]
+    parts["total"] = loss
+    return loss, parts, d_outputs

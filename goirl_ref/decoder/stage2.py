@@ -24,6 +24,7 @@ from typing import NamedTuple, Optional
 import numpy as np
 
 from goirl_ref import nn
+from goirl_ref.decoder.anchor import plan_anchors
 from goirl_ref.decoder.cluster import cluster_mean_backward, cluster_mean_forward, kmeans_assign
 from goirl_ref.decoder.loss import stage2_loss_from_outputs
 from goirl_ref.decoder.plan_encoder import init_plan_encoder, plan_encoder_backward, plan_encoder_forward
@@ -44,6 +45,20 @@ class Stage2Config:
     needed by the location embedding of the complete trajectory. ``position_scale`` (metres): grid
     half-width, divides every metric coordinate fed into a network (cell centres, previous control
     point, complete trajectory); network outputs (control points, offsets) are in metres.
+
+    Switches the paper does not have (the miniature's levers, each a row of the ablation table;
+    ``model.ABLATIONS["paper"]`` turns them all off; README "Choices" gives the measured effect):
+
+    * ``plan_anchor``: every emitted point is the plan's polyline at its arc-length fraction plus a
+      learned, zero-initialised residual (``decoder.anchor``), so the trajectory starts out *on* its plan.
+    * ``zero_init_refine``: the refinement's offset head starts at zero (``refine.init_refine``).
+    * ``proposal_wta``: ``L_reg^P`` is the Huber loss of the best of the L proposals (min FDE) instead
+      of the winning cluster mean (``decoder.loss``): every proposal learns to be good for its plan.
+    * ``demo_plan_weight``: weight of a teacher-forcing term: the demonstration plan is decoded beside
+      the sampled ones (outside K-means) and its proposal regressed on the ground truth (0 = off).
+    * ``train_agent_fusion``: stage 2 also trains L2A + A2A, the fusion steps that lie only on the
+      path to ``h_0`` (``model``; the paper does not say stage 2 freezes them, and nothing in stage 1
+      trains them). Read by ``model``; the decoder itself only sees the agent feature.
     """
     n_bezier: int = 5
     n_modes: int = 6
@@ -71,6 +86,11 @@ class Stage2Config:
     beta: float = 1.0
     gamma: float = 3.0
     kmeans_seed: int = 0
+    plan_anchor: bool = True
+    zero_init_refine: bool = True
+    proposal_wta: bool = True
+    demo_plan_weight: float = 1.0
+    train_agent_fusion: bool = True
 
     def __post_init__(self):
         for name in ("n_bezier", "n_modes", "t_f", "t_obs", "n_plans_train", "n_plans_eval", "d_state_coarse",
@@ -84,6 +104,8 @@ class Stage2Config:
             raise ValueError("Stage2Config: n_plans_train and n_plans_eval must be >= n_modes")
         if not self.refine and not self.use_p_mcmc:
             raise ValueError("Stage2Config: refine=False and use_p_mcmc=False leave no probability source")
+        if not self.demo_plan_weight >= 0:
+            raise ValueError(f"Stage2Config.demo_plan_weight must be >= 0, got {self.demo_plan_weight}")
         if not self.position_scale > 0:
             raise ValueError(f"Stage2Config.position_scale must be > 0, got {self.position_scale}")
 
@@ -98,6 +120,8 @@ class Stage2Inputs(NamedTuple):
     history: np.ndarray           # (B, T_obs, 2) focal history, agent frame
     coarse_grid: object           # irl.grid.Grid of the coarse maps
     fine_grid: object             # irl.grid.Grid of the fine map
+    demo_cells: Optional[np.ndarray] = None     # (B, H, 2) demonstration plan (teacher forcing), or None
+    demo_lengths: Optional[np.ndarray] = None   # (B,)
 
 
 class Stage2Outputs(NamedTuple):
@@ -110,6 +134,7 @@ class Stage2Outputs(NamedTuple):
     trajectories: np.ndarray      # (B, K, t_f, 2) Y = \bar Y + Delta Y
     p_cls: Optional[np.ndarray]   # (B, K), None with refine=False
     p: np.ndarray                 # (B, K) fused probabilities, Eq. (11)
+    demo_proposal: Optional[np.ndarray] = None  # (B, t_f, 2) proposal of the demonstration plan, or None
 
 
 class Stage2Cache(NamedTuple):
@@ -119,6 +144,7 @@ class Stage2Cache(NamedTuple):
     refine: tuple                 # () with refine=False
     fusion: tuple                 # () unless refine and use_p_mcmc
     config: Stage2Config
+    n_demo: int = 0               # 1 when the demonstration plan was decoded after the L sampled plans
 
 
 def init_stage2(rng, config: Stage2Config, f_agent, f_coarse, f_fine):
@@ -128,10 +154,11 @@ def init_stage2(rng, config: Stage2Config, f_agent, f_coarse, f_fine):
     parts = [("plan_encoder", init_plan_encoder(rng, f_coarse, c.d_state_coarse, c.d_state_reward,
                                                 c.d_state_loc, c.plan_hidden)),
              ("proposal", init_proposal(rng, f_agent, 2 * c.plan_hidden, c.decoder_hidden, c.attention_dim,
-                                        c.phi_hidden, n_points_of(c.n_bezier, c.t_f, c.bezier), c.recurrent))]
+                                        c.phi_hidden, n_points_of(c.n_bezier, c.t_f, c.bezier), c.recurrent,
+                                        anchored=c.plan_anchor))]
     if c.refine:
         parts.append(("refine", init_refine(rng, f_fine, f_agent, c.t_obs + c.t_f, c.t_f, c.d_loc, c.d_refine,
-                                            c.n_res_blocks)))
+                                            c.n_res_blocks, zero_offsets=c.zero_init_refine)))
     return {f"{name}.{k}": v for name, sub in parts for k, v in sub.items()}
 
 
@@ -173,18 +200,36 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     ``rng`` (np.random.Generator or None): draws each scene's K-means ``random_state``; None uses
     ``config.kmeans_seed`` for every scene (deterministic, what ``predict`` does). ``assignments``
     (B, L) int: skip K-means and use this clustering (the torch twin reuses the NumPy one).
+    With ``inputs.demo_cells`` given and ``config.demo_plan_weight > 0`` the demonstration plan is
+    decoded too, as plan L + 1 that K-means never sees (``outputs.demo_proposal``).
     Returns (Stage2Outputs, Stage2Cache).
     """
     check_inputs(params, inputs, config)
     c = config
+    cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
+    n_demo = int(inputs.demo_cells is not None and c.demo_plan_weight > 0)
+    if n_demo:
+        demo_cells, demo_lengths = np.asarray(inputs.demo_cells), np.asarray(inputs.demo_lengths)
+        if demo_cells.shape != (cells.shape[0],) + cells.shape[2:] or demo_lengths.shape != cells.shape[:1]:
+            raise ValueError(f"stage2: demo_cells must be (B, H, 2) = {(cells.shape[0],) + cells.shape[2:]} "
+                             f"and demo_lengths (B,), got {demo_cells.shape}, {demo_lengths.shape}")
+        cells = np.concatenate([cells, demo_cells[:, None]], axis=1)
+        lengths = np.concatenate([lengths, demo_lengths[:, None]], axis=1)
+    n_points = n_points_of(c.n_bezier, c.t_f, c.bezier)
+    anchors = None
+    if c.plan_anchor:
+        anchors = plan_anchors(cells, lengths, inputs.coarse_grid, n_points, c.bezier).reshape(-1, n_points, 2)
     (plan_features, _, mask), c_pe = plan_encoder_forward(
-        inputs.plan_cells, inputs.plan_lengths, inputs.coarse_features, inputs.reward, inputs.coarse_grid,
+        cells, lengths, inputs.coarse_features, inputs.reward, inputs.coarse_grid,
         nn.subparams(params, "plan_encoder"), c.position_scale)
     (proposals, points), c_prop = proposal_forward(
         plan_features, mask, inputs.agent_feature, nn.subparams(params, "proposal"),
-        n_points=n_points_of(c.n_bezier, c.t_f, c.bezier), t_f=c.t_f, bezier=c.bezier, recurrent=c.recurrent,
-        position_scale=c.position_scale)
+        n_points=n_points, t_f=c.t_f, bezier=c.bezier, recurrent=c.recurrent,
+        position_scale=c.position_scale, anchors=anchors)
     nn.check_finite("stage2 proposals", proposals)
+    demo_proposal = proposals[:, -1] if n_demo else None
+    if n_demo:
+        proposals, points = proposals[:, :-1], points[:, :-1]
     b_ = proposals.shape[0]
     if assignments is None:
         seeds = c.kmeans_seed if rng is None else rng.integers(0, 2**31 - 1, size=b_)
@@ -203,19 +248,20 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
         trajectories, offsets, p_cls, p = modes.copy(), np.zeros_like(modes), None, p_mcmc.copy()
     nn.check_finite("stage2 trajectories", trajectories)
     outputs = Stage2Outputs(proposals, points, np.asarray(assignments), modes, p_mcmc, offsets, trajectories,
-                            p_cls, p)
-    return outputs, Stage2Cache(c_pe, c_prop, c_cl, c_ref, c_fuse, c)
+                            p_cls, p, demo_proposal)
+    return outputs, Stage2Cache(c_pe, c_prop, c_cl, c_ref, c_fuse, c, n_demo)
 
 
 def stage2_backward(d_outputs, cache: Stage2Cache):
     """Backward from upstream gradients of the differentiable outputs.
 
-    ``d_outputs``: dict with any of ``proposals``, ``modes``, ``trajectories``, ``p_cls``, ``p``
-    (shapes as in Stage2Outputs; ``p_cls`` / ``p`` gradients need refine=True).
+    ``d_outputs``: dict with any of ``proposals``, ``modes``, ``trajectories``, ``p_cls``, ``p``,
+    ``demo_proposal`` (shapes as in Stage2Outputs; ``p_cls`` / ``p`` gradients need refine=True,
+    ``demo_proposal`` a forward that decoded the demonstration plan).
     Returns (grads with the keys of params, d_inputs dict: ``agent_feature``, ``coarse_features``,
     ``reward``, ``history`` and ``fine_features`` (the last two only with refine=True)).
     """
-    unknown = set(d_outputs) - {"proposals", "modes", "trajectories", "p_cls", "p"}
+    unknown = set(d_outputs) - {"proposals", "modes", "trajectories", "p_cls", "p", "demo_proposal"}
     if unknown:
         raise ValueError(f"stage2_backward: no gradient flows through {sorted(unknown)}")
     c = cache.config
@@ -246,6 +292,12 @@ def stage2_backward(d_outputs, cache: Stage2Cache):
                                        cache.cluster)
     if "proposals" in d_outputs:
         dproposals = dproposals + d_outputs["proposals"]
+    if cache.n_demo:                                            # the demonstration plan is plan L + 1
+        d_demo = np.zeros_like(dproposals[:, :1]) if "demo_proposal" not in d_outputs \
+            else np.asarray(d_outputs["demo_proposal"], dtype=DTYPE)[:, None]
+        dproposals = np.concatenate([dproposals, d_demo], axis=1)
+    elif "demo_proposal" in d_outputs:
+        raise ValueError("stage2_backward: the forward decoded no demonstration plan")
     dplan, dagent, g_prop = proposal_backward(dproposals, cache.proposal)
     nn.accumulate(grads, g_prop, "proposal")
     g_pe, dcoarse, dreward = plan_encoder_backward(dplan, np.zeros((dplan.shape[0], dplan.shape[2])),
