@@ -218,3 +218,62 @@ def test_bad_indices_raise_value_error():
         segment_softmax_forward(np.zeros(4), np.array([0, 0, 1, 1]), 2.0)
     with pytest.raises(ValueError, match=r"scores must be \(E,\) or \(E, H\)"):
         segment_softmax_forward(np.zeros((4, 2, 2)), np.array([0, 0, 1, 1]), 2)
+
+
+# ------------------------------------------------------------------- fast kernels: sorted ids, dtypes
+
+def reference_segment_max(x, segment, n_segments):
+    """Readable loop: max per segment and the first entry attaining it (test only)."""
+    out, first = np.zeros((n_segments, x.shape[1])), np.full((n_segments, x.shape[1]), -1)
+    for n in np.unique(segment):
+        rows = np.flatnonzero(segment == n)
+        out[n] = x[rows].max(axis=0)
+        first[n] = rows[np.argmax(x[rows] == out[n], axis=0)]
+    return out, first
+
+
+@pytest.mark.parametrize("layout", ["sorted", "unsorted", "skewed"])
+def test_segment_max_with_many_ties_matches_reference_loop(rng, layout):
+    # sorted / unsorted ids with even runs take the padded-buffer max; "skewed" (one run of 150 entries)
+    # takes np.maximum.reduceat
+    segment = edges(rng, n_entries=200, n_segments=12, leave_empty=(5,))
+    segment = np.sort(segment) if layout == "sorted" else segment
+    if layout == "skewed":
+        segment = rng.permutation(np.r_[np.zeros(150, np.int64), segment[:50]])
+    x = rng.integers(0, 3, size=(200, 4)).astype(float)          # small integer set: ties everywhere
+    out, cache = segment_max_forward(x, segment, 12)
+    expected, first = reference_segment_max(x, segment, 12)
+    assert np.array_equal(out, expected)
+    dout = rng.normal(size=out.shape)
+    dx = segment_max_backward(dout, cache)
+    want = np.zeros_like(x)
+    for n in np.unique(segment):
+        want[first[n], np.arange(4)] = dout[n]
+    assert np.array_equal(dx, want)
+
+
+def test_scatter_add_unsorted_and_sorted_index_sum_in_entry_order(rng):
+    index = edges(rng, n_entries=300)
+    src = rng.normal(size=(300, 3))
+    out, _ = scatter_add_forward(src, index, N)
+    expected = np.zeros((N, 3))
+    np.add.at(expected, index, src)                           # the reference: same entry order
+    assert np.array_equal(out, expected)
+    order = np.argsort(index, kind="stable")
+    assert np.array_equal(scatter_add_forward(src[order], index[order], N)[0], expected)
+
+
+def test_graph_ops_keep_float32(rng):
+    x32 = rng.normal(size=(E, F)).astype(np.float32)
+    segment = edges(rng)
+    outs = [gather_forward(x32[:N], segment)[0], scatter_add_forward(x32, segment, N)[0],
+            segment_max_forward(x32, segment, N)[0], segment_softmax_forward(x32[:, 0], segment, N)[0]]
+    assert all(o.dtype == np.float32 for o in outs)
+    _, cache = gather_forward(x32[:N], segment)
+    assert gather_backward(x32, cache).dtype == np.float32
+    _, cache = segment_max_forward(x32, segment, N)
+    assert segment_max_backward(x32[:N], cache).dtype == np.float32
+    p, cache = segment_softmax_forward(x32[:, 0], segment, N)
+    assert segment_softmax_backward(p, cache).dtype == np.float32
+    p64, _ = segment_softmax_forward(x32[:, 0].astype(np.float64), segment, N)
+    assert np.allclose(p, p64, rtol=1e-5, atol=1e-6)

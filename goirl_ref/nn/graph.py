@@ -9,14 +9,18 @@ from four primitives on an edge list ``(src_e, dst_e)``:
     segment_max   y_n  = max_{e: dst_e = n} m_e            (PointDA max-pooling)
     segment_soft  a_e  = exp(s_e) / sum_{e': dst_e' = dst_e} exp(s_e')   (attention weights)
 
-Every op is a pure ``*_forward`` / ``*_backward`` pair, vectorised with ``np.add.at`` and sort-based
-segment reductions (``np.maximum.reduceat``); no Python loop touches a node or an edge. Index arrays
-are validated (integer, 1-D, in range) and raise ``ValueError`` naming the argument. NaN and inf in the
-float inputs propagate (documented per op).
+Every op is a pure ``*_forward`` / ``*_backward`` pair; no Python loop touches a node or an edge.
+Sums over segments are one sparse product ``S @ m`` with the 0/1 matrix ``S_{n,e} = [index_e = n]``
+(``scipy.sparse`` CSR, built in O(E) per call: ``np.add.at`` is 10-20 x slower on E ~ 1e5 rows), maxima
+are run-length reductions (``np.maximum.reduceat``) over the entries sorted by segment (no sort when the
+ids already come sorted, as the batch's DA edges do). Index arrays are validated (integer, 1-D, in
+range) and raise ``ValueError`` naming the argument. NaN and inf in the float inputs propagate
+(documented per op). Float inputs keep their dtype (float32 in, float32 out); others become float64.
 """
 from typing import NamedTuple
 
 import numpy as np
+from scipy import sparse
 
 DTYPE = np.float64
 
@@ -42,11 +46,35 @@ def _check_count(name, n, op):
     return int(n)
 
 
+def _float(x):
+    """``x`` as a float array: float32 / float64 kept, anything else float64."""
+    x = np.asarray(x)
+    return x if x.dtype in (np.float32, np.float64) else x.astype(DTYPE)
+
+
 def _rows(name, x, op):
-    x = np.asarray(x, dtype=DTYPE)
+    x = _float(x)
     if x.ndim < 1:
         raise ValueError(f"{op}: {name} must have at least one axis (entries first), got a scalar")
     return x
+
+
+def segment_sum(values, index, n_out):
+    """``out_n = sum_{e: index_e = n} values_e`` as one CSR product (the kernel of every scatter here).
+
+    ``S`` (n_out, E) has a 1 at (index_e, e); its rows list the entries in increasing e, so each sum runs
+    in entry order (the order ``np.add.at`` uses). Inputs: values (E, ...) float, index (E,) int64
+    (already validated), n_out int. Returns (n_out, ...) in the dtype of ``values``.
+    """
+    if values.size == 0:
+        return np.zeros((n_out,) + values.shape[1:], dtype=values.dtype)
+    flat = values.reshape(values.shape[0], -1)
+    counts = np.bincount(index, minlength=n_out)
+    indptr = np.concatenate([[0], np.cumsum(counts)])
+    entries = np.argsort(index, kind="stable") if np.any(index[1:] < index[:-1]) else np.arange(len(index))
+    S = sparse.csr_matrix((np.ones(len(index), dtype=values.dtype), entries, indptr),
+                          shape=(n_out, len(index)))
+    return np.asarray(S @ flat).reshape((n_out,) + values.shape[1:])
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -61,7 +89,7 @@ class GatherCache(NamedTuple):
 def gather_forward(x, index):
     """``out_e = x[index_e]`` (read node features onto edges).
 
-    Backward: ``dx_n = sum_{e: index_e = n} dout_e`` (a scatter-add, ``np.add.at``).
+    Backward: ``dx_n = sum_{e: index_e = n} dout_e`` (a scatter-add, ``segment_sum``).
 
     Inputs: x (N, F) (any trailing shape), index (E,) int in [0, N).
     Returns: out (E, F), cache. NaN/inf in ``x`` propagate to the rows that read them.
@@ -73,10 +101,7 @@ def gather_forward(x, index):
 
 def gather_backward(dout, cache):
     """dout (E, F) -> dx (N, F)."""
-    dout = np.asarray(dout, dtype=DTYPE)
-    dx = np.zeros((cache.n_rows,) + dout.shape[1:], dtype=DTYPE)
-    np.add.at(dx, cache.index, dout)
-    return dx
+    return segment_sum(_float(dout), cache.index, cache.n_rows)
 
 
 class ScatterAddCache(NamedTuple):
@@ -94,40 +119,64 @@ def scatter_add_forward(src, index, n_out):
     src = _rows("src", src, "scatter_add_forward")
     n_out = _check_count("n_out", n_out, "scatter_add_forward")
     index = _check_index("index", index, src.shape[0], n_out, "scatter_add_forward")
-    out = np.zeros((n_out,) + src.shape[1:], dtype=DTYPE)
-    np.add.at(out, index, src)
-    return out, ScatterAddCache(index)
+    return segment_sum(src, index, n_out), ScatterAddCache(index)
 
 
 def scatter_add_backward(dout, cache):
     """dout (n_out, F) -> dsrc (E, F)."""
-    return np.asarray(dout, dtype=DTYPE)[cache.index]
+    return _float(dout)[cache.index]
 
 
 # ---------------------------------------------------------------------------------------------------
 # segment max (sort-based)
 # ---------------------------------------------------------------------------------------------------
 
-def _segment_max_2d(x2, segment):
+def _run_max(xs, starts, counts):
+    """Max of each run of consecutive rows of ``xs`` (E, M): runs start at ``starts`` with ``counts`` rows.
+
+    Short runs (the DA lattice: <= 32 edges per node) go through a (max count, S, M) buffer padded with
+    -inf and one ``max`` over its first axis, about 2 x faster than ``np.maximum.reduceat`` along axis 0;
+    long or very uneven runs (the buffer would exceed 2 E rows) use ``reduceat``."""
+    k_max, n_runs = int(counts.max()), len(starts)
+    if k_max * n_runs > 2 * len(xs):
+        return np.maximum.reduceat(xs, starts, axis=0)
+    run = np.repeat(np.arange(n_runs), counts)
+    buf = np.full((k_max, n_runs, xs.shape[1]), -np.inf, dtype=xs.dtype)
+    buf[np.arange(len(xs)) - starts[run], run] = xs
+    return buf.max(axis=0)      # NaN propagates; -inf padding never wins over an entry (ties keep -inf)
+
+
+def _segment_max_2d(x2, segment, want_argmax=True):
     """Max and first arg-max of the rows of ``x2`` (E, M) grouped by ``segment`` (E,).
 
-    Sort the entries by segment (stable, so ties keep their original order), reduce each run of equal
-    ids with ``np.maximum.reduceat``, and find the first position in the run that attains the max
-    (NaN counts as attaining a NaN max). Returns (present (S,) segment ids with entries,
-    seg_max (S, M), argmax (S, M) original entry ids).
+    Sort the entries by segment (stable, so ties keep their original order; skipped when ``segment``
+    is already sorted), reduce each run of equal ids (``_run_max``), and mark the entries that attain
+    their run's max (NaN counts as attaining a NaN max). Nearly always exactly one entry per
+    (run, column) attains it; its position comes from ``np.nonzero`` of the mask. With ties only the
+    first attaining entry is kept (a within-run cumulative count, computed only when a tie exists).
+    Returns (present (S,) segment ids with entries, seg_max (S, M), argmax (S, M) original entry ids,
+    or None without ``want_argmax``).
     """
-    n_entries = x2.shape[0]
-    order = np.argsort(segment, kind="stable")
-    seg_sorted = segment[order]
-    starts = np.flatnonzero(np.r_[True, seg_sorted[1:] != seg_sorted[:-1]])   # (S,)
-    run_of = np.cumsum(np.r_[True, seg_sorted[1:] != seg_sorted[:-1]]) - 1     # (E,) run id per sorted entry
-    xs = x2[order]                                                              # (E, M)
-    seg_max = np.maximum.reduceat(xs, starts, axis=0)                           # (S, M)
-    spread = seg_max[run_of]                                                    # (E, M)
-    attains = (xs == spread) | (np.isnan(xs) & np.isnan(spread))
-    position = np.where(attains, np.arange(n_entries)[:, None], n_entries)
-    first = np.minimum.reduceat(position, starts, axis=0)                       # (S, M) sorted positions
-    return seg_sorted[starts], seg_max, order[first]
+    sort = bool(np.any(segment[1:] < segment[:-1]))
+    order = np.argsort(segment, kind="stable") if sort else None
+    seg_sorted = segment[order] if sort else segment
+    xs = x2[order] if sort else x2                                               # (E, M)
+    starts = np.flatnonzero(np.r_[True, seg_sorted[1:] != seg_sorted[:-1]])       # (S,)
+    counts = np.diff(np.r_[starts, len(seg_sorted)])
+    seg_max = _run_max(xs, starts, counts)                                        # (S, M)
+    if not want_argmax:
+        return seg_sorted[starts], seg_max, None
+    spread = np.repeat(seg_max, counts, axis=0)                                   # (E, M)
+    attains = xs == spread
+    if np.isnan(seg_max).any():
+        attains |= np.isnan(xs) & np.isnan(spread)
+    if np.count_nonzero(attains) > seg_max.size:             # some (run, column) ties: keep the first
+        running = np.cumsum(attains, axis=0, dtype=np.int64)
+        before = np.repeat(running[starts] - attains[starts], counts, axis=0)
+        attains &= (running - before) == 1
+    rows, cols = np.nonzero(attains)                    # row-major: per column, the runs in order
+    first = rows[np.argsort(cols, kind="stable")].reshape(x2.shape[1], len(starts)).T   # (S, M)
+    return seg_sorted[starts], seg_max, (order[first] if sort else first)
 
 
 class SegmentMaxCache(NamedTuple):
@@ -151,7 +200,7 @@ def segment_max_forward(x, segment, n_segments):
     n_segments = _check_count("n_segments", n_segments, "segment_max_forward")
     segment = _check_index("segment", segment, x.shape[0], n_segments, "segment_max_forward")
     x2 = x.reshape(x.shape[0], int(np.prod(x.shape[1:])))  # E, M
-    out = np.zeros((n_segments, x2.shape[1]), dtype=DTYPE)
+    out = np.zeros((n_segments, x2.shape[1]), dtype=x.dtype)
     if x.shape[0] == 0:
         present, argmax = np.zeros(0, np.int64), np.zeros((0, x2.shape[1]), np.int64)
     else:
@@ -163,9 +212,9 @@ def segment_max_forward(x, segment, n_segments):
 def segment_max_backward(dout, cache):
     """dout (n_segments, F) -> dx (E, F)."""
     n_entries = cache.x_shape[0]
-    dout = np.asarray(dout, dtype=DTYPE)
+    dout = _float(dout)
     dout2 = dout.reshape(dout.shape[0], int(np.prod(dout.shape[1:])))  # n_segments, M
-    dx = np.zeros((n_entries, dout2.shape[1]), dtype=DTYPE)
+    dx = np.zeros((n_entries, dout2.shape[1]), dtype=dout.dtype)
     columns = np.arange(dout2.shape[1])[None, :]
     dx[cache.argmax, columns] = dout2[cache.present]   # (entry, column) pairs are distinct: no add.at
     return dx.reshape(cache.x_shape)
@@ -200,14 +249,13 @@ def segment_softmax_forward(scores, segment, n_segments):
     n_segments = _check_count("n_segments", n_segments, "segment_softmax_forward")
     segment = _check_index("segment", segment, scores.shape[0], n_segments, "segment_softmax_forward")
     s2 = scores.reshape(scores.shape[0], int(np.prod(scores.shape[1:])))  # E, H
-    shift = np.zeros((n_segments, s2.shape[1]), dtype=DTYPE)
+    shift = np.zeros((n_segments, s2.shape[1]), dtype=s2.dtype)
     if s2.shape[0]:
-        present, seg_max, _ = _segment_max_2d(s2, segment)
+        present, seg_max, _ = _segment_max_2d(s2, segment, want_argmax=False)
         shift[present] = seg_max
     with np.errstate(invalid="ignore"):                 # -inf - -inf -> NaN is the documented result
         e = np.exp(s2 - shift[segment])                                         # E, H
-    denom = np.zeros_like(shift)
-    np.add.at(denom, segment, e)
+    denom = segment_sum(e, segment, n_segments)
     with np.errstate(invalid="ignore", divide="ignore"):
         p = (e / denom[segment]).reshape(scores.shape)
     return p, SegmentSoftmaxCache(p, segment, n_segments)
@@ -215,8 +263,6 @@ def segment_softmax_forward(scores, segment, n_segments):
 
 def segment_softmax_backward(dout, cache):
     """dout shaped like p -> dscores shaped like scores."""
-    dout = np.asarray(dout, dtype=DTYPE)
-    p_dout = cache.p * dout                                                     # E, [H]
-    per_segment = np.zeros((cache.n_segments,) + p_dout.shape[1:], dtype=DTYPE)
-    np.add.at(per_segment, cache.segment, p_dout)
+    p_dout = cache.p * _float(dout)                                             # E, [H]
+    per_segment = segment_sum(p_dout, cache.segment, cache.n_segments)
     return p_dout - cache.p * per_segment[cache.segment]
