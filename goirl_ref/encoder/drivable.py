@@ -49,9 +49,11 @@ def check_edges(edges, n_nodes, name="da_edges"):
 
 
 class PointDACache(NamedTuple):
-    node_linear: tuple    # W_f f (node level)
-    gather: tuple         # (W_f f)[src]
-    offset_linear: tuple  # W_r (x_j - x_i) + b
+    f: np.ndarray         # (N_d, F) block input
+    positions: np.ndarray # (N_d, 2)
+    w: np.ndarray         # (F, 2 + F) phi's first weight [W_r | W_f]
+    gather_src: tuple     # a[src]
+    gather_dst: tuple     # c[dst]
     neighbor_norm: tuple
     neighbor_relu: tuple
     neighbor_out: tuple   # phi's second Linear
@@ -72,25 +74,30 @@ def init_pointda(rng, f, edge_norm=False):
 def pointda_forward(f, positions, src, dst, params):
     """One PointDA block: ``f_i' = relu(f_i + rho([f_i, max_{j->i} phi([x_j - x_i, f_j])]))``.
 
-    ``phi``'s first Linear runs in two parts, ``W [x_j - x_i; f_j] + b = W_r (x_j - x_i) + b + (W_f f)_j``
-    with ``W = [W_r | W_f]`` (the ``neighbor.0.weight`` columns): the feature part at node level before
-    the gather (N_d rows, not E ~ 25 N_d). Same numbers as the concatenated input, fewer flops.
+    ``phi``'s first Linear is linear in the edge input, so with ``W = [W_r | W_f]`` (the
+    ``neighbor.0.weight`` columns) it splits into two node-level products and two gathers:
 
-    Backward: ``pointda_backward``.
+        W [x_j - x_i; f_j] + b = a_j - c_i,   a = f W_f^T + x W_r^T,   c = x W_r^T - b   (N_d rows each)
+
+    (E ~ 25 N_d edges never see a matrix product here). Same numbers as the concatenated input up to
+    rounding. Backward (``pointda_backward``): with ``dh`` the edge gradient of that sum,
+    ``da = sum_{e: src_e = j} dh_e``, ``dc = -sum_{e: dst_e = i} dh_e`` (two scatter-adds), then
+    ``dW_f = da^T f``, ``dW_r = (da + dc)^T x``, ``db = -sum_i dc_i``, ``df = da W_f``.
 
     Inputs: f (N_d, F) node features; positions (N_d, 2); src, dst (E,) int edges j -> i (sorted by dst
             runs faster); params (``init_pointda`` keys).
     Returns: f' (N_d, F), PointDACache.
     """
-    f = np.asarray(f, dtype=DTYPE)
+    f = np.asarray(f)
+    f = f if f.dtype in (np.float32, np.float64) else f.astype(DTYPE)
+    positions = np.asarray(positions, dtype=f.dtype)
     n_nodes, n_feat = f.shape
     phi = subparams(params, "neighbor")
-    w = phi["0.weight"]                                                        # F, 2 + F
-    node_part, node_linear = linear_forward(f, {"weight": w[:, 2:]})            # N, F
-    edge_part, gather = gather_forward(node_part, src)                         # E, F
-    offset = positions[src] - positions[dst]                                   # E, 2  (data)
-    offset_part, offset_linear = linear_forward(offset, {"weight": w[:, :2], "bias": phi["0.bias"]})
-    h, neighbor_norm = offset_part + edge_part, None
+    w = np.asarray(phi["0.weight"], dtype=f.dtype)                             # F, 2 + F
+    x_part = positions @ w[:, :2].T                                            # N, F
+    a_e, gather_src = gather_forward(f @ w[:, 2:].T + x_part, src)             # E, F
+    c_e, gather_dst = gather_forward(x_part - phi["0.bias"].astype(f.dtype), dst)
+    h, neighbor_norm = a_e - c_e, None
     if "norm.weight" in phi:
         h, neighbor_norm = layer_norm_forward(h, subparams(phi, "norm"))
     h, neighbor_relu = relu_forward(h)
@@ -98,8 +105,8 @@ def pointda_forward(f, positions, src, dst, params):
     pooled, pool = segment_max_forward(m, dst, n_nodes)                        # N, F
     o, fuse = mlp_forward(np.concatenate([f, pooled], axis=1), subparams(params, "fuse"))
     out, relu_out = relu_forward(f + o)
-    return out, PointDACache(node_linear, gather, offset_linear, neighbor_norm, neighbor_relu, neighbor_out,
-                             pool, fuse, relu_out, n_feat)
+    return out, PointDACache(f, positions, w, gather_src, gather_dst, neighbor_norm, neighbor_relu,
+                             neighbor_out, pool, fuse, relu_out, n_feat)
 
 
 def pointda_backward(dout, cache):
@@ -117,11 +124,11 @@ def pointda_backward(dout, cache):
     if c.neighbor_norm is not None:
         dpre, g = layer_norm_backward(dh, c.neighbor_norm)
         accumulate(grads, g, "neighbor.norm")
-    _, g_offset = linear_backward(dpre, c.offset_linear)
-    dnode, g_node = linear_backward(gather_backward(dpre, c.gather), c.node_linear)
-    grads["neighbor.0.weight"] = np.concatenate([g_offset["weight"], g_node["weight"]], axis=1)
-    grads["neighbor.0.bias"] = g_offset["bias"]
-    return d + dy[:, :f] + dnode, grads
+    da = gather_backward(dpre, c.gather_src)                                   # N, F
+    dc = -gather_backward(dpre, c.gather_dst)                                  # N, F
+    grads["neighbor.0.weight"] = np.concatenate([(da + dc).T @ c.positions, da.T @ c.f], axis=1)
+    grads["neighbor.0.bias"] = -dc.sum(axis=0)
+    return d + dy[:, :f] + da @ c.w[:, 2:], grads
 
 
 def _n_blocks(params, prefix="blocks"):
