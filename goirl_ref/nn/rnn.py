@@ -71,36 +71,46 @@ def gru_cell_forward(x, h, params):
             "bias_ih": (3H,), "bias_hh": (3H,)} (torch.nn.GRUCell state_dict).
     Returns: h_new (B, H), cache. NaN/inf in any input propagate into h_new.
     """
-    x = np.asarray(x, dtype=DTYPE)
-    h = np.asarray(h, dtype=DTYPE)
+    x = np.asarray(x)
+    x = x if x.dtype in (np.float32, np.float64) else x.astype(DTYPE)
+    h = np.asarray(h, dtype=x.dtype)
     if x.ndim != 2 or h.ndim != 2 or x.shape[0] != h.shape[0]:
         raise ValueError(f"gru_cell_forward: x must be (B, F_in) and h (B, H), got {x.shape} and {h.shape}")
     hidden = _check_gru_params(params, x.shape[1], "gru_cell_forward")
     if h.shape[1] != hidden:
         raise ValueError(f"gru_cell_forward: h has {h.shape[1]} features, params have hidden = {hidden}")
-    w_ih, w_hh, b_ih, b_hh = (np.asarray(params[k], dtype=DTYPE) for k in GRU_KEYS)
+    w_ih, w_hh, b_ih, b_hh = (np.asarray(params[k], dtype=x.dtype) for k in GRU_KEYS)
     gi = x @ w_ih.T + b_ih                               # B, 3H   input part of the gates
+    h_new, (r, z, n, hn) = _recurrent_step(gi, h, w_hh, b_hh)
+    return h_new, GRUCellCache(x, h, w_ih, w_hh, r, z, n, hn)
+
+
+def _recurrent_step(gi, h, w_hh, b_hh):
+    """The gates from the input part ``gi = x W_ih^T + b_ih`` (B, 3H) and the state h (B, H)."""
     gh = h @ w_hh.T + b_hh                               # B, 3H   hidden part of the gates
     i_r, i_z, i_n = np.split(gi, 3, axis=1)
     h_r, h_z, hn = np.split(gh, 3, axis=1)
     r = _sigmoid(i_r + h_r)
     z = _sigmoid(i_z + h_z)
     n = np.tanh(i_n + r * hn)
-    h_new = (1.0 - z) * n + z * h
-    return h_new, GRUCellCache(x, h, w_ih, w_hh, r, z, n, hn)
+    return (1.0 - z) * n + z * h, (r, z, n, hn)
+
+
+def _gate_grads(dh_new, h, r, z, n, hn):
+    """Cell backward without the products: (dgi (B, 3H), dgh (B, 3H)), see ``gru_cell_forward``."""
+    dn = dh_new * (1.0 - z)
+    dz = dh_new * (h - n)
+    da_n = dn * (1.0 - n * n)
+    da_z = dz * z * (1.0 - z)
+    da_r = da_n * hn * r * (1.0 - r)
+    return np.concatenate([da_r, da_z, da_n], axis=1), np.concatenate([da_r, da_z, da_n * r], axis=1)
 
 
 def gru_cell_backward(dh_new, cache):
     """dh_new (B, H) -> (dx (B, F_in), dh (B, H), grads {weight_ih, weight_hh, bias_ih, bias_hh})."""
     c = cache
-    dh_new = np.asarray(dh_new, dtype=DTYPE)
-    dn = dh_new * (1.0 - c.z)
-    dz = dh_new * (c.h - c.n)
-    da_n = dn * (1.0 - c.n * c.n)
-    da_z = dz * c.z * (1.0 - c.z)
-    da_r = da_n * c.hn * c.r * (1.0 - c.r)
-    dgi = np.concatenate([da_r, da_z, da_n], axis=1)              # B, 3H
-    dgh = np.concatenate([da_r, da_z, da_n * c.r], axis=1)        # B, 3H
+    dh_new = np.asarray(dh_new, dtype=c.h.dtype)
+    dgi, dgh = _gate_grads(dh_new, c.h, c.r, c.z, c.n, c.hn)      # B, 3H each
     grads = {"weight_ih": dgi.T @ c.x, "weight_hh": dgh.T @ c.h,
              "bias_ih": dgi.sum(axis=0), "bias_hh": dgh.sum(axis=0)}
     dx = dgi @ c.weight_ih
@@ -121,13 +131,18 @@ def init_gru_cell(rng, f_in, hidden):
 # ---------------------------------------------------------------------------------------------------
 
 class GRUCache(NamedTuple):
-    cells: tuple           # T GRUCellCache, one per time step
+    x: np.ndarray          # (B, T, F_in) input with the masked steps zeroed
+    h_prev: np.ndarray     # (T, B, H) state entering each step
+    gates: tuple           # (r, z, n, hn), each (T, B, H)
+    weight_ih: np.ndarray  # (3H, F_in)
+    weight_hh: np.ndarray  # (3H, H)
     mask: np.ndarray       # (B, T) bool
     x_shape: tuple         # (B, T, F_in)
 
 
 def _check_sequence(x, mask, op):
-    x = np.asarray(x, dtype=DTYPE)
+    x = np.asarray(x)
+    x = x if x.dtype in (np.float32, np.float64) else x.astype(DTYPE)
     if x.ndim != 3 or x.shape[1] == 0:
         raise ValueError(f"{op}: x must be (B, T, F_in) with T >= 1, got shape {x.shape}")
     mask = np.asarray(mask)
@@ -143,47 +158,64 @@ def gru_forward(x, mask, h0, params):
     ``outputs[:, t] = h_t`` at valid steps and 0 at masked ones; ``h_last = h_{T-1}``, i.e. the state
     after the last valid step. With a prefix mask (valid steps first) this is ``torch.nn.GRU`` on a
     ``pack_padded_sequence``. Values of ``x`` at masked steps are ignored (they may even be NaN).
+    The input half of every gate, ``x_t W_ih^T + b_ih``, does not depend on the state: it is one
+    (B T, F_in) x (F_in, 3H) product before the time loop (as cuDNN does); the loop runs only
+    ``h W_hh^T`` and the gates.
 
     Backward (through time): ``g_t`` = gradient reaching ``h_t`` = ``dh_last`` at t = T-1, then
-        valid step:  (dx_t, g_{t-1}, dW_t) = gru_cell_backward(g_t + doutputs_t)
-        masked step: dx_t = 0, g_{t-1} = g_t
-    and the parameter gradients add up over the time steps.
+        valid step:  (dgi_t, dgh_t) = gate gradients of g_t + doutputs_t,  g_{t-1} = dgh_t W_hh + g z_t
+        masked step: dgi_t = dgh_t = 0, g_{t-1} = g_t
+    and, after the loop, one product each: ``dx = dgi W_ih``, ``dW_ih = sum_{b,t} dgi^T x``,
+    ``dW_hh = sum_{b,t} dgh^T h_{t-1}``, ``db_ih = sum dgi``, ``db_hh = sum dgh`` (weights shared over time).
 
     Inputs: x (B, T, F_in), mask (B, T) bool (True = valid), h0 (B, H), params as gru_cell_forward.
     Returns: outputs (B, T, H), h_last (B, H), cache.
     """
     x, mask = _check_sequence(x, mask, "gru_forward")
     hidden = _check_gru_params(params, x.shape[2], "gru_forward")
-    h = np.asarray(h0, dtype=DTYPE)
+    h = np.asarray(h0, dtype=x.dtype)
     if h.shape != (x.shape[0], hidden):
         raise ValueError(f"gru_forward: h0 must be (B, H) = {(x.shape[0], hidden)}, got {h.shape}")
-    outputs, cells = [], []
-    for t in range(x.shape[1]):
+    w_ih, w_hh, b_ih, b_hh = (np.asarray(params[k], dtype=x.dtype) for k in GRU_KEYS)
+    x = np.where(mask[..., None], x, 0.0).astype(x.dtype, copy=False)   # padded input never enters
+    gi = np.ascontiguousarray((x @ w_ih.T + b_ih).transpose(1, 0, 2))   # T, B, 3H  (one GEMM)
+    n_steps = x.shape[1]
+    outputs = np.zeros((n_steps,) + h.shape, dtype=x.dtype)             # T, B, H
+    h_prev, gates = np.empty_like(outputs), [np.empty_like(outputs) for _ in range(4)]
+    for t in range(n_steps):
         valid = mask[:, t, None]                                        # B, 1
-        x_t = np.where(valid, x[:, t], 0.0)                             # padded input never enters
-        h_step, cell = gru_cell_forward(x_t, h, params)
+        h_prev[t] = h
+        h_step, step_gates = _recurrent_step(gi[t], h, w_hh, b_hh)
+        for store, g in zip(gates, step_gates):
+            store[t] = g
         h = np.where(valid, h_step, h)
-        outputs.append(np.where(valid, h_step, 0.0))
-        cells.append(cell)
-    return np.stack(outputs, axis=1), h, GRUCache(tuple(cells), mask, x.shape)
+        outputs[t] = np.where(valid, h_step, 0.0)
+    cache = GRUCache(x, h_prev, tuple(gates), w_ih, w_hh, mask, x.shape)
+    return outputs.transpose(1, 0, 2), h, cache
 
 
 def gru_backward(doutputs, dh_last, cache):
     """doutputs (B, T, H), dh_last (B, H) -> (dx (B, T, F_in), dh0 (B, H), grads)."""
-    doutputs = np.asarray(doutputs, dtype=DTYPE)
-    dh = np.asarray(dh_last, dtype=DTYPE)                               # gradient reaching h_t
-    dx = np.zeros(cache.x_shape, dtype=DTYPE)
-    first = cache.cells[0]
-    grads = {"weight_ih": np.zeros_like(first.weight_ih), "weight_hh": np.zeros_like(first.weight_hh),
-             "bias_ih": np.zeros(first.weight_hh.shape[0], dtype=DTYPE),
-             "bias_hh": np.zeros(first.weight_hh.shape[0], dtype=DTYPE)}
-    for t in reversed(range(cache.x_shape[1])):
-        valid = cache.mask[:, t, None]                                  # B, 1
+    c = cache
+    dtype = c.x.dtype
+    doutputs = np.asarray(doutputs, dtype=dtype)
+    dh = np.asarray(dh_last, dtype=dtype)                               # gradient reaching h_t
+    n_steps, three_h = c.x_shape[1], c.weight_hh.shape[0]
+    dgi = np.zeros((n_steps, c.x_shape[0], three_h), dtype=dtype)       # T, B, 3H
+    dgh = np.zeros_like(dgi)
+    r, z, n, hn = c.gates
+    for t in reversed(range(n_steps)):
+        valid = c.mask[:, t, None]                                      # B, 1
         d_step = np.where(valid, dh + doutputs[:, t], 0.0)
-        dx[:, t], dh_prev, g = gru_cell_backward(d_step, cache.cells[t])   # dx_t = 0 at masked rows
+        dgi[t], dgh[t] = _gate_grads(d_step, c.h_prev[t], r[t], z[t], n[t], hn[t])
+        dh_prev = dgh[t] @ c.weight_hh + d_step * z[t]
         dh = np.where(valid, dh_prev, dh)                               # masked step: h_t = h_{t-1}
-        for k in grads:                                                 # weights shared over time
-            grads[k] += g[k]
+    dgi_bt = dgi.transpose(1, 0, 2)                                     # B, T, 3H
+    dx = dgi_bt @ c.weight_ih                                           # 0 at masked steps
+    rows_i, rows_h = dgi.reshape(-1, three_h), dgh.reshape(-1, three_h)
+    grads = {"weight_ih": dgi_bt.reshape(-1, three_h).T @ c.x.reshape(-1, c.x_shape[2]),
+             "weight_hh": rows_h.T @ c.h_prev.reshape(-1, c.weight_hh.shape[1]),
+             "bias_ih": rows_i.sum(axis=0), "bias_hh": rows_h.sum(axis=0)}
     return dx, dh, grads
 
 
@@ -227,7 +259,7 @@ def bigru_forward(x, mask, params):
     p_fwd = {k: params[v] for k, v in _direction_keys("").items()}
     p_bwd = {k: params[v] for k, v in _direction_keys("_reverse").items()}
     hidden = _check_gru_params(p_fwd, x.shape[2], "bigru_forward (forward direction)")
-    h0 = np.zeros((x.shape[0], hidden), dtype=DTYPE)
+    h0 = np.zeros((x.shape[0], hidden), dtype=x.dtype)
     out_fwd, h_fwd, cache_fwd = gru_forward(x, mask, h0, p_fwd)
     out_bwd, h_bwd, cache_bwd = gru_forward(x[:, ::-1], mask[:, ::-1], h0, p_bwd)
     outputs = np.concatenate([out_fwd, out_bwd[:, ::-1]], axis=2)       # B, T, 2H
@@ -237,8 +269,9 @@ def bigru_forward(x, mask, params):
 
 def bigru_backward(doutputs, dh_last, cache):
     """doutputs (B, T, 2H), dh_last (B, 2H) -> (dx (B, T, F_in), grads with the 8 torch keys)."""
-    doutputs = np.asarray(doutputs, dtype=DTYPE)
-    dh_last = np.asarray(dh_last, dtype=DTYPE)
+    dtype = cache.forward.x.dtype
+    doutputs = np.asarray(doutputs, dtype=dtype)
+    dh_last = np.asarray(dh_last, dtype=dtype)
     H = cache.hidden
     dx_fwd, _, g_fwd = gru_backward(doutputs[..., :H], dh_last[:, :H], cache.forward)
     dx_bwd, _, g_bwd = gru_backward(doutputs[:, ::-1, H:], dh_last[:, H:], cache.backward)
