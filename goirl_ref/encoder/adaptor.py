@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from goirl_ref.nn import DTYPE, gather_forward, gather_backward
+from goirl_ref.nn import as_float, gather_forward, gather_backward
 
 
 class AdaptorCache(NamedTuple):
@@ -33,7 +33,7 @@ def adaptor_forward(C_D, nearest):
     Inputs: C_D (N_d, F_d) DA node features; nearest (B, H, W) int in [-1, N_d).
     Returns: C_fine (B, F_d, H, W), AdaptorCache.
     """
-    C_D = np.asarray(C_D, dtype=DTYPE)
+    C_D = as_float(C_D)
     nearest = np.asarray(nearest)
     if nearest.ndim != 3 or (nearest.size and nearest.dtype.kind not in "iu"):
         raise ValueError(f"adaptor_forward: nearest must be an int (B, H, W) array, got "
@@ -47,7 +47,7 @@ def adaptor_forward(C_D, nearest):
     flat = nearest.reshape(-1)
     cells = np.flatnonzero(flat >= 0)
     rows, gather = gather_forward(C_D, flat[cells])                          # M, F_d
-    out = np.zeros((B * H * W, C_D.shape[1]), dtype=DTYPE)
+    out = np.zeros((B * H * W, C_D.shape[1]), dtype=C_D.dtype)
     out[cells] = rows
     C_fine = out.reshape(B, H, W, -1).transpose(0, 3, 1, 2)                 # B, F_d, H, W
     return np.ascontiguousarray(C_fine), AdaptorCache(cells, gather, C_fine.shape)
@@ -56,5 +56,5 @@ def adaptor_forward(C_D, nearest):
 def adaptor_backward(dC_fine, cache):
     """dC_fine (B, F_d, H, W) -> dC_D (N_d, F_d)."""
     B, F, H, W = cache.out_shape
-    d = np.asarray(dC_fine, dtype=DTYPE).transpose(0, 2, 3, 1).reshape(B * H * W, F)
+    d = as_float(dC_fine).transpose(0, 2, 3, 1).reshape(B * H * W, F)
     return gather_backward(d[cache.cells], cache.gather)

@@ -31,7 +31,7 @@ from typing import NamedTuple, Optional
 import numpy as np
 
 from goirl_ref.nn import (
-    DTYPE, conv1d_forward, conv1d_backward, group_norm_forward, group_norm_backward, relu_forward,
+    as_float, conv1d_forward, conv1d_backward, group_norm_forward, group_norm_backward, relu_forward,
     relu_backward, upsample1d_forward, upsample1d_backward, init_conv, init_group_norm, subparams,
     accumulate,
 )
@@ -154,7 +154,7 @@ def agent_encoder_forward(features, params):
     Inputs: features (N_a, T, F'_a) float (time second, as ``SceneInputs.agent_features``); params.
     Returns: C_A (N_a, F), AgentEncoderCache.
     """
-    features = np.asarray(features, dtype=DTYPE)
+    features = as_float(features)
     if features.ndim != 3:
         raise ValueError(f"agent_encoder_forward: features must be (N_a, T, F'_a), got {features.shape}")
     n_scales, n_blocks = _scales_blocks(params)
@@ -162,7 +162,7 @@ def agent_encoder_forward(features, params):
     factor = 2 ** (n_scales - 1)
     n_pad = (-x.shape[2]) % factor
     if n_pad:
-        x = np.concatenate([np.zeros(x.shape[:2] + (n_pad,), dtype=DTYPE), x], axis=2)
+        x = np.concatenate([np.zeros(x.shape[:2] + (n_pad,), dtype=x.dtype), x], axis=2)
     n_steps = x.shape[2]
     blocks, scale_out = [], []
     for s in range(n_scales):
@@ -193,10 +193,10 @@ def agent_encoder_backward(dC_A, cache):
     ``Lat_s`` and, through the upsample's adjoint, to ``p_{s+1}``. The bottom-up path then runs the
     Res1d backwards from the last scale to the first, adding each scale's lateral gradient.
     """
-    dC_A = np.asarray(dC_A, dtype=DTYPE)
+    dC_A = as_float(dC_A)
     grads = {}
     n_agents, f_out = dC_A.shape
-    dy = np.zeros((n_agents, f_out, cache.n_steps), dtype=DTYPE)
+    dy = np.zeros((n_agents, f_out, cache.n_steps), dtype=dC_A.dtype)
     dy[:, :, -1] = dC_A
     dp, g = res1d_backward(dy, cache.output)
     accumulate(grads, g, "output")

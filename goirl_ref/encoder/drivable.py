@@ -29,7 +29,7 @@ from typing import NamedTuple
 import numpy as np
 
 from goirl_ref.nn import (
-    DTYPE, gather_forward, gather_backward, segment_max_forward, segment_max_backward, mlp_forward,
+    as_float, gather_forward, gather_backward, segment_max_forward, segment_max_backward, mlp_forward,
     mlp_backward, linear_forward, linear_backward, layer_norm_forward, layer_norm_backward, relu_forward,
     relu_backward, init_mlp, subparams, accumulate,
 )
@@ -88,8 +88,7 @@ def pointda_forward(f, positions, src, dst, params):
             runs faster); params (``init_pointda`` keys).
     Returns: f' (N_d, F), PointDACache.
     """
-    f = np.asarray(f)
-    f = f if f.dtype in (np.float32, np.float64) else f.astype(DTYPE)
+    f = as_float(f)
     positions = np.asarray(positions, dtype=f.dtype)
     n_nodes, n_feat = f.shape
     phi = subparams(params, "neighbor")
@@ -148,7 +147,7 @@ def pointda_stack_forward(f, positions, src, dst, params):
 def pointda_stack_backward(dout, caches):
     """dout (N_d, F) -> (df, grads keyed ``blocks.{b}.*``)."""
     grads = {}
-    df = np.asarray(dout, dtype=DTYPE)
+    df = as_float(dout)
     for b in range(len(caches) - 1, -1, -1):
         df, g = pointda_backward(df, caches[b])
         accumulate(grads, g, f"blocks.{b}")
@@ -186,7 +185,7 @@ def da_encoder_forward(positions, edges, params):
             params (``init_da_encoder`` keys).
     Returns: C_D (N_d, F_d), DAEncoderCache.
     """
-    positions = np.asarray(positions, dtype=DTYPE).reshape(-1, 2)
+    positions = as_float(positions).reshape(-1, 2)
     src, dst = check_edges(edges, positions.shape[0])
     f, inp = mlp_forward(positions, subparams(params, "input"))
     f, blocks = pointda_stack_forward(f, positions, src, dst, params)

@@ -34,7 +34,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from goirl_ref.nn import (
-    DTYPE, gather_forward, gather_backward, scatter_add_forward, scatter_add_backward,
+    DTYPE, as_float, gather_forward, gather_backward, scatter_add_forward, scatter_add_backward,
     segment_softmax_forward, segment_softmax_backward, linear_forward, linear_backward,
     layer_norm_forward, layer_norm_backward, relu_forward, relu_backward, mlp_forward, mlp_backward,
     init_linear, init_layer_norm, init_mlp, subparams, accumulate,
@@ -85,7 +85,7 @@ def build_fusion_graph(agent_pos, agent_batch, lane_pos, lane_batch, da_pos, da_
     for step in ("a2l", "d2l", "l2d", "l2a", "a2a"):
         (s_pos, s_batch), (t_pos, t_batch) = sets[step[0]], sets[step[2]]
         edges[step] = radius_edges(t_pos, t_batch, s_pos, s_batch, radii[step])
-    return FusionGraph(np.asarray(agent_pos, DTYPE), np.asarray(lane_pos, DTYPE), np.asarray(da_pos, DTYPE),
+    return FusionGraph(as_float(agent_pos), as_float(lane_pos), as_float(da_pos),
                        relations, da_src, da_dst, edges)
 
 
@@ -146,7 +146,7 @@ def attention_forward(h, target_pos, g, source_pos, src, dst, params):
     k_e, gather_k = gather_forward(k_node, src)
     v_e, gather_v = gather_forward(v_node, src)
     k, v = k_e + e, v_e + e
-    scale = 1.0 / np.sqrt(q.shape[1])
+    scale = 1.0 / float(np.sqrt(q.shape[1]))                     # a Python float: keeps float32
     alpha, softmax = segment_softmax_forward(np.sum(q_e * k, axis=1) * scale, dst, n_target)  # E
     m, scatter = scatter_add_forward(alpha[:, None] * v, dst, n_target)                  # N_t, D
     t_skip, skip = linear_forward(h, subparams(params, "skip"))
@@ -228,6 +228,7 @@ def attention_stack_backward(dout, caches, self_attention=False):
 class FusionCache(NamedTuple):
     caches: dict          # step -> caches list
     shapes: tuple         # (C_A.shape, C_L.shape, C_D.shape)
+    dtype: np.dtype       # of the features (float64, or float32 in float32 training)
 
 
 def init_fusion(rng, f, f_d, d, n_dilations, att_layers, l2l_layers, d2d_blocks, da_edge_norm=False):
@@ -260,7 +261,7 @@ def fusion_forward(C_A, C_L, C_D, graph, params):
     A, caches["l2a"] = attention_stack_forward(A, graph.agent_pos, L, graph.lane_pos, E["l2a"], subparams(p, "l2a"))
     A, caches["a2a"] = attention_stack_forward(A, graph.agent_pos, A, graph.agent_pos, E["a2a"],
                                                subparams(p, "a2a"), self_attention=True)
-    return (A, L, D), FusionCache(caches, (np.shape(C_A), np.shape(C_L), np.shape(C_D)))
+    return (A, L, D), FusionCache(caches, (np.shape(C_A), np.shape(C_L), np.shape(C_D)), np.asarray(C_D).dtype)
 
 
 def fusion_backward(d_agents, d_lanes, d_drivable, cache):
@@ -271,9 +272,10 @@ def fusion_backward(d_agents, d_lanes, d_drivable, cache):
     """
     c, grads = cache.caches, {}
     shape_a, shape_l, shape_d = cache.shapes
-    dA = np.zeros(shape_a, DTYPE) if d_agents is None else np.asarray(d_agents, DTYPE)
-    dL = np.zeros(shape_l, DTYPE) if d_lanes is None else np.asarray(d_lanes, DTYPE)
-    dD = np.zeros(shape_d, DTYPE) if d_drivable is None else np.asarray(d_drivable, DTYPE)
+    dt = cache.dtype
+    dA = np.zeros(shape_a, dt) if d_agents is None else np.asarray(d_agents, dt)
+    dL = np.zeros(shape_l, dt) if d_lanes is None else np.asarray(d_lanes, dt)
+    dD = np.zeros(shape_d, dt) if d_drivable is None else np.asarray(d_drivable, dt)
 
     def add(step, g):
         accumulate(grads, g, step)

@@ -32,16 +32,17 @@ import numpy as np
 from scipy import sparse
 
 from goirl_ref.nn import (
-    DTYPE, linear_forward, linear_backward, layer_norm_forward, layer_norm_backward, relu_forward,
+    DTYPE, as_float, linear_forward, linear_backward, layer_norm_forward, layer_norm_backward, relu_forward,
     relu_backward, mlp_forward, mlp_backward, init_linear, init_layer_norm, init_mlp, subparams, accumulate,
 )
 
 
-def lane_relations(pre, suc, left, right, n_nodes):
+def lane_relations(pre, suc, left, right, n_nodes, dtype=DTYPE):
     """The LaneConv relations as an ordered list ``[(param name, CSR (N, N)), ...]``.
 
     Order: ``pre.0 .. pre.{K-1}``, ``suc.0 .. suc.{K-1}``, ``left``, ``right``. Raises ValueError when a
-    matrix is not (n_nodes, n_nodes) sparse or the pre / suc tuples differ in length.
+    matrix is not (n_nodes, n_nodes) sparse or the pre / suc tuples differ in length. The matrices hold
+    ``dtype`` (that of the features they multiply: float32 features stay float32).
     """
     pre, suc = tuple(pre), tuple(suc)
     if len(pre) != len(suc):
@@ -54,7 +55,7 @@ def lane_relations(pre, suc, left, right, n_nodes):
             shape = getattr(m, "shape", type(m).__name__)
             raise ValueError(f"lane_relations: adjacency '{name}' must be a scipy.sparse ({n_nodes}, "
                              f"{n_nodes}) matrix, got {shape}")
-        out.append((name, sparse.csr_matrix(m, dtype=DTYPE)))
+        out.append((name, sparse.csr_matrix(m, dtype=dtype)))
     return out
 
 
@@ -95,7 +96,7 @@ def laneconv_forward(U, relations, params):
     Inputs: U (N_l, F); relations from ``lane_relations``; params (``init_laneconv`` keys).
     Returns: U' (N_l, F), LaneConvCache.
     """
-    U = np.asarray(U, dtype=DTYPE)
+    U = as_float(U)
     names = ["ctr"] + [name for name, _ in relations]
     missing = [n for n in names if f"{n}.weight" not in params]
     if missing:
@@ -158,7 +159,7 @@ def laneconv_stack_forward(U, relations, params):
 def laneconv_stack_backward(dout, caches):
     """dout (N_l, F) -> (dU (N_l, F), grads keyed ``layers.{i}.*``)."""
     grads = {}
-    dU = np.asarray(dout, dtype=DTYPE)
+    dU = as_float(dout)
     for i in range(len(caches) - 1, -1, -1):
         dU, g = laneconv_backward(dU, caches[i])
         accumulate(grads, g, f"layers.{i}")
@@ -198,8 +199,8 @@ def lane_encoder_forward(nodes, dv, relations, params):
             params (``init_lane_encoder`` keys).
     Returns: C_L (N_l, F), LaneEncoderCache.
     """
-    nodes = np.asarray(nodes, dtype=DTYPE).reshape(-1, 2)
-    dv = np.asarray(dv, dtype=DTYPE).reshape(-1, 2)
+    nodes = as_float(nodes).reshape(-1, 2)
+    dv = np.asarray(dv, dtype=nodes.dtype).reshape(-1, 2)
     if nodes.shape != dv.shape:
         raise ValueError(f"lane_encoder_forward: lane_nodes {nodes.shape} and lane_dv {dv.shape} differ")
     u_dv, psi_dv = mlp_forward(dv, subparams(params, "psi_dv"))

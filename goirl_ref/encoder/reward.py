@@ -24,7 +24,7 @@ from typing import NamedTuple
 import numpy as np
 
 from goirl_ref.nn import (
-    DTYPE, conv2d_forward, conv2d_backward, conv1x1_forward, conv1x1_backward, group_norm_forward,
+    as_float, conv2d_forward, conv2d_backward, conv1x1_forward, conv1x1_backward, group_norm_forward,
     group_norm_backward, relu_forward, relu_backward, logsigmoid_forward, logsigmoid_backward,
     init_conv, init_group_norm, subparams, accumulate,
 )
@@ -67,7 +67,7 @@ def reward_head_forward(C_fine, params, num_groups):
     Inputs: C_fine (B, F_d, H, W); params (``init_reward_head`` keys); num_groups (0 = no GroupNorm).
     Returns: ((C_coarse (B, F_c, h, w), reward (B, h, w), goal_reward (B, h, w)), RewardHeadCache).
     """
-    x = np.asarray(C_fine, dtype=DTYPE)
+    x = as_float(C_fine)
     n_down = len({k.split(".")[1] for k in params if k.startswith("down.")})
     stages = []
     for s in range(n_down):
@@ -86,7 +86,8 @@ def reward_head_forward(C_fine, params, num_groups):
 def reward_head_backward(d_coarse, d_reward, d_goal, cache):
     """Gradients of (C_coarse, R, R_goal) (any may be None = 0) -> (dC_fine, grads)."""
     grads = {}
-    dz = np.stack([np.zeros(cache.map_shape, DTYPE) if d is None else logsigmoid_backward(np.asarray(d, DTYPE), c)
+    dz = np.stack([np.zeros(cache.map_shape, c.sigmoid_neg.dtype) if d is None
+                   else logsigmoid_backward(np.asarray(d, c.sigmoid_neg.dtype), c)
                    for d, c in ((d_reward, cache.reward), (d_goal, cache.goal))], axis=1)     # B, 2, h, w
     dx, g = conv1x1_backward(dz, cache.head)
     accumulate(grads, g, "head")

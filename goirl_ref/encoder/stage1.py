@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import sparse
 
-from goirl_ref.nn import DTYPE, subparams, accumulate, check_finite
+from goirl_ref.nn import DTYPE, subparams, accumulate, check_finite, check_dtype, cast_params
 from goirl_ref.irl import maxent_nll, soft_value_iteration, expected_svf, plan_log_prob
 from goirl_ref.encoder.agent import init_agent_encoder, agent_encoder_forward, agent_encoder_backward
 from goirl_ref.encoder.lane import init_lane_encoder, lane_encoder_forward, lane_encoder_backward, lane_relations
@@ -65,6 +65,8 @@ class Stage1Config:
     horizon: int = 25                  # plan horizon H (Sec. 4.1: 25)
     n_iters: int = 25                  # value-iteration sweeps N (== horizon when time_dependent)
     time_dependent: bool = True        # exact finite-horizon policy -> exact NLL gradient
+    dtype: str = "float64"             # compute dtype of the network ("float32": about 2 x less memory
+                                       # traffic; the MaxEnt planner always runs in float64)
 
     def __post_init__(self):
         for name in ("feature", "da_feature", "agent_in", "agent_blocks", "reward_channels", "fine_size",
@@ -82,6 +84,7 @@ class Stage1Config:
             raise ValueError(f"Stage1Config.reward_groups {self.reward_groups} must divide reward_channels "
                              f"{self.reward_channels}")
         n_downsamples(self.fine_size, self.coarse_size)       # raises if 3x3 / stride 2 cannot get there
+        object.__setattr__(self, "dtype", check_dtype("Stage1Config.dtype", self.dtype).name)
         if self.time_dependent and self.n_iters != self.horizon:
             raise ValueError(f"Stage1Config: time_dependent needs n_iters == horizon, got {self.n_iters} "
                              f"and {self.horizon}")
@@ -234,6 +237,7 @@ class Stage1Cache(NamedTuple):
     n_agents: int
     feature: int
     param_shapes: dict
+    dtype: np.dtype       # compute dtype (Stage1Config.dtype); gradients come back in it
 
 
 def stage1_forward(params, batch: Stage1Batch, config: Stage1Config = SMALL):
@@ -244,8 +248,12 @@ def stage1_forward(params, batch: Stage1Batch, config: Stage1Config = SMALL):
     (B, F_d, H, W), ``C_coarse`` (B, F_c, h, w), ``reward`` and ``goal_reward`` (B, h, w).
     """
     check_batch(batch, config)
+    dt = np.dtype(config.dtype)                    # float64, or float32: parameters and features cast once
+    params = cast_params(params, dt)
+    batch = batch._replace(**{k: getattr(batch, k).astype(dt, copy=False) for k in
+                              ("agent_features", "agent_positions", "lane_nodes", "lane_dv", "da_nodes")})
     relations = lane_relations(batch.lane_pre, batch.lane_suc, batch.lane_left, batch.lane_right,
-                               len(batch.lane_nodes))
+                               len(batch.lane_nodes), dt)
     da_src, da_dst = check_edges(batch.da_edges, len(batch.da_nodes))
     A, agent = agent_encoder_forward(batch.agent_features, subparams(params, "agent"))
     L, lane = lane_encoder_forward(batch.lane_nodes, batch.lane_dv, relations, subparams(params, "lane"))
@@ -261,7 +269,7 @@ def stage1_forward(params, batch: Stage1Batch, config: Stage1Config = SMALL):
                    reward=reward, goal_reward=goal)
     shapes = {k: np.shape(v) for k, v in params.items()}
     return outputs, Stage1Cache(agent, lane, drivable, fusion, adaptor, head, batch.target_rows,
-                                len(A), A.shape[1], shapes)
+                                len(A), A.shape[1], shapes, dt)
 
 
 def stage1_backward(d_outputs, cache: Stage1Cache) -> dict:
@@ -272,6 +280,8 @@ def stage1_backward(d_outputs, cache: Stage1Cache) -> dict:
     unknown = set(d_outputs) - set(OUTPUT_KEYS)
     if unknown:
         raise ValueError(f"stage1_backward: unknown output gradients {sorted(unknown)}; known: {OUTPUT_KEYS}")
+    dt = cache.dtype
+    d_outputs = {k: None if v is None else np.asarray(v, dtype=dt) for k, v in d_outputs.items()}
     get = d_outputs.get
     grads = {}
     dC_fine, g = reward_head_backward(get("C_coarse"), get("reward"), get("goal_reward"), cache.reward)
@@ -283,7 +293,7 @@ def stage1_backward(d_outputs, cache: Stage1Cache) -> dict:
         dD = dD + get("C_D")
     dA = get("C_A")
     if get("target_feature") is not None:
-        dA = np.zeros((cache.n_agents, cache.feature), DTYPE) if dA is None else np.array(dA, DTYPE)
+        dA = np.zeros((cache.n_agents, cache.feature), dt) if dA is None else np.array(dA, dt)
         dA[cache.target_rows] += get("target_feature")          # target rows are distinct
     dA, dL, dD, g = fusion_backward(dA, get("C_L"), dD, cache.fusion)
     accumulate(grads, g, "fusion")
@@ -293,7 +303,7 @@ def stage1_backward(d_outputs, cache: Stage1Cache) -> dict:
     accumulate(grads, da_encoder_backward(dD, cache.drivable), "drivable")
     for k, shape in cache.param_shapes.items():               # parameters no path reached: zero grads
         if k not in grads:
-            grads[k] = np.zeros(shape, DTYPE)
+            grads[k] = np.zeros(shape, dt)
     extra = set(grads) - set(cache.param_shapes)
     if extra:
         raise ValueError(f"stage1_backward: gradients for unknown parameters {sorted(extra)[:5]}")

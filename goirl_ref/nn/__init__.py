@@ -2,7 +2,7 @@
 
 Conventions (``DESIGN.md`` section 3):
 
-* float64 everywhere: ``DTYPE``.
+* float64 by default (``DTYPE``); float32 inputs stay float32 (``dtypes.as_float``).
 * ``op_forward(x, [params,] ...) -> (out, cache)``; ``cache`` is a NamedTuple.
 * Parameter-free ops: ``op_backward(dout, cache) -> dx`` (a tuple when the op has several inputs).
 * Parametrised ops: ``op_backward(dout, cache) -> (dx, grads)``; ``params`` and ``grads`` are plain
@@ -51,3 +51,4 @@ from .losses import (  # noqa: E402
 )
 from .optim import AdamW  # noqa: E402
 from .params import subparams, accumulate, save_npz, load_npz, check_finite  # noqa: E402
+from .dtypes import as_float, cast_params, check_dtype  # noqa: E402

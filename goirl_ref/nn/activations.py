@@ -16,6 +16,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .dtypes import as_float
+
 DTYPE = np.float64  # == goirl_ref.nn.DTYPE (not imported: the package __init__ imports this module)
 
 
@@ -33,7 +35,7 @@ def relu_forward(x):
     Inputs:  x (...)  float
     Returns: (y (...), ReluCache)
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     out = np.maximum(x, 0.0)                # np.maximum propagates NaN
     return out, ReluCache(x)
 
@@ -56,7 +58,7 @@ def leaky_relu_forward(x, negative_slope=0.01):
     Inputs:  x (...), negative_slope float (torch default 0.01)
     Returns: (y (...), LeakyReluCache)
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     negative_slope = float(negative_slope)
     out = np.where(x > 0, x, negative_slope * x)
     return out, LeakyReluCache(x, negative_slope)
@@ -81,7 +83,7 @@ def tanh_forward(x):
     Inputs:  x (...)
     Returns: (y (...), TanhCache)
     """
-    out = np.tanh(np.asarray(x, dtype=DTYPE))
+    out = np.tanh(as_float(x))
     return out, TanhCache(out)
 
 
@@ -108,7 +110,7 @@ def sigmoid_forward(x):
     Inputs:  x (...)
     Returns: (y (...), SigmoidCache)
     """
-    out = _sigmoid(np.asarray(x, dtype=DTYPE))
+    out = _sigmoid(as_float(x))
     return out, SigmoidCache(out)
 
 
@@ -134,7 +136,7 @@ def logsigmoid_forward(x):
     Inputs:  x (...)
     Returns: (y (...) <= 0, LogSigmoidCache)
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     out = np.minimum(x, 0.0) - np.log1p(np.exp(-np.abs(x)))
     return out, LogSigmoidCache(_sigmoid(-x))
 

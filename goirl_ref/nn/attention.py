@@ -13,6 +13,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .dtypes import as_float
+
 DTYPE = np.float64
 ATTENTION_KEYS = ("w_query", "w_key", "bias", "v")
 
@@ -28,8 +30,8 @@ class AttentionCache(NamedTuple):
 
 
 def _check(query, keys, mask, params):
-    query = np.asarray(query, dtype=DTYPE)
-    keys = np.asarray(keys, dtype=DTYPE)
+    query = as_float(query)
+    keys = as_float(keys)
     if query.ndim != 2 or keys.ndim != 3 or keys.shape[0] != query.shape[0]:
         raise ValueError(f"additive_attention_forward: query must be (B, Hq) and keys (B, T, Hk), "
                          f"got {query.shape} and {keys.shape}")
@@ -48,7 +50,7 @@ def _check(query, keys, mask, params):
         if a < 1 or np.shape(params[k]) != shape:
             raise ValueError(f"additive_attention_forward: params['{k}'] has shape {np.shape(params[k])}, "
                              f"expected {shape} (A = len(v), Hq = {query.shape[1]}, Hk = {keys.shape[2]})")
-    return query, keys, mask, {k: np.asarray(params[k], dtype=DTYPE) for k in ATTENTION_KEYS}
+    return query, keys, mask, {k: np.asarray(params[k], dtype=query.dtype) for k in ATTENTION_KEYS}
 
 
 def additive_attention_forward(query, keys, mask, params):
@@ -89,7 +91,7 @@ def additive_attention_forward(query, keys, mask, params):
 def additive_attention_backward(dcontext, cache):
     """dcontext (B, Hk) -> (dquery (B, Hq), dkeys (B, T, Hk), grads {w_query, w_key, bias, v})."""
     c = cache
-    dcontext = np.asarray(dcontext, dtype=DTYPE)
+    dcontext = as_float(dcontext)
     dalpha = np.einsum("bth,bh->bt", c.keys, dcontext)                   # B, T
     dscore = c.alpha * (dalpha - np.sum(c.alpha * dalpha, axis=1, keepdims=True))
     dpre = dscore[..., None] * c.v * (1.0 - c.u * c.u)                   # B, T, A

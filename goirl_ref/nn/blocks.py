@@ -14,6 +14,8 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
+from .dtypes import as_float
+
 from .activations import ReluCache, relu_backward, relu_forward
 from .linear import LinearCache, init_linear, linear_backward, linear_forward
 from .norm import LayerNormCache, init_layer_norm, layer_norm_backward, layer_norm_forward
@@ -123,7 +125,7 @@ def residual_block_forward(x, params):
     Returns: (y (..., F_out), ResidualCache)
     """
     check_keys("residual_block_forward", params, _RESIDUAL_KEYS, _SHORTCUT_KEYS)
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     f_in, f_out = x.shape[-1], np.shape(params["lin1.weight"])[0]
     has_shortcut = [k in params for k in _SHORTCUT_KEYS]
     if any(has_shortcut) != (f_in != f_out) or any(has_shortcut) != all(has_shortcut):

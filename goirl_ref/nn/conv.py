@@ -26,6 +26,8 @@ channels of that sample) and nothing else.
 from typing import NamedTuple
 
 import numpy as np
+
+from .dtypes import as_float
 from numpy.lib.stride_tricks import sliding_window_view
 
 from .params import check_keys
@@ -60,8 +62,8 @@ class ConvCache(NamedTuple):
 
 def _conv_forward(op, layout, x, params, stride, padding, n):
     check_keys(op, params, ["weight"], ["bias"])
-    x = np.asarray(x, dtype=DTYPE)
-    weight = np.asarray(params["weight"], dtype=DTYPE)
+    x = as_float(x)
+    weight = np.asarray(params["weight"], dtype=x.dtype)
     if x.ndim != 2 + n:
         raise ValueError(f"{op}: x must be {layout}, got shape {x.shape}")
     if weight.ndim != 2 + n:
@@ -81,7 +83,7 @@ def _conv_forward(op, layout, x, params, stride, padding, n):
     out = np.moveaxis(np.tensordot(windows, weight, axes=contract), -1, 1)   # B, C_out, *out
     has_bias = "bias" in params
     if has_bias:
-        bias = np.asarray(params["bias"], dtype=DTYPE)
+        bias = np.asarray(params["bias"], dtype=x.dtype)
         if bias.shape != (weight.shape[0],):
             raise ValueError(f"{op}: bias must have shape ({weight.shape[0]},), got {bias.shape}")
         out = out + bias.reshape((1, -1) + (1,) * n)
@@ -90,7 +92,7 @@ def _conv_forward(op, layout, x, params, stride, padding, n):
 
 def _conv_backward(dout, cache):
     x_padded, weight, strides = cache.x_padded, cache.weight, cache.strides
-    dout = np.asarray(dout, dtype=DTYPE)
+    dout = as_float(dout)
     kernel = weight.shape[2:]
     n = len(kernel)
     out_size = dout.shape[2:]
@@ -100,7 +102,7 @@ def _conv_backward(dout, cache):
     if cache.has_bias:
         grads["bias"] = dout.sum(axis=tuple([0] + spatial))
     dwindows = np.tensordot(dout, weight, axes=([1], [0]))            # B, *out, C_in, *kernel
-    dx_padded = np.zeros(x_padded.shape, dtype=DTYPE)
+    dx_padded = np.zeros(x_padded.shape, dtype=dout.dtype)
     for offset in np.ndindex(*kernel):                                # col2im: one slice-add per kernel tap
         target = tuple(slice(j, j + s * (m - 1) + 1, s) for j, s, m in zip(offset, strides, out_size))
         dx_padded[(slice(None), slice(None)) + target] += np.moveaxis(dwindows[(Ellipsis,) + offset], -1, 1)
@@ -162,8 +164,8 @@ def conv1x1_forward(x, params):
     Returns: (y (B, C_out, H, W), Conv1x1Cache)
     """
     check_keys("conv1x1_forward", params, ["weight"], ["bias"])
-    x = np.asarray(x, dtype=DTYPE)
-    weight = np.asarray(params["weight"], dtype=DTYPE)
+    x = as_float(x)
+    weight = np.asarray(params["weight"], dtype=x.dtype)
     if x.ndim != 4:
         raise ValueError(f"conv1x1_forward: x must be (B, C_in, H, W), got shape {x.shape}")
     if weight.ndim != 4 or weight.shape[2:] != (1, 1) or weight.shape[1] != x.shape[1]:
@@ -171,7 +173,7 @@ def conv1x1_forward(x, params):
     out = np.moveaxis(np.tensordot(x, weight[:, :, 0, 0], axes=([1], [1])), -1, 1)   # B, C_out, H, W
     has_bias = "bias" in params
     if has_bias:
-        bias = np.asarray(params["bias"], dtype=DTYPE)
+        bias = np.asarray(params["bias"], dtype=x.dtype)
         if bias.shape != (weight.shape[0],):
             raise ValueError(f"conv1x1_forward: bias must have shape ({weight.shape[0]},), got {bias.shape}")
         out = out + bias[:, None, None]
@@ -180,7 +182,7 @@ def conv1x1_forward(x, params):
 
 def conv1x1_backward(dout, cache):
     """Returns ``(dx (B, C_in, H, W), {"weight": (C_out, C_in, 1, 1), ["bias": (C_out,)]})``."""
-    dout = np.asarray(dout, dtype=DTYPE)
+    dout = as_float(dout)
     w2 = cache.weight[:, :, 0, 0]                                           # C_out, C_in
     dx = np.moveaxis(np.tensordot(dout, w2, axes=([1], [0])), -1, 1)       # B, C_in, H, W
     grads = {"weight": np.tensordot(dout, cache.x, axes=([0, 2, 3], [0, 2, 3]))[:, :, None, None]}
@@ -217,7 +219,7 @@ def upsample1d_forward(x, scale_factor, mode="nearest"):
     Inputs:  x (B, C, T); scale_factor int >= 1 (or an integral float); mode "nearest" | "linear"
     Returns: (y (B, C, T * s), UpsampleCache)
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     if x.ndim != 3:
         raise ValueError(f"upsample1d_forward: x must be (B, C, T), got shape {x.shape}")
     if np.ndim(scale_factor) != 0 or scale_factor != int(scale_factor) or scale_factor < 1:
@@ -230,20 +232,21 @@ def upsample1d_forward(x, scale_factor, mode="nearest"):
     source = np.maximum((np.arange(t_in * scale) + 0.5) / scale - 0.5, 0.0)   # T_out
     left = np.floor(source).astype(np.int64)
     right = np.minimum(left + 1, t_in - 1)
-    frac = source - left
+    frac = (source - left).astype(x.dtype)
     out = x[..., left] * (1.0 - frac) + x[..., right] * frac
     return out, UpsampleCache(mode, scale, t_in, left, right, frac)
 
 
 def upsample1d_backward(dout, cache):
     """Returns ``dx (B, C, T)``; dout (B, C, T * s)."""
-    dout = np.asarray(dout, dtype=DTYPE)
+    dout = as_float(dout)
     n_batch, n_channels = dout.shape[:2]
     if cache.mode == "nearest":
         return dout.reshape(n_batch, n_channels, cache.t_in, cache.scale).sum(axis=-1)
-    dx = np.zeros((n_batch, n_channels, cache.t_in), dtype=DTYPE)
-    np.add.at(dx, (slice(None), slice(None), cache.left), dout * (1.0 - cache.frac))
-    np.add.at(dx, (slice(None), slice(None), cache.right), dout * cache.frac)
+    dx = np.zeros((n_batch, n_channels, cache.t_in), dtype=dout.dtype)
+    frac = cache.frac.astype(dout.dtype)
+    np.add.at(dx, (slice(None), slice(None), cache.left), dout * (1.0 - frac))
+    np.add.at(dx, (slice(None), slice(None), cache.right), dout * frac)
     return dx
 
 

@@ -22,6 +22,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy import sparse
 
+from .dtypes import as_float
+
 DTYPE = np.float64
 
 
@@ -46,10 +48,7 @@ def _check_count(name, n, op):
     return int(n)
 
 
-def _float(x):
-    """``x`` as a float array: float32 / float64 kept, anything else float64."""
-    x = np.asarray(x)
-    return x if x.dtype in (np.float32, np.float64) else x.astype(DTYPE)
+_float = as_float
 
 
 def _rows(name, x, op):

@@ -8,6 +8,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .dtypes import as_float
+
 from .params import check_keys
 
 DTYPE = np.float64  # == goirl_ref.nn.DTYPE (not imported: the package __init__ imports this module)
@@ -28,8 +30,8 @@ def linear_forward(x, params):
     Returns: (y (..., F_out), LinearCache)
     """
     check_keys("linear_forward", params, ["weight"], ["bias"])
-    x = np.asarray(x, dtype=DTYPE)
-    weight = np.asarray(params["weight"], dtype=DTYPE)
+    x = as_float(x)
+    weight = np.asarray(params["weight"], dtype=x.dtype)
     if weight.ndim != 2:
         raise ValueError(f"linear_forward: weight must be (F_out, F_in), got shape {weight.shape}")
     f_out, f_in = weight.shape
@@ -38,7 +40,7 @@ def linear_forward(x, params):
     out = x @ weight.T                                        # ..., F_out
     has_bias = "bias" in params
     if has_bias:
-        bias = np.asarray(params["bias"], dtype=DTYPE)
+        bias = np.asarray(params["bias"], dtype=x.dtype)
         if bias.shape != (f_out,):
             raise ValueError(f"linear_forward: bias must have shape ({f_out},), got {bias.shape}")
         out = out + bias
@@ -48,7 +50,7 @@ def linear_forward(x, params):
 def linear_backward(dout, cache):
     """Returns ``(dx (..., F_in), {"weight": (F_out, F_in), ["bias": (F_out,)]})``; dout (..., F_out)."""
     x, weight = cache.x, cache.weight
-    dout = np.asarray(dout, dtype=DTYPE)
+    dout = as_float(dout)
     dx = dout @ weight                                        # ..., F_in
     dout_rows = dout.reshape(-1, weight.shape[0])             # rows, F_out
     grads = {"weight": dout_rows.T @ x.reshape(-1, weight.shape[1])}

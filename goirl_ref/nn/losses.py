@@ -12,6 +12,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .dtypes import as_float
+
 DTYPE = np.float64
 
 
@@ -36,8 +38,8 @@ def huber_distance_forward(pred, target, mask=None):
     Inputs: pred, target (..., T, D) (D = 2 for positions; any D works), mask (..., T) bool or None.
     Returns: loss (...), cache.
     """
-    pred = np.asarray(pred, dtype=DTYPE)
-    target = np.asarray(target, dtype=DTYPE)
+    pred = as_float(pred)
+    target = as_float(target)
     if pred.shape != target.shape or pred.ndim < 2:
         raise ValueError(f"huber_distance_forward: pred and target must both be (..., T, 2), "
                          f"got {pred.shape} and {target.shape}")
@@ -60,7 +62,7 @@ def huber_distance_forward(pred, target, mask=None):
 
 def huber_distance_backward(dloss, cache):
     """dloss (...) -> dpred (..., T, D)."""
-    dloss = np.asarray(dloss, dtype=DTYPE)
+    dloss = as_float(dloss)
     return (dloss[..., None] * cache.weight * cache.coef)[..., None] * cache.diff
 
 
@@ -83,7 +85,7 @@ def hinge_forward(p_cls, winner, margin=0.2):
     Inputs: p_cls (B, K), winner (B,) int in [0, K), margin float.
     Returns: loss (B,), cache.
     """
-    p_cls = np.asarray(p_cls, dtype=DTYPE)
+    p_cls = as_float(p_cls)
     if p_cls.ndim != 2 or p_cls.shape[1] < 1:
         raise ValueError(f"hinge_forward: p_cls must be (B, K) with K >= 1, got {p_cls.shape}")
     n_rows, n_modes = p_cls.shape
@@ -102,13 +104,13 @@ def hinge_forward(p_cls, winner, margin=0.2):
     scale = 1.0 / max(n_modes - 1, 1)                                     # K = 1: empty sum, loss 0
     loss = terms.sum(axis=1) * scale
     nan_row = np.isnan(p_cls).any(axis=1, keepdims=True)
-    active = np.where(nan_row, np.nan, (rival & (violation > 0)).astype(DTYPE))
+    active = np.where(nan_row, np.nan, (rival & (violation > 0)).astype(p_cls.dtype))
     return loss, HingeCache(active, winner.astype(np.int64), n_modes)
 
 
 def hinge_backward(dloss, cache):
     """dloss (B,) -> dp_cls (B, K)."""
-    dloss = np.asarray(dloss, dtype=DTYPE)
+    dloss = as_float(dloss)
     scale = 1.0 / max(cache.n_modes - 1, 1)
     dp = dloss[:, None] * scale * cache.active                           # rivals
     rows = np.arange(dp.shape[0])

@@ -19,6 +19,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .dtypes import as_float
+
 from .params import check_keys
 
 DTYPE = np.float64  # == goirl_ref.nn.DTYPE (not imported: the package __init__ imports this module)
@@ -39,10 +41,10 @@ def _normalize_backward(dxhat, xhat, rstd):
                    - xhat * np.mean(dxhat * xhat, axis=-1, keepdims=True))
 
 
-def _affine_params(op, params, n):
+def _affine_params(op, params, n, dtype=DTYPE):
     check_keys(op, params, ["weight", "bias"])
-    weight = np.asarray(params["weight"], dtype=DTYPE)
-    bias = np.asarray(params["bias"], dtype=DTYPE)
+    weight = np.asarray(params["weight"], dtype=dtype)
+    bias = np.asarray(params["bias"], dtype=dtype)
     if weight.shape != (n,) or bias.shape != (n,):
         raise ValueError(f"{op}: weight and bias must have shape ({n},), got {weight.shape} and {bias.shape}")
     return weight, bias
@@ -66,17 +68,17 @@ def layer_norm_forward(x, params, eps=1e-5):
     Inputs:  x (..., F); params {"weight": (F,), "bias": (F,)}; eps float
     Returns: (y (..., F), LayerNormCache)
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     if x.ndim < 1:
         raise ValueError("layer_norm_forward: x must have at least one axis (the features)")
-    weight, bias = _affine_params("layer_norm_forward", params, x.shape[-1])
+    weight, bias = _affine_params("layer_norm_forward", params, x.shape[-1], x.dtype)
     xhat, rstd = _normalize(x, eps)
     return xhat * weight + bias, LayerNormCache(xhat, rstd, weight)
 
 
 def layer_norm_backward(dout, cache):
     """Returns ``(dx (..., F), {"weight": (F,), "bias": (F,)})``; dout (..., F)."""
-    dout = np.asarray(dout, dtype=DTYPE)
+    dout = as_float(dout)
     n = cache.weight.shape[0]
     dx = _normalize_backward(dout * cache.weight, cache.xhat, cache.rstd)
     grads = {"weight": (dout * cache.xhat).reshape(-1, n).sum(axis=0),
@@ -110,14 +112,14 @@ def group_norm_forward(x, params, num_groups, eps=1e-5):
              "bias": (C,)}; num_groups int dividing C; eps float
     Returns: (y shaped like x, GroupNormCache)
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     if x.ndim < 2:
         raise ValueError(f"group_norm_forward: x must be (B, C, *spatial), got shape {x.shape}")
     n_batch, n_channels = x.shape[:2]
     num_groups = int(num_groups)
     if num_groups < 1 or n_channels % num_groups:
         raise ValueError(f"group_norm_forward: num_groups = {num_groups} must divide the C = {n_channels} channels")
-    weight, bias = _affine_params("group_norm_forward", params, n_channels)
+    weight, bias = _affine_params("group_norm_forward", params, n_channels, x.dtype)
     xhat, rstd = _normalize(x.reshape(n_batch, num_groups, -1), eps)   # B, G, C/G * spatial
     xhat = xhat.reshape(x.shape)
     per_channel = (1, n_channels) + (1,) * (x.ndim - 2)
@@ -127,7 +129,7 @@ def group_norm_forward(x, params, num_groups, eps=1e-5):
 
 def group_norm_backward(dout, cache):
     """Returns ``(dx (B, C, *spatial), {"weight": (C,), "bias": (C,)})``; dout shaped like x."""
-    dout = np.asarray(dout, dtype=DTYPE)
+    dout = as_float(dout)
     xhat = cache.xhat
     n_batch, n_channels = xhat.shape[:2]
     per_channel = (1, n_channels) + (1,) * (xhat.ndim - 2)

@@ -16,6 +16,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from .dtypes import as_float
+
 DTYPE = np.float64  # == goirl_ref.nn.DTYPE (not imported: the package __init__ imports this module)
 
 
@@ -56,9 +58,9 @@ def accumulate(total, grads, prefix):
     """
     for k, g in grads.items():
         key = f"{prefix}.{k}" if prefix else k
-        g = np.asarray(g, dtype=DTYPE)
+        g = as_float(g)
         if key not in total:
-            total[key] = np.zeros(g.shape, dtype=DTYPE)
+            total[key] = np.zeros(g.shape, dtype=g.dtype)
         elif np.shape(total[key]) != g.shape:
             raise ValueError(f"accumulate: gradient {key!r} has shape {g.shape}, "
                              f"the accumulated one {np.shape(total[key])}")

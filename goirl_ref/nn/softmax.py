@@ -23,6 +23,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .dtypes import as_float
+
 DTYPE = np.float64  # == goirl_ref.nn.DTYPE (not imported: the package __init__ imports this module)
 
 
@@ -75,7 +77,7 @@ def softmax_forward(x, axis=-1, mask=None):
     Inputs:  x (...) float; axis int; mask None or bool broadcastable to x (True = keep)
     Returns: (p shaped like x, sums to 1 along axis; all-masked slices are all 0, SoftmaxCache)
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     axis = _check_axis(x, axis, "softmax_forward")
     e, _ = _shifted_exp(x, _kept(x, mask, "softmax_forward"), axis)
     total = np.sum(e, axis=axis, keepdims=True)
@@ -108,7 +110,7 @@ def log_softmax_forward(x, axis=-1, mask=None):
     Returns: (y shaped like x, LogSoftmaxCache)
     Raises:  ValueError if a slice along ``axis`` has no kept, non-``-inf`` entry.
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     axis = _check_axis(x, axis, "log_softmax_forward")
     keep = _kept(x, mask, "log_softmax_forward")
     if not np.all(np.any(keep, axis=axis)):
@@ -143,7 +145,7 @@ def logsumexp_forward(x, axis=-1, mask=None):
     Inputs:  x (...); axis int; mask None or bool broadcastable to x (True = keep)
     Returns: (y with ``axis`` removed, LogsumexpCache)
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     axis = _check_axis(x, axis, "logsumexp_forward")
     e, shift = _shifted_exp(x, _kept(x, mask, "logsumexp_forward"), axis)
     total = np.sum(e, axis=axis, keepdims=True)

@@ -1,0 +1,83 @@
+"""float32 training: stage 1 (and the op library under it) in float32 follows float64.
+
+The op library keeps its inputs' dtype (``goirl_ref.nn.dtypes``); ``Stage1Config.dtype = "float32"``
+casts parameters and features once at the start of ``stage1_forward``, every op then stays float32 and
+the gradients come back float32 (the MaxEnt planner runs in float64 on the 25 x 25 grid either way;
+``AdamW`` keeps float64 master weights and casts each gradient up). Tolerances, stated once: the loss
+to rtol 1e-3, the gradients as one vector to relative L2 error < 1e-3 (float32 carries about 7
+significant digits; a whole stage loses two or three of them), a five-step AdamW loss curve to rtol 1e-3.
+"""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from goirl_ref.encoder import collate, init_stage1, stage1_backward, stage1_forward
+from goirl_ref.irl import maxent_nll
+from goirl_ref.nn import AdamW
+from stage1_scenes import tiny_scenes, tiny_stage1_config
+
+LOSS_RTOL, GRAD_REL_L2 = 1e-3, 1e-3
+
+
+def stage1_step(params, batch, config):
+    """Forward + MaxEnt NLL + backward at the stage level: (loss, grads, outputs)."""
+    outputs, cache = stage1_forward(params, batch, config)
+    nll, d_reward, d_goal = maxent_nll(outputs["reward"], outputs["goal_reward"], batch.demo_cells,
+                                       batch.demo_lengths, config.n_iters, config.horizon,
+                                       time_dependent=config.time_dependent)
+    B = batch.n_scenes
+    grads = stage1_backward({"reward": d_reward / B, "goal_reward": d_goal / B}, cache)
+    return float(np.mean(nll)), grads, outputs
+
+
+def rel_l2(a, b):
+    keys = sorted(b)
+    x = np.concatenate([np.ravel(a[k]).astype(np.float64) for k in keys])
+    y = np.concatenate([np.ravel(b[k]) for k in keys])
+    return np.linalg.norm(x - y) / np.linalg.norm(y)
+
+
+@pytest.fixture
+def setup(rng):
+    config = tiny_stage1_config()
+    batch = collate(tiny_scenes(rng, 3))
+    return config, batch, init_stage1(rng, config)
+
+
+def test_stage1_config_dtype_is_checked():
+    assert tiny_stage1_config().dtype == "float64"
+    assert tiny_stage1_config(dtype=np.float32).dtype == "float32"
+    with pytest.raises(ValueError, match="Stage1Config.dtype must be 'float32' or 'float64'"):
+        tiny_stage1_config(dtype="float16")
+
+
+def test_stage1_float32_forward_backward_match_float64(setup):
+    config, batch, params = setup
+    loss64, grads64, out64 = stage1_step(params, batch, config)
+    loss32, grads32, out32 = stage1_step(params, batch, replace(config, dtype="float32"))
+    for k in ("C_A", "C_L", "C_D", "C_fine", "C_coarse", "reward", "goal_reward"):
+        assert out32[k].dtype == np.float32, k                # no silent upcast anywhere in the stage
+        assert out64[k].dtype == np.float64, k
+    assert all(g.dtype == np.float32 for g in grads32.values())
+    assert set(grads32) == set(grads64)
+    assert abs(loss32 - loss64) <= LOSS_RTOL * abs(loss64)
+    err = rel_l2(grads32, grads64)
+    assert err < GRAD_REL_L2, err
+    assert err > 0.0                                          # it really ran in float32
+
+
+def test_stage1_five_float32_adamw_steps_follow_float64(setup):
+    config, batch, params = setup
+    curves = {}
+    for dtype in ("float64", "float32"):
+        p = {k: v.copy() for k, v in params.items()}
+        opt = AdamW(p, lr=3e-3, weight_decay=1e-2)
+        curve = []
+        for _ in range(5):
+            loss, grads, _ = stage1_step(p, batch, replace(config, dtype=dtype))
+            opt.step(grads)
+            curve.append(loss)
+        curves[dtype] = np.array(curve)
+    np.testing.assert_allclose(curves["float32"], curves["float64"], rtol=LOSS_RTOL)
+    assert curves["float64"][-1] < curves["float64"][0]
