@@ -15,6 +15,18 @@ while writing leaves the previous checkpoint intact):
     losses              (step,) training loss of every completed step
 
 ``<run_dir>/log.json`` holds the config, the loss curve and every validation report.
+
+Both cores (or a cluster): ``parallel_loss_and_grads`` splits a mini-batch into shards, runs one
+``loss_and_grads`` per shard in ``joblib`` worker processes (BLAS pinned to one thread each) and
+returns the size-weighted sums, i.e. exactly the full-batch means. Users who outgrow one machine run
+the same code on a Dask cluster through joblib's dask backend (``pip install dask distributed``;
+dask is optional, never a dependency of this package)::
+
+    from dask.distributed import Client
+    import joblib
+    client = Client("tcp://scheduler:8786")            # or Client() for a local cluster
+    with joblib.parallel_backend("dask"):
+        loss, parts, grads = parallel_loss_and_grads(fn, scenes, n_jobs=8, backend=None)
 """
 from __future__ import annotations
 
@@ -26,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from goirl_ref.nn import load_npz, save_npz
+from goirl_ref.nn.dtypes import as_float
 
 try:  # tqdm is a runtime dependency; keep the module importable without it for minimal installs
     from tqdm import tqdm
@@ -143,3 +156,76 @@ def train_loop(loss_and_grads, batch_for_step, params: dict, optimizer, n_steps:
         log["validation"].append({"step": step, **validate(params)})
     write_log()
     return log
+
+
+# --------------------------------------------------------------------------- data-parallel gradients
+
+def _shard_sums(loss_and_grads, shard):
+    """Worker: (loss * n, parts * n, grads * n, n) of one shard, BLAS pinned to one thread."""
+    from threadpoolctl import threadpool_limits    # a scikit-learn dependency, like joblib
+
+    with threadpool_limits(limits=1):
+        loss, parts, grads = loss_and_grads(shard)
+    n = len(shard)
+    return float(loss) * n, parts, {k: as_float(g) * n for k, g in grads.items()}, n
+
+
+def _merge_parts(shard_parts, sizes, total):
+    """Size-weighted mean of every scalar in ``parts``; per-item arrays (first axis = shard size) are
+    concatenated in shard order; anything else is taken from the first shard."""
+    merged = {}
+    for key, first in shard_parts[0].items():
+        values = [p[key] for p in shard_parts]
+        if np.ndim(first) == 0 and isinstance(first, (int, float, np.number)) and not isinstance(first, bool):
+            merged[key] = float(sum(float(v) * n for v, n in zip(values, sizes)) / total)
+        elif isinstance(first, np.ndarray) and first.ndim >= 1 and all(len(v) == n for v, n in zip(values, sizes)):
+            merged[key] = np.concatenate(values)
+        else:
+            merged[key] = first
+    return merged
+
+
+def parallel_loss_and_grads(loss_and_grads, batch, n_jobs: int, backend: str | None = "loky"):
+    """The full-batch ``(loss, parts, grads)`` of a mini-batch computed in ``n_jobs`` worker processes.
+
+    With ``loss_and_grads(items) -> (loss, parts, grads)`` the *mean* over ``items`` (every stage's
+    loss is a mean over its scenes), shard s of size n_s returns ``n_s * (loss_s, parts_s, grads_s)``
+    and the parent divides the sums by ``N = sum_s n_s``:
+
+        loss = (1/N) sum_s n_s loss_s,   grads = (1/N) sum_s n_s grads_s
+
+    which is the full-batch mean whenever the loss is a sum of per-item terms over N (true for stage 1,
+    stage 2 and BC: no op mixes scenes). Data-parallel SGD, the step that ``train_loop`` applies is the
+    one a single process would (the test checks 1e-12 in float64).
+
+    Inputs:
+      loss_and_grads  picklable callable (closures are fine: joblib uses cloudpickle); it should close over
+                      the parameters and config only, the per-step data travels in ``batch``
+      batch           a sequence (list of scenes, index array, ...) split into contiguous shards of
+                      near-equal size (``np.array_split`` sizes); each shard is ``batch[i:j]``
+      n_jobs          number of shards / workers (clamped to len(batch)); 1 runs in this process
+      backend         a joblib backend name ("loky": processes on this machine), or None for the active
+                      ``joblib.parallel_backend`` context (e.g. "dask", module docstring)
+    Returns: (loss float, parts dict, grads dict) as one process would return for the whole batch.
+    Each worker pins BLAS to one thread (``threadpoolctl``): with 2 cores, 2 workers x 1 thread.
+    """
+    n_items = len(batch)
+    if n_items < 1:
+        raise ValueError("parallel_loss_and_grads: got an empty batch")
+    if isinstance(n_jobs, bool) or not isinstance(n_jobs, (int, np.integer)) or n_jobs < 1:
+        raise ValueError(f"parallel_loss_and_grads: n_jobs must be an int >= 1, got {n_jobs!r}")
+    n_jobs = min(int(n_jobs), n_items)
+    bounds = np.cumsum([0] + [len(a) for a in np.array_split(np.arange(n_items), n_jobs)])
+    shards = [batch[bounds[i]:bounds[i + 1]] for i in range(n_jobs)]
+    if n_jobs == 1:
+        results = [_shard_sums(loss_and_grads, shards[0])]
+    else:
+        from joblib import Parallel, delayed      # installed with scikit-learn
+        kwargs = {} if backend is None else {"backend": backend}
+        results = Parallel(n_jobs=n_jobs, **kwargs)(delayed(_shard_sums)(loss_and_grads, s) for s in shards)
+    sizes = [r[3] for r in results]
+    total = sum(sizes)
+    loss = sum(r[0] for r in results) / total
+    grads = {k: sum(r[2][k] for r in results) / total for k in results[0][2]}
+    parts = _merge_parts([r[1] for r in results], sizes, total)
+    return loss, parts, grads
