@@ -10,7 +10,14 @@ only the differentiable part differs. Both run in the same process, alternating,
 torch thread count (``--threads``, default 1, as bench_stage2: on a shared 2-core machine threaded
 BLAS on these small matrices is slower than one thread); the median of ``--reps`` runs is reported.
 
-    pip install -e . && python benchmarks/bench_stage1.py [--reps 5] [--threads 1] [--batch 4]
+Training throughput, side by side in the same run: the whole step (``collate`` + forward + NLL +
+backward) single-process float64, single-process float32 (``Stage1Config.dtype``), and data-parallel
+over ``--jobs`` worker processes (``train.parallel_loss_and_grads``, each worker 1 BLAS thread, the
+scenes pickled to the workers every step: all included) in float64 and float32. The NumPy / torch
+ratios compare the same thread count and dtype (the float32 twin runs with ``torch.float32`` tensors;
+its unrolled value iteration then runs in float32 too, ours in float64).
+
+    pip install -e . && python benchmarks/bench_stage1.py [--reps 5] [--threads 1] [--batch 4] [--jobs 2]
 
 Prints the NumPy / torch time ratio and scenes/s and writes benchmarks/results/bench_stage1.json.
 """
@@ -18,7 +25,10 @@ import argparse
 import importlib.util
 import json
 import platform
+import os
 import time
+from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +37,7 @@ from goirl_ref.encoder import SMALL, collate, count_parameters, init_stage1, sta
 from goirl_ref.encoder.fusion import build_fusion_graph
 from goirl_ref.scene.preprocess import PreprocessConfig, preprocess
 from goirl_ref.scene.synthetic import make_scenarios
+from goirl_ref.train import parallel_loss_and_grads
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "bench_stage1.json"
@@ -50,6 +61,39 @@ def torch_step(twin, torch, P, batch, config):
     return loss.item()
 
 
+class _Float32Torch:
+    """``torch`` with ``float64`` meaning ``float32``: the twin (which names torch.float64 explicitly) in float32."""
+    def __init__(self, torch):
+        self._torch = torch
+
+    def __getattr__(self, name):
+        return self._torch.float32 if name == "float64" else getattr(self._torch, name)
+
+
+def as_float32_batch(batch):
+    return batch._replace(**{k: getattr(batch, k).astype(np.float32) for k in
+                             ("agent_features", "agent_positions", "lane_nodes", "lane_dv", "da_nodes")})
+
+
+def whole_step(params, config, scenes):
+    """One training step's work on a list of scenes: collate + stage1_loss -> (loss, parts, grads)."""
+    loss, grads, _ = stage1_loss(params, collate(scenes), config)
+    return loss, {}, grads
+
+
+def throughput(params, config, scenes, reps, jobs):
+    """Median scenes/s of the whole step: 1 process float64 / float32, ``jobs`` processes float64 / float32."""
+    out = {}
+    for dtype in ("float64", "float32"):
+        fn = partial(whole_step, params, replace(config, dtype=dtype))
+        for n_jobs in (1, jobs):
+            step = (lambda: fn(scenes)) if n_jobs == 1 else (lambda: parallel_loss_and_grads(fn, scenes, n_jobs))
+            step()                                                                   # warm-up (worker start)
+            walls = [timed(step)[0] for _ in range(reps)]
+            out[f"{n_jobs}proc_{dtype}"] = len(scenes) / float(np.median(walls))
+    return out
+
+
 def timed(fn):
     """(wall seconds, CPU seconds of this process) of one call."""
     t0, c0 = time.perf_counter(), time.process_time()
@@ -57,7 +101,7 @@ def timed(fn):
     return time.perf_counter() - t0, time.process_time() - c0
 
 
-def run(reps, threads, n_scenes):
+def run(reps, threads, n_scenes, jobs=2):
     import torch
     from threadpoolctl import threadpool_limits
 
@@ -81,8 +125,27 @@ def run(reps, threads, n_scenes):
                 wall, cpu = timed(fn)
                 times[side].append(wall)
                 times[side + "_cpu"].append(cpu)
+        # float32, same thread count: NumPy (Stage1Config.dtype) vs the twin on float32 tensors
+        config32, t32 = replace(config, dtype="float32"), _Float32Torch(torch)
+        P32 = {k: torch.tensor(np.asarray(v), dtype=torch.float32, requires_grad=True) for k, v in params.items()}
+        batch32 = as_float32_batch(batch)
+        for side in ("numpy32", "torch32", "numpy32_cpu", "torch32_cpu"):
+            times[side] = []
+        stage1_loss(params, batch, config32)
+        torch_step(twin, t32, P32, batch32, config)
+        for _ in range(reps):
+            for side, fn in (("numpy32", lambda: stage1_loss(params, batch, config32)),
+                             ("torch32", lambda: torch_step(twin, t32, P32, batch32, config))):
+                wall, cpu = timed(fn)
+                times[side].append(wall)
+                times[side + "_cpu"].append(cpu)
+        scenes_per_s = throughput(params, config, scenes, reps, jobs)    # workers pin themselves to 1 thread
     med = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
     return {
+        "throughput_scenes_per_s": scenes_per_s,
+        "jobs": jobs,
+        "load_average": os.getloadavg(),
+        "ratio_numpy_over_torch_float32": med["numpy32"] / med["torch32"],
         "setting": {"batch": n_scenes, "reps": reps, "dtype": "float64", "preprocess": "PreprocessConfig()",
                     "sizes": {"agents": int(len(batch.agent_features)), "lane_nodes": int(len(batch.lane_nodes)),
                               "da_nodes": int(len(batch.da_nodes)), "da_edges": int(batch.da_edges.shape[1])},
@@ -103,8 +166,9 @@ def main():
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
-    result = run(args.reps, args.threads, args.batch)
+    result = run(args.reps, args.threads, args.batch, args.jobs)
     med, sizes = result["median_ms"], result["setting"]["sizes"]
     print(f"stage 1 (SMALL, {result['n_params']} parameters), B = {args.batch} synthetic scenes "
           f"({sizes['agents']} agents, {sizes['lane_nodes']} lane nodes, {sizes['da_nodes']} DA nodes, "
@@ -114,6 +178,15 @@ def main():
           f"{result['scenes_per_s']['torch']:.1f} torch)")
     print(f"  CPU time    numpy {med['numpy_cpu']:8.1f} ms  torch {med['torch_cpu']:8.1f} ms  "
           f"ratio {result['ratio_cpu_time']:.2f}  (less sensitive to other load on the machine)")
+    print(f"  float32     numpy {med['numpy32']:8.1f} ms  torch {med['torch32']:8.1f} ms  "
+          f"ratio {result['ratio_numpy_over_torch_float32']:.2f}  (same threads, both float32)")
+    tp, j = result["throughput_scenes_per_s"], args.jobs
+    base = tp["1proc_float64"]
+    print(f"  throughput (collate + step, scenes/s; x = vs 1 process float64), load average "
+          f"{result['load_average'][0]:.2f}:")
+    for key, label in (("1proc_float64", "1 process  float64"), ("1proc_float32", "1 process  float32"),
+                       (f"{j}proc_float64", f"{j} processes float64"), (f"{j}proc_float32", f"{j} processes float32")):
+        print(f"    {label:22s} {tp[key]:6.2f}  x{tp[key] / base:.2f}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {RESULTS}")

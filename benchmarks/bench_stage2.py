@@ -8,15 +8,21 @@ the twin under ``torch.no_grad``). Both sides run in the same process, alternati
 BLAS thread count (``--threads``, default 1: on a shared 2-core machine multi-threaded OpenBLAS on
 these small matrices is up to 10x slower than one thread); the median of ``--reps`` runs is reported.
 
-    pip install -e . && python benchmarks/bench_stage2.py [--reps 5] [--threads 1]
+Training throughput, same run: the training step on B = 4 scenes in one process vs split over ``--jobs``
+worker processes (``train.parallel_loss_and_grads``, 1 BLAS thread each; deterministic K-means seed so
+both compute the same step).
+
+    pip install -e . && python benchmarks/bench_stage2.py [--reps 5] [--threads 1] [--jobs 2]
 
 Prints the NumPy / torch time ratios and scenes/s and writes benchmarks/results/bench_stage2.json.
 """
 import argparse
 import importlib.util
 import json
+import os
 import platform
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +30,7 @@ import numpy as np
 from goirl_ref.decoder import (Stage2Config, Stage2Inputs, init_stage2, kmeans_assign, predict, stage2_backward,
                                stage2_forward, stage2_loss_from_outputs)
 from goirl_ref.irl.grid import Grid
+from goirl_ref.train import parallel_loss_and_grads
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "bench_stage2.json"
@@ -87,13 +94,22 @@ def torch_predict(twin, torch, tp, inputs, config):
         return traj, fused / fused.sum(1, keepdim=True)
 
 
+def scene_step(params, inputs, gt, config, idx):
+    """The training step on the scenes ``idx`` of fixed inputs -> (loss, parts, grads), a mean over them."""
+    idx = np.asarray(idx)
+    shard = inputs._replace(**{k: getattr(inputs, k)[idx] for k in inputs._fields if not k.endswith("_grid")})
+    loss, grads = numpy_step(params, shard, gt[idx], config)
+    return loss, {}, grads
+
+
 def timed(fn):
-    t0 = time.perf_counter()
+    """(output, wall seconds, CPU seconds of this process) of one call."""
+    t0, c0 = time.perf_counter(), time.process_time()
     out = fn()
-    return out, time.perf_counter() - t0
+    return out, time.perf_counter() - t0, time.process_time() - c0
 
 
-def run(reps, threads):
+def run(reps, threads, jobs=2):
     import torch
     from threadpoolctl import threadpool_limits
 
@@ -108,21 +124,36 @@ def run(reps, threads):
     params = init_stage2(rng, config, 128, 32, 32)
     gt = twin.random_gt(rng, b, config.t_f)
     tp = twin.leaves(params, torch)
-    times = {k: [] for k in ("numpy_train", "torch_train", "numpy_infer", "torch_infer")}
+    times = {k + cpu: [] for k in ("numpy_train", "torch_train", "numpy_infer", "torch_infer") for cpu in ("", "_cpu")}
     with threadpool_limits(limits=threads):
         loss_np, _ = numpy_step(params, train_inputs, gt, config)                  # warm-up + agreement
         loss_t = torch_step(twin, torch, tp, train_inputs, gt, config)
         assert abs(loss_np - loss_t) <= 1e-8 * abs(loss_t), (loss_np, loss_t)
         for _ in range(reps):
-            times["numpy_train"].append(timed(lambda: numpy_step(params, train_inputs, gt, config))[1])
-            times["torch_train"].append(timed(lambda: torch_step(twin, torch, tp, train_inputs, gt, config))[1])
+            for side, fn in (("numpy_train", lambda: numpy_step(params, train_inputs, gt, config)),
+                             ("torch_train", lambda: torch_step(twin, torch, tp, train_inputs, gt, config))):
+                _, wall, cpu = timed(fn)
+                times[side].append(wall)
+                times[side + "_cpu"].append(cpu)
         eval_assign = predict(params, eval_inputs, config).assignments
         for _ in range(reps):
-            times["numpy_infer"].append(timed(lambda: predict(params, eval_inputs, config))[1])
-            times["torch_infer"].append(timed(lambda: torch_predict(twin, torch, tp, eval_inputs, config))[1])
+            for side, fn in (("numpy_infer", lambda: predict(params, eval_inputs, config)),
+                             ("torch_infer", lambda: torch_predict(twin, torch, tp, eval_inputs, config))):
+                _, wall, cpu = timed(fn)
+                times[side].append(wall)
+                times[side + "_cpu"].append(cpu)
         assert eval_assign.shape == (1, l_eval)
+        b_tp = 4                                       # throughput: B = 4 scenes, 1 process vs `jobs` workers
+        tp_inputs, tp_gt = make_inputs(rng, twin, b_tp, l_train), twin.random_gt(rng, b_tp, config.t_f)
+        fn, idx = partial(scene_step, params, tp_inputs, tp_gt, config), np.arange(b_tp)
+        throughput = {}
+        for n_jobs in (1, jobs):
+            step = (lambda: fn(idx)) if n_jobs == 1 else (lambda: parallel_loss_and_grads(fn, idx, n_jobs))
+            step()
+            throughput[f"{n_jobs}proc_float64"] = b_tp / float(np.median([timed(step)[1] for _ in range(reps)]))
     med = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
     return {
+        "throughput_scenes_per_s": throughput, "jobs": jobs, "load_average": os.getloadavg(),
         "setting": {"train": {"batch": b, "n_plans": l_train}, "infer": {"batch": 1, "n_plans": l_eval},
                     "horizon": 25, "n_bezier": config.n_bezier, "n_modes": config.n_modes, "t_f": config.t_f,
                     "f_agent": 128, "f_coarse": 32, "f_fine": 32, "reps": reps, "dtype": "float64",
@@ -131,7 +162,9 @@ def run(reps, threads):
                     "threads": threads, "processor": platform.machine()},
         "median_ms": med,
         "ratio_numpy_over_torch": {"train_step": med["numpy_train"] / med["torch_train"],
-                                   "inference": med["numpy_infer"] / med["torch_infer"]},
+                                   "inference": med["numpy_infer"] / med["torch_infer"],
+                                   "train_step_cpu": med["numpy_train_cpu"] / med["torch_train_cpu"],
+                                   "inference_cpu": med["numpy_infer_cpu"] / med["torch_infer_cpu"]},
         "scenes_per_s": {"numpy_train": b / med["numpy_train"] * 1e3, "torch_train": b / med["torch_train"] * 1e3,
                          "numpy_infer": 1e3 / med["numpy_infer"], "torch_infer": 1e3 / med["torch_infer"]},
         "n_params": int(sum(v.size for v in params.values())),
@@ -142,14 +175,22 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
-    result = run(args.reps, args.threads)
+    result = run(args.reps, args.threads, args.jobs)
     med, ratio = result["median_ms"], result["ratio_numpy_over_torch"]
     print(f"stage 2, {result['n_params']} parameters, {args.threads} BLAS/torch thread(s), median of {args.reps}")
     print(f"  train step B=2 L=64  numpy {med['numpy_train']:8.1f} ms  torch {med['torch_train']:8.1f} ms  "
           f"ratio {ratio['train_step']:.2f}  ({result['scenes_per_s']['numpy_train']:.1f} scenes/s numpy)")
     print(f"  inference  L=600     numpy {med['numpy_infer']:8.1f} ms  torch {med['torch_infer']:8.1f} ms  "
           f"ratio {ratio['inference']:.2f}  per scene")
+    print(f"  CPU time   train numpy {med['numpy_train_cpu']:8.1f} ms  torch {med['torch_train_cpu']:8.1f} ms  "
+          f"ratio {ratio['train_step_cpu']:.2f};  inference numpy {med['numpy_infer_cpu']:8.1f} ms  torch "
+          f"{med['torch_infer_cpu']:8.1f} ms  ratio {ratio['inference_cpu']:.2f}  (less sensitive to other load)")
+    tp = result["throughput_scenes_per_s"]
+    one, many = tp["1proc_float64"], tp[f"{args.jobs}proc_float64"]
+    print(f"  train throughput B=4 float64: 1 process {one:.2f} scenes/s, {args.jobs} processes {many:.2f} "
+          f"scenes/s (x{many / one:.2f}), load average {result['load_average'][0]:.2f}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {RESULTS}")

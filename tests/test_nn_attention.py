@@ -124,3 +124,22 @@ def test_attention_bad_input_raises_value_error(rng):
         additive_attention_forward(query, keys, MASK, {k: v for k, v in params.items() if k != "v"})
     with pytest.raises(ValueError, match=r"params\['w_key'\] has shape \(5, 2\), expected \(5, 3\)"):
         additive_attention_forward(query, np.zeros((B, T, 3)), MASK, params)
+
+
+def test_projected_keys_give_identical_outputs_and_gradients(rng):
+    # a decoder attending to the same keys at every step projects them once (project_keys)
+    from goirl_ref.nn.attention import project_keys
+    query, keys, params = inputs(rng)
+    keys[~MASK] = np.nan                                          # masked keys are still never read
+    projected = project_keys(keys, MASK, params)
+    (c0, a0), cache0 = additive_attention_forward(query, keys, MASK, params)
+    (c1, a1), cache1 = additive_attention_forward(query, keys, MASK, params, projected=projected)
+    assert np.array_equal(c0, c1) and np.array_equal(a0, a1) and np.all(np.isfinite(c1))
+    dcontext = rng.normal(size=c0.shape)
+    for g0, g1 in zip(additive_attention_backward(dcontext, cache0), additive_attention_backward(dcontext, cache1)):
+        if isinstance(g0, dict):
+            assert all(np.array_equal(g0[k], g1[k]) for k in g0)
+        else:
+            assert np.array_equal(g0, g1)
+    with pytest.raises(ValueError, match="projected keys"):
+        additive_attention_forward(query, keys[:, :2], MASK[:, :2], params, projected=projected)

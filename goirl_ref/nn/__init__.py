@@ -42,7 +42,9 @@ from .rnn import (  # noqa: E402
     gru_cell_forward, gru_cell_backward, gru_forward, gru_backward, bigru_forward, bigru_backward,
     init_gru_cell, init_bigru,
 )
-from .attention import additive_attention_forward, additive_attention_backward, init_attention  # noqa: E402
+from .attention import (  # noqa: E402
+    additive_attention_forward, additive_attention_backward, init_attention, project_keys,
+)
 from .blocks import (  # noqa: E402
     mlp_forward, mlp_backward, residual_block_forward, residual_block_backward, init_mlp, init_residual_block,
 )

@@ -53,7 +53,21 @@ def _check(query, keys, mask, params):
     return query, keys, mask, {k: np.asarray(params[k], dtype=query.dtype) for k in ATTENTION_KEYS}
 
 
-def additive_attention_forward(query, keys, mask, params):
+class ProjectedKeys(NamedTuple):
+    keys: np.ndarray      # (B, T, Hk) the keys with masked steps zeroed
+    key_part: np.ndarray  # (B, T, A) W_k k_t + b
+
+
+def project_keys(keys, mask, params):
+    """The query-independent half of the scores, ``W_k k_t + b`` (B, T, A), for a decoder that attends
+    to the same keys at every step (Eq. 7): compute once, pass as ``projected`` to every
+    ``additive_attention_forward`` call. Same numbers as without it (no gradient path changes)."""
+    _, keys, mask, p = _check(np.zeros((np.shape(keys)[0], np.shape(params["w_query"])[1])), keys, mask, params)
+    keys = np.where(mask[..., None], keys, 0.0)                          # B, T, Hk  padding never enters
+    return ProjectedKeys(keys, keys @ p["w_key"].T + p["bias"])
+
+
+def additive_attention_forward(query, keys, mask, params, projected=None):
     """Sec. 3.5 ``Att(E(tau), h_i)``: ``context = sum_t alpha_t k_t``,
     ``alpha = softmax_t(v . tanh(W_q q + W_k k_t + b))`` over the valid steps.
 
@@ -70,12 +84,18 @@ def additive_attention_forward(query, keys, mask, params):
     ``alpha`` is returned for inspection; the backward takes the gradient of ``context`` only.
 
     Inputs: query (B, Hq), keys (B, T, Hk), mask (B, T) bool (True = valid; None = all valid),
-            params {"w_query": (A, Hq), "w_key": (A, Hk), "bias": (A,), "v": (A,)}.
+            params {"w_query": (A, Hq), "w_key": (A, Hk), "bias": (A,), "v": (A,)};
+            projected: ``project_keys(keys, mask, params)`` of these same keys, mask and params, or None.
     Returns: (context (B, Hk), alpha (B, T)), cache.
     """
     query, keys, mask, p = _check(query, keys, mask, params)
-    keys = np.where(mask[..., None], keys, 0.0)                          # B, T, Hk  padding never enters
-    pre = (query @ p["w_query"].T)[:, None, :] + keys @ p["w_key"].T + p["bias"]   # B, T, A
+    if projected is None:
+        projected = project_keys(keys, mask, params)
+    elif projected.key_part.shape != keys.shape[:2] + (p["v"].shape[0],) or projected.keys.shape != keys.shape:
+        raise ValueError(f"additive_attention_forward: projected keys {projected.keys.shape} / "
+                         f"{projected.key_part.shape} do not fit keys {keys.shape}")
+    keys = projected.keys
+    pre = (query @ p["w_query"].T)[:, None, :] + projected.key_part               # B, T, A
     u = np.tanh(pre)
     score = u @ p["v"]                                                   # B, T
     shift = np.max(np.where(mask, score, -np.inf), axis=1, keepdims=True)
