@@ -16,15 +16,15 @@ biases split the same way. The sequence ops loop over time steps only (never ove
 from typing import NamedTuple
 
 import numpy as np
+from scipy.special import expit
 
 DTYPE = np.float64
 GRU_KEYS = ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
 
 
-def _sigmoid(a):
-    """Logistic function without overflow warnings for large |a|."""
-    e = np.exp(-np.abs(a))
-    return np.where(a >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+def _sigmoid(a, out=None):
+    """Logistic function, one C pass without overflow warnings for large |a| (``scipy.special.expit``)."""
+    return expit(a, out=out)
 
 
 def _check_gru_params(params, f_in, op):
@@ -85,14 +85,17 @@ def gru_cell_forward(x, h, params):
     return h_new, GRUCellCache(x, h, w_ih, w_hh, r, z, n, hn)
 
 
-def _recurrent_step(gi, h, w_hh, b_hh):
-    """The gates from the input part ``gi = x W_ih^T + b_ih`` (B, 3H) and the state h (B, H)."""
+def _recurrent_step(gi, h, w_hh, b_hh, out=None):
+    """The gates from the input part ``gi = x W_ih^T + b_ih`` (B, 3H) and the state h (B, H).
+
+    ``out``: four (B, H) arrays to write (r, z, n, hn) into (the sequence op's per-step storage), or None."""
+    H = h.shape[1]
     gh = h @ w_hh.T + b_hh                               # B, 3H   hidden part of the gates
-    i_r, i_z, i_n = np.split(gi, 3, axis=1)
-    h_r, h_z, hn = np.split(gh, 3, axis=1)
-    r = _sigmoid(i_r + h_r)
-    z = _sigmoid(i_z + h_z)
-    n = np.tanh(i_n + r * hn)
+    r, z, n, hn = out if out is not None else tuple(np.empty_like(h) for _ in range(4))
+    _sigmoid(np.add(gi[:, :H], gh[:, :H], out=r), out=r)
+    _sigmoid(np.add(gi[:, H:2 * H], gh[:, H:2 * H], out=z), out=z)
+    hn[...] = gh[:, 2 * H:]
+    np.tanh(np.add(gi[:, 2 * H:], np.multiply(r, hn, out=n), out=n), out=n)
     return (1.0 - z) * n + z * h, (r, z, n, hn)
 
 
@@ -185,9 +188,7 @@ def gru_forward(x, mask, h0, params):
     for t in range(n_steps):
         valid = mask[:, t, None]                                        # B, 1
         h_prev[t] = h
-        h_step, step_gates = _recurrent_step(gi[t], h, w_hh, b_hh)
-        for store, g in zip(gates, step_gates):
-            store[t] = g
+        h_step, _ = _recurrent_step(gi[t], h, w_hh, b_hh, out=tuple(g[t] for g in gates))
         h = np.where(valid, h_step, h)
         outputs[t] = np.where(valid, h_step, 0.0)
     cache = GRUCache(x, h_prev, tuple(gates), w_ih, w_hh, mask, x.shape)
