@@ -140,8 +140,9 @@ def _run_max(xs, starts, counts):
     if k_max * n_runs > 2 * len(xs):
         return np.maximum.reduceat(xs, starts, axis=0)
     run = np.repeat(np.arange(n_runs), counts)
-    buf = np.full((k_max, n_runs, xs.shape[1]), -np.inf, dtype=xs.dtype)
+    buf = np.empty((k_max, n_runs, xs.shape[1]), dtype=xs.dtype)
     buf[np.arange(len(xs)) - starts[run], run] = xs
+    buf[np.arange(k_max)[:, None] >= counts[None, :]] = -np.inf                   # only the padding slots
     return buf.max(axis=0)      # NaN propagates; -inf padding never wins over an entry (ties keep -inf)
 
 
