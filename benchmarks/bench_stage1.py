@@ -15,7 +15,9 @@ backward) single-process float64, single-process float32 (``Stage1Config.dtype``
 over ``--jobs`` worker processes (``train.parallel_loss_and_grads``, each worker 1 BLAS thread, the
 scenes pickled to the workers every step: all included) in float64 and float32. The NumPy / torch
 ratios compare the same thread count and dtype (the float32 twin runs with ``torch.float32`` tensors;
-its unrolled value iteration then runs in float32 too, ours in float64).
+its unrolled value iteration then runs in float32 too, ours in float64). The multi-process figures need
+an otherwise idle machine: under Linux's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``)
+the workers share their session's CPU share with the parent, so on a busy machine they gain nothing.
 
     pip install -e . && python benchmarks/bench_stage1.py [--reps 5] [--threads 1] [--batch 4] [--jobs 2]
 
