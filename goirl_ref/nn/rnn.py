@@ -134,7 +134,7 @@ def init_gru_cell(rng, f_in, hidden):
 # ---------------------------------------------------------------------------------------------------
 
 class GRUCache(NamedTuple):
-    x: np.ndarray          # (B, T, F_in) input with the masked steps zeroed
+    x: np.ndarray          # (T, B, F_in) input, time first, with the masked steps zeroed
     h_prev: np.ndarray     # (T, B, H) state entering each step
     gates: tuple           # (r, z, n, hn), each (T, B, H)
     weight_ih: np.ndarray  # (3H, F_in)
@@ -180,9 +180,10 @@ def gru_forward(x, mask, h0, params):
     if h.shape != (x.shape[0], hidden):
         raise ValueError(f"gru_forward: h0 must be (B, H) = {(x.shape[0], hidden)}, got {h.shape}")
     w_ih, w_hh, b_ih, b_hh = (np.asarray(params[k], dtype=x.dtype) for k in GRU_KEYS)
-    x = np.where(mask[..., None], x, 0.0).astype(x.dtype, copy=False)   # padded input never enters
-    gi = np.ascontiguousarray((x @ w_ih.T + b_ih).transpose(1, 0, 2))   # T, B, 3H  (one GEMM)
-    n_steps = x.shape[1]
+    x_shape = x.shape
+    x = np.where(mask.T[..., None], x.transpose(1, 0, 2), 0.0).astype(x.dtype, copy=False)   # T, B, F_in
+    n_steps = x_shape[1]                                                # (padded input never enters)
+    gi = (x.reshape(-1, x_shape[2]) @ w_ih.T + b_ih).reshape(n_steps, x_shape[0], -1)   # T, B, 3H: one GEMM
     outputs = np.zeros((n_steps,) + h.shape, dtype=x.dtype)             # T, B, H
     h_prev, gates = np.empty_like(outputs), [np.empty_like(outputs) for _ in range(4)]
     for t in range(n_steps):
@@ -191,7 +192,7 @@ def gru_forward(x, mask, h0, params):
         h_step, _ = _recurrent_step(gi[t], h, w_hh, b_hh, out=tuple(g[t] for g in gates))
         h = np.where(valid, h_step, h)
         outputs[t] = np.where(valid, h_step, 0.0)
-    cache = GRUCache(x, h_prev, tuple(gates), w_ih, w_hh, mask, x.shape)
+    cache = GRUCache(x, h_prev, tuple(gates), w_ih, w_hh, mask, x_shape)
     return outputs.transpose(1, 0, 2), h, cache
 
 
@@ -211,10 +212,9 @@ def gru_backward(doutputs, dh_last, cache):
         dgi[t], dgh[t] = _gate_grads(d_step, c.h_prev[t], r[t], z[t], n[t], hn[t])
         dh_prev = dgh[t] @ c.weight_hh + d_step * z[t]
         dh = np.where(valid, dh_prev, dh)                               # masked step: h_t = h_{t-1}
-    dgi_bt = dgi.transpose(1, 0, 2)                                     # B, T, 3H
-    dx = dgi_bt @ c.weight_ih                                           # 0 at masked steps
-    rows_i, rows_h = dgi.reshape(-1, three_h), dgh.reshape(-1, three_h)
-    grads = {"weight_ih": dgi_bt.reshape(-1, three_h).T @ c.x.reshape(-1, c.x_shape[2]),
+    rows_i, rows_h = dgi.reshape(-1, three_h), dgh.reshape(-1, three_h)   # (T B, 3H), time-major
+    dx = (rows_i @ c.weight_ih).reshape(n_steps, c.x_shape[0], -1).transpose(1, 0, 2)   # 0 at masked steps
+    grads = {"weight_ih": rows_i.T @ c.x.reshape(-1, c.x_shape[2]),
              "weight_hh": rows_h.T @ c.h_prev.reshape(-1, c.weight_hh.shape[1]),
              "bias_ih": rows_i.sum(axis=0), "bias_hh": rows_h.sum(axis=0)}
     return dx, dh, grads
