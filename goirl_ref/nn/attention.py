@@ -64,7 +64,13 @@ def project_keys(keys, mask, params):
     ``additive_attention_forward`` call. Same numbers as without it (no gradient path changes)."""
     _, keys, mask, p = _check(np.zeros((np.shape(keys)[0], np.shape(params["w_query"])[1])), keys, mask, params)
     keys = np.where(mask[..., None], keys, 0.0)                          # B, T, Hk  padding never enters
-    return ProjectedKeys(keys, keys @ p["w_key"].T + p["bias"])
+    key_part = _rows_matmul(keys, p["w_key"].T) + p["bias"]
+    return ProjectedKeys(keys, key_part)
+
+
+def _rows_matmul(a, w):
+    """(B, T, K) @ (K, N) as one (B T, K) x (K, N) GEMM (numpy's 3-D matmul runs B small ones)."""
+    return (a.reshape(-1, a.shape[-1]) @ w).reshape(a.shape[:-1] + (w.shape[1],))
 
 
 def additive_attention_forward(query, keys, mask, params, projected=None):
@@ -122,7 +128,7 @@ def additive_attention_backward(dcontext, cache):
              "bias": dpre.sum(axis=(0, 1)),
              "v": np.einsum("bt,bta->a", dscore, c.u)}
     dquery = dpre_query @ c.w_query
-    dkeys = c.alpha[..., None] * dcontext[:, None, :] + dpre @ c.w_key
+    dkeys = c.alpha[..., None] * dcontext[:, None, :] + _rows_matmul(dpre, c.w_key)
     return dquery, dkeys, grads
 
 

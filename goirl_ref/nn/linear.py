@@ -37,7 +37,7 @@ def linear_forward(x, params):
     f_out, f_in = weight.shape
     if x.ndim < 1 or x.shape[-1] != f_in:
         raise ValueError(f"linear_forward: x of shape {x.shape} must end in F_in = {f_in} (weight {weight.shape})")
-    out = x @ weight.T                                        # ..., F_out
+    out = (x.reshape(-1, f_in) @ weight.T).reshape(x.shape[:-1] + (f_out,))   # ..., F_out: one 2-D GEMM
     has_bias = "bias" in params
     if has_bias:
         bias = np.asarray(params["bias"], dtype=x.dtype)
@@ -51,8 +51,8 @@ def linear_backward(dout, cache):
     """Returns ``(dx (..., F_in), {"weight": (F_out, F_in), ["bias": (F_out,)]})``; dout (..., F_out)."""
     x, weight = cache.x, cache.weight
     dout = as_float(dout)
-    dx = dout @ weight                                        # ..., F_in
     dout_rows = dout.reshape(-1, weight.shape[0])             # rows, F_out
+    dx = (dout_rows @ weight).reshape(dout.shape[:-1] + (weight.shape[1],))   # ..., F_in
     grads = {"weight": dout_rows.T @ x.reshape(-1, weight.shape[1])}
     if cache.has_bias:
         grads["bias"] = dout_rows.sum(axis=0)
