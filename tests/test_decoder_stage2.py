@@ -10,9 +10,14 @@ from goirl_ref import nn
 from goirl_ref.decoder import (Stage2Config, Stage2Inputs, init_stage2, predict, stage2_backward, stage2_forward,
                                stage2_loss, stage2_loss_from_outputs)
 
-ABLATIONS = {"paper": {}, "no_refine": {"refine": False}, "no_bezier": {"bezier": False},
+PAPER = {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False, "demo_plan_weight": 0.0}
+ABLATIONS = {"miniature": {}, "paper": PAPER, "no_refine": {"refine": False}, "no_bezier": {"bezier": False},
              "no_recurrent": {"recurrent": False}, "no_p_mcmc": {"use_p_mcmc": False},
-             "no_bezier_no_recurrent": {"bezier": False, "recurrent": False}}
+             "no_bezier_no_recurrent": {"bezier": False, "recurrent": False},
+             "paper_no_refine": {**PAPER, "refine": False}, "paper_no_bezier_no_recurrent":
+             {**PAPER, "bezier": False, "recurrent": False}, "no_plan_anchor": {"plan_anchor": False},
+             "no_proposal_wta": {"proposal_wta": False}, "no_demo_plan": {"demo_plan_weight": 0.0}}
+ZERO_INIT = ("proposal.phi.1.", "proposal.oneshot.1.", "refine.reg.")   # zero-initialised output layers
 FLOAT_INPUTS = ("coarse_features", "reward", "fine_features", "agent_feature", "history")
 
 
@@ -20,6 +25,9 @@ def setup(rng, config, **kw):
     inputs = twin.random_inputs(rng, config, **kw)
     params = init_stage2(rng, config, inputs.agent_feature.shape[1], inputs.coarse_features.shape[1],
                          inputs.fine_features.shape[1])
+    # the miniature's zero-initialised output layers would hide the gradients behind them: random values
+    params = {k: (0.3 * rng.normal(size=v.shape) if k.startswith(ZERO_INIT) and not v.any() else v)
+              for k, v in params.items()}
     return inputs, params, twin.random_gt(rng, inputs.agent_feature.shape[0], config.t_f)
 
 
@@ -37,8 +45,11 @@ def compare_with_twin(torch, params, inputs, gt, config, rtol=1e-8):
     np.testing.assert_array_equal(parts["winner"], winner)
     for name in ("proposals", "modes", "p_mcmc", "offsets", "trajectories", "p") + (("p_cls",) if config.refine else ()):
         assert_close(getattr(outputs, name), out_t[name].detach().numpy(), rtol=1e-10, name=name)
-    for name in ("proposal", "trajectory", "goal", "cls"):
+    assert ("demo" in parts) == ("demo" in parts_t) == (config.demo_plan_weight > 0)
+    for name in ("proposal", "trajectory", "goal", "cls") + (("demo",) if "demo" in parts else ()):
         assert_close(parts[name], parts_t[name].item(), rtol=1e-10, name=f"loss part {name}")
+    if "demo" in parts:
+        assert_close(outputs.demo_proposal, out_t["demo_proposal"].detach().numpy(), rtol=1e-10, name="demo")
     assert_close(loss, total.item(), rtol=1e-10, name="loss")
     # gradients that vanish mathematically (refine.cls.bias always: softmax is shift invariant; all of
     # refine.cls.* when the K modes coincide) are round-off on both sides: both must be below 1e-13 of
@@ -169,7 +180,12 @@ def test_parameter_key_layout():
     assert groups == {"plan_encoder.f_coarse", "plan_encoder.f_reward", "plan_encoder.f_loc", "plan_encoder.bigru",
                       "proposal.h0", "proposal.attention", "proposal.gru", "proposal.phi", "refine.loc",
                       "refine.blocks", "refine.reg", "refine.cls"}
-    assert params["proposal.gru.weight_ih"].shape == (3 * 128, 2 * 64 + 2)
+    assert params["proposal.gru.weight_ih"].shape == (3 * 128, 2 * 64 + 4)       # + the anchor of the point
+    assert not params["proposal.phi.1.weight"].any() and not params["refine.reg.weight"].any()   # zero init
+    paper = init_stage2(np.random.default_rng(0), Stage2Config(plan_anchor=False, zero_init_refine=False),
+                        128, 32, 32)
+    assert paper["proposal.gru.weight_ih"].shape == (3 * 128, 2 * 64 + 2)
+    assert paper["proposal.phi.1.weight"].any() and paper["refine.reg.weight"].any()
     assert params["refine.reg.weight"].shape == (60, 128)
     oneshot = init_stage2(np.random.default_rng(0), Stage2Config(recurrent=False, refine=False), 128, 32, 32)
     assert not any(k.startswith(("refine.", "proposal.gru", "proposal.attention")) for k in oneshot)

@@ -143,11 +143,25 @@ def forward(p, inputs, config, assignments, torch, t_inputs=None):
     """Whole stage 2. ``t_inputs``: optional dict of float input tensors (to take input gradients)."""
     t = t_inputs or {}
     get = lambda name: t[name] if name in t else torch.tensor(np.asarray(getattr(inputs, name)))  # noqa: E731
-    E, mask = plan_encoder(sub(p, "plan_encoder"), inputs.plan_cells, inputs.plan_lengths, get("coarse_features"),
+    cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
+    demo = inputs.demo_cells is not None and config.demo_plan_weight > 0
+    if demo:                                       # the demonstration plan decoded as plan L + 1
+        cells = np.concatenate([cells, np.asarray(inputs.demo_cells)[:, None]], axis=1)
+        lengths = np.concatenate([lengths, np.asarray(inputs.demo_lengths)[:, None]], axis=1)
+    anchors = None
+    if config.plan_anchor:                         # data (the plan's polyline), not a parameter
+        from goirl_ref.decoder.anchor import plan_anchors
+        n_points = config.n_bezier + 1 if config.bezier else config.t_f
+        anchors = torch.tensor(plan_anchors(cells, lengths, inputs.coarse_grid, n_points, config.bezier)
+                               .reshape(-1, n_points, 2))
+    E, mask = plan_encoder(sub(p, "plan_encoder"), cells, lengths, get("coarse_features"),
                            get("reward"), inputs.coarse_grid, config.position_scale, torch)
-    proposals = proposal(sub(p, "proposal"), E, mask, get("agent_feature"), config, torch)
+    proposals = proposal(sub(p, "proposal"), E, mask, get("agent_feature"), config, torch, anchors=anchors)
+    out = {}
+    if demo:
+        out["demo_proposal"], proposals = proposals[:, -1], proposals[:, :-1]
     modes, p_mcmc = cluster_means(proposals, assignments, config.n_modes, torch)
-    out = {"proposals": proposals, "modes": modes, "p_mcmc": p_mcmc}
+    out.update(proposals=proposals, modes=modes, p_mcmc=p_mcmc)
     if config.refine:
         traj, offsets, p_cls = refine(sub(p, "refine"), modes, get("history"), get("fine_features"),
                                       inputs.fine_grid, get("agent_feature"), config, torch)
@@ -171,7 +185,13 @@ def loss(out, gt, config, torch):
     b_, k_ = modes.shape[:2]
     winner = torch.argmin(torch.linalg.norm(traj[:, :, -1] - gt[:, None, -1], dim=-1), dim=1)
     rows = torch.arange(b_)
-    parts = {"proposal": huber(modes[rows, winner], gt, torch).mean(),
+    if config.proposal_wta:                        # the best of the L proposals (min FDE)
+        props = out["proposals"]
+        best = torch.argmin(torch.linalg.norm(props[:, :, -1] - gt[:, None, -1], dim=-1), dim=1)
+        l_p = huber(props[rows, best], gt, torch).mean()
+    else:
+        l_p = huber(modes[rows, winner], gt, torch).mean()
+    parts = {"proposal": l_p,
              "trajectory": huber(traj[rows, winner], gt, torch).mean(),
              "goal": huber(traj[rows, winner][:, -1:], gt[:, -1:], torch).mean()}
     if config.refine:
@@ -183,6 +203,9 @@ def loss(out, gt, config, torch):
         parts["cls"] = torch.zeros(())
     total = (parts["proposal"] + config.alpha * parts["trajectory"] + config.beta * parts["goal"]
              + config.gamma * parts["cls"])
+    if "demo_proposal" in out:
+        parts["demo"] = huber(out["demo_proposal"], gt, torch).mean()
+        total = total + config.demo_plan_weight * parts["demo"]
     return total, parts, winner.numpy()
 
 
@@ -220,9 +243,10 @@ def random_inputs(rng, config, b=2, l=12, horizon=5, f_agent=7, f_coarse=5, f_fi
     cells, lengths = random_plans(rng, b, l, horizon, coarse_grid)
     history = np.cumsum(rng.normal(0.8, 0.3, size=(b, config.t_obs, 2)), axis=1)
     history = history - history[:, -1:]                                    # present position at the origin
+    demo_cells, demo_lengths = random_plans(rng, b, 1, horizon, coarse_grid)   # the demonstration plan
     return Stage2Inputs(cells, lengths, rng.normal(size=(b, f_coarse, 6, 6)), -rng.uniform(0.1, 3, size=(b, 6, 6)),
                         rng.normal(size=(b, f_fine, 24, 24)), rng.normal(size=(b, f_agent)), history,
-                        coarse_grid, fine_grid)
+                        coarse_grid, fine_grid, demo_cells[:, 0], demo_lengths[:, 0])
 
 
 def random_gt(rng, b, t_f):

@@ -20,7 +20,7 @@ import numpy as np
 
 from goirl_ref import nn
 
-DTYPE = np.float64
+from goirl_ref.nn import DTYPE
 
 
 def wta_loss(trajectories, gt, config, *, modes=None, p_cls=None):

@@ -2,7 +2,7 @@
 
 Conventions (``DESIGN.md`` section 3):
 
-* float64 everywhere: ``DTYPE``.
+* float64 by default (``DTYPE``); float32 inputs stay float32 (``dtypes.as_float``).
 * ``op_forward(x, [params,] ...) -> (out, cache)``; ``cache`` is a NamedTuple.
 * Parameter-free ops: ``op_backward(dout, cache) -> dx`` (a tuple when the op has several inputs).
 * Parametrised ops: ``op_backward(dout, cache) -> (dx, grads)``; ``params`` and ``grads`` are plain
@@ -38,12 +38,15 @@ from .rnn import (
     gru_cell_forward, gru_cell_backward, gru_forward, gru_backward, bigru_forward, bigru_backward,
     init_gru_cell, init_bigru,
 )
-from .attention import additive_attention_forward, additive_attention_backward, init_attention
-from .blocks import (
+from .attention import (  # noqa: E402
+    additive_attention_forward, additive_attention_backward, init_attention, project_keys,
+)
+from .blocks import (  # noqa: E402
     mlp_forward, mlp_backward, residual_block_forward, residual_block_backward, init_mlp, init_residual_block,
 )
 from .losses import (
     huber_distance_forward, huber_distance_backward, hinge_forward, hinge_backward,
 )
-from .optim import AdamW
-from .params import DTYPE, subparams, accumulate, save_npz, load_npz, check_finite
+from .optim import AdamW  # noqa: E402
+from .params import subparams, accumulate, save_npz, load_npz, check_finite  # noqa: E402
+from .dtypes import DTYPE, as_float, cast_params, check_dtype  # noqa: E402

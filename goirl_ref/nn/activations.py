@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .params import DTYPE
+from .dtypes import DTYPE, as_float
 
 
 # ---------------------------------------------------------------- ReLU / LeakyReLU
@@ -33,7 +33,7 @@ def relu_forward(x):
     Inputs:  x (...)  float
     Returns: (y (...), ReluCache)
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     out = np.maximum(x, 0.0)                # np.maximum propagates NaN
     return out, ReluCache(x)
 
@@ -56,7 +56,7 @@ def leaky_relu_forward(x, negative_slope=0.01):
     Inputs:  x (...), negative_slope float (torch default 0.01)
     Returns: (y (...), LeakyReluCache)
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     negative_slope = float(negative_slope)
     out = np.where(x > 0, x, negative_slope * x)
     return out, LeakyReluCache(x, negative_slope)
@@ -81,7 +81,7 @@ def tanh_forward(x):
     Inputs:  x (...)
     Returns: (y (...), TanhCache)
     """
-    out = np.tanh(np.asarray(x, dtype=DTYPE))
+    out = np.tanh(as_float(x))
     return out, TanhCache(out)
 
 
@@ -108,7 +108,7 @@ def sigmoid_forward(x):
     Inputs:  x (...)
     Returns: (y (...), SigmoidCache)
     """
-    out = _sigmoid(np.asarray(x, dtype=DTYPE))
+    out = _sigmoid(as_float(x))
     return out, SigmoidCache(out)
 
 
@@ -134,7 +134,7 @@ def logsigmoid_forward(x):
     Inputs:  x (...)
     Returns: (y (...) <= 0, LogSigmoidCache)
     """
-    x = np.asarray(x, dtype=DTYPE)
+    x = as_float(x)
     out = np.minimum(x, 0.0) - np.log1p(np.exp(-np.abs(x)))
     return out, LogSigmoidCache(_sigmoid(-x))
 

@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .params import DTYPE
+from .dtypes import DTYPE, as_float
 
 ATTENTION_KEYS = ("w_query", "w_key", "bias", "v")
 
@@ -29,8 +29,8 @@ class AttentionCache(NamedTuple):
 
 
 def _check(query, keys, mask, params):
-    query = np.asarray(query, dtype=DTYPE)
-    keys = np.asarray(keys, dtype=DTYPE)
+    query = as_float(query)
+    keys = as_float(keys)
     if query.ndim != 2 or keys.ndim != 3 or keys.shape[0] != query.shape[0]:
         raise ValueError(f"additive_attention_forward: query must be (B, Hq) and keys (B, T, Hk), "
                          f"got {query.shape} and {keys.shape}")
@@ -49,10 +49,30 @@ def _check(query, keys, mask, params):
         if a < 1 or np.shape(params[k]) != shape:
             raise ValueError(f"additive_attention_forward: params['{k}'] has shape {np.shape(params[k])}, "
                              f"expected {shape} (A = len(v), Hq = {query.shape[1]}, Hk = {keys.shape[2]})")
-    return query, keys, mask, {k: np.asarray(params[k], dtype=DTYPE) for k in ATTENTION_KEYS}
+    return query, keys, mask, {k: np.asarray(params[k], dtype=query.dtype) for k in ATTENTION_KEYS}
 
 
-def additive_attention_forward(query, keys, mask, params):
+class ProjectedKeys(NamedTuple):
+    keys: np.ndarray      # (B, T, Hk) the keys with masked steps zeroed
+    key_part: np.ndarray  # (B, T, A) W_k k_t + b
+
+
+def project_keys(keys, mask, params):
+    """The query-independent half of the scores, ``W_k k_t + b`` (B, T, A), for a decoder that attends
+    to the same keys at every step (Eq. 7): compute once, pass as ``projected`` to every
+    ``additive_attention_forward`` call. Same numbers as without it (no gradient path changes)."""
+    _, keys, mask, p = _check(np.zeros((np.shape(keys)[0], np.shape(params["w_query"])[1])), keys, mask, params)
+    keys = np.where(mask[..., None], keys, 0.0)                          # B, T, Hk  padding never enters
+    key_part = _rows_matmul(keys, p["w_key"].T) + p["bias"]
+    return ProjectedKeys(keys, key_part)
+
+
+def _rows_matmul(a, w):
+    """(B, T, K) @ (K, N) as one (B T, K) x (K, N) GEMM (numpy's 3-D matmul runs B small ones)."""
+    return (a.reshape(-1, a.shape[-1]) @ w).reshape(a.shape[:-1] + (w.shape[1],))
+
+
+def additive_attention_forward(query, keys, mask, params, projected=None):
     """Sec. 3.5 ``Att(E(tau), h_i)``: ``context = sum_t alpha_t k_t``,
     ``alpha = softmax_t(v . tanh(W_q q + W_k k_t + b))`` over the valid steps.
 
@@ -69,12 +89,18 @@ def additive_attention_forward(query, keys, mask, params):
     ``alpha`` is returned for inspection; the backward takes the gradient of ``context`` only.
 
     Inputs: query (B, Hq), keys (B, T, Hk), mask (B, T) bool (True = valid; None = all valid),
-            params {"w_query": (A, Hq), "w_key": (A, Hk), "bias": (A,), "v": (A,)}.
+            params {"w_query": (A, Hq), "w_key": (A, Hk), "bias": (A,), "v": (A,)};
+            projected: ``project_keys(keys, mask, params)`` of these same keys, mask and params, or None.
     Returns: (context (B, Hk), alpha (B, T)), cache.
     """
     query, keys, mask, p = _check(query, keys, mask, params)
-    keys = np.where(mask[..., None], keys, 0.0)                          # B, T, Hk  padding never enters
-    pre = (query @ p["w_query"].T)[:, None, :] + keys @ p["w_key"].T + p["bias"]   # B, T, A
+    if projected is None:
+        projected = project_keys(keys, mask, params)
+    elif projected.key_part.shape != keys.shape[:2] + (p["v"].shape[0],) or projected.keys.shape != keys.shape:
+        raise ValueError(f"additive_attention_forward: projected keys {projected.keys.shape} / "
+                         f"{projected.key_part.shape} do not fit keys {keys.shape}")
+    keys = projected.keys
+    pre = (query @ p["w_query"].T)[:, None, :] + projected.key_part               # B, T, A
     u = np.tanh(pre)
     score = u @ p["v"]                                                   # B, T
     shift = np.max(np.where(mask, score, -np.inf), axis=1, keepdims=True)
@@ -90,7 +116,7 @@ def additive_attention_forward(query, keys, mask, params):
 def additive_attention_backward(dcontext, cache):
     """dcontext (B, Hk) -> (dquery (B, Hq), dkeys (B, T, Hk), grads {w_query, w_key, bias, v})."""
     c = cache
-    dcontext = np.asarray(dcontext, dtype=DTYPE)
+    dcontext = as_float(dcontext)
     dalpha = np.einsum("bth,bh->bt", c.keys, dcontext)                   # B, T
     dscore = c.alpha * (dalpha - np.sum(c.alpha * dalpha, axis=1, keepdims=True))
     dpre = dscore[..., None] * c.v * (1.0 - c.u * c.u)                   # B, T, A
@@ -101,7 +127,7 @@ def additive_attention_backward(dcontext, cache):
              "bias": dpre.sum(axis=(0, 1)),
              "v": np.einsum("bt,bta->a", dscore, c.u)}
     dquery = dpre_query @ c.w_query
-    dkeys = c.alpha[..., None] * dcontext[:, None, :] + dpre @ c.w_key
+    dkeys = c.alpha[..., None] * dcontext[:, None, :] + _rows_matmul(dpre, c.w_key)
     return dquery, dkeys, grads
 
 

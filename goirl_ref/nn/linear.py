@@ -8,7 +8,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .params import DTYPE, check_keys
+from .dtypes import DTYPE, as_float
+from .params import check_keys
 
 
 class LinearCache(NamedTuple):
@@ -26,17 +27,17 @@ def linear_forward(x, params):
     Returns: (y (..., F_out), LinearCache)
     """
     check_keys("linear_forward", params, ["weight"], ["bias"])
-    x = np.asarray(x, dtype=DTYPE)
-    weight = np.asarray(params["weight"], dtype=DTYPE)
+    x = as_float(x)
+    weight = np.asarray(params["weight"], dtype=x.dtype)
     if weight.ndim != 2:
         raise ValueError(f"linear_forward: weight must be (F_out, F_in), got shape {weight.shape}")
     f_out, f_in = weight.shape
     if x.ndim < 1 or x.shape[-1] != f_in:
         raise ValueError(f"linear_forward: x of shape {x.shape} must end in F_in = {f_in} (weight {weight.shape})")
-    out = x @ weight.T                                        # ..., F_out
+    out = (x.reshape(-1, f_in) @ weight.T).reshape(x.shape[:-1] + (f_out,))   # ..., F_out: one 2-D GEMM
     has_bias = "bias" in params
     if has_bias:
-        bias = np.asarray(params["bias"], dtype=DTYPE)
+        bias = np.asarray(params["bias"], dtype=x.dtype)
         if bias.shape != (f_out,):
             raise ValueError(f"linear_forward: bias must have shape ({f_out},), got {bias.shape}")
         out = out + bias
@@ -46,9 +47,9 @@ def linear_forward(x, params):
 def linear_backward(dout, cache):
     """Returns ``(dx (..., F_in), {"weight": (F_out, F_in), ["bias": (F_out,)]})``; dout (..., F_out)."""
     x, weight = cache.x, cache.weight
-    dout = np.asarray(dout, dtype=DTYPE)
-    dx = dout @ weight                                        # ..., F_in
+    dout = as_float(dout)
     dout_rows = dout.reshape(-1, weight.shape[0])             # rows, F_out
+    dx = (dout_rows @ weight).reshape(dout.shape[:-1] + (weight.shape[1],))   # ..., F_in
     grads = {"weight": dout_rows.T @ x.reshape(-1, weight.shape[1])}
     if cache.has_bias:
         grads["bias"] = dout_rows.sum(axis=0)

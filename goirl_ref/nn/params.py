@@ -16,7 +16,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-DTYPE = np.float64  # the project's one float type, exported as goirl_ref.nn.DTYPE (DESIGN Sec. 3)
+from .dtypes import DTYPE, as_float  # DTYPE: the project's one float type, exported as goirl_ref.nn.DTYPE
 
 
 def check_keys(op, params, required, optional=()):
@@ -56,9 +56,9 @@ def accumulate(total, grads, prefix):
     """
     for k, g in grads.items():
         key = f"{prefix}.{k}" if prefix else k
-        g = np.asarray(g, dtype=DTYPE)
+        g = as_float(g)
         if key not in total:
-            total[key] = np.zeros(g.shape, dtype=DTYPE)
+            total[key] = np.zeros(g.shape, dtype=g.dtype)
         elif np.shape(total[key]) != g.shape:
             raise ValueError(f"accumulate: gradient {key!r} has shape {g.shape}, "
                              f"the accumulated one {np.shape(total[key])}")
