@@ -143,8 +143,8 @@ class Stage1Memo:
     def rows(self, idx) -> dict:
         idx = np.atleast_1d(np.arange(len(self.scenes))[idx])
         self._encode([int(i) for i in dict.fromkeys(idx.tolist()) if int(i) not in self.done])
-        first = self.done[int(idx[0])]            # arrays are stacked; ragged entries (agent_context) listed
-        return {k: (np.stack if isinstance(first[k], np.ndarray) else list)([self.done[int(i)][k] for i in idx])
+        first = self.done[int(idx[0])]            # arrays are stacked; ragged records (agent_context) listed
+        return {k: (list if isinstance(first[k], tuple) else np.stack)([self.done[int(i)][k] for i in idx])
                 for k in first}
 
     def all(self, progress=False) -> dict:

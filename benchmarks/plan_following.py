@@ -1,0 +1,107 @@
+"""Choosing the miniature's stage-2 levers on the validation split (issue: GoIRL follows its plans).
+
+Trains stage 2 once per variant of ``model.ABLATIONS`` on one frozen stage 1 (same data, same
+initialisation seed, same steps) and reports, on validation scenes only, minFDE6 / MR6 /
+brier-minFDE6, the spread of the six modes (``metrics.mode_spread``) and the plan-faithfulness
+diagnostic (``model.demonstration_fde``: the decoded demonstration plan's FDE), next to constant
+velocity (K = 6) and nearest neighbour on the same scenes. The test split is never read.
+
+    python benchmarks/plan_following.py --data data/synthetic --stage1 runs/dataset --out runs/levers
+
+``--stage1`` is a run folder holding ``stage1/best.npz`` (e.g. from ``python -m goirl_ref train --stage 1``).
+Resumable (each variant's stage-2 folder resumes or is reused). Writes ``<out>/plan_following.json`` and
+``.md``; the README's "Choices" quote the table this wrote into ``benchmarks/results/``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from goirl_ref import experiments as ex, model  # noqa: E402
+from goirl_ref.baselines import NearestNeighbour, constant_velocity_multimodal  # noqa: E402
+from goirl_ref.metrics import forecasting_metrics, mode_spread, summarize  # noqa: E402
+
+VARIANTS = ("full", "paper", "no_plan_anchor", "no_demo_plan", "no_proposal_wta", "random_init_refine",
+            "frozen_agent_fusion")
+
+
+def _row(pred, prob, gt):
+    s = summarize(forecasting_metrics(pred, prob, gt, k=6))
+    return {"min_fde6": s["min_fde"], "mr6": s["miss"], "brier_min_fde6": s["brier_min_fde"],
+            "min_ade6": s["min_ade"], "spread6": float(mode_spread(pred, prob).mean())}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--stage1", required=True, help="run folder with stage1/best.npz")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(model.ABLATIONS))
+    ap.add_argument("--steps", type=int, default=ex.RunSettings().stage2_steps)
+    ap.add_argument("--n-train", type=int, default=None)
+    ap.add_argument("--n-val", type=int, default=150, help="validation scenes scored (64 pick each model's best step)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    config = model.GoIRLConfig.named("small")
+    settings = replace(ex.RunSettings(), stage2_steps=args.steps, seed=args.seed, ablations=tuple(args.variants))
+    t0, load0 = time.time(), os.getloadavg()
+    train, _, _ = ex.prepare(ex.load_split_scenarios(args.data, "train", limit=args.n_train), config)
+    val, _, _ = ex.prepare(ex.load_split_scenarios(args.data, "val"), config)
+    val = val[:args.n_val]
+    params1 = ex.load_best(Path(args.stage1) / "stage1")
+    gt, _ = model.focal_future(val, config.stage2.t_f)
+    hist = model.focal_history(val)
+    valid = np.stack([s.agent_history_valid[0] for s in val])
+    rows = {}
+    with threadpool_limits(1):
+        memo = ex.Stage1Memo(params1, train, config, settings.batch_size)
+        val_memo = ex.Stage1Memo(params1, val, config).fill()
+        pick = ex.Stage1Memo.of_outputs({k: v[:settings.n_val] for k, v in val_memo.all().items()})
+        for variant in args.variants:
+            t1 = time.time()
+            cfg = config.with_ablation(variant)
+            params2 = ex.train_stage2(params1, train, val, config, out, settings, variant, memo, pick)
+            pred, prob = ex.goirl_predict_all(params2, val_memo, val, cfg, seed=args.seed)
+            rows[f"GoIRL ({variant})"] = {**_row(pred, prob, gt),
+                                          **model.demonstration_fde(params2, val_memo.all(), gt, ex._grids(val), cfg),
+                                          "best_step": json.loads((out / f"stage2_{variant}" / "best.json").read_text())["step"],
+                                          "seconds": round(time.time() - t1, 1)}
+            print(variant, rows[f"GoIRL ({variant})"], flush=True)
+    train_fut, _ = model.focal_future(train, config.stage2.t_f)
+    knn = NearestNeighbour().fit(model.focal_history(train), train_fut,
+                                 valid=np.stack([s.agent_history_valid[0] for s in train]))
+    rows["nearest neighbour"] = _row(*knn.predict(hist, config.stage2.t_f, k=6, valid=valid), gt)
+    rows["constant velocity (K=6)"] = _row(*constant_velocity_multimodal(hist, config.stage2.t_f, valid=valid), gt)
+    meta = {"command": "python " + " ".join(sys.argv), "n_val": len(val), "n_train": len(train), "steps": args.steps,
+            "wall_s": round(time.time() - t0, 1), "load_start": load0, "load_end": os.getloadavg(),
+            "cpu": next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
+                        platform.processor()), "cores": os.cpu_count()}
+    lines = ["| method (validation split) | minFDE6 | MR6 | brier-minFDE6 | minADE6 | spread6 | demo FDE | best step |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, r in rows.items():
+        demo = f"{r['demo_fde']:.3f}" if "demo_fde" in r else "-"
+        lines.append(f"| {name} | {r['min_fde6']:.3f} | {r['mr6']:.3f} | {r['brier_min_fde6']:.3f} | {r['min_ade6']:.3f} "
+                     f"| {r['spread6']:.3f} | {demo} | {r.get('best_step', '-')} |")
+    text = "\n".join(lines) + (f"\n\n{len(val)} validation scenes, {len(train)} training scenes, {args.steps} stage-2 "
+                               f"steps per variant, one seed ({args.seed}); {meta['cpu']}, {meta['cores']} cores, "
+                               f"load {load0[0]:.1f} -> {meta['load_end'][0]:.1f}, {meta['wall_s'] / 60:.1f} min.\n")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "plan_following.json").write_text(json.dumps({"rows": rows, "meta": meta}, indent=1))
+    (out / "plan_following.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
