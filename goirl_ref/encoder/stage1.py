@@ -65,6 +65,10 @@ class Stage1Config:
     horizon: int = 25                  # plan horizon H (Sec. 4.1: 25)
     n_iters: int = 25                  # value-iteration sweeps N (== horizon when time_dependent)
     time_dependent: bool = True        # exact finite-horizon policy -> exact NLL gradient
+    # drivability levers (issue 11), off = the paper's configuration:
+    occupancy_channel: bool = False    # C_fine gets one more channel, 1 where a DA node feeds the cell (adaptor.py)
+    barricade_augment: float = 0.0     # P(random barricade off the demonstrated path) per stage-1 training scene
+                                       #   (applied to the scenarios: scene.barricade_data.augment_barricades)
 
     def __post_init__(self):
         for name in ("feature", "da_feature", "agent_in", "agent_blocks", "reward_channels", "fine_size",
@@ -82,6 +86,8 @@ class Stage1Config:
             raise ValueError(f"Stage1Config.reward_groups {self.reward_groups} must divide reward_channels "
                              f"{self.reward_channels}")
         n_downsamples(self.fine_size, self.coarse_size)       # raises if 3x3 / stride 2 cannot get there
+        if not 0.0 <= self.barricade_augment <= 1.0:
+            raise ValueError(f"Stage1Config.barricade_augment must lie in [0, 1], got {self.barricade_augment}")
         if self.time_dependent and self.n_iters != self.horizon:
             raise ValueError(f"Stage1Config: time_dependent needs n_iters == horizon, got {self.n_iters} "
                              f"and {self.horizon}")
@@ -110,7 +116,7 @@ def init_stage1(rng, config: Stage1Config = SMALL) -> dict:
     accumulate(params, init_da_encoder(rng, F_d, config.da_blocks, config.da_edge_norm), "drivable")
     accumulate(params, init_fusion(rng, F, F_d, F, len(config.lane_dilations), config.att_layers,
                                    config.l2l_layers, config.d2d_blocks, config.da_edge_norm), "fusion")
-    accumulate(params, init_reward_head(rng, F_d, config.reward_channels,
+    accumulate(params, init_reward_head(rng, F_d + int(config.occupancy_channel), config.reward_channels,
                                         n_downsamples(config.fine_size, config.coarse_size),
                                         config.reward_groups), "reward")
     return params
@@ -253,8 +259,9 @@ def stage1_forward(params, batch: Stage1Batch, config: Stage1Config = SMALL):
     graph = build_fusion_graph(batch.agent_positions, batch.agent_batch, batch.lane_nodes, batch.lane_batch,
                                batch.da_nodes, batch.da_batch, relations, da_src, da_dst, config.radii)
     (A, L, D), fusion = fusion_forward(A, L, D, graph, subparams(params, "fusion"))
-    C_fine, adaptor = adaptor_forward(D, batch.adaptor_index)
-    (C_coarse, reward, goal), head = reward_head_forward(C_fine, subparams(params, "reward"), config.reward_groups)
+    C_in, adaptor = adaptor_forward(D, batch.adaptor_index, config.occupancy_channel)
+    (C_coarse, reward, goal), head = reward_head_forward(C_in, subparams(params, "reward"), config.reward_groups)
+    C_fine = C_in[:, :D.shape[1]]                 # stage 2 reads the DA features, not the occupancy channel
     check_finite("stage 1 reward", reward)
     check_finite("stage 1 goal_reward", goal)
     outputs = dict(C_A=A, C_L=L, C_D=D, target_feature=A[batch.target_rows], C_fine=C_fine, C_coarse=C_coarse,
@@ -276,8 +283,9 @@ def stage1_backward(d_outputs, cache: Stage1Cache) -> dict:
     grads = {}
     dC_fine, g = reward_head_backward(get("C_coarse"), get("reward"), get("goal_reward"), cache.reward)
     accumulate(grads, g, "reward")
-    if get("C_fine") is not None:
-        dC_fine = dC_fine + get("C_fine")
+    if get("C_fine") is not None:                             # (no C_fine output for the occupancy channel)
+        extra = dC_fine.shape[1] - np.shape(get("C_fine"))[1]
+        dC_fine = dC_fine + np.pad(get("C_fine"), ((0, 0), (0, extra), (0, 0), (0, 0)))
     dD = adaptor_backward(dC_fine, cache.adaptor)
     if get("C_D") is not None:
         dD = dD + get("C_D")
