@@ -5,8 +5,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from goirl_ref.scene.barricade import block
 from goirl_ref.scene.scenario import (
-    LaneSegment, MapData, Scenario, block, load_scenario_npz, save_scenario_npz, slice_time,
+    LaneSegment, MapData, Scenario, load_scenario_npz, save_scenario_npz, slice_time,
     validate_scenario,
 )
 

@@ -12,7 +12,7 @@ from matplotlib.colors import to_rgba  # noqa: E402
 from goirl_ref import viz  # noqa: E402
 from goirl_ref.irl.grid import Grid  # noqa: E402
 from goirl_ref.scene.preprocess import preprocess  # noqa: E402
-from goirl_ref.scene.scenario import block  # noqa: E402
+from goirl_ref.scene.barricade import block  # noqa: E402
 from test_scene_preprocess import _box, road_scene  # noqa: E402
 
 

@@ -4,9 +4,9 @@ Both the Argoverse 2 reader (``scene/av2.py``) and the synthetic generator (``sc
 produce it; preprocessing (``scene/preprocess.py``) consumes it. Coordinates are metres in the
 scenario's own (city / world) frame; preprocessing moves them to the agent-centric frame.
 
-Helpers: ``validate_scenario`` (shapes, dtypes, NaN, indices), ``block`` (the paper's barricade,
-Fig. 1 / 5), ``slice_time`` (history / future lengths around the present step) and
-``save_scenario_npz`` / ``load_scenario_npz`` (one pickle-free ``.npz`` file, exact round trip).
+Helpers: ``validate_scenario`` (shapes, dtypes, NaN, indices), ``slice_time`` (history / future lengths
+around the present step) and ``save_scenario_npz`` / ``load_scenario_npz`` (one pickle-free ``.npz`` file,
+exact round trip). The paper's barricade (``block``, Fig. 1 / 5) lives in ``scene/barricade.py``.
 """
 from __future__ import annotations
 
@@ -213,30 +213,8 @@ def validate_scenario(s: Scenario) -> Scenario:
 
 
 # ---------------------------------------------------------------------------------------------------
-# Editing: barricades and time windows
+# Editing: time windows
 # ---------------------------------------------------------------------------------------------------
-
-def block(scenario: Scenario, polygon) -> Scenario:
-    """The paper's barricade (Fig. 1 / Fig. 5): a new Scenario with ``polygon`` marked undrivable.
-
-    Inputs: ``polygon`` (P, 2) array-like of (x, y) metres in the scenario frame, P >= 3, finite, with
-    non-zero area. Returns a new Scenario whose ``blocked_regions`` is the old list plus a float64 copy
-    of the polygon; all other fields are shared with ``scenario`` (nothing is mutated).
-    Preprocessing drops the drivable-area nodes inside blocked regions.
-    """
-    try:
-        polygon = np.array(polygon, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"block: polygon must be a (P, 2) array of numbers ({err})") from None
-    if polygon.ndim != 2 or polygon.shape[1] != 2:
-        raise ValueError(f"block: polygon must have shape (P, 2), got {polygon.shape}")
-    check_polygon("block", "polygon", polygon)
-    x, y = polygon[:, 0], polygon[:, 1]
-    area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))   # shoelace formula
-    if area <= 0.0:
-        raise ValueError("block: polygon has zero area (its points are collinear)")
-    return replace(scenario, blocked_regions=list(scenario.blocked_regions) + [polygon])
-
 
 def slice_time(scenario: Scenario, n_observed: Optional[int] = None, n_future: Optional[int] = None, *,
                drop_empty: bool = False) -> Scenario:

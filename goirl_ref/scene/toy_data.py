@@ -13,7 +13,8 @@ lists the files.
 The barricade (the paper's Fig. 1 / 5) closes the exit arm of a junction that the focal could take
 but does not: the focal's decision lane is found by following successors from the lane nearest to its
 present position; among the arms it could turn into, the one farthest from its ground-truth future
-gets a 3 m deep polygon across all its same-direction lanes, 0.5 m after the junction box.
+gets a 3 m deep polygon across all its same-direction lanes, 0.5 m after the junction box
+(``barricade.barricade_polygon``).
 """
 from __future__ import annotations
 
@@ -25,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from goirl_ref.scene.scenario import Scenario, block, save_scenario_npz
+from goirl_ref.scene.barricade import barricade_polygon, block
+from goirl_ref.scene.scenario import Scenario, save_scenario_npz
 from goirl_ref.scene.synthetic import LAYOUTS, make_scenarios
 from goirl_ref.scene.traffic import TrafficConfig
 
@@ -47,45 +49,6 @@ def save_npz_reproducible(scenario: Scenario, path) -> Path:
             dst.writestr(info, src.read(member.filename))
     tmp.unlink()
     return path
-
-
-def _nearest_lane(scenario: Scenario, xy) -> int:
-    lanes = list(scenario.map.lanes.values())
-    return lanes[int(np.argmin([np.hypot(*(l.centerline - xy).T).min() for l in lanes]))].id
-
-
-def _carriageway(scenario: Scenario, lane_id: int) -> list:
-    """The lane and all its same-direction neighbours, left to right."""
-    lanes, ids = scenario.map.lanes, [lane_id]
-    while lanes[ids[0]].left_neighbor in lanes and lanes[ids[0]].left_neighbor not in ids:
-        ids.insert(0, lanes[ids[0]].left_neighbor)
-    while lanes[ids[-1]].right_neighbor in lanes and lanes[ids[-1]].right_neighbor not in ids:
-        ids.append(lanes[ids[-1]].right_neighbor)
-    return ids
-
-
-def barricade_polygon(scenario: Scenario) -> np.ndarray:
-    """A (4, 2) polygon across the exit arm the focal could take at its next junction but does not."""
-    lanes, f, p = scenario.map.lanes, scenario.focal_index, scenario.n_observed - 1
-    lane = _nearest_lane(scenario, scenario.positions[f, p])
-    for _ in range(4):                                   # follow the route to the next choice
-        if len(lanes[lane].successors) >= 2:
-            break
-        if not lanes[lane].successors:
-            raise ValueError(f"barricade_polygon: scene {scenario.scenario_id}: no junction ahead of the focal")
-        lane = lanes[lane].successors[0]
-    exits = [lanes[c].successors[0] for c in lanes[lane].successors if lanes[c].successors]
-    if len(exits) < 2:
-        raise ValueError(f"barricade_polygon: scene {scenario.scenario_id}: the focal has no alternative exit")
-    future = scenario.positions[f, scenario.n_observed:]
-    far = max(exits, key=lambda e: np.hypot(*(lanes[e].centerline[:, None] - future[None]).T).min())
-    centre = lanes[far].centerline
-    origin, tangent = centre[0], (centre[1] - centre[0]) / np.hypot(*(centre[1] - centre[0]))
-    normal = np.array([-tangent[1], tangent[0]])
-    way = _carriageway(scenario, far)
-    side = np.concatenate([np.stack([lanes[i].left_boundary[0], lanes[i].right_boundary[0]]) for i in way]) - origin
-    lo, hi = (side @ normal).min() - 0.3, (side @ normal).max() + 0.3
-    return np.array([origin + a * tangent + b * normal for a, b in ((0.5, lo), (3.5, lo), (3.5, hi), (0.5, hi))])
 
 
 def toy_scenes() -> list:
