@@ -39,8 +39,8 @@ import numpy as np
 
 from goirl_ref import viz
 from goirl_ref.scene import synthetic
+from goirl_ref.scene.barricade import block
 from goirl_ref.scene.preprocess import PreprocessConfig, benchmark_preprocess, preprocess
-from goirl_ref.scene.scenario import block
 
 FAST = os.environ.get("GOIRL_FAST") == "1"
 plt.rcParams["figure.dpi"] = 72          # keeps the committed notebook small

@@ -50,9 +50,8 @@ from goirl_ref.encoder.stage1 import collate, count_parameters, init_stage1, sta
 from goirl_ref.irl import expected_svf, sample_plans, soft_value_iteration
 from goirl_ref.model import GoIRLConfig
 from goirl_ref.scene import synthetic
-from goirl_ref.scene.barricade import arm_barricade
+from goirl_ref.scene.barricade import arm_barricade, block
 from goirl_ref.scene.preprocess import preprocess
-from goirl_ref.scene.scenario import block
 warnings.filterwarnings("ignore", message="IProgress not found")   # tqdm.auto in a kernel without widgets
 from goirl_ref.train import epoch_order  # noqa: E402
 
