@@ -25,9 +25,11 @@ from goirl_ref import model, nn
 from goirl_ref.baselines import NearestNeighbour, constant_velocity, constant_velocity_multimodal
 from goirl_ref.encoder.stage1 import collate, stage1_loss, stage1_validation
 from goirl_ref.metrics import forecasting_metrics, metric_table, summarize
-from goirl_ref.scene.barricade import arm_barricade, mass_entering
+from goirl_ref.reward_probe import ordering_table, reward_ordering
+from goirl_ref.scene.barricade import barricade_case, barricade_measures, block
+from goirl_ref.scene.barricade_data import junction_barricade_set
 from goirl_ref.scene.preprocess import preprocess
-from goirl_ref.scene.scenario import block, load_scenario_npz
+from goirl_ref.scene.scenario import load_scenario_npz
 from goirl_ref.train import epoch_order, train_loop
 
 try:
@@ -306,61 +308,117 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     return rows, preds
 
 
-def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings: RunSettings, limit=60):
-    """Paper Fig. 1/5, App. C.1: block the junction arm each test ground truth enters, at test time.
-
-    For GoIRL and BC: the probability mass of predicted trajectories entering the blocked region,
-    before (original scene) and after blocking. Returns (summary dict, examples for figures)."""
-    run_dir = Path(run_dir)
-    chosen = []
+def _barricade_cases(config, test_scenarios, test_scenes, limit, seed, top_up):
+    """(scenario, scene, BarricadeCase) triples: the qualifying test scenes, topped up from
+    ``junction_barricade_set(seed)`` to ``limit`` when ``top_up``; and the counts."""
+    chosen, counts = [], {"tried": 0, "reasons": {}}
     for scenario, scene in zip(test_scenarios, test_scenes):
-        polygon = arm_barricade(scenario)
-        if polygon is not None:
-            chosen.append((scenario, scene, polygon))
         if len(chosen) >= limit:
             break
+        case, why = barricade_case(scenario)
+        counts["tried"] += 1
+        counts["reasons"][why] = counts["reasons"].get(why, 0) + 1
+        if case is not None:
+            chosen.append((scenario, scene, case))
+    counts["own"] = len(chosen)
+    if top_up and len(chosen) < limit:
+        extra, cases, generated = junction_barricade_set(limit - len(chosen), seed=seed)
+        scenes, kept, _ = prepare(extra, config)
+        by_id = {id(s): c for s, c in zip(extra, cases)}
+        chosen += [(s, scene, by_id[id(s)]) for s, scene in zip(kept, scenes)]
+        counts["generated"] = generated
+    return chosen, counts
+
+
+def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings: RunSettings, limit=60,
+                         top_up=True):
+    """Paper Fig. 1/5, App. C.1: block the exit arm each qualifying test ground truth takes, at test time.
+
+    Scenes: the test scenes that qualify (``scene.barricade.barricade_case``: the block starts where the
+    truth's lane route has left the others and spans its exit arm; another route stays free), topped
+    up to ``limit`` with generated junction scenes (``junction_barricade_set(settings.seed)``) unless
+    ``top_up`` is False. For GoIRL, BC and CV-6 (``constant_velocity_multimodal``, which cannot react),
+    before and after blocking (``barricade_measures``, agent frame): the mass of predicted
+    trajectories entering the block, the mass on the remaining routes and, for GoIRL, the share of
+    sampled plans (L = ``n_plans_eval``) with a cell centre inside the block.
+    Returns (summary dict, examples for figures)."""
+    run_dir = Path(run_dir)
+    chosen, counts = _barricade_cases(config, test_scenarios, test_scenes, limit, settings.seed, top_up)
     if not chosen:
-        return {"n_scenes": 0}, []
+        return {"n_scenes": 0, "counts": counts}, []
     before = [c[1] for c in chosen]
-    blocked_scenarios = [block(c[0], c[2]) for c in chosen]
-    after = [preprocess(s, config.preprocess) for s in blocked_scenarios]
-    regions = [scene.to_agent_frame(c[2]) for scene, c in zip(before, chosen)]
+    after = [preprocess(block(s, c.polygon), config.preprocess) for s, _, c in chosen]
+    regions = [scene.to_agent_frame(c.polygon) for scene, (_, _, c) in zip(before, chosen)]
+    routes = [([scene.to_agent_frame(r.points) for r, b in zip(c.routes, c.blocked) if not b],
+               [scene.to_agent_frame(r.points) for r, b in zip(c.routes, c.blocked) if b], c.divergence_s)
+              for scene, (_, _, c) in zip(before, chosen)]
     removed = [len(b.da_nodes) - len(a.da_nodes) for b, a in zip(before, after)]
-    params1 = load_best(run_dir / "stage1")
-    out = {"n_scenes": len(chosen), "da_nodes_removed_mean": float(np.mean(removed))}
+    out = {"n_scenes": len(chosen), "counts": counts, "da_nodes_removed_mean": float(np.mean(removed)),
+           "decision_time_mean": float(np.mean([c.decision_time for _, _, c in chosen]))}
     examples = {"regions": regions, "before": before, "after": after}
+    t_f, L = config.stage2.t_f, config.stage2.n_plans_eval
     methods = {}
     if (run_dir / "stage2_full" / "best.npz").exists():
-        params2 = load_best(run_dir / "stage2_full")
+        params1, params2 = load_best(run_dir / "stage1"), load_best(run_dir / "stage2_full")
 
         def goirl(scenes):
-            return goirl_predict_all(params2, stage1_cache(params1, scenes, config), scenes, config, seed=settings.seed)
+            cache = stage1_cache(params1, scenes, config)
+            pred, prob = goirl_predict_all(params2, cache, scenes, config, seed=settings.seed)
+            _, plans, lengths = model.sample_from_policy(cache, config, np.random.default_rng([settings.seed, 9]), L)
+            return pred, prob, plans, lengths
         methods["GoIRL"] = goirl
+        out["reward_ordering"] = reward_ordering(params1, before, config, after, regions)
     if (run_dir / "bc" / "best.npz").exists():
         params_bc = load_best(run_dir / "bc")
-        methods["BC (same encoder)"] = lambda scenes: bc_predict_all(params_bc, scenes, config)
+        methods["BC (same encoder)"] = lambda scenes: bc_predict_all(params_bc, scenes, config) + (None, None)
+
+    def cv6(scenes):
+        valid = np.stack([s.agent_history_valid[0] for s in scenes])
+        return constant_velocity_multimodal(model.focal_history(scenes), t_f, valid=valid) + (None, None)
+    methods["CV-6"] = cv6
+    coarse = before[0].coarse_grid
     for name, fn in methods.items():
-        pb, qb = fn(before)
-        pa, qa = fn(after)
-        m_before = np.array([mass_entering(p, q, r) for p, q, r in zip(pb, qb, regions)])
-        m_after = np.array([mass_entering(p, q, r) for p, q, r in zip(pa, qa, regions)])
-        out[name] = {"mass_before": float(m_before.mean()), "mass_after": float(m_after.mean()),
-                     # no mass entered before: nothing to drop (not a 100 % drop)
-                     "relative_drop": float(1 - m_after.mean() / m_before.mean()) if m_before.mean() > 0 else 0.0}
-        examples[name] = (pb, qb, pa, qa)
+        row = {}
+        for tag, scenes in (("before", before), ("after", after)):
+            pred, prob, plans, lengths = fn(scenes)
+            m = [barricade_measures(pred[i], prob[i], regions[i], *routes[i],
+                                    plans=None if plans is None else plans[i],
+                                    plan_lengths=None if plans is None else lengths[i], coarse_grid=coarse)
+                 for i in range(len(scenes))]
+            for key in m[0]:
+                row[f"{key}_{tag}"] = float(np.mean([x[key] for x in m]))
+            examples.setdefault(name, ())
+            examples[name] = examples[name] + (pred, prob)
+        row["mass_before"], row["mass_after"] = row["mass_entering_before"], row["mass_entering_after"]
+        # no mass entered before: nothing to drop (not a 100 % drop)
+        row["relative_drop"] = float(1 - row["mass_after"] / row["mass_before"]) if row["mass_before"] > 0 else 0.0
+        out[name] = row
     return out, examples
 
 
 # ---------------------------------------------------------------------------------------- reports
 
 def barricade_table(summary: dict) -> str:
-    lines = ["| method | mass entering the blocked arm, before | after | relative drop |", "|---|---|---|---|"]
-    for name in ("GoIRL", "BC (same encoder)"):
+    lines = ["| method | mass entering the block, before | after | relative drop | mass on the remaining routes, "
+             "before | after | plans entering, before | after |", "|---|---|---|---|---|---|---|---|"]
+    for name in ("GoIRL", "BC (same encoder)", "CV-6"):
         if name in summary:
             r = summary[name]
-            lines.append(f"| {name} | {r['mass_before']:.3f} | {r['mass_after']:.3f} | {r['relative_drop']:.1%} |")
-    return "\n".join(lines) + f"\n\n{summary.get('n_scenes', 0)} test scenes whose ground truth enters a junction arm; " \
-        f"the barricade removes {summary.get('da_nodes_removed_mean', 0):.0f} drivable-area nodes on average.\n"
+            plans = (f"{r['plan_share_before']:.3f} | {r['plan_share_after']:.3f}" if "plan_share_before" in r
+                     else "- | -")
+            lines.append(f"| {name} | {r['mass_before']:.3f} | {r['mass_after']:.3f} | {r['relative_drop']:.1%} | "
+                         f"{r['mass_remaining_before']:.3f} | {r['mass_remaining_after']:.3f} | {plans} |")
+    counts = summary.get("counts", {})
+    generated = counts.get("generated", {})
+    source = (f"{counts.get('own', 0)} of {counts.get('tried', 0)} test scenes qualify"
+              + (f"; {summary.get('n_scenes', 0) - counts.get('own', 0)} more from {generated.get('generated', 0)} "
+                 f"generated junction scenes" if generated else ""))
+    probe = ("\n\nMean stage-1 reward by coarse cell (reward_probe.reward_ordering):\n\n"
+             + ordering_table(summary["reward_ordering"])) if "reward_ordering" in summary else ""
+    return "\n".join(lines) + probe + f"\n\n{summary.get('n_scenes', 0)} scenes ({source}): the block closes the exit arm " \
+        f"of the ground truth's lane route after the routes split, and another route stays free; it removes " \
+        f"{summary.get('da_nodes_removed_mean', 0):.0f} drivable-area nodes on average. Plans: share with a cell " \
+        f"centre inside the block. Remaining routes: endpoint within 2 m of a free route, past the split.\n"
 
 
 def _prediction_panel(ax, scene, pred, prob, gt, title, region=None):
