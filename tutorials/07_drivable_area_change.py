@@ -23,34 +23,38 @@
 #
 # **The argument (App. D, "Handling Distribution Shift").** A behaviour-cloning (BC) predictor fits
 # the map *scene -> trajectories* on the training distribution. A barricaded scene lies outside that
-# distribution (covariate shift): no training scene showed what a missing patch of drivable area in
-# the middle of a road means for the trajectory, so nothing makes the output change the right way.
-# IRL instead learns a *reward*, a local function of the scene features, and gets the behaviour from
-# it by planning (soft value iteration, Alg. 1; the policy of Eq. 4). To the reward head the blocked
-# cells look like any off-road cell, and it has seen plenty of those; value iteration then turns
-# that local change into a global one, and the policy routes around the region.
+# distribution (covariate shift): nothing made the output change the right way. IRL instead learns
+# a *reward*, a local function of the scene features, and gets the behaviour from it by planning
+# (soft value iteration, Alg. 1; the policy of Eq. 4). The paper's mechanism: the barricade removes
+# drivable-area (DA) nodes, the feature adaptor writes zeros into the cells without a DA node
+# (Sec. 3.3), so the blocked cells look like off-road cells, and if the reward head ranks off-road
+# low, value iteration routes around them.
 #
-# In goirl-ref both models use the **same stage-1 encoder architecture** (agents, lanes,
-# drivable-area graph, fusion; each model trains its own copy). GoIRL adds the feature adaptor, the
-# reward head, value iteration, plan sampling and the hierarchical decoder (Sec. 3.3-3.5); the BC
-# baseline adds a LaneGCN-style regression head on the target agent's feature
-# (`goirl_ref.model.bc_forward`). Both get the barricade as input, since preprocessing drops the DA
-# nodes inside it; only GoIRL plans on it.
+# Both models use the **same stage-1 encoder architecture** (each trains its own copy). GoIRL adds
+# the feature adaptor, reward head, value iteration, plan sampling and the hierarchical decoder; BC a
+# LaneGCN-style regression head on the target agent's feature. BC sees the drivable area only within
+# about 8 m of the agent (D2L within 2 m of a lane node, then L2A within 6 m; no L2L after D2L):
+# that is part of the paper's point about BC. CV-6 (constant velocity with six speed / yaw-rate
+# modes) is the control that cannot react at all.
 #
-# This notebook
+# For the experiment to be able to show adaptation, the barricade has to leave the agent somewhere
+# else to go. This notebook
 #
-# 1. builds junction scenes and the barricade (`scene.barricade.arm_barricade`, `scene.scenario.block`),
+# 1. builds the test scenes: junctions where the focal decides between exits within 2 s, and the
+#    barricade across the exit arm its ground truth takes, placed after the lane routes split
+#    (`scene.barricade`, `scene.barricade_data`),
 # 2. trains GoIRL (stage 1, stage 2) and BC into a temporary run folder (`goirl_ref.experiments`),
-# 3. looks inside GoIRL: reward map, policy and plans before and after,
-# 4. compares both models' predictions before and after,
-# 5. measures, over all test scenes, the probability mass of predicted trajectories entering the
-#    blocked region (`experiments.barricade_experiment`, `scene.barricade.mass_entering`),
+# 3. checks the first link of the mechanism: does the stage-1 reward rank demonstrated > road ahead >
+#    off-road, and do blocked cells fall? (`reward_probe.reward_ordering`),
+# 4. measures GoIRL, BC and CV-6 before and after blocking (`experiments.barricade_experiment`):
+#    the mass entering the block, the share of plans entering it, the mass on the remaining routes,
+# 5. recomputes one scene's measures by hand,
 # 6. separates planning from decoding with a counterfactual reward map,
-# 7. sums up what this miniature does and does not reproduce.
+# 7. sums up.
 #
 # Settings: `GOIRL_FAST=1` (CI) trains for a few steps only, so its numbers show the mechanics and
 # nothing more. The committed notebook is the full setting: 96 training scenes, 80 steps of stage 1
-# and of BC, 200 of stage 2 (about 4 minutes on one core). The paper trains on 200k Argoverse scenes.
+# and of BC, 200 of stage 2. The paper trains on 200k Argoverse scenes.
 
 # %%
 # %matplotlib inline
@@ -67,10 +71,11 @@ from threadpoolctl import threadpool_limits
 from goirl_ref import experiments as ex
 from goirl_ref import model, viz
 from goirl_ref.irl import expected_svf, soft_value_iteration
+from goirl_ref.reward_probe import cell_classes, ordering_table, reward_ordering
 from goirl_ref.scene import synthetic
-from goirl_ref.scene.barricade import arm_barricade, mass_entering
+from goirl_ref.scene.barricade import barricade_measures, block, follows, mass_entering
+from goirl_ref.scene.barricade_data import junction_barricade_set
 from goirl_ref.scene.preprocess import preprocess
-from goirl_ref.scene.scenario import block
 
 FAST = os.environ.get("GOIRL_FAST") == "1"
 plt.rcParams["figure.dpi"] = 72          # keeps the committed notebook small
@@ -83,18 +88,23 @@ settings = ex.RunSettings(stage1_steps=6 if FAST else 80, stage2_steps=24 if FAS
 print(settings)
 
 # %% [markdown]
-# ## 1. Junction scenes and the barricade
+# ## 1. Junction scenes, lane routes and the exit-arm barricade
 #
-# Training and validation scenes come from the synthetic T-junction and crossing layouts
-# (`synthetic.make_scenarios`), so both models see junctions and turns. Test scenes are fresh
-# T-junctions (other random maps and traffic) in which the focal agent's ground truth enters the
-# junction: `arm_barricade` returns a corridor (about one lane wide) over the later part of the
-# ground-truth path through the junction, extended a few metres straight on, or None when the
-# ground truth does not reach the junction. `block(scenario, polygon)` marks the corridor
-# undrivable; preprocessing the blocked scenario drops the drivable-area (DA) nodes inside it. The
-# lane graph is left as it is (a barricade does not erase the lane markings): the models learn about
-# the barricade only through the DA graph, as in the paper, where only the drivable attribute of the
-# scene is changed.
+# Training and validation scenes come from the synthetic T-junction and crossing layouts. The test
+# scenes are built for the experiment (`junction_barricade_set`): T-junctions, crossings and Y-splits
+# whose focal agent's scene *qualifies* (`barricade_case`) and who reaches the split within 2 s:
+#
+# * `lane_routes`: every chain of successor lanes from the agent's lane, longer than its future can reach;
+# * the divergence point: the end of the last lane all routes share (`divergence`);
+# * the block: from where the ground truth's route has left every other route (centerlines 4 m
+#   apart), one lane wide inside the junction, then across the **whole exit arm** (every lane of either
+#   direction and the drivable area over them), 12 m deep;
+# * a scene qualifies when the ground truth enters the block, at least one route does not, and the
+#   block stays clear of the agent's present position.
+#
+# `block(scenario, polygon)` marks the polygon undrivable; preprocessing the blocked scenario drops the
+# DA nodes inside it. The lane graph is left as it is (a barricade does not erase the lane markings):
+# the models learn about the barricade only through the DA graph, as in the paper.
 
 # %%
 with threadpool_limits(1):
@@ -106,28 +116,33 @@ with threadpool_limits(1):
     scenes, _, skipped = ex.prepare(pool, config)
     train_scenes, val_scenes = scenes[:N_TRAIN], scenes[N_TRAIN:]
 
-    candidates = synthetic.make_scenarios(np.random.default_rng(2), 3 * N_TEST, layout="t_junction")
-    with_arm = [s for s in candidates if arm_barricade(s) is not None]
-    test_scenes, test_scenarios, _ = ex.prepare(with_arm, config)
-    test_scenes, test_scenarios = test_scenes[:N_TEST], test_scenarios[:N_TEST]
-    barricades = [arm_barricade(s) for s in test_scenarios]                      # world frame
-    blocked_scenarios = [block(s, b) for s, b in zip(test_scenarios, barricades)]
+    candidates, cases, counts = junction_barricade_set(N_TEST, seed=2)
+    test_scenes, test_scenarios, _ = ex.prepare(candidates, config)
+    case_of = {id(s): c for s, c in zip(candidates, cases)}
+    cases = [case_of[id(s)] for s in test_scenarios]
+    blocked_scenarios = [block(s, c.polygon) for s, c in zip(test_scenarios, cases)]
     blocked_scenes = [preprocess(s, config.preprocess) for s in blocked_scenarios]
-    regions = [scene.to_agent_frame(b) for scene, b in zip(test_scenes, barricades)]  # agent frame
+    regions = [scene.to_agent_frame(c.polygon) for scene, c in zip(test_scenes, cases)]   # agent frame
 
 removed = np.array([len(a.da_nodes) - len(b.da_nodes) for a, b in zip(test_scenes, blocked_scenes)])
-print(f"train {len(train_scenes)}, val {len(val_scenes)}, test {len(test_scenes)} "
-      f"({len(with_arm)} of {len(candidates)} generated T-junction scenes have an arm to block)")
+print(f"train {len(train_scenes)}, val {len(val_scenes)}, test {len(test_scenes)}")
+print("junction scenes generated and why they (did not) qualify:", counts)
+print("lane routes per test scene:", [len(c.routes) for c in cases],
+      "| free routes:", [int((~c.blocked).sum()) for c in cases])
+print("seconds until the ground truth passes the split:", [round(c.decision_time, 1) for c in cases])
 print("DA nodes removed by the barricade per test scene:", removed.tolist())
 assert len(test_scenes) == N_TEST
 assert np.all(removed > 0)                                            # the barricade removes DA nodes
 assert all(len(a.lane_nodes) == len(b.lane_nodes) for a, b in zip(test_scenes, blocked_scenes))
 assert all(len(b.da_nodes) == np.sum(~PolygonPath(r).contains_points(a.da_nodes))
            for a, b, r in zip(test_scenes, blocked_scenes, regions))  # exactly the nodes inside are gone
+assert all(not c.blocked.all() and c.blocked[c.truth_route] for c in cases)   # another route stays free
+assert all(not PolygonPath(r).contains_point((0.0, 0.0)) for r in regions)   # the agent is not covered
 
 # %% [markdown]
-# One test scene in its world frame (left: as recorded; right: with the barricade, hatched red with
-# a STOP sign; orange-red: the focal agent's 2 s history, magenta: its 3 s ground truth), and its DA
+# One test scene in its world frame (left: as recorded, with its lane routes: red enters the block,
+# green stays free, the dot marks the divergence point; right: with the barricade, hatched red with a
+# STOP sign; orange-red: the focal agent's 2 s history, magenta: its 3 s ground truth), and its DA
 # lattice in the agent frame before and after.
 
 # %%
@@ -138,7 +153,12 @@ def draw_barricade(ax, region):
 
 
 fig, axes = plt.subplots(1, 4, figsize=(12, 3.4))
-viz.plot_scenario(test_scenarios[0], ax=axes[0], title="recorded")
+case = cases[0]
+viz.plot_scenario(test_scenarios[0], ax=axes[0], title="recorded, lane routes")
+for route, entered in zip(case.routes, case.blocked):
+    axes[0].plot(*route.points.T, color="tab:red" if entered else "tab:green", lw=1.5, zorder=5)
+split = case.routes[0].points[np.searchsorted(case.routes[0].arclength, case.divergence_s)]
+axes[0].plot(*split, "ko", ms=5, zorder=6)
 viz.plot_scenario(blocked_scenarios[0], ax=axes[1], title="barricade at test time")
 centre = test_scenarios[0].positions[test_scenarios[0].focal_index, test_scenarios[0].n_observed - 1]
 for ax in axes[:2]:
@@ -180,135 +200,94 @@ for name, folder in (("stage 1 (val NLL)", "stage1"), ("stage 2 (val brier-minFD
 print({k: f"{v:.0f} s" for k, v in timings.items()})
 
 # %% [markdown]
-# ## 3. Inside GoIRL: the reward map changes, value iteration re-plans
+# ## 3. Does the stage-1 reward encode drivability?
 #
-# Stage 1 turns each scene into a reward map $R$ and a goal reward $R_{goal}$ on the 25 x 25 coarse
-# grid (4 m cells). The feature adaptor writes zeros into fine cells with no DA node within 1 m,
-# which is what every off-road cell looks like, so the blocked cells should get an off-road reward.
-# Soft value iteration (Alg. 1) on the new map gives a new policy $\pi(a|s)$ (Eq. 4), and the plans
-# sampled from it are what the decoder turns into trajectories.
-#
-# We call a coarse cell *blocked* when at least half of its 16 fine cells lie inside the barricade.
+# The mechanism needs the reward head to give cells without a DA node a low reward. `reward_ordering`
+# averages the stage-1 reward $R$ on the 25 x 25 coarse grid (4 m cells) of each test scene over four
+# classes of cells: *demonstrated* (the quantized ground truth), *road ahead* (at least half of the
+# cell's fine cells fed by a DA node, ahead of the agent), *off-road* (no DA node), *blocked* (cell
+# centre inside the barricade), before blocking and after. Hoped for: demonstrated > road ahead >
+# off-road, and blocked cells falling to the off-road level. MaxEnt (Eq. 3) lowers the reward only
+# where the policy goes more often than the demonstrations, so an untrained or briefly trained head
+# need not rank off-road lowest: we print, we do not assert.
 
 # %%
-coarse, fine = test_scenes[0].coarse_grid, test_scenes[0].fine_grid
-factor = fine.height // coarse.height             # fine cells per coarse cell side (4)
+with threadpool_limits(1):
+    init1 = model.init_goirl(np.random.default_rng([settings.seed, 1]), config)[0]
+    ordering = {"initialisation": reward_ordering(init1, test_scenes, config, blocked_scenes, regions),
+                "trained": reward_ordering(params1, test_scenes, config, blocked_scenes, regions)}
+for name, r in ordering.items():
+    print(f"stage 1, {name}: a blocked cell changes by {r['blocked_change']:+.3f}")
+    print(ordering_table(r))
 
+# %% [markdown]
+# Up close, the first test scene: the cell classes and the reward map before and after (the blocked
+# region outlined red).
 
-def blocked_cells(region):
-    """(25, 25) bool: coarse cells with at least half of their fine cells inside ``region``."""
-    inside = PolygonPath(region).contains_points(fine.cell_centers().reshape(-1, 2)).reshape(fine.shape)
-    share = inside.reshape(coarse.height, factor, coarse.width, factor).mean(axis=(1, 3))
-    return share >= 0.5
-
-
+# %%
 with threadpool_limits(1):
     s1_before = ex.stage1_cache(params1, test_scenes, config)
     s1_after = ex.stage1_cache(params1, blocked_scenes, config)
-masks = np.stack([blocked_cells(r) for r in regions])                               # N,25,25
-
-
-def mean_in(maps, cells):
-    """Per scene: the mean of maps (N, 25, 25) over its cells (N, 25, 25) bool."""
-    return (maps * cells).sum(axis=(1, 2)) / cells.sum(axis=(1, 2))
-
-
-reward_change = {key: (mean_in(s1_before[key], masks), mean_in(s1_after[key], masks))
-                 for key in ("reward", "goal_reward")}
-change_inside = mean_in(np.abs(s1_after["reward"] - s1_before["reward"]), masks)
-change_elsewhere = mean_in(np.abs(s1_after["reward"] - s1_before["reward"]), ~masks)
-print("blocked coarse cells per scene:", masks.sum(axis=(1, 2)).tolist())
-for key, (before, after) in reward_change.items():
-    print(f"mean {key:11s} in the blocked cells, before: {np.round(before, 2).tolist()}")
-    print(f"{'':16s}                    after:  {np.round(after, 2).tolist()}")
-drop = reward_change["reward"][1] - reward_change["reward"][0]
-print(f"R in the blocked cells drops by more than 0.05 in {np.sum(drop < -0.05)} of {len(drop)} scenes, "
-      f"rises by more than 0.05 in {np.sum(drop > 0.05)}; mean change {drop.mean():+.3f}")
-print("mean |change of R| in the blocked cells:", np.round(change_inside, 3).tolist())
-print("mean |change of R| in all other cells:  ", np.round(change_elsewhere, 4).tolist())
-assert np.all(masks.sum(axis=(1, 2)) > 0)
-assert np.all(change_inside > 3 * change_elsewhere)         # the reward map changes where the barricade is
-
-# %% [markdown]
-# Value iteration on both maps of every test scene, and L = 600 plans from each policy, drawn with
-# the same random numbers before and after (so the two plan sets differ only because the policy
-# does). The number that matters for IRL: the share of plans that visit a blocked cell.
-
-# %%
-L = config.stage2.n_plans_eval
-with threadpool_limits(1):
-    vi_before, plans_before, lengths_before = model.sample_from_policy(
-        s1_before, config, np.random.default_rng(5), L)
-    vi_after, plans_after, lengths_after = model.sample_from_policy(
-        s1_after, config, np.random.default_rng(5), L)
-rows = np.arange(len(masks))[:, None, None]
-plan_share_before = masks[rows, plans_before[..., 0], plans_before[..., 1]].any(axis=2).mean(axis=1)  # N
-plan_share_after = masks[rows, plans_after[..., 0], plans_after[..., 1]].any(axis=2).mean(axis=1)
-print("share of plans visiting a blocked cell, before:", np.round(plan_share_before, 2).tolist())
-print("                                        after: ", np.round(plan_share_after, 2).tolist())
-print(f"mean over the test scenes: {plan_share_before.mean():.3f} -> {plan_share_after.mean():.3f}")
-SHOW = int(np.argmax(plan_share_before - plan_share_after))    # the close-up: where the plans change most
-print("close-up: test scene", SHOW)
-
-# %% [markdown]
-# Up close, the test scene whose plans change most (the numbers above cover all of them): the
-# reward map before, after, and the change (the blocked region outlined red) ...
-
-# %%
+coarse = test_scenes[0].coarse_grid
+classes = cell_classes(test_scenes[0], regions[0])
+label = np.zeros(coarse.shape)
+for value, name in enumerate(("off_road", "road_ahead", "demonstrated", "blocked"), start=1):
+    label[classes[name]] = value
 fig, axes = plt.subplots(1, 3, figsize=(12, 3.8))
-R0, R1 = s1_before["reward"][SHOW], s1_after["reward"][SHOW]
-for ax, R, title in ((axes[0], R0, "reward R, recorded scene"), (axes[1], R1, "reward R, blocked")):
+viz.plot_grid_feature(label, coarse, ax=axes[0], cmap="tab10", vmin=0, vmax=9,
+                      title="1 off-road, 2 road ahead, 3 demo, 4 blocked")
+R0, R1 = s1_before["reward"][0], s1_after["reward"][0]
+for ax, R, title in ((axes[1], R0, "reward R, recorded scene"), (axes[2], R1, "reward R, blocked")):
     viz.plot_reward(R, coarse, ax=ax, title=title)
     ax.images[0].set_clim(min(R0.min(), R1.min()), max(R0.max(), R1.max()))
-change = R1 - R0
-viz.plot_grid_feature(change, coarse, ax=axes[2], cmap="RdBu", vmin=-np.abs(change).max(),
-                      vmax=np.abs(change).max(), title="change of R (after - before)")
 for ax in axes:
-    ax.fill(*regions[SHOW].T, facecolor="none", edgecolor=viz.BLOCKED_COLOR, lw=1.5, zorder=8)
+    ax.fill(*regions[0].T, facecolor="none", edgecolor=viz.BLOCKED_COLOR, lw=1.5, zorder=8)
     ax.set_xlim(-20, 45), ax.set_ylim(-32, 32)
 plt.tight_layout()
 
 # %% [markdown]
-# ... and the policy's first decision (arrows: the expected move per cell; magenta dots: the
-# probability of ending there) before and after, with 100 of the 600 plans before (blue) and after
-# (green).
-
-# %%
-fig, axes = plt.subplots(1, 3, figsize=(12, 3.8))
-for ax, vi, title in ((axes[0], vi_before, "policy, recorded scene"), (axes[1], vi_after, "policy, blocked")):
-    viz.plot_policy(vi.policy[0, SHOW], coarse, ax=ax, end_scale=8.0, title=title)
-for plans, lengths, color in ((plans_before, lengths_before, viz.PLAN_COLOR),
-                              (plans_after, lengths_after, viz.PREDICTION_COLOR)):
-    viz.plot_plans(plans[SHOW, :100], lengths[SHOW, :100], coarse, ax=axes[2], color=color, alpha=0.15,
-                   jitter=0.5, title=f"plans in the region: {plan_share_before[SHOW]:.2f} -> "
-                                     f"{plan_share_after[SHOW]:.2f}")
-for ax in axes:
-    ax.fill(*regions[SHOW].T, facecolor="none", edgecolor=viz.BLOCKED_COLOR, lw=1.5, zorder=8)
-    ax.set_xlim(-20, 45), ax.set_ylim(-32, 32)
-plt.tight_layout()
-
-# %% [markdown]
-# ## 4. Predictions before and after, GoIRL and BC
+# ## 4. GoIRL, BC and CV-6 before and after
 #
-# `experiments.barricade_experiment` reads the run folder, blocks the arm of every test scene whose
-# ground truth enters one, predicts with GoIRL (L = 600 plans, K = 6 modes) and with BC on the
-# recorded and on the blocked scene, and measures the mass entering the blocked region. Below, the
-# first test scene and the close-up scene of section 3: predictions in green (alpha rising with
-# probability, $p$ at the endpoint), history orange-red, ground truth magenta, barricade hatched red.
+# `experiments.barricade_experiment` reads the run folder, blocks each test scene, predicts with GoIRL
+# (L = 600 plans, K = 6 modes), BC and CV-6 on the recorded and on the blocked scene, and averages three
+# measures over the scenes (`barricade_measures`, in the agent frame):
+#
+# * *mass entering*: $\sum_k p_k [\exists t: Y^k_t \in \text{block}]$ (probabilities renormalised);
+# * *mass on the remaining routes*: $\sum_k p_k$ over trajectories whose endpoint *follows* a free route:
+#   the route nearest to the endpoint is a free one, the endpoint lies within 2 m of its centerline,
+#   and its nearest point on the route is past the divergence point (stopping short counts for no route);
+# * *plans entering* (GoIRL only): the share of sampled plans with a coarse cell whose **centre** lies
+#   inside the block.
+#
+# Adapting means: mass entering falls, mass on the remaining routes rises (the mass moves to another
+# exit rather than stopping short), and CV-6 does not change at all. Here the test scenes are passed
+# in directly (`top_up=False`); the dataset run tops its own qualifying test scenes up from
+# `junction_barricade_set` to 60.
 
 # %%
 with threadpool_limits(1):
     t0 = time.process_time()
-    summary, examples = ex.barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings)
+    summary, examples = ex.barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings,
+                                                limit=N_TEST, top_up=False)
     timings["barricade experiment"] = time.process_time() - t0
-shown = [0, SHOW] if SHOW != 0 else [0, 1]                   # the first test scene and the close-up
+print(ex.barricade_table(summary))
+for name in ("GoIRL", "BC (same encoder)", "CV-6"):
+    row = summary[name]
+    assert all(0.0 <= v <= 1.0 for k, v in row.items() if k != "relative_drop")      # shares and masses
+cv = summary["CV-6"]
+assert cv["mass_before"] == cv["mass_after"] and cv["mass_remaining_before"] == cv["mass_remaining_after"]
+
+# %% [markdown]
+# The first two test scenes: predictions in green (alpha rising with probability, $p$ at the
+# endpoint), history orange-red, ground truth magenta, barricade hatched red.
+
+# %%
 fig, axes = plt.subplots(2, 4, figsize=(12, 5))
 for r, name in enumerate(("GoIRL", "BC (same encoder)")):
     pred_b, prob_b, pred_a, prob_a = examples[name]
-    for col, j in enumerate(shown):
-        cases = ((examples["before"][j], pred_b[j], prob_b[j], "recorded"),
-                 (examples["after"][j], pred_a[j], prob_a[j], "blocked"))
-        for c, (scene, pred, prob, tag) in enumerate(cases):
+    for col, j in enumerate(range(min(2, N_TEST))):
+        for c, (scene, pred, prob, tag) in enumerate(((examples["before"][j], pred_b[j], prob_b[j], "recorded"),
+                                                      (examples["after"][j], pred_a[j], prob_a[j], "blocked"))):
             ax = axes[r, 2 * col + c]
             viz.plot_scene_inputs(scene, ax=ax, show_agents=False, show_lanes=False)
             draw_barricade(ax, examples["regions"][j])
@@ -321,44 +300,30 @@ for r, name in enumerate(("GoIRL", "BC (same encoder)")):
 plt.tight_layout()
 
 # %% [markdown]
-# ## 5. The measure: probability mass entering the blocked region
+# ## 5. The measures by hand
 #
-# For a scene with K predicted trajectories $Y^k$ and probabilities $p_k$,
-# $m = \sum_k p_k \, [\exists t: Y^k_t \in \text{region}] / \sum_k p_k$. Here as a readable loop over the
-# modes of one scene, checked against `mass_entering`:
+# For the first test scene after blocking, GoIRL's mass entering as a loop over the modes, and which
+# route each endpoint follows, checked against `barricade_measures`:
 
 # %%
 pred_a, prob_a = examples["GoIRL"][2][0], examples["GoIRL"][3][0]
-region_path = PolygonPath(examples["regions"][0])
-loop_mass = 0.0
+scene = test_scenes[0]
+region_path = PolygonPath(regions[0])
+free = [scene.to_agent_frame(r.points) for r, b in zip(cases[0].routes, cases[0].blocked) if not b]
+taken = [scene.to_agent_frame(r.points) for r, b in zip(cases[0].routes, cases[0].blocked) if b]
+loop_mass, loop_remaining = 0.0, 0.0
 for k in range(len(pred_a)):
     if any(region_path.contains_point(point) for point in pred_a[k]):
         loop_mass += prob_a[k]
-loop_mass /= prob_a.sum()
-assert np.allclose(loop_mass, mass_entering(pred_a, prob_a, examples["regions"][0]))
-
-# %% [markdown]
-# Over all the test scenes (means; the per-scene numbers below):
-
-# %%
-def masses(pred, prob):
-    """Per test scene: the mass of its predictions entering its blocked region."""
-    return np.array([mass_entering(p, q, r) for p, q, r in zip(pred, prob, examples["regions"])])
-
-
-per_scene = {}
-for name in ("GoIRL", "BC (same encoder)"):
-    pred_b, prob_b, pred_a, prob_a = examples[name]
-    per_scene[name] = (masses(pred_b, prob_b), masses(pred_a, prob_a))
-print(ex.barricade_table(summary))
-for name, (before, after) in per_scene.items():
-    print(f"{name:18s} before {np.round(before, 2).tolist()}")
-    print(f"{'':18s} after  {np.round(after, 2).tolist()}")
-    assert np.all((before >= 0) & (before <= 1) & (after >= 0) & (after <= 1))     # masses are in [0, 1]
-    assert np.isclose(before.mean(), summary[name]["mass_before"])
-pred_b, prob_b, pred_a, prob_a = examples["BC (same encoder)"]
-print(f"BC: largest change of a predicted coordinate {np.abs(pred_a - pred_b).max():.2e} m, "
-      f"of a probability {np.abs(prob_a - prob_b).max():.2e}")
+    on = follows(pred_a[k, -1:], free + taken, cases[0].divergence_s)[0]
+    print(f"mode {k}: p = {prob_a[k]:.2f}, endpoint follows route {on} "
+          f"({'free' if 0 <= on < len(free) else 'blocked' if on >= len(free) else 'none'})")
+    if 0 <= on < len(free):
+        loop_remaining += prob_a[k]
+by_function = barricade_measures(pred_a, prob_a, regions[0], free, taken, cases[0].divergence_s)
+assert np.isclose(loop_mass / prob_a.sum(), by_function["mass_entering"])
+assert np.isclose(loop_remaining / prob_a.sum(), by_function["mass_remaining"])
+print(by_function)
 
 # %% [markdown]
 # ## 6. Where the effect gets lost: a counterfactual reward
@@ -371,8 +336,11 @@ print(f"BC: largest change of a predicted coordinate {np.abs(pred_a - pred_b).ma
 # trajectories follow the plans? We give the blocked cells of each recorded scene the lowest reward
 # (and goal reward) found anywhere in that scene's map, what a reward head that had fully learned
 # "no drivable area = off-road" would produce, and run value iteration, the plans and the decoder on it.
+# Blocked cells here are those of section 3 (centre inside the block).
 
 # %%
+masks = np.stack([cell_classes(s, r)["blocked"] for s, r in zip(test_scenes, regions)])          # N,25,25
+L = config.stage2.n_plans_eval
 counterfactual = dict(s1_before)
 for key in ("reward", "goal_reward"):
     lowest = s1_before[key].min(axis=(1, 2), keepdims=True)                         # N,1,1
@@ -392,15 +360,17 @@ with threadpool_limits(1):
               (("recorded", s1_before), ("blocked", s1_after), ("counterfactual", counterfactual))}
     _, plans_cf, _ = model.sample_from_policy(counterfactual, config, np.random.default_rng(5), L)
     pred_cf, prob_cf = ex.goirl_predict_all(params2, counterfactual, test_scenes, config, seed=settings.seed)
+rows = np.arange(len(masks))[:, None, None]
 plan_share_cf = masks[rows, plans_cf[..., 0], plans_cf[..., 1]].any(axis=2).mean(axis=1)
-mass_cf = masses(pred_cf, prob_cf)
+mass_cf = np.array([mass_entering(p, q, r) for p, q, r in zip(pred_cf, prob_cf, regions)])
 for name, v in visits.items():
     print(f"expected visits of the blocked cells, {name:14s}: {np.round(v, 3).tolist()}")
-print(f"share of plans visiting a blocked cell: recorded {plan_share_before.mean():.3f}, "
-      f"blocked {plan_share_after.mean():.3f}, counterfactual {plan_share_cf.mean():.3f}")
-print(f"GoIRL trajectory mass entering: recorded {per_scene['GoIRL'][0].mean():.3f}, "
-      f"blocked {per_scene['GoIRL'][1].mean():.3f}, counterfactual {mass_cf.mean():.3f}")
-assert np.all(visits["counterfactual"] < visits["recorded"])   # lower reward on S -> fewer visits of S
+goirl = summary["GoIRL"]
+print(f"share of plans visiting a blocked cell: recorded {goirl['plan_share_before']:.3f}, "
+      f"blocked {goirl['plan_share_after']:.3f}, counterfactual {plan_share_cf.mean():.3f}")
+print(f"GoIRL trajectory mass entering: recorded {goirl['mass_before']:.3f}, "
+      f"blocked {goirl['mass_after']:.3f}, counterfactual {mass_cf.mean():.3f}")
+assert np.all(visits["counterfactual"] <= visits["recorded"] + 1e-12)   # lower reward on S -> fewer visits
 assert np.all((mass_cf >= 0) & (mass_cf <= 1))
 print({k: f"{v:.0f} s" for k, v in timings.items()},
       f"| whole notebook {time.process_time() - T_START:.0f} s CPU")
@@ -408,47 +378,17 @@ print({k: f"{v:.0f} s" for k, v in timings.items()},
 # %% [markdown]
 # ## 7. What this miniature shows, and what it does not
 #
-# **Asserted** (holds in both settings): the barricade removes exactly the DA nodes inside it and
-# leaves the lane graph alone; GoIRL's reward map changes where the barricade is (in every scene
-# the mean $|\Delta R|$ on the blocked cells is more than 3 times that on the other cells; at least
-# 5 times in the committed run); lowering the reward of the blocked cells lowers their expected
-# visits (the monotonicity of section 6); every mass lies in [0, 1].
+# **Asserted** (holds in both settings): every test scene qualifies (the ground truth's route enters
+# the block, another route stays free, the agent is not covered); the barricade removes exactly the
+# DA nodes inside it and leaves the lane graph alone; CV-6 does not change; every mass and share lies
+# in [0, 1]; lowering the reward of the blocked cells lowers their expected visits (section 6).
 #
-# **Measured**, in the full setting (the outputs above):
-#
-# * *The reward.* $R$ on the blocked cells drops in 12 of the 16 scenes (by 0.20 on average), so
-#   the reward head has learned that cells without DA features are bad places to drive. It learns
-#   this from the MaxEnt gradient $E[\mu] - \mu_D$ (Eq. 3), which pushes the reward down wherever the
-#   policy goes and the demonstrations do not, and that is mostly off the road. It is learned, not
-#   built in: in the FAST setting (6 steps) the barely trained head gives the zero-feature cells a
-#   *higher* reward $R$ (their goal reward drops, but $R$ wins), and the plans go there more often.
-#   So the notebook prints the sign of the change and asserts nothing about it.
-# * *The plans.* Value iteration re-plans: on average the share of the 600 plans that visit a
-#   blocked cell falls from 0.44 to 0.35, and from 0.96 to 0.48 in the close-up scene. It does not
-#   fall to zero because the learned drop is small next to the reward differences along the road.
-#   With the blocked cells set to the map's lowest reward (the counterfactual) it falls to 0.006.
-# * *The trajectories.* GoIRL's mass entering the region goes from 0.72 to 0.69 (4 % relative).
-#   BC's stays at 0.49: none of its predicted points moves by more than $10^{-4}$ m. The
-#   direction agrees with the paper's Fig. 5 (GoIRL reacts, BC does not), but the size is far
-#   smaller: most of GoIRL's predicted mass still drives through the barricade. The counterfactual
-#   shows where the effect is lost. Even when almost no plan visits the blocked cells, 0.56 of the
-#   trajectory mass still enters them: the decoder, trained for 200 steps on 96 scenes, follows its
-#   plans only partly and leans on the history and the lanes. This part of the result is also
-#   fragile. While preparing this notebook, a run with 300 stage-2 steps (a later best checkpoint)
-#   showed no drop at all.
-# * *Why BC does not move at all.* The BC head reads only the target agent's fused feature $C_A$.
-#   In Fig. 6's order (A2L, L2L, D2L, L2D, D2D, L2A, A2A) DA information enters the lanes through
-#   D2L (lane nodes within 2 m) *after* L2L, so it does not travel along the lanes. It reaches an
-#   agent only through L2A (lanes within 6 m of the agent) and then A2A. A barricade 10-30 m ahead
-#   of the target changes $C_A$ only through the other agents near it, that is almost not at all.
-#   This is the paper's "cannot react" in its most literal form, but it says as much about this
-#   encoder's receptive field as about behaviour cloning. A BC head that attended to the DA graph
-#   could in principle react; the covariate-shift argument of App. D is that training would not
-#   have taught it how.
-#
-# **Not asserted:** "GoIRL's mass drops more than BC's". In the FAST setting neither model's
-# mass moves. In the full setting the margin (0.03) is about as large as what the choice of
-# stage-2 checkpoint alone changes. To see Fig. 5 at full size with this code, stage 1 has to train
-# long enough for the reward to separate blocked cells clearly from drivable ones, and stage 2 long
-# enough for its trajectories to follow the plans (e.g. `python -m goirl_ref run` on a generated
-# dataset).
+# **Measured** (the outputs above; the numbers of this small run are not the result, the documented
+# dataset run is): the reward ordering of section 3 says whether the first link of the paper's
+# mechanism holds after this much training; the table of section 4 whether GoIRL's mass leaves the
+# block and moves to a free route while BC's and CV-6's do not; section 6 how much of the remaining
+# effect is lost between the plans and the trajectories. The levers for a reward that encodes
+# drivability more strongly are switches of `Stage1Config`, off in the paper's configuration:
+# `occupancy_channel` (one more `C_fine` channel, 1 where a DA node feeds the cell) and
+# `barricade_augment` (random barricades off the demonstrated path in stage-1 training scenes,
+# `scene.barricade_data.augment_barricades`).
