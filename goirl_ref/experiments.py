@@ -415,8 +415,8 @@ def barricade_table(summary: dict) -> str:
                  f"generated junction scenes" if generated else ""))
     probe = ("\n\nMean stage-1 reward by coarse cell (reward_probe.reward_ordering):\n\n"
              + ordering_table(summary["reward_ordering"])) if "reward_ordering" in summary else ""
-    return "\n".join(lines) + probe + f"\n\n{summary.get('n_scenes', 0)} scenes ({source}): the block closes the exit arm " \
-        f"of the ground truth's lane route after the routes split, and another route stays free; it removes " \
+    return "\n".join(lines) + probe + f"\n\n{summary.get('n_scenes', 0)} scenes ({source}): the block closes the exit " \
+        f"arm of the ground truth's lane route after the routes split, and another route stays free; it removes " \
         f"{summary.get('da_nodes_removed_mean', 0):.0f} drivable-area nodes on average. Plans: share with a cell " \
         f"centre inside the block. Remaining routes: endpoint within 2 m of a free route, past the split.\n"
 

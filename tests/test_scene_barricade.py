@@ -197,7 +197,8 @@ def test_augment_barricades_is_pure_and_follows_the_probability():
     assert all(len(s.blocked_regions) == 0 for s in scenes)           # inputs unchanged
     assert sum(len(s.blocked_regions) == 1 for s in out) >= 18
     again = augment_barricades(scenes, 1.0, seed=4)
-    assert all(np.array_equal(a.blocked_regions[0], b.blocked_regions[0]) for a, b in zip(out, again) if a.blocked_regions)
+    assert all(np.array_equal(a.blocked_regions[0], b.blocked_regions[0])
+               for a, b in zip(out, again) if a.blocked_regions)
     with pytest.raises(ValueError, match="probability"):
         augment_barricades(scenes, 1.5)
 
