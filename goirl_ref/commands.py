@@ -15,6 +15,7 @@ from pathlib import Path
 from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex, viz
+from goirl_ref.barricade_experiment import barricade_experiment
 from goirl_ref.model import GoIRLConfig
 from goirl_ref.scene import provenance
 
@@ -81,7 +82,7 @@ def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True):
     (train, _), (test, test_scenarios) = data["train"], data["test"]
     t0 = time.time()
     rows, preds = ex.evaluate_all(run_dir, config, train, test, settings, progress=progress)
-    barricade, examples = ex.barricade_experiment(run_dir, config, test_scenarios, test, settings)
+    barricade, examples = barricade_experiment(run_dir, config, test_scenarios, test, settings)
     meta = {"command": command, "n_train": len(train), "n_test": len(test), "seed": settings.seed,
             "seconds": round(time.time() - t0, 1), "n_plans_eval": config.stage2.n_plans_eval}
     result = ex.write_results(out_dir, rows, barricade, meta)

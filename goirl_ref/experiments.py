@@ -24,10 +24,9 @@ import numpy as np
 from goirl_ref import baselines, model, nn
 from goirl_ref.baselines import NearestNeighbour, constant_velocity, constant_velocity_multimodal
 from goirl_ref.metrics import forecasting_metrics, metric_table, mode_spread, summarize
-from goirl_ref.scene.barricade import arm_barricade, mass_entering
+from goirl_ref.reward_probe import ordering_table
 from goirl_ref.scene.preprocess import preprocess
 from goirl_ref.scene.npz import load_scenario_npz
-from goirl_ref.scene.scenario import block
 from goirl_ref.train import epoch_order, train_loop
 
 try:
@@ -334,61 +333,29 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     return rows, preds
 
 
-def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings: RunSettings, limit=60):
-    """Paper Fig. 1/5, App. C.1: block the junction arm each test ground truth enters, at test time.
-
-    For GoIRL and BC: the probability mass of predicted trajectories entering the blocked region,
-    before (original scene) and after blocking. Returns (summary dict, examples for figures)."""
-    run_dir = Path(run_dir)
-    chosen = []
-    for scenario, scene in zip(test_scenarios, test_scenes):
-        polygon = arm_barricade(scenario)
-        if polygon is not None:
-            chosen.append((scenario, scene, polygon))
-        if len(chosen) >= limit:
-            break
-    if not chosen:
-        return {"n_scenes": 0}, []
-    before = [c[1] for c in chosen]
-    blocked_scenarios = [block(c[0], c[2]) for c in chosen]
-    after = [preprocess(s, config.preprocess) for s in blocked_scenarios]
-    regions = [scene.to_agent_frame(c[2]) for scene, c in zip(before, chosen)]
-    removed = [len(b.da_nodes) - len(a.da_nodes) for b, a in zip(before, after)]
-    params1 = load_best(run_dir / "stage1")
-    out = {"n_scenes": len(chosen), "da_nodes_removed_mean": float(np.mean(removed))}
-    examples = {"regions": regions, "before": before, "after": after}
-    methods = {}
-    if (run_dir / "stage2_full" / "best.npz").exists():
-        params2 = load_best(run_dir / "stage2_full")
-
-        def goirl(scenes):
-            return goirl_predict_all(params2, Stage1Memo(params1, scenes, config), scenes, config, seed=settings.seed)
-        methods["GoIRL"] = goirl
-    if (run_dir / "bc" / "best.npz").exists():
-        params_bc = load_best(run_dir / "bc")
-        methods["BC (same encoder)"] = lambda scenes: bc_predict_all(params_bc, scenes, config)
-    for name, fn in methods.items():
-        pb, qb = fn(before)
-        pa, qa = fn(after)
-        m_before = np.array([mass_entering(p, q, r) for p, q, r in zip(pb, qb, regions)])
-        m_after = np.array([mass_entering(p, q, r) for p, q, r in zip(pa, qa, regions)])
-        out[name] = {"mass_before": float(m_before.mean()), "mass_after": float(m_after.mean()),
-                     # no mass entered before: nothing to drop (not a 100 % drop)
-                     "relative_drop": float(1 - m_after.mean() / m_before.mean()) if m_before.mean() > 0 else 0.0}
-        examples[name] = (pb, qb, pa, qa)
-    return out, examples
-
-
 # ---------------------------------------------------------------------------------------- reports
 
 def barricade_table(summary: dict) -> str:
-    lines = ["| method | mass entering the blocked arm, before | after | relative drop |", "|---|---|---|---|"]
-    for name in ("GoIRL", "BC (same encoder)"):
+    lines = ["| method | mass entering the block, before | after | relative drop | mass on the remaining routes, "
+             "before | after | plans entering, before | after |", "|---|---|---|---|---|---|---|---|"]
+    for name in ("GoIRL", "BC (same encoder)", "CV-6"):
         if name in summary:
             r = summary[name]
-            lines.append(f"| {name} | {r['mass_before']:.3f} | {r['mass_after']:.3f} | {r['relative_drop']:.1%} |")
-    return "\n".join(lines) + f"\n\n{summary.get('n_scenes', 0)} test scenes whose ground truth enters a junction arm; " \
-        f"the barricade removes {summary.get('da_nodes_removed_mean', 0):.0f} drivable-area nodes on average.\n"
+            plans = (f"{r['plan_share_before']:.3f} | {r['plan_share_after']:.3f}" if "plan_share_before" in r
+                     else "- | -")
+            lines.append(f"| {name} | {r['mass_before']:.3f} | {r['mass_after']:.3f} | {r['relative_drop']:.1%} | "
+                         f"{r['mass_remaining_before']:.3f} | {r['mass_remaining_after']:.3f} | {plans} |")
+    counts = summary.get("counts", {})
+    generated = counts.get("generated", {})
+    source = (f"{counts.get('own', 0)} of {counts.get('tried', 0)} test scenes qualify"
+              + (f"; {summary.get('n_scenes', 0) - counts.get('own', 0)} more from {generated.get('generated', 0)} "
+                 f"generated junction scenes" if generated else ""))
+    probe = ("\n\nMean stage-1 reward by coarse cell (reward_probe.reward_ordering):\n\n"
+             + ordering_table(summary["reward_ordering"])) if "reward_ordering" in summary else ""
+    return "\n".join(lines) + probe + f"\n\n{summary.get('n_scenes', 0)} scenes ({source}): the block closes the exit " \
+        f"arm of the ground truth's lane route after the routes split, and another route stays free; it removes " \
+        f"{summary.get('da_nodes_removed_mean', 0):.0f} drivable-area nodes on average. Plans: share with a cell " \
+        f"centre inside the block. Remaining routes: endpoint within 2 m of a free route, past the split.\n"
 
 
 def write_results(out_dir, rows, barricade, meta) -> dict:

@@ -5,8 +5,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from goirl_ref.scene.barricade import block
 from goirl_ref.scene.npz import load_scenario_npz, save_scenario_npz
-from goirl_ref.scene.scenario import MapData, block, slice_time, validate_scenario
+from goirl_ref.scene.scenario import MapData, slice_time, validate_scenario
 
 from helpers import assert_scenarios_equal, make_scenario
 

@@ -39,8 +39,8 @@ import numpy as np
 
 from goirl_ref import viz
 from goirl_ref.scene import synthetic
+from goirl_ref.scene.barricade import block
 from goirl_ref.scene.preprocess import PreprocessConfig, preprocess
-from goirl_ref.scene.scenario import block
 from goirl_ref.scene.timing import benchmark_preprocess
 
 FAST = os.environ.get("GOIRL_FAST") == "1"

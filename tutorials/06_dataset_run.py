@@ -62,6 +62,7 @@ import goirl_ref
 from goirl_ref import __main__ as cli
 from goirl_ref import commands
 from goirl_ref import experiments as ex
+from goirl_ref.barricade_experiment import barricade_experiment
 from goirl_ref import model
 from goirl_ref import viz
 from goirl_ref.scene.synthetic.dataset import generate_dataset
@@ -168,7 +169,7 @@ else:
         ex.train_bc(train, val, config, RUN_DIR, settings, progress=False)
         t_eval = time.process_time()
         rows, preds = ex.evaluate_all(RUN_DIR, config, train, test, settings, progress=False)
-        barricade, examples = ex.barricade_experiment(RUN_DIR, config, test_scenarios, test, settings)
+        barricade, examples = barricade_experiment(RUN_DIR, config, test_scenarios, test, settings)
         meta = {"command": "tutorials/06_dataset_run.py (small settings)", "n_train": len(train),
                 "n_test": len(test), "seed": settings.seed, "seconds": round(time.process_time() - t_eval, 1),
                 "n_plans_eval": config.stage2.n_plans_eval}

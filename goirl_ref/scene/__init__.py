@@ -1,8 +1,9 @@
 """Scenes: the ``Scenario`` data model and everything that makes or reads one.
 
-    scenario    Scenario / MapData / LaneSegment, validation, barricades (``block``), time slicing
+    scenario    Scenario / MapData / LaneSegment, validation, time slicing
     npz         .npz storage of a Scenario (``save_scenario_npz`` / ``load_scenario_npz``)
     geometry    polyline resampling, normals and offsets, angle wrapping, the Bernstein basis
+    barricade   barricades (``block``), lane routes, the exit-arm block and its measures
     av2         Argoverse 2 reader and writer (parquet + map JSON), no av2 package needed
     barricade   barricades for the drivable-area experiment
     synthetic/  the synthetic-data generator: layouts, traffic, recording, dataset, toy_data
