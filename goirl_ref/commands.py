@@ -65,10 +65,10 @@ def train_main(args) -> int:
     config = _config_for(run_dir, args.config)
     settings = _settings(args, ex.RunSettings())
     data = _splits(args, config, ("train", "val"))
-    (train, _), (val, _) = data["train"], data["val"]
+    (train, train_scenarios), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
         if args.stage == "1":
-            ex.train_stage1(train, val, config, run_dir, settings)
+            ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
         elif args.stage == "2":
             params1 = ex.load_best(run_dir / "stage1")
             ex.train_stage2(params1, train, val, config, run_dir, settings, ablation=args.ablation)
@@ -112,10 +112,10 @@ def run_main(args) -> int:
     settings = _settings(args, ex.RunSettings())
     t0 = time.time()
     data = _splits(args, config)
-    (train, _), (val, _) = data["train"], data["val"]
+    (train, train_scenarios), (val, _) = data["train"], data["val"]
     print(f"preprocessed {sum(len(v[0]) for v in data.values())} scenes in {time.time() - t0:.0f} s")
     with threadpool_limits(1):
-        params1 = ex.train_stage1(train, val, config, run_dir, settings)
+        params1 = ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
         cache = ex.Stage1Memo(params1, train, config, settings.batch_size)     # shared by every ablation
         val_cache = ex.Stage1Memo(params1, val[:settings.n_val], config)
         for ablation in settings.ablations:
@@ -138,9 +138,9 @@ def demo_main(args) -> int:
     config = _config_for(out, "small")
     settings = replace(DEMO_SETTINGS, seed=args.seed)
     data = _splits(args, config)
-    (train, _), (val, _) = data["train"], data["val"]
+    (train, train_scenarios), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
-        params1 = ex.train_stage1(train, val, config, out, settings)
+        params1 = ex.train_stage1(train, val, config, out, settings, scenarios=train_scenarios)
         ex.train_stage2(params1, train, val, config, out, settings, "full")
         ex.train_bc(train, val, config, out, settings)
         _evaluate(out, config, settings, data, out / "results", "python -m goirl_ref demo", progress=False)

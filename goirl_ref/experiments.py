@@ -25,6 +25,7 @@ from goirl_ref import baselines, model, nn
 from goirl_ref.baselines import NearestNeighbour, constant_velocity, constant_velocity_multimodal
 from goirl_ref.metrics import forecasting_metrics, metric_table, mode_spread, summarize
 from goirl_ref.reward_probe import ordering_table
+from goirl_ref.scene.barricade_data import augment_barricades
 from goirl_ref.scene.preprocess import preprocess
 from goirl_ref.scene.npz import load_scenario_npz
 from goirl_ref.train import epoch_order, train_loop
@@ -178,7 +179,15 @@ def _optimizer(params, settings):
     return nn.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
 
 
-def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, progress=True) -> dict:
+def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, progress=True, scenarios=None) -> dict:
+    """MaxEnt stage 1. With ``Stage1Config.barricade_augment > 0`` the training ``scenarios`` (the
+    Scenarios behind ``scenes``) get random barricades off the demonstrated path before preprocessing
+    (``scene.barricade_data.augment_barricades``; stage 2 and BC keep the plain scenes)."""
+    if config.stage1.barricade_augment > 0:
+        if scenarios is None:
+            raise ValueError("train_stage1: barricade_augment needs the training scenarios (scenarios=...)")
+        scenes = prepare(augment_barricades(scenarios, config.stage1.barricade_augment, seed=settings.seed),
+                         config)[0]
     run_dir = Path(run_dir) / "stage1"
     params = model.init_goirl(np.random.default_rng([settings.seed, 1]), config)[0]
     val_batches = [model.collate(val_scenes[i:i + 8]) for i in range(0, min(len(val_scenes), settings.n_val), 8)]

@@ -143,3 +143,11 @@ def test_stage1_memo_of_given_outputs_encodes_nothing(tiny_data):
                 assert all(g is edited[k][i] for g, i in zip(got[k], rows, strict=True)), k
                 continue
             np.testing.assert_array_equal(got[k], edited[k][idx], err_msg=k)
+
+
+def test_barricade_augment_needs_the_training_scenarios(tiny_data, tmp_path):
+    from dataclasses import replace as dc_replace
+    config = dc_replace(TINY, stage1=dc_replace(TINY.stage1, barricade_augment=0.5))
+    scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)
+    with pytest.raises(ValueError, match="barricade_augment needs the training scenarios"):
+        ex.train_stage1(scenes, scenes, config, tmp_path, ex.RunSettings(stage1_steps=1), progress=False)
