@@ -41,6 +41,7 @@ warnings.filterwarnings("ignore", message="IProgress not found")      # tqdm.aut
 import os
 import time
 from collections import Counter
+from dataclasses import replace
 from math import comb
 
 import matplotlib.pyplot as plt
@@ -118,7 +119,7 @@ with threadpool_limits(1):
 time_stage1 = time.perf_counter() - t0
 print(f"stage 1: {STAGE1_STEPS} steps in {time_stage1:.1f} s; NLL first {stage1_losses[0]:.2f}, "
       f"last {stage1_losses[-1]:.2f}")
-print({k: v.shape for k, v in cache.items()})
+print({k: v.shape if hasattr(v, "shape") else f"{len(v)} per-scene agent contexts" for k, v in cache.items()})
 
 # %%
 gt, _ = model.focal_future(scenes, s2cfg.t_f)                    # (N, t_f, 2) ground truth, agent frame
@@ -345,6 +346,62 @@ plt.tight_layout()
 assert np.all(np.isfinite(proposals))
 
 # %% [markdown]
+# ### 5a. Anchored to the plan: what the decoder does before any training
+#
+# The paper's decoder (Eq. 6-7) regresses the control points from the GRU state alone; the plan only
+# reaches them through the attention. With little training such a decoder ignores its plan. The
+# miniature's default (`Stage2Config.plan_anchor`, `decoder.anchor`) instead emits
+# $p_i = a_i + \phi(h_{i+1})$: the **anchor** $a_i$ is the plan's polyline (the agent's position, then
+# the cell centres of the later states) at the arc-length fraction $i/n$, and $\phi$ a learned residual
+# whose output layer starts at zero. So an *untrained* anchored decoder already drives the plan from
+# the agent to its last cell centre at constant speed; training only learns the correction.
+#
+# Below: the example scene's demonstration plan (its ground truth quantized into coarse cells), its
+# $n + 1$ anchors, and the proposal of that plan from two freshly initialised decoders of the same
+# widths: the default (anchored, zero-initialised refinement) and the paper's
+# (`plan_anchor=False, zero_init_refine=False`).
+
+# %%
+rows1 = memo.rows(slice(example, example + 1))
+one_cells, one_length = rows1["demo_cells"][:, None], rows1["demo_lengths"][:, None]   # (1, 1, H, 2), (1, 1)
+assert one_length[0, 0] >= 2
+anchors = decoder.anchor.plan_anchors(one_cells, one_length, scene.coarse_grid, n + 1, bezier=True)[0, 0]
+one_xy = scene.coarse_grid.center_of(one_cells[0, 0, :one_length[0, 0]])          # (length, 2) cell centres
+fresh = {"anchored (default), untrained": config,
+         "paper decoder, untrained": replace(config, stage2=replace(s2cfg, plan_anchor=False, zero_init_refine=False))}
+fresh_out = {}
+with threadpool_limits(1):
+    for name, cfg in fresh.items():
+        weights = model.init_stage2_for(np.random.default_rng(7), cfg, params1)
+        feature, _ = model.agent_feature(weights, rows1, cfg)
+        inputs = model.stage2_inputs(rows1, np.repeat(one_cells, K, axis=1), np.repeat(one_length, K, axis=1),
+                                     grids, feature)                          # the plan as all L = K plans
+        fresh_out[name], _ = stage2_forward(model.decoder_params(weights), inputs, cfg.stage2)
+end_gap = {name: float(np.linalg.norm(o.proposals[0, 0, -1] - one_xy[-1])) for name, o in fresh_out.items()}
+for name, o in fresh_out.items():
+    print(f"{name:32s} proposal end {np.round(o.proposals[0, 0, -1], 2)}, {end_gap[name]:.2e} m from the "
+          f"plan's last cell centre {one_xy[-1]}; max |refinement offset| {np.abs(o.offsets).max():.2f} m")
+
+fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+for ax, (name, o) in zip(axes, fresh_out.items()):
+    scene_axes(ax, title=name)
+    viz.plot_grid_lines(scene.coarse_grid, ax=ax, color="w", linewidth=0.3)
+    ax.plot(*np.vstack([[0.0, 0.0], one_xy[1:]]).T, "o-", color=viz.PLAN_COLOR, lw=2, ms=7, zorder=6,
+            label="plan: agent, then cell centres")
+    ax.plot(*anchors.T, "x", color="k", ms=9, mew=2, zorder=8, label="anchors $a_0 \\dots a_n$")
+    ax.plot(*o.points[0, 0].T, "s--", color="k", ms=4, lw=1, mfc="none", zorder=8, label="control points")
+    ax.plot(*o.proposals[0, 0].T, ".-", color=viz.PREDICTION_COLOR, lw=2, ms=4, zorder=9, label="proposal")
+    ax.legend(fontsize=8, loc="lower left")
+plt.tight_layout()
+assert np.allclose(anchors[0], 0.0) and np.allclose(anchors[-1], one_xy[-1])
+anchored, paper_like = fresh_out.values()
+assert np.allclose(anchored.points[0, 0], anchors, atol=1e-9)                 # zero residual at initialisation
+assert np.allclose(anchored.proposals[0, 0, -1], one_xy[-1], atol=1e-9)       # ends at the plan's last cell centre
+assert not np.allclose(paper_like.proposals[0, 0, -1], one_xy[-1], atol=1e-9)
+assert end_gap["paper decoder, untrained"] > 1.0
+assert np.all(anchored.offsets == 0)                                          # zero-initialised refinement
+
+# %% [markdown]
 # ## 6. K-means into K modes, and $P_{mcmc}$
 #
 # Sampling only $K$ plans would be redundant (several give the same trajectory), so GoIRL oversamples
@@ -432,10 +489,9 @@ plt.tight_layout()
 # A mode needs support from both: many samples of the MaxEnt policy *and* a good score from the
 # fine-scale classifier. The table lists each mode's final displacement from the ground truth (FDE)
 # next to its probabilities: $P_{mcmc}$ only knows how many plans fell into a cluster, $P_{cls}$ has
-# been trained (hinge loss, section 9) to score the mode nearest to the ground truth highest. In the
-# run shown here (a training scene, remember) $P_{cls}$ puts most of its mass on the three modes with
-# the smallest FDE, while $P_{mcmc}$ prefers the most populated cluster; the fused $P$ keeps what both
-# agree on. Under `GOIRL_FAST=1` the classifier has not moved yet ($P_{cls}$ uniform, so $P = P_{mcmc}$).
+# been trained (hinge loss, section 9) to score the mode nearest to the ground truth highest. After
+# this short training it does so only roughly (compare its ranking with the FDE column), while
+# $P_{mcmc}$ prefers the most populated cluster; the fused $P$ keeps what both agree on.
 
 # %%
 p_cls, p_mcmc = out.p_cls[0], out.p_mcmc[0]
@@ -478,7 +534,12 @@ plt.tight_layout()
 #
 # Winner-takes-all: only the winning mode is regressed, so the other modes are free to cover other
 # manoeuvres. The hand computation is a loop over scenes and must equal
-# `decoder.loss.stage2_loss_from_outputs` (which also returns the gradient for the backward).
+# `decoder.loss.stage2_loss_from_outputs` (which also returns the gradient for the backward). This is
+# the paper's loss, so the check passes the paper's loss switches explicitly
+# (`proposal_wta=False, demo_plan_weight=0`). The miniature trains with two changes (the defaults,
+# checked by hand at the end of the cell): $\mathcal{L}^P_{reg}$ on the best of the $L$ *proposals*
+# (smallest final displacement) instead of the winning mode, and a teacher-forcing term, the same
+# Huber loss on the proposal of the demonstration plan, decoded beside the sampled plans.
 
 # %%
 batch = np.arange(4)
@@ -486,7 +547,9 @@ s1_batch = memo.rows(batch)
 rng = np.random.default_rng(21)
 with threadpool_limits(1):
     _, cells, lengths = model.sample_from_policy(s1_batch, config, rng, s2cfg.n_plans_train)
-    outputs, _ = stage2_forward(params2, model.stage2_inputs(s1_batch, cells, lengths, grids), s2cfg, rng)
+    feature, _ = model.agent_feature(params2, s1_batch, config)
+    outputs, _ = stage2_forward(model.decoder_params(params2),
+                                model.stage2_inputs(s1_batch, cells, lengths, grids, feature, demo=True), s2cfg, rng)
 
 
 def huber(d):
@@ -510,7 +573,8 @@ by_hand = {k: float(np.mean(v)) for k, v in by_hand.items()}
 by_hand["total"] = (by_hand["proposal"] + s2cfg.alpha * by_hand["trajectory"] + s2cfg.beta * by_hand["goal"]
                     + s2cfg.gamma * by_hand["cls"])
 
-loss, parts, d_outputs = stage2_loss_from_outputs(outputs, gt[batch], s2cfg)
+paper_loss = replace(s2cfg, proposal_wta=False, demo_plan_weight=0.0)          # Eq. (12) as the paper writes it
+loss, parts, d_outputs = stage2_loss_from_outputs(outputs, gt[batch], paper_loss)
 print(f"{'part':11s} {'by hand':>10s} {'library':>10s}")
 for name in ("proposal", "trajectory", "goal", "cls", "total"):
     print(f"{name:11s} {by_hand[name]:10.6f} {parts[name]:10.6f}")
@@ -521,6 +585,21 @@ losing = np.ones((len(batch), K), dtype=bool)
 losing[rows, winners] = False
 assert not np.any(d_outputs["trajectories"][losing]) and not np.any(d_outputs["modes"][losing])
 print("winners k*:", winners, "  gradients for the backward:", {k: v.shape for k, v in d_outputs.items()})
+
+# the miniature's default loss (Stage2Config.proposal_wta, demo_plan_weight): L^P from the best of the
+# L proposals instead of the winning mode, plus the teacher-forcing term of the demonstration plan
+best = np.argmin(np.linalg.norm(outputs.proposals[:, :, -1] - gt[batch][:, None, -1], axis=-1), axis=1)
+wta_by_hand = np.mean([huber(np.linalg.norm(outputs.proposals[b, best[b]] - gt[batch[b]], axis=-1)).mean()
+                       for b in range(len(batch))])
+demo_by_hand = np.mean([huber(np.linalg.norm(outputs.demo_proposal[b] - gt[batch[b]], axis=-1)).mean()
+                        for b in range(len(batch))])
+loss_default, parts_default, _ = stage2_loss_from_outputs(outputs, gt[batch], s2cfg)
+print(f"default loss: best-proposal L^P {wta_by_hand:.6f} (library {parts_default['proposal']:.6f}), "
+      f"demonstration term {demo_by_hand:.6f} (library {parts_default['demo']:.6f}), total {loss_default:.6f}")
+assert np.isclose(wta_by_hand, parts_default["proposal"], rtol=1e-12)
+assert np.isclose(demo_by_hand, parts_default["demo"], rtol=1e-12)
+assert np.isclose(loss_default, wta_by_hand + by_hand["trajectory"] + by_hand["goal"] + s2cfg.gamma * by_hand["cls"]
+                  + s2cfg.demo_plan_weight * demo_by_hand, rtol=1e-12)
 print(f"notebook runtime {time.perf_counter() - t_start:.1f} s")
 
 # %% [markdown]

@@ -57,7 +57,7 @@ from goirl_ref import model, viz
 from goirl_ref.baselines import constant_velocity, constant_velocity_multimodal
 from goirl_ref.encoder.stage1 import collate
 from goirl_ref.irl import END, MOVES, demo_visitation, expected_svf, maxent_nll, soft_value_iteration
-from goirl_ref.metrics import forecasting_metrics, metric_table, summarize
+from goirl_ref.metrics import forecasting_metrics, metric_table, mode_spread, summarize
 from goirl_ref.model import stage1_loss, stage1_validation
 from goirl_ref.scene import synthetic
 from goirl_ref.scene.preprocess import preprocess
@@ -295,8 +295,10 @@ print("distinct plan end cells per scene:", [len(np.unique(e, axis=0)) for e in 
 # %% [markdown]
 # ## 5. Stage 2: the hierarchical decoder (Sec. 3.5, 3.6)
 #
-# Stage 2 freezes stage 1 (no gradient leaves the decoder), so its outputs are computed once per
-# scene (`experiments.Stage1Memo`). Per training step and scene the decoder gets $L = 32$ fresh
+# Stage 2 freezes stage 1 (no gradient reaches the encoder maps or the reward), so its outputs are
+# computed once per scene (`experiments.Stage1Memo`); only the agent-side fusion (L2A, A2A), which
+# lies solely on the path to the decoder's agent feature, is trained on with the decoder
+# (`Stage2Config.train_agent_fusion`, a miniature default). Per training step and scene the decoder gets $L = 32$ fresh
 # plans and, for each, embeds every state from $\mathcal{C}_{coarse}$, $\mathcal{R}$ and its
 # location (Eq. (5)), runs a BiGRU over the plan, and a GRU with soft attention emits $n + 1 = 6$
 # Bézier control points (Eq. (6)-(7)) that become a 30-step proposal (Eq. (8)-(9)).
@@ -329,7 +331,7 @@ ax.set_xlabel("step"), ax.legend()
 first, last = losses2[:5].mean(), losses2[-5:].mean()
 print(f"stage-2 loss, mean of the first 5 steps {first:.1f} -> last 5 steps {last:.1f}")
 print("validation brier-minFDE6:", [(v["step"], round(v["brier_min_fde6"], 2)) for v in log2["validation"]])
-assert last < 0.5 * first
+assert last < 0.95 * first            # measured: ~0.79 (default), ~0.85 (FAST)
 
 # %% [markdown]
 # ## 6. Predictions (Sec. 3.5)
@@ -419,8 +421,10 @@ assert pred_goirl.shape == (N_TEST, K, 30, 2)
 # What the table says, in the run rendered here (default settings; the small FAST setting gives
 # the same picture with larger errors):
 #
-# * **Training does the work**: the trained decoder's minFDE$_6$ is a small fraction of the untrained
-#   one's (whose trajectories barely leave the agent).
+# * **Training helps, but less than it used to**: the trained decoder's minFDE$_6$ is below the
+#   untrained one's, and the untrained decoder is no longer useless: anchored to its plans
+#   (`Stage2Config.plan_anchor`, section 8) it already drives every sampled plan from the agent to
+#   the plan's last cell at constant speed.
 # * **The best of six is much better than the most probable mode** (minFDE$_6$ vs minFDE$_1$): the
 #   fused probabilities are still flat (a Brier score near 0.6), so the most probable mode is often
 #   not the closest one.
@@ -432,7 +436,7 @@ assert pred_goirl.shape == (N_TEST, K, 30, 2)
 #   06 runs the scaled-down dataset experiment, where the comparison means more.
 #
 # The asserts check the relations that held with a margin in both the FAST and the default setting:
-# trained vs untrained decoder, and (honestly) six-mode constant velocity ahead of GoIRL at this
+# trained vs untrained decoder (minFDE$_6$ ratio ~0.8 default, ~0.7 FAST), and (honestly) six-mode constant velocity ahead of GoIRL at this
 # size. If a better library makes the last one fail, the text above needs updating too.
 
 # %%
@@ -442,8 +446,119 @@ cv6 = rows["constant velocity (K=6: speed x yaw rate)"]["k6"]
 cv1 = rows["constant velocity (K=1)"]["k6"]
 print(f"minFDE6: GoIRL {g6['min_fde']:.2f} m, untrained decoder {u6['min_fde']:.2f} m, "
       f"CV K=6 {cv6['min_fde']:.2f} m; GoIRL minFDE1 {g1['min_fde']:.2f} m, CV K=1 {cv1['min_fde']:.2f} m")
-assert g6["min_fde"] < 0.5 * u6["min_fde"]                  # measured: ~0.14 (default), ~0.27 (FAST)
-assert cv6["min_fde"] < 0.85 * g6["min_fde"]                # measured: ~0.6 (default), ~0.45 (FAST)
+assert g6["min_fde"] < 0.9 * u6["min_fde"]                  # measured: ~0.81 (default), ~0.68 (FAST)
+assert cv6["min_fde"] < 0.85 * g6["min_fde"]                # measured: ~0.45 (default), ~0.52 (FAST)
 for r in rows.values():
     assert all(np.isfinite(v) for v in r["k6"].values())
+
+# %% [markdown]
+# ## 8. Does the decoder follow its plans?
+#
+# GoIRL's premise (Eq. (1)) is that the trajectory comes *from* the plan: $P(\hat{\mathcal{Y}}|\hat\tau,
+# \mathcal{C})$. A direct test: hand the decoder the **demonstration plan** (the ground truth quantized
+# into coarse cells, a plan known to be right) as all of its plans and measure the final displacement
+# of what it decodes (`model.demonstration_fde`; `demo_fde_proposal` before refinement, `demo_fde`
+# after). The demonstration's last cell centre itself (`demo_plan_end`) is where a perfectly
+# plan-following decoder would end, within half a cell diagonal of the truth. We measure it on the
+# test scenes before stage 2 (a fresh decoder, `model.init_stage2_for`, the initialisation
+# `train_stage2` starts from) and after, for the default decoder and for the paper's decoder
+# (`GoIRLConfig.with_ablation("paper")`: no plan anchors, random-initialised refinement, the
+# cluster-mean $\mathcal{L}^P$, no demonstration term), trained the same way.
+
+# %%
+t0 = time.process_time()
+test_rows = test_cache.all()
+variants = {"default": config, "paper switches": config.with_ablation("paper")}
+faithfulness = {}
+with threadpool_limits(1):
+    params2_paper = ex.train_stage2(params1, train, val, config, RUN_DIR, settings2, "paper", cache, val_cache,
+                                    progress=False)
+    for name, cfg in variants.items():
+        fresh = model.init_stage2_for(np.random.default_rng([settings2.seed, 2]), cfg, params1)
+        trained = params2 if name == "default" else params2_paper
+        faithfulness[name] = {when: model.demonstration_fde(weights, test_rows, gt, grids, cfg)
+                              for when, weights in (("before", fresh), ("after", trained))}
+print(f"paper decoder trained and both decoders scored in {time.process_time() - t0:.0f} s CPU")
+print(f"demonstration plan decoded on the {N_TEST} test scenes, mean FDE (m); its last cell centre is "
+      f"{faithfulness['default']['before']['demo_plan_end']:.2f} m from the true end")
+print(f"{'decoder':15s} {'stage 2':8s} {'proposal':>9s} {'refined':>8s}")
+for name, by_when in faithfulness.items():
+    for when, m in by_when.items():
+        print(f"{name:15s} {when:8s} {m['demo_fde_proposal']:9.2f} {m['demo_fde']:8.2f}")
+default, paper = faithfulness["default"], faithfulness["paper switches"]
+plan_end = default["before"]["demo_plan_end"]
+assert np.isclose(default["before"]["demo_fde_proposal"], plan_end, atol=1e-9)     # untrained, anchored: on the plan
+assert default["after"]["demo_fde_proposal"] < 1.5 * plan_end       # measured: ~1.07 x (default), ~1.02 x (FAST)
+assert paper["after"]["demo_fde_proposal"] < 0.7 * paper["before"]["demo_fde_proposal"]   # ~0.45, ~0.40
+assert default["after"]["demo_fde_proposal"] < 0.5 * paper["after"]["demo_fde_proposal"]  # ~0.14, ~0.20
+assert all(np.isfinite(v) for by_when in faithfulness.values() for m in by_when.values() for v in m.values())
+
+# %% [markdown]
+# What the table says (both settings show the same pattern):
+#
+# * **The anchored proposal follows its plan.** Untrained, it ends exactly at the demonstration's
+#   last cell centre (the first row equals `demo_plan_end`); after training it stays within ~10 % of
+#   that (about 1.1-1.6 m from the truth).
+# * **The paper's decoder has to learn to follow the plan**, and after this little training it has
+#   not: its untrained proposals stay near the agent (~18-21 m off), trained they are ~8 m off.
+# * **The refinement undoes it.** The default decoder's *refined* demonstration ends far from the
+#   truth after training (9 m FAST, 15 m in the default setting, against 1.1-1.6 m before refinement):
+#   the zero-initialised refinement learns offsets of several metres (notebook 04, section 7) that
+#   carry the trajectory away from a correct plan. This is the miniature's open problem, not asserted
+#   on: a refined demonstration FDE that grows with training is a defect to fix, not a property.
+
+# %% [markdown]
+# ### The modes at a junction
+#
+# The test scene whose ground truth ends farthest to the side (largest final $|y|$ in the agent
+# frame: a turn), with the plans sampled from its policy (blue, every 4th of 600, jittered) and the
+# six refined modes. Each mode is labelled by where it heads at 3 s (its direction of motion over the
+# last 0.5 s: more than 30° to the left or right of the present heading, else straight). Below it, the spread of the modes: the
+# mean pairwise distance between the $K = 6$ endpoints (`metrics.mode_spread`), GoIRL beside six-mode
+# constant velocity, whose modes differ by construction (speed factors 0.5-1.25, yaw rates ±0.25 rad/s).
+#
+# In the runs rendered here (and under FAST) GoIRL's modes are *not* collapsed any more, their endpoints
+# lie further apart than constant velocity's, but they do not take different exits: here the ground
+# truth turns left and all six modes head straight on (under FAST one bends right at its end). They
+# fan out in speed and lateral position around the agent's heading, although the sampled plans (still
+# diffuse after a few dozen stage-1 steps) go everywhere. Separate turning modes need more stage-1
+# training (sharper plans) and a refinement that keeps to them.
+
+# %%
+j = int(np.argmax(np.abs(gt[:, -1, 1])))
+with threadpool_limits(1):
+    pred_j, p_j, extras_j = model.predict_from_stage1(params2, test_cache.rows(slice(j, j + 1)), grids, config,
+                                                      np.random.default_rng(2))
+
+
+def heading(trajectory):
+    """'left' / 'right' / 'straight' from the direction of motion over the last 0.5 s (+x = present heading)."""
+    move = trajectory[..., -1, :] - trajectory[..., -6, :]
+    angle = np.degrees(np.arctan2(move[..., 1], move[..., 0]))
+    return np.where(angle > 30, "left", np.where(angle < -30, "right", "straight"))
+
+
+exits = heading(pred_j[0])
+print(f"junction scene {test[j].scenario_id[4:]}: ground truth ends at {np.round(gt[j, -1], 1)} "
+      f"({heading(gt[j])}); modes head {dict(zip(*np.unique(exits, return_counts=True)))}")
+for k in range(K):
+    print(f"  mode {k}: P = {p_j[0, k]:.2f}, ends at {np.round(pred_j[0, k, -1], 1)} ({exits[k]}), "
+          f"FDE {np.linalg.norm(pred_j[0, k, -1] - gt[j, -1]):.1f} m")
+fig, ax = plt.subplots(figsize=(8, 6))
+viz.plot_scene_inputs(test[j], ax=ax, show_agents=False, show_lanes=True, title="")
+viz.plot_plans(extras_j["plan_cells"][0, ::4], extras_j["plan_lengths"][0, ::4], test[j].coarse_grid, ax=ax,
+               alpha=0.08, jitter=0.4, rng=np.random.default_rng(0))
+viz.plot_predictions(pred_j[0], p_j[0], ax=ax, history=test[j].agent_history[0], ground_truth=gt[j],
+                     title=f"{test[j].scenario_id[4:]}: sampled plans (blue) and the K = 6 modes")
+corners = np.concatenate([pred_j[0, :, -1], gt[j, -1:], np.zeros((1, 2))])
+ax.set_xlim(corners[:, 0].min() - 15, corners[:, 0].max() + 15)
+ax.set_ylim(corners[:, 1].min() - 15, corners[:, 1].max() + 15)
+
+spread = {"GoIRL": mode_spread(pred_goirl, prob_goirl, k=6),
+          "constant velocity (K=6)": mode_spread(*methods["constant velocity (K=6: speed x yaw rate)"], k=6)}
+for name, values in spread.items():
+    print(f"mode spread (mean pairwise endpoint distance) {name:24s} mean {values.mean():5.2f} m, "
+          f"median {np.median(values):5.2f} m over {N_TEST} test scenes")
+assert np.all(np.isfinite(pred_j)) and all(np.all(np.isfinite(v)) and np.all(v >= 0) for v in spread.values())
+assert spread["GoIRL"].mean() > 1.2 * spread["constant velocity (K=6)"].mean()   # measured: ~1.7 x, ~1.6 x (FAST)
 print(f"notebook CPU time: {time.process_time() - t_start:.0f} s")
