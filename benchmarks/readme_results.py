@@ -35,8 +35,11 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 MAIN_COLUMNS = (("minADE6", "k6", "min_ade"), ("minFDE6", "k6", "min_fde"), ("MR6", "k6", "miss"),
-                ("brier-minFDE6", "k6", "brier_min_fde"), ("Brier6", "k6", "brier"), ("minFDE1", "k1", "min_fde"))
-BARRICADE_COLUMNS = (("mass before", "mass_before"), ("mass after", "mass_after"), ("relative drop", "relative_drop"))
+                ("brier-minFDE6", "k6", "brier_min_fde"), ("Brier6", "k6", "brier"), ("minFDE1", "k1", "min_fde"),
+                ("spread6", "k6", "spread"))
+BARRICADE_COLUMNS = (("mass entering, before", "mass_before"), ("mass entering, after", "mass_after"),
+                     ("relative drop", "relative_drop"), ("mass on free routes, before", "mass_remaining_before"),
+                     ("mass on free routes, after", "mass_remaining_after"))
 FAST = dict(n_train=96, n_val=16, n_test=32, steps=20)
 PACKAGES = ("numpy", "scipy", "scikit-learn", "matplotlib", "pyarrow", "threadpoolctl")
 
@@ -110,7 +113,8 @@ def aggregate(per_seed: dict) -> dict:
     for method in dict.fromkeys(m for r in results for m in r["metrics"]):
         rows = [r["metrics"][method] for r in results if method in r["metrics"]]
         main[method] = {col: stats([row[k][key] for row in rows]) for col, k, key in MAIN_COLUMNS}
-    for method in dict.fromkeys(m for r in results for m, v in r["barricade"].items() if isinstance(v, dict)):
+    for method in dict.fromkeys(m for r in results for m, v in r["barricade"].items()
+                                if isinstance(v, dict) and "mass_before" in v):      # the methods' rows
         rows = [r["barricade"][method] for r in results if method in r["barricade"]]
         barricade[method] = {col: stats([row[key] for row in rows]) for col, key in BARRICADE_COLUMNS}
     scenes = stats([r["barricade"].get("n_scenes", 0) for r in results])

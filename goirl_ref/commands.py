@@ -20,7 +20,7 @@ from goirl_ref.model import GoIRLConfig
 from goirl_ref.scene import provenance
 
 DEMO_SETTINGS = ex.RunSettings(stage1_steps=40, stage2_steps=60, bc_steps=40, batch_size=4, validate_every=20,
-                               n_val=16, ablations=("full",))
+                               n_val=16, n_barricade=24, ablations=("full",))
 
 
 def _config_for(run_dir: Path, name: str = "small") -> GoIRLConfig:
@@ -82,7 +82,8 @@ def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True):
     (train, _), (test, test_scenarios) = data["train"], data["test"]
     t0 = time.time()
     rows, preds = ex.evaluate_all(run_dir, config, train, test, settings, progress=progress)
-    barricade, examples = barricade_experiment(run_dir, config, test_scenarios, test, settings)
+    barricade, examples = barricade_experiment(run_dir, config, test_scenarios, test, settings,
+                                               limit=settings.n_barricade)
     meta = {"command": command, "n_train": len(train), "n_test": len(test), "seed": settings.seed,
             "seconds": round(time.time() - t0, 1), "n_plans_eval": config.stage2.n_plans_eval}
     result = ex.write_results(out_dir, rows, barricade, meta)

@@ -49,6 +49,7 @@ class RunSettings:
     validate_every: int = 50
     checkpoint_every: int = 25
     n_val: int = 64             # validation scenes used for model picking
+    n_barricade: int = 60       # scenes of the barricade experiment (qualifying test scenes, topped up)
     seed: int = 0
     ablations: tuple = tuple(model.ABLATIONS)
 

@@ -35,7 +35,7 @@ def test_cli_help_for_every_command():
 
 def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
     settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, bc_steps=2, batch_size=2, validate_every=2,
-                              n_val=2, ablations=("full", "no_refine"), lr=2e-3)
+                              n_val=2, n_barricade=4, ablations=("full", "no_refine"), lr=2e-3)
     monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
     args = argparse.Namespace(data=str(tiny_data), av2_dir=None, run=str(tmp_path / "run"), config="small",
                               steps=None, batch_size=None, seed=None)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from goirl_ref import commands, experiments as ex
+from goirl_ref import commands, experiments as ex, viz
 from goirl_ref.model import GoIRLConfig
 from goirl_ref.scene.synthetic import dataset
 from goirl_ref.scene.preprocess import PreprocessConfig
@@ -32,10 +32,12 @@ def _script():
 
 def _results(values: dict, mass: float) -> dict:
     summary = dict(min_ade=values["ade"], min_fde=values["fde"], miss=0.5, brier_min_fde=values["fde"] + 0.1,
-                   brier=0.1)
+                   brier=0.1, spread=3.0)
     return {"metrics": {"GoIRL": {"k6": summary, "k1": {**summary, "min_fde": 9.0}}},
             "barricade": {"n_scenes": 3, "da_nodes_removed_mean": 70.0,
-                          "GoIRL": {"mass_before": mass, "mass_after": mass / 2, "relative_drop": 0.5}}}
+                          "counts": {"tried": 5, "own": 3},
+                          "GoIRL": {"mass_before": mass, "mass_after": mass / 2, "relative_drop": 0.5,
+                                    "mass_remaining_before": 0.3, "mass_remaining_after": 0.6}}}
 
 
 def test_aggregate_is_the_mean_and_sample_std_over_seeds():
@@ -48,7 +50,9 @@ def test_aggregate_is_the_mean_and_sample_std_over_seeds():
     assert ade["std"] == pytest.approx(np.sqrt(7 / 3), rel=1e-12)        # ddof = 1: (16 + 1 + 25) / 9 / 2
     assert (ade["min"], ade["max"], ade["n"], ade["values"]) == (1.0, 4.0, 3, [1.0, 2.0, 4.0])
     assert agg["main"]["GoIRL"]["minFDE6"]["std"] == 0.0 and agg["main"]["GoIRL"]["minFDE1"]["mean"] == 9.0
-    assert agg["barricade"]["GoIRL"]["mass before"]["mean"] == pytest.approx(0.5, rel=1e-12)
+    assert agg["barricade"]["GoIRL"]["mass entering, before"]["mean"] == pytest.approx(0.5, rel=1e-12)
+    assert agg["barricade"]["GoIRL"]["mass on free routes, after"]["mean"] == pytest.approx(0.6, rel=1e-12)
+    assert set(agg["barricade"]) == {"GoIRL"}                          # "counts" is not a method row
     assert rr.cell(ade) == "2.333 ± 1.528 (1.000-4.000)"
     assert rr.cell(agg["barricade"]["GoIRL"]["relative drop"], percent=True) == "50.0% ± 0.0% (50.0%-50.0%)"
     assert rr.cell(rr.stats([1.5])) == "1.500 (1 seed)"
@@ -57,9 +61,9 @@ def test_aggregate_is_the_mean_and_sample_std_over_seeds():
 def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path, monkeypatch):
     rr = _script()
     settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, bc_steps=2, batch_size=2, validate_every=2,
-                              n_val=2, ablations=("full",))
+                              n_val=2, n_barricade=4, ablations=("full",))
     monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
-    monkeypatch.setattr(ex, "write_figures", lambda *a, **kw: [])         # figures: tested in test_experiments
+    monkeypatch.setattr(viz, "write_figures", lambda *a, **kw: [])        # figures: tested in test_experiments
     monkeypatch.setattr(dataset, "generate_dataset", functools.partial(dataset.generate_dataset, chunk_size=4))
     out = tmp_path / "out"
     for seed in (0, 1):                                   # `run` reads its config from the run folder
@@ -70,7 +74,7 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
     report = json.loads((out / "readme_results.json").read_text())
     per_seed = [json.loads((out / "runs" / f"seed_{s}" / "results" / "results.json").read_text()) for s in (0, 1)]
     main_table, barricade = report["tables"]["main"], report["tables"]["barricade"]
-    assert set(main_table) == set(per_seed[0]["metrics"]) and set(barricade) == {"GoIRL", "BC (same encoder)"}
+    assert set(main_table) == set(per_seed[0]["metrics"]) and set(barricade) == {"GoIRL", "BC (same encoder)", "CV-6"}
     for method, row in main_table.items():
         for column, k, key in rr.MAIN_COLUMNS:
             values = [r["metrics"][method][k][key] for r in per_seed]
@@ -79,7 +83,7 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
             assert row[column]["std"] == pytest.approx(np.std(values, ddof=1), rel=1e-12, abs=1e-15)
     for method, row in barricade.items():
         values = [r["barricade"][method]["mass_after"] for r in per_seed]
-        assert row["mass after"]["mean"] == pytest.approx(np.mean(values), rel=1e-12, abs=1e-15)
+        assert row["mass entering, after"]["mean"] == pytest.approx(np.mean(values), rel=1e-12, abs=1e-15)
     # one data set for both seeds: the baselines do not move, GoIRL does (its seed is the training seed)
     assert main_table["constant velocity (K=1)"]["minFDE6"]["std"] == 0.0
     assert main_table["nearest neighbour"]["minADE6"]["std"] == 0.0

@@ -82,7 +82,7 @@ else:
     SETTINGS = ex.RunSettings(stage1_steps=8 if FAST else 25, stage2_steps=20 if FAST else 80,
                               bc_steps=8 if FAST else 20, batch_size=2 if FAST else 4, lr=3e-3,
                               validate_every=10 if FAST else 20, n_val=SIZES["n_val"],
-                              ablations=("full",) if FAST else ("full", "no_refine"))
+                              n_barricade=6 if FAST else 20, ablations=("full",) if FAST else ("full", "no_refine"))
 t_start = time.process_time()
 print(f"FAST={FAST} FULL={FULL}\ndata: {DATA_DIR}\nrun:  {RUN_DIR}")
 print("the command's settings:", ex.RunSettings())
@@ -169,7 +169,8 @@ else:
         ex.train_bc(train, val, config, RUN_DIR, settings, progress=False)
         t_eval = time.process_time()
         rows, preds = ex.evaluate_all(RUN_DIR, config, train, test, settings, progress=False)
-        barricade, examples = barricade_experiment(RUN_DIR, config, test_scenarios, test, settings)
+        barricade, examples = barricade_experiment(RUN_DIR, config, test_scenarios, test, settings,
+                                                   limit=settings.n_barricade)
         meta = {"command": "tutorials/06_dataset_run.py (small settings)", "n_train": len(train),
                 "n_test": len(test), "seed": settings.seed, "seconds": round(time.process_time() - t_eval, 1),
                 "n_plans_eval": config.stage2.n_plans_eval}
