@@ -60,6 +60,7 @@ ABLATIONS = {
     "no_proposal_wta": {"proposal_wta": False},
     "random_init_refine": {"zero_init_refine": False},
     "frozen_agent_fusion": {"train_agent_fusion": False},
+    "no_wta_no_zero_init": {"proposal_wta": False, "zero_init_refine": False},   # the two that hurt alone (README)
 }
 
 
