@@ -227,7 +227,7 @@ for name in expected:
     assert f"| {name} |" in table, name
     for k in ("k6", "k1"):
         values = result["metrics"][name][k]
-        assert set(values) == {"min_ade", "min_fde", "miss", "brier_min_fde", "brier"}
+        assert set(values) - {"spread"} == {"min_ade", "min_fde", "miss", "brier_min_fde", "brier"}   # + spread6 (k6)
         assert all(np.isfinite(v) and v >= 0 for v in values.values()), (name, k)
         assert 0 <= values["miss"] <= 1 and 0 <= values["brier"] <= 1
         assert values["min_fde"] <= values["brier_min_fde"] + 1e-12
