@@ -12,8 +12,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from goirl_ref.encoder import collate, init_stage1, stage1_backward, stage1_forward
-from goirl_ref.irl import maxent_nll
+from goirl_ref.encoder import collate, init_stage1
+from goirl_ref.model import stage1_loss
 from goirl_ref.nn import AdamW
 from stage1_scenes import tiny_scenes, tiny_stage1_config
 
@@ -21,14 +21,8 @@ LOSS_RTOL, GRAD_REL_L2 = 1e-3, 1e-3
 
 
 def stage1_step(params, batch, config):
-    """Forward + MaxEnt NLL + backward at the stage level: (loss, grads, outputs)."""
-    outputs, cache = stage1_forward(params, batch, config)
-    nll, d_reward, d_goal = maxent_nll(outputs.reward, outputs.goal_reward, batch.demo_cells,
-                                       batch.demo_lengths, config.n_iters, config.horizon,
-                                       time_dependent=config.time_dependent)
-    B = batch.n_scenes
-    grads = stage1_backward({"reward": d_reward / B, "goal_reward": d_goal / B}, cache)
-    return float(np.mean(nll)), grads, outputs
+    """Forward + MaxEnt NLL + backward at the stage level (``model.stage1_loss``): (loss, grads, outputs)."""
+    return stage1_loss(params, batch, config)
 
 
 def rel_l2(a, b):
