@@ -38,11 +38,16 @@ def test_forward_backward_match_torch(torch, rng, variant):
     dprop = rng.normal(size=proposals.shape)
     dE, dagent, grads = proposal_backward(readonly(dprop), cache)
     assert set(grads) == set(params)
+    compare_with_twin(torch, params, E, mask, agent, config, dprop, proposals, dE, dagent, grads)
 
+
+def compare_with_twin(torch, params, E, mask, agent, config, dprop, proposals, dE, dagent, grads, anchors=None):
+    """The torch twin's proposals and every gradient (parameters, E, agent) equal ours."""
     tp = leaves(params, torch)
     E_t = torch.tensor(E, requires_grad=True)
     agent_t = torch.tensor(agent, requires_grad=True)
-    out = twin_proposal(tp, E_t, torch.tensor(mask), agent_t, config, torch)
+    out = twin_proposal(tp, E_t, torch.tensor(mask), agent_t, config, torch,
+                        anchors=None if anchors is None else torch.tensor(anchors))
     out.backward(torch.tensor(dprop))
     assert_close(proposals, out.detach().numpy(), name="proposals")
     for k in params:
@@ -100,15 +105,7 @@ def test_anchored_forward_backward_match_torch(torch, rng, variant):
         recurrent=config.recurrent, position_scale=config.position_scale, anchors=readonly(anchors))
     dprop = rng.normal(size=proposals.shape)
     dE, dagent, grads = proposal_backward(readonly(dprop), cache)
-    tp = leaves(params, torch)
-    E_t, agent_t = torch.tensor(E, requires_grad=True), torch.tensor(agent, requires_grad=True)
-    out = twin_proposal(tp, E_t, torch.tensor(mask), agent_t, config, torch, anchors=torch.tensor(anchors))
-    out.backward(torch.tensor(dprop))
-    assert_close(proposals, out.detach().numpy(), name="proposals")
-    for k in params:
-        assert_close(grads[k], tp[k].grad.numpy(), name=k)
-    assert_close(dE, E_t.grad.numpy(), name="dE")
-    assert_close(dagent, agent_t.grad.numpy(), name="dagent")
+    compare_with_twin(torch, params, E, mask, agent, config, dprop, proposals, dE, dagent, grads, anchors)
     # finite differences along a random direction of the agent feature (through time and the anchored
     # outputs; a single well-scaled number, as in test_finite_differences_through_time)
     direction = rng.normal(size=agent.shape)
