@@ -16,6 +16,10 @@ Choices where the paper is silent (documented here, tested against the torch twi
   frame); feeding the previous output is the usual autoregressive decoder and keeps the curve
   consistent from point to point.
 * ``phi`` = Linear -> ReLU -> Linear ("an MLP with a single hidden layer"), output in metres.
+* ``anchors`` (``Stage2Config.plan_anchor``, not in the paper; ``decoder.anchor``): ``p_i = a_i +
+  phi(h_{i+1})`` with ``a_i`` the plan's polyline at the point's arc-length fraction, and ``a_i / s``
+  appended to the GRU input of step i; the anchors are data, so the backward is unchanged
+  (``dphi = dp``; the anchor slice of the GRU input gradient is dropped).
 
 Ablations of Table 4:
 
