@@ -199,8 +199,12 @@ def agent_feature(params2: dict, s1out: dict, config: GoIRLConfig):
     if not config.stage2.train_agent_fusion:
         return s1out["target_feature"], None
     s1 = config.stage1
-    return agent_feature_forward(nn_subparams(params2, "agent_fusion"), s1out["agent_context"], s1.radius_l2a,
-                                 s1.radius_a2a)
+    params = nn_subparams(params2, "agent_fusion")
+    if not params:
+        raise ValueError("agent_feature: Stage2Config.train_agent_fusion is on but params2 holds no agent_fusion.* "
+                         "weights (a checkpoint of the frozen reading: use the frozen_agent_fusion ablation, or "
+                         "start stage 2 with model.init_stage2_for)")
+    return agent_feature_forward(params, s1out["agent_context"], s1.radius_l2a, s1.radius_a2a)
 
 
 def sample_from_policy(s1out: dict, config: GoIRLConfig, rng, n_plans: int):

@@ -121,3 +121,5 @@ def test_frozen_agent_fusion_uses_stage1_feature(world):
     assert cache is None and feature is s1out["target_feature"]
     with pytest.raises(ValueError, match="no scenes"):
         agent_feature_forward({}, [], 6.0, 100.0)
+    with pytest.raises(ValueError, match="no agent_fusion"):
+        model.agent_feature(model.decoder_params(params2), s1out, config)
