@@ -10,7 +10,7 @@ velocity (K = 6) and nearest neighbour on the same scenes. The test split is nev
 
 ``--stage1`` is a run folder holding ``stage1/best.npz`` (e.g. from ``python -m goirl_ref train --stage 1``).
 Resumable (each variant's stage-2 folder resumes or is reused). Writes ``<out>/plan_following.json`` and
-``.md``; the README's "Choices" quote the table this wrote into ``benchmarks/results/``.
+``.md`` (the README's results section and ``benchmarks/results/plan_following.md`` quote them).
 """
 from __future__ import annotations
 
