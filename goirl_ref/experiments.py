@@ -320,12 +320,11 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
         folder = run_dir / f"stage2_{ablation}"
         if not (folder / "best.npz").exists():
             continue
-        cfg = config.with_ablation(ablation)
-        pred, prob = goirl_predict_all(load_best(folder), cache, test_scenes, cfg, seed=settings.seed,
-                                       progress=progress)
+        cfg, params2 = config.with_ablation(ablation), load_best(folder)
+        pred, prob = goirl_predict_all(params2, cache, test_scenes, cfg, seed=settings.seed, progress=progress)
         name = "GoIRL" if ablation == "full" else f"GoIRL ({ablation.replace('_', ' ')})"
         rows[name], preds[name] = _both_k(pred, prob, gt), (pred, prob)
-        rows[name]["demo"] = model.demonstration_fde(load_best(folder), cache.all(), gt, _grids(test_scenes), cfg)
+        rows[name]["demo"] = model.demonstration_fde(params2, cache.all(), gt, _grids(test_scenes), cfg)
     if (run_dir / "bc" / "best.npz").exists():
         pred, prob = bc_predict_all(load_best(run_dir / "bc"), test_scenes, config)
         rows["BC (same encoder)"], preds["BC (same encoder)"] = _both_k(pred, prob, gt), (pred, prob)
