@@ -10,6 +10,11 @@ Backward: the winner is a discrete choice of the forward pass (no gradient); eac
 (``nn.huber_distance_backward``, ``nn.hinge_backward`` with upstream ``1/B`` for the batch mean) lands
 on row ``k*`` of the modes / trajectories and on every entry of ``P_cls``.
 
+Two terms the paper does not have, each a ``Stage2Config`` switch (``stage2_loss_from_outputs``):
+``proposal_wta`` takes ``L_reg^P`` from the best of the L proposals instead of the winning cluster mean
+(``best_proposal_loss``), and ``demo_plan_weight`` adds the Huber loss of the decoded demonstration plan
+(teacher forcing); their gradients land on that proposal alone.
+
 One function serves GoIRL's stage 2 (``modes`` = the cluster means, ``p_cls`` = the refinement's
 classification, or None with ``refine=False``) and the behaviour-cloning baseline (no proposal
 term: ``modes=None``, so ``L = L_T + L_G + gamma L_cls``).
@@ -74,7 +79,7 @@ def wta_loss(trajectories, gt, config, *, modes=None, p_cls=None):
 
 def best_proposal_loss(proposals, gt):
     """``L_reg^P`` with ``Stage2Config.proposal_wta``: winner-takes-all over the L proposals themselves,
-    ``l* = argmin_l ||\bar y^l_{t_f} - y^GT_{t_f}||``, ``L = (1/t_f) sum_t Huber(||\bar y^{l*}_t - y^GT_t||)``,
+    ``l* = argmin_l ||\\bar y^l_{t_f} - y^GT_{t_f}||``, ``L = (1/t_f) sum_t Huber(||\\bar y^{l*}_t - y^GT_t||)``,
     batch mean. Inputs: proposals (B, L, t_f, 2), gt (B, t_f, 2). Returns (loss, dproposals)."""
     b_ = proposals.shape[0]
     rows = np.arange(b_)
@@ -91,7 +96,7 @@ def stage2_loss_from_outputs(outputs, gt, config):
     ``wta_loss`` with ``modes = outputs.modes`` and ``p_cls = outputs.p_cls`` (None with refine=False).
     The miniature's switches (``Stage2Config``): ``proposal_wta`` takes ``L_reg^P`` from the best of
     the L proposals (``best_proposal_loss``) instead of the winning cluster mean; a forward that decoded
-    the demonstration plan adds ``demo_plan_weight * (1/t_f) sum_t Huber(||\bar y^{demo}_t - y^GT_t||)``
+    the demonstration plan adds ``demo_plan_weight * (1/t_f) sum_t Huber(||\\bar y^{demo}_t - y^GT_t||)``
     (teacher forcing: the decoder learns to follow the plan that produced the truth), ``parts["demo"]``.
     """
     c = config
