@@ -3,7 +3,7 @@
 The data is generated once, `run` trains and evaluates once per training seed, and every metric of
 every method is aggregated over the seeds.
 
-    python benchmarks/readme_results.py --out DIR [--seeds 0 1 2] [--data-seed 0] [--fast]
+    python benchmarks/readme_results.py --out DIR [--seeds 0 1 2] [--data-seed 0] [--jobs 3] [--fast]
 
 Steps (each is the documented command, run in this process; the run folders are DIR/runs/seed_<k>):
 
@@ -12,7 +12,10 @@ Steps (each is the documented command, run in this process; the run folders are 
 
 The data seed is one setting: every training seed trains on the same generated data, so the spread is
 the spread over training seeds (initialisation, batch order, plan sampling) alone. Resumable: a seed
-whose ``results/results.json`` exists is not rerun (its wall time is kept from when it ran, in
+whose ``results/results.json`` exists is not rerun. ``--jobs N`` runs up to N seeds at once, each as its own
+``python -m goirl_ref run`` process (one BLAS thread each; its output goes to DIR/runs/seed_<k>.log),
+so a 2-core machine trains two or three seeds side by side; the wall time and load of each seed are
+recorded as measured, under the load the other seeds make (its wall time is kept from when it ran, in
 DIR/readme_results_steps.json), and ``generate`` resumes (refusing a folder made by other code).
 
 Writes DIR/readme_results.md (the markdown for the README: data fingerprints, commands, git commit,
@@ -99,6 +102,25 @@ def run_step(name: str, argv: list, steps: dict, steps_file: Path, extra=None) -
     steps_file.write_text(json.dumps(steps, indent=1) + "\n")
 
 
+def run_subprocess(name: str, argv: list, steps: dict, steps_file: Path, log: Path, lock, extra=None) -> None:
+    """``run_step`` in a child process (``python -m goirl_ref <argv>``, output to ``log``), for ``--jobs``."""
+    command = "python -m goirl_ref " + " ".join(argv)
+    print(f"== {name}: {command}  (output: {log})", flush=True)
+    load0, t0 = load_average(), time.time()
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as handle:
+        code = subprocess.run([sys.executable, "-m", "goirl_ref", *argv], stdout=handle, stderr=subprocess.STDOUT,
+                              cwd=REPO).returncode
+    if code:
+        raise SystemExit(f"readme_results: step {name} ({command}) failed with exit code {code}; see {log}")
+    record = dict(command=command, seconds=round(time.time() - t0, 1), load_start=load0, load_end=load_average(),
+                  finished=time.strftime("%Y-%m-%d %H:%M:%S"), parallel_jobs=True, **(extra() if extra else {}))
+    with lock:
+        steps[name] = record
+        steps_file.write_text(json.dumps(steps, indent=1) + "\n")
+    print(f"== {name}: finished in {record['seconds'] / 60:.1f} min", flush=True)
+
+
 def stats(values) -> dict:
     """mean, sample standard deviation (None for one value), min, max, n and the values."""
     x = np.asarray(values, dtype=np.float64)
@@ -149,6 +171,11 @@ def markdown(report: dict) -> str:
     for name, step in meta["steps"].items():
         minutes = f"{step['seconds'] / 60:.1f}" if "seconds" in step else "not recorded"
         lines.append(f"| {name} | {minutes} | {step.get('load_start', ['?'])[0]} | {step.get('load_end', ['?'])[0]} |")
+    jobs = meta.get("jobs", 1)
+    lines += ["", f"Whole command: {meta['seconds'] / 60:.1f} min wall in this invocation (steps resumed from an "
+              "earlier one count above, not here); " + ("one seed at a time." if jobs == 1 else
+              f"up to {jobs} seeds at a time, each its own single-threaded process, so every seed's time above "
+              "was measured while the others ran.")]
     spread = (f"mean ± sample standard deviation (min-max) over {n_seeds} training seeds" if n_seeds > 1
               else "one training seed: no spread")
     used = " / ".join("/".join(map(str, meta["scenes_used"][k])) + f" {k}" for k in ("train", "test"))
@@ -172,6 +199,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True, help="output folder (data/, runs/seed_<k>/, readme_results.*)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds")
     parser.add_argument("--data-seed", type=int, default=0, help="seed of the generated data")
+    parser.add_argument("--jobs", type=int, default=1, help="seeds trained at once (separate processes)")
+    parser.add_argument("--ablations", nargs="+", default=None,
+                        help="stage-2 variants, passed to `run --ablations` (default: run's default)")
     parser.add_argument("--fast", action="store_true", help=f"small sizes {FAST}: a check, not README numbers")
     for name in ("n-train", "n-val", "n-test", "steps"):
         parser.add_argument(f"--{name}", type=int, default=None, help="override (default: the README's)")
@@ -193,7 +223,7 @@ def main(argv=None) -> int:
                  for a in (f"--{k.replace('_', '-')}", str(sizes[k]))]
     run_step("generate", generate, steps, steps_file, extra=lambda: dict(written=manifest()["written"]))
     fingerprints = manifest()["content_fingerprints"]
-    per_seed = {}
+    per_seed, todo = {}, []
     for seed in args.seeds:
         name, run_dir = f"run seed {seed}", out / "runs" / f"seed_{seed}"
         results = run_dir / "results" / "results.json"
@@ -203,13 +233,29 @@ def main(argv=None) -> int:
                 raise ValueError(f"{results}: made on other data ({made_on}, now {fingerprints}); delete {run_dir}")
             print(f"== {name}: {results} exists, not rerun", flush=True)
             steps.setdefault(name, dict(command=f"python -m goirl_ref run --data {data} --run {run_dir} --seed {seed}"))
-        else:
-            run = ["run", "--data", str(data), "--run", str(run_dir), "--seed", str(seed)]
-            run += ["--steps", str(sizes["steps"])] if sizes["steps"] is not None else []
-            run_step(name, run, steps, steps_file, extra=lambda: dict(data_fingerprints=fingerprints))
-        per_seed[seed] = json.loads(results.read_text())
+            continue
+        run = ["run", "--data", str(data), "--run", str(run_dir), "--seed", str(seed)]
+        run += ["--steps", str(sizes["steps"])] if sizes["steps"] is not None else []
+        run += ["--ablations", *args.ablations] if args.ablations else []
+        todo.append((name, run, run_dir))
+    extra = lambda: dict(data_fingerprints=fingerprints)              # noqa: E731
+    if args.jobs > 1 and len(todo) > 1:
+        import threading
+        from concurrent.futures import ThreadPoolExecutor
+        lock = threading.Lock()
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            futures = [pool.submit(run_subprocess, name, run, steps, steps_file, run_dir.with_suffix(".log"), lock,
+                                   extra) for name, run, run_dir in todo]
+            for future in futures:
+                future.result()
+    else:
+        for name, run, _ in todo:
+            run_step(name, run, steps, steps_file, extra=extra)
+    for seed in args.seeds:
+        per_seed[seed] = json.loads((out / "runs" / f"seed_{seed}" / "results" / "results.json").read_text())
     m = manifest()
     meta = dict(command="python benchmarks/readme_results.py " + " ".join(argv), fast=args.fast, seeds=args.seeds,
+                jobs=args.jobs,
                 data_seed=args.data_seed, sizes=sizes, git_commit=git_commit(), versions=versions(),
                 cpu=cpu_model(), cores=os.cpu_count(), load_start=load_start, load_end=load_average(),
                 seconds=round(time.time() - t0, 1),

@@ -67,14 +67,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stage 2 only: the switches of the paper's Table 4")
     provenance.add_allow_stale(p)
 
-    p = add_command("run", help="the scaled-down dataset run: stage 1, stage 2 for every ablation of "
-                                "Table 4, BC, evaluation on test, the barricade experiment")
+    p = add_command("run", help="the scaled-down dataset run: stage 1, stage 2 for the chosen variants, BC, "
+                                "evaluation on test, the barricade experiment")
     _add_data_args(p)
     p.add_argument("--run", default="runs/dataset")
     p.add_argument("--config", default="small", choices=("small", "paper"))
     p.add_argument("--steps", type=int, default=None, help="steps of every training (default: RunSettings)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ablations", nargs="+", default=None, choices=tuple(ABLATIONS) + ("all",),
+                   help="stage-2 variants to train (default: full paper; all: every row of the ablation "
+                        "table, Table 4 and the miniature's levers)")
     provenance.add_allow_stale(p)
 
     p = add_command("evaluate", help="metrics of GoIRL and the baselines: JSON + markdown + figures")

@@ -16,7 +16,7 @@ from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex, viz
 from goirl_ref.barricade_experiment import barricade_experiment
-from goirl_ref.model import GoIRLConfig
+from goirl_ref.model import ABLATIONS, GoIRLConfig
 from goirl_ref.scene import provenance
 
 DEMO_SETTINGS = ex.RunSettings(stage1_steps=40, stage2_steps=60, bc_steps=40, batch_size=4, validate_every=20,
@@ -56,6 +56,8 @@ def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
         changes["batch_size"] = args.batch_size
     if getattr(args, "seed", None) is not None:
         changes["seed"] = args.seed
+    if getattr(args, "ablations", None):
+        changes["ablations"] = tuple(ABLATIONS) if "all" in args.ablations else tuple(dict.fromkeys(args.ablations))
     return replace(base, **changes)
 
 
@@ -97,7 +99,7 @@ def evaluate_main(args) -> int:
     provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
     run_dir = Path(args.run)
     config = _config_for(run_dir)
-    settings = _settings(args, ex.RunSettings())
+    settings = replace(_settings(args, ex.RunSettings()), ablations=tuple(ABLATIONS))   # every variant trained
     data = _splits(args, config, ("train", args.split))
     data["test"] = data[args.split]
     with threadpool_limits(1):

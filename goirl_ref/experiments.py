@@ -51,7 +51,8 @@ class RunSettings:
     n_val: int = 64             # validation scenes used for model picking
     n_barricade: int = 60       # scenes of the barricade experiment (qualifying test scenes, topped up)
     seed: int = 0
-    ablations: tuple = tuple(model.ABLATIONS)
+    ablations: tuple = ("full", "paper")   # stage-2 variants trained by `run` (`--ablations all`: every
+                                           # row of model.ABLATIONS; about 7 min more per variant)
 
 
 # ------------------------------------------------------------------------------------------- data

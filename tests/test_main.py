@@ -52,3 +52,13 @@ def test_ablation_choices_are_the_models():
     train = build_parser()._subparsers._group_actions[0].choices["train"]
     ablation = next(a for a in train._actions if a.dest == "ablation")
     assert tuple(ablation.choices) == tuple(ABLATIONS)
+
+
+def test_run_ablations_flag_sets_the_trained_variants():
+    from goirl_ref import commands, experiments as ex
+    parse = lambda *a: commands._settings(build_parser().parse_args(["run", "--data", "d", *a]), ex.RunSettings())  # noqa: E731
+    assert parse().ablations == ("full", "paper")
+    assert parse("--ablations", "all").ablations == tuple(ABLATIONS)
+    assert parse("--ablations", "no_refine", "full", "no_refine").ablations == ("no_refine", "full")
+    with pytest.raises(SystemExit):
+        parse("--ablations", "no_such_variant")

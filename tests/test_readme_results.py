@@ -108,3 +108,18 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
     assert again["tables"] == report["tables"]
     assert again["meta"]["steps"]["run seed 0"]["seconds"] == meta["steps"]["run seed 0"]["seconds"]
     assert again["meta"]["steps"]["generate"]["seconds"] == meta["steps"]["generate"]["seconds"]
+
+
+def test_run_subprocess_records_the_step_and_keeps_the_output(tmp_path):
+    """``--jobs``: a seed runs as its own ``python -m goirl_ref`` process; its record and log are written."""
+    import threading
+    rr = _script()
+    steps, steps_file, log = {}, tmp_path / "steps.json", tmp_path / "runs" / "seed_0.log"
+    rr.run_subprocess("run seed 0", ["generate", "--help"], steps, steps_file, log, threading.Lock(),
+                      extra=lambda: dict(data_fingerprints={"test": "abc"}))
+    record = json.loads(steps_file.read_text())["run seed 0"]
+    assert record["command"] == "python -m goirl_ref generate --help" and record["parallel_jobs"] is True
+    assert record["seconds"] >= 0 and record["data_fingerprints"] == {"test": "abc"}
+    assert "--n-train" in log.read_text()                     # the child's own output, kept
+    with pytest.raises(SystemExit, match="failed with exit code 2"):
+        rr.run_subprocess("run seed 1", ["generate", "--no-such-flag"], steps, steps_file, log, threading.Lock())

@@ -124,8 +124,9 @@ def proposal_forward(plan_features, mask, agent_feature, params, *, n_points, t_
         p_att, p_gru, p_phi = (nn.subparams(params, k) for k in ("attention", "gru", "phi"))
         prev = np.zeros((nl, 2), dtype=DTYPE)                   # p_{-1} = present position (origin)
         points, steps = [], []
+        projected = nn.project_keys(plan_features, mask, p_att)    # W_k k_t + b: the same at every step
         for i in range(n_points):
-            (context, _), c_att = nn.additive_attention_forward(h, plan_features, mask, p_att)
+            (context, _), c_att = nn.additive_attention_forward(h, plan_features, mask, p_att, projected)
             x = [context, prev / position_scale] + ([] if anchors is None else [anchors[:, i] / position_scale])
             h, c_gru = nn.gru_cell_forward(np.concatenate(x, axis=1), h, p_gru)
             prev, c_phi = nn.mlp_forward(h, p_phi, norm=None)   # N, 2
