@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,7 @@ from goirl_ref.reward_probe import ordering_table
 from goirl_ref.scene.barricade_data import augment_barricades
 from goirl_ref.scene.preprocess import preprocess
 from goirl_ref.scene.npz import load_scenario_npz
-from goirl_ref.train import epoch_order, train_loop
+from goirl_ref.train import epoch_order, parallel_loss_and_grads, train_loop
 
 try:
     from tqdm import tqdm
@@ -51,6 +52,7 @@ class RunSettings:
     n_val: int = 64             # validation scenes used for model picking
     n_barricade: int = 60       # scenes of the barricade experiment (qualifying test scenes, topped up)
     seed: int = 0
+    workers: int = 1            # stage 1: processes that share each minibatch (train.parallel_loss_and_grads)
     ablations: tuple = ("full", "paper")   # stage-2 variants trained by `run` (`--ablations all`: every
                                            # row of model.ABLATIONS; about 7 min more per variant)
 
@@ -190,6 +192,8 @@ def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, pro
             raise ValueError("train_stage1: barricade_augment needs the training scenarios (scenarios=...)")
         scenes = prepare(augment_barricades(scenarios, config.stage1.barricade_augment, seed=settings.seed),
                          config)[0]
+    if isinstance(settings.workers, bool) or not isinstance(settings.workers, int) or settings.workers < 1:
+        raise ValueError(f"train_stage1: RunSettings.workers must be an int >= 1, got {settings.workers!r}")
     run_dir = Path(run_dir) / "stage1"
     params = model.init_goirl(np.random.default_rng([settings.seed, 1]), config)[0]
     val_batches = [model.collate(val_scenes[i:i + 8]) for i in range(0, min(len(val_scenes), settings.n_val), 8)]
@@ -197,7 +201,12 @@ def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, pro
 
     def loss_and_grads(p, idx):
         counter["step"] += 1
-        loss, grads, _ = model.stage1_loss(p, model.collate([scenes[i] for i in idx]), config.stage1)
+        batch = [scenes[i] for i in idx]
+        if settings.workers > 1:          # data-parallel: each worker takes a shard, the parent averages
+            loss, _, grads = parallel_loss_and_grads(partial(stage1_shard_loss, p, config.stage1), batch,
+                                                     settings.workers)
+        else:
+            loss, grads, _ = model.stage1_loss(p, model.collate(batch), config.stage1)
         return loss, grads
 
     def validate(p):
@@ -209,6 +218,12 @@ def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, pro
                validate=validate, validate_every=settings.validate_every, checkpoint_every=settings.checkpoint_every,
                config={"stage": 1, **asdict(settings)}, progress=progress, desc="stage 1")
     return load_best(run_dir)
+
+
+def stage1_shard_loss(params, config, scenes):
+    """(mean NLL, parts, grads) of ``scenes``: what a ``parallel_loss_and_grads`` worker computes in stage 1."""
+    loss, grads, _ = model.stage1_loss(params, model.collate(scenes), config)
+    return loss, {"nll": loss}, grads
 
 
 def log_steps(run_dir: Path) -> list:

@@ -151,3 +151,19 @@ def test_barricade_augment_needs_the_training_scenarios(tiny_data, tmp_path):
     scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)
     with pytest.raises(ValueError, match="barricade_augment needs the training scenarios"):
         ex.train_stage1(scenes, scenes, config, tmp_path, ex.RunSettings(stage1_steps=1), progress=False)
+
+
+def test_stage1_with_two_workers_takes_the_single_process_steps(tiny_data, tmp_path):
+    """``RunSettings.workers = 2``: each minibatch is split over 2 loky processes; in float64 the
+    trained parameters equal the one-process run's (the per-step gradients agree to ~1e-16)."""
+    config = replace(TINY, stage1=replace(TINY.stage1, dtype="float64"))
+    scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)
+    settings = ex.RunSettings(stage1_steps=3, batch_size=3, validate_every=0, checkpoint_every=10, n_val=2)
+    one = ex.train_stage1(scenes, scenes, config, tmp_path / "one", settings, progress=False)
+    two = ex.train_stage1(scenes, scenes, config, tmp_path / "two", replace(settings, workers=2), progress=False)
+    assert set(one) == set(two)
+    for k in one:
+        assert np.allclose(two[k], one[k], rtol=1e-9, atol=1e-12), k
+    assert max(np.abs(one[k] - model.init_goirl(np.random.default_rng([0, 1]), config)[0][k]).max() for k in one) > 1e-4
+    with pytest.raises(ValueError, match="workers must be an int >= 1"):
+        ex.train_stage1(scenes, scenes, config, tmp_path / "bad", replace(settings, workers=0), progress=False)

@@ -1,0 +1,141 @@
+"""Drivability levers of stage 1 against the barricade experiment: one row per variant, on the same data.
+
+Issue 11's levers are `Stage1Config` switches, off by default (the paper's configuration):
+``occupancy_channel`` (one more `C_fine` channel, 1 where a drivable-area node feeds the cell) and
+``barricade_augment`` (the probability that a stage-1 training scene gets a random barricade off its
+demonstrated path). For every variant this script trains stage 1 with the switches, stage 2 (``full``)
+on top, and measures on the same scenes what ``run`` measures: the test metrics and the barricade
+experiment (mass entering the blocked arm before / after, the mass on the free routes, the share of
+plans entering, the stage-1 reward by cell class). No BC (the levers do not touch it: BC keeps the
+plain scenes), so a variant costs a `run` minus BC.
+
+    python benchmarks/barricade_levers.py --data DATA --out DIR [--variants occupancy_augment ...]
+        [--seed 0] [--reuse default=RUN_DIR] [--steps N] [--n-barricade N]
+
+``--reuse NAME=RUN_DIR`` reads an already finished ``run`` folder as the row NAME instead of training
+it (e.g. the default row from the README run of the same data and seed: its config must equal the
+variant's). Resumable (each stage resumes from its checkpoint). Writes DIR/barricade_levers.{json,md}.
+"""
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from threadpoolctl import threadpool_limits
+
+from goirl_ref import experiments as ex
+from goirl_ref.barricade_experiment import barricade_experiment
+from goirl_ref.model import GoIRLConfig
+from goirl_ref.scene import provenance
+
+VARIANTS = {
+    "default": {},
+    "occupancy": {"occupancy_channel": True},
+    "augment": {"barricade_augment": 0.5},
+    "occupancy_augment": {"occupancy_channel": True, "barricade_augment": 0.5},
+}
+METRICS = (("minFDE6", "min_fde"), ("MR6", "miss"), ("brier-minFDE6", "brier_min_fde"))
+MEASURES = (("mass entering, before", "mass_before"), ("mass entering, after", "mass_after"),
+            ("mass on free routes, before", "mass_remaining_before"),
+            ("mass on free routes, after", "mass_remaining_after"),
+            ("plans entering, before", "plan_share_before"), ("plans entering, after", "plan_share_after"))
+
+
+def variant_config(name: str) -> GoIRLConfig:
+    base = GoIRLConfig.named("small")
+    return replace(base, stage1=replace(base.stage1, **VARIANTS[name]))
+
+
+def run_variant(name, data_dir, run_dir, settings, data) -> dict:
+    """Train (or resume) stage 1 + stage 2 ``full`` of one variant and score it; returns results.json's dict."""
+    config = variant_config(name)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / "config.json"
+    if path.exists() and GoIRLConfig.from_json(path.read_text()) != config:
+        raise ValueError(f"{path}: another config than variant {name!r}; use another --out")
+    path.write_text(config.to_json())
+    (train, train_scenarios), (val, _), (test, test_scenarios) = data["train"], data["val"], data["test"]
+    t0 = time.time()
+    with threadpool_limits(1):
+        params1 = ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
+        ex.train_stage2(params1, train, val, config, run_dir, settings, "full")
+        rows, _ = ex.evaluate_all(run_dir, config, train, test, replace(settings, ablations=("full",)))
+        barricade, _ = barricade_experiment(run_dir, config, test_scenarios, test, settings, limit=settings.n_barricade)
+    meta = {"variant": name, "stage1_switches": VARIANTS[name], "seconds": round(time.time() - t0, 1),
+            "load_end": [round(x, 2) for x in os.getloadavg()]}
+    return ex.write_results(run_dir / "results", rows, barricade, meta)
+
+
+def markdown(rows: dict, meta: dict) -> str:
+    lines = ["# Drivability levers (stage 1) and the barricade experiment", "",
+             f"`{meta['command']}`; data `{meta['data']}`, seed {meta['seed']}, one training seed (an anecdote, "
+             "not a spread); GoIRL = stage 2 `full` on each variant's stage 1.", "",
+             "| variant | stage-1 switches | " + " | ".join(c for c, _ in METRICS + MEASURES) + " | mean R, blocked "
+             "cells, before -> after | mean R, off-road |", "|---" * (len(METRICS) + len(MEASURES) + 4) + "|"]
+    for name, r in rows.items():
+        g, b = r["metrics"]["GoIRL"]["k6"], r["barricade"].get("GoIRL", {})
+        ro = r["barricade"].get("reward_ordering", {})
+        cells = [f"{g[k]:.3f}" for _, k in METRICS] + [f"{b[k]:.3f}" if k in b else "-" for _, k in MEASURES]
+        rb, ra = ro.get("before", {}), ro.get("after", {})
+        blocked = f"{rb['blocked']:.2f} -> {ra['blocked']:.2f}" if "blocked" in rb and "blocked" in ra else "-"
+        offroad = f"{rb['off_road']:.2f}" if "off_road" in rb else "-"
+        switches = ", ".join(f"{k}={v}" for k, v in VARIANTS.get(name, {}).items()) or "none (the paper)"
+        lines.append(f"| {name} | {switches} | " + " | ".join(cells) + f" | {blocked} | {offroad} |")
+    n = {name: r["barricade"].get("n_scenes", 0) for name, r in rows.items()}
+    lines += ["", f"Barricade scenes per row: {n}. CV-6 (cannot react) and the per-variant details: "
+              "each variant's `results/results.md`.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--variants", nargs="+", default=["occupancy_augment"], choices=tuple(VARIANTS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--reuse", nargs="*", default=[], help="NAME=RUN_DIR: a finished run read as row NAME")
+    ap.add_argument("--steps", type=int, default=None, help="stage-1 and stage-2 steps (default: RunSettings)")
+    ap.add_argument("--n-barricade", type=int, default=None, help="barricade scenes (default: RunSettings)")
+    ap.add_argument("--allow-stale", action="store_true")
+    args = ap.parse_args(argv)
+    provenance.check_data(argparse.Namespace(data=args.data, av2_dir=None, allow_stale=args.allow_stale))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = replace(ex.RunSettings(), seed=args.seed)
+    if args.steps:
+        settings = replace(settings, stage1_steps=args.steps, stage2_steps=args.steps, validate_every=args.steps)
+    if args.n_barricade:
+        settings = replace(settings, n_barricade=args.n_barricade)
+    rows = {}
+    for item in args.reuse:
+        name, _, folder = item.partition("=")
+        if name not in VARIANTS or not folder:
+            raise SystemExit(f"--reuse expects NAME=RUN_DIR with NAME in {tuple(VARIANTS)}, got {item!r}")
+        config = GoIRLConfig.from_json((Path(folder) / "config.json").read_text())
+        if config != variant_config(name):
+            raise SystemExit(f"--reuse {item}: that run's config is not variant {name!r}")
+        rows[name] = json.loads((Path(folder) / "results" / "results.json").read_text())
+    todo = [v for v in args.variants if v not in rows]
+    if todo:
+        config = GoIRLConfig.named("small")
+        data = {}
+        for split in ("train", "val", "test"):
+            scenes, kept, _ = ex.prepare(ex.load_split_scenarios(args.data, split), config)
+            data[split] = (scenes, kept)
+        for name in todo:
+            rows[name] = run_variant(name, args.data, out / name, settings, data)
+    rows = {k: rows[k] for k in VARIANTS if k in rows}
+    meta = dict(command="python benchmarks/barricade_levers.py " + " ".join(sys.argv[1:] if argv is None else argv),
+                data=args.data, seed=args.seed, settings={k: getattr(settings, k) for k in
+                                                          ("stage1_steps", "stage2_steps", "n_barricade")})
+    (out / "barricade_levers.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1) + "\n")
+    (out / "barricade_levers.md").write_text(markdown(rows, meta))
+    print((out / "barricade_levers.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
