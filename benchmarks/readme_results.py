@@ -87,13 +87,14 @@ def run_step(name: str, argv: list, steps: dict, steps_file: Path, extra=None) -
     """Run ``python -m goirl_ref <argv>`` in this process; record wall time and load in ``steps``."""
     from goirl_ref.__main__ import main as goirl_main
     print(f"== {name}: python -m goirl_ref {' '.join(argv)}", flush=True)
-    load0, t0 = load_average(), time.time()
+    load0, t0, commit0 = load_average(), time.time(), git_commit()
     code = goirl_main(argv)
     if code:
         raise SystemExit(f"readme_results: step {name} (python -m goirl_ref {' '.join(argv)}) failed with exit "
                          f"code {code}")
     record = dict(command="python -m goirl_ref " + " ".join(argv), seconds=round(time.time() - t0, 1),
                   load_start=load0, load_end=load_average(), finished=time.strftime("%Y-%m-%d %H:%M:%S"),
+                  git_commit=commit0,
                   **(extra() if extra else {}))
     if name == "generate" and record.get("written") == 0 and "generate" in steps:
         steps["generate"]["resume_check_seconds"] = record["seconds"]     # keep the time of the real work
@@ -106,7 +107,7 @@ def run_subprocess(name: str, argv: list, steps: dict, steps_file: Path, log: Pa
     """``run_step`` in a child process (``python -m goirl_ref <argv>``, output to ``log``), for ``--jobs``."""
     command = "python -m goirl_ref " + " ".join(argv)
     print(f"== {name}: {command}  (output: {log})", flush=True)
-    load0, t0 = load_average(), time.time()
+    load0, t0, commit0 = load_average(), time.time(), git_commit()
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as handle:
         code = subprocess.run([sys.executable, "-m", "goirl_ref", *argv], stdout=handle, stderr=subprocess.STDOUT,
@@ -114,7 +115,8 @@ def run_subprocess(name: str, argv: list, steps: dict, steps_file: Path, log: Pa
     if code:
         raise SystemExit(f"readme_results: step {name} ({command}) failed with exit code {code}; see {log}")
     record = dict(command=command, seconds=round(time.time() - t0, 1), load_start=load0, load_end=load_average(),
-                  finished=time.strftime("%Y-%m-%d %H:%M:%S"), parallel_jobs=True, **(extra() if extra else {}))
+                  finished=time.strftime("%Y-%m-%d %H:%M:%S"), parallel_jobs=True, git_commit=commit0,
+                  **(extra() if extra else {}))
     with lock:
         steps[name] = record
         steps_file.write_text(json.dumps(steps, indent=1) + "\n")
@@ -126,6 +128,16 @@ def stats(values) -> dict:
     x = np.asarray(values, dtype=np.float64)
     return dict(mean=float(x.mean()), std=float(x.std(ddof=1)) if len(x) > 1 else None,
                 min=float(x.min()), max=float(x.max()), n=len(x), values=x.tolist())
+
+
+def aggregate_metrics(results: list, key: str = "metrics") -> dict:
+    """{method: {column: stats}} over a list of result dicts' ``key`` tables (methods in first-seen order)."""
+    out = {}
+    for method in dict.fromkeys(m for r in results for m in r[key]):
+        rows = [r[key][method] for r in results if method in r[key]]
+        out[method] = {col: stats([row[k][kk] for row in rows]) for col, k, kk in MAIN_COLUMNS
+                       if all(kk in row[k] for row in rows)}
+    return out
 
 
 def aggregate(per_seed: dict) -> dict:
@@ -167,10 +179,11 @@ def markdown(report: dict) -> str:
               f"- code: git commit `{meta['git_commit']}`; " + ", ".join(f"{k} {v}" for k, v in meta["versions"].items()),
               f"- machine: {meta['cpu']}, {meta['cores']} cores; load average (1 / 5 / 15 min) "
               f"{' / '.join(map(str, meta['load_start']))} at the start, {' / '.join(map(str, meta['load_end']))} "
-              "at the end", "", "| step | wall time (min) | load at start | load at end |", "|---|---|---|---|"]
+              "at the end", "", "| step | wall time (min) | load at start | load at end | git commit |", "|---|---|---|---|---|"]
     for name, step in meta["steps"].items():
         minutes = f"{step['seconds'] / 60:.1f}" if "seconds" in step else "not recorded"
-        lines.append(f"| {name} | {minutes} | {step.get('load_start', ['?'])[0]} | {step.get('load_end', ['?'])[0]} |")
+        lines.append(f"| {name} | {minutes} | {step.get('load_start', ['?'])[0]} | {step.get('load_end', ['?'])[0]} | "
+                     f"{step.get('git_commit', 'not recorded')[:12]} |")
     jobs = meta.get("jobs", 1)
     lines += ["", f"Whole command: {meta['seconds'] / 60:.1f} min wall in this invocation (steps resumed from an "
               "earlier one count above, not here); " + ("one seed at a time." if jobs == 1 else
@@ -191,6 +204,18 @@ def markdown(report: dict) -> str:
                                                    for c in BARRICADE_COLUMNS) + " |")
     lines += ["", f"{agg['barricade_scenes']['mean']:.0f} test scenes whose ground truth enters a junction arm; "
               f"the barricade removes {agg['barricade_removed_nodes']['mean']:.0f} drivable-area nodes on average.", ""]
+    if agg.get("real"):
+        real = meta["real"]
+        lines += [f"Real tracks (`evaluate-real` of every seed's run on {real['n_evaluated']} windows of the "
+                  f"Argoverse 2 sensor logs in `{real['logs']}`, stride {real['stride']}: {real['windows_per_log']}; "
+                  f"{spread}; the windows overlap and share agents, so they are correlated):", ""]
+        for title, key in (("all windows", "real"), (f"moving focal agent ({real['n_moving']} windows)", "real_moving")):
+            lines += [f"*{title}*", "", "| method | " + " | ".join(c[0] for c in MAIN_COLUMNS) + " |",
+                      "|---" * (len(MAIN_COLUMNS) + 1) + "|"]
+            for method, row in agg[key].items():
+                lines.append(f"| {method} | " + " | ".join(cell(row[c[0]]) if c[0] in row else "-"
+                                                           for c in MAIN_COLUMNS) + " |")
+            lines.append("")
     return "\n".join(lines)
 
 
@@ -202,6 +227,9 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=int, default=1, help="seeds trained at once (separate processes)")
     parser.add_argument("--ablations", nargs="+", default=None,
                         help="stage-2 variants, passed to `run --ablations` (default: run's default)")
+    parser.add_argument("--real-logs", default=None, help="also score every seed's run on these Argoverse 2 "
+                        "sensor logs (evaluate-real) and add the real-track tables")
+    parser.add_argument("--real-stride", type=int, default=50, help="evaluate-real --stride (default 50)")
     parser.add_argument("--fast", action="store_true", help=f"small sizes {FAST}: a check, not README numbers")
     for name in ("n-train", "n-val", "n-test", "steps"):
         parser.add_argument(f"--{name}", type=int, default=None, help="override (default: the README's)")
@@ -253,6 +281,33 @@ def main(argv=None) -> int:
             run_step(name, run, steps, steps_file, extra=extra)
     for seed in args.seeds:
         per_seed[seed] = json.loads((out / "runs" / f"seed_{seed}" / "results" / "results.json").read_text())
+    real_meta, real_results = None, []
+    if args.real_logs:
+        todo = []
+        for seed in args.seeds:
+            run_dir = out / "runs" / f"seed_{seed}"
+            if (run_dir / "results_real" / "results.json").exists():
+                print(f"== real seed {seed}: {run_dir / 'results_real' / 'results.json'} exists, not rerun", flush=True)
+                continue
+            todo.append((f"real seed {seed}", ["evaluate-real", "--run", str(run_dir), "--data", str(data), "--logs",
+                                               str(args.real_logs), "--out", str(run_dir / "results_real"),
+                                               "--stride", str(args.real_stride), "--seed", str(seed)], run_dir))
+        if args.jobs > 1 and len(todo) > 1:
+            import threading
+            from concurrent.futures import ThreadPoolExecutor
+            lock = threading.Lock()
+            with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+                futures = [pool.submit(run_subprocess, name, argv_, steps, steps_file,
+                                       run_dir.parent / f"{run_dir.name}_real.log", lock) for name, argv_, run_dir in todo]
+                for future in futures:
+                    future.result()
+        else:
+            for name, argv_, _ in todo:
+                run_step(name, argv_, steps, steps_file)
+        real_results = [json.loads((out / "runs" / f"seed_{s}" / "results_real" / "results.json").read_text())
+                        for s in args.seeds]
+        first = real_results[0]["meta"]
+        real_meta = {k: first[k] for k in ("logs", "stride", "windows_per_log", "n_windows", "n_evaluated", "n_moving")}
     m = manifest()
     meta = dict(command="python benchmarks/readme_results.py " + " ".join(argv), fast=args.fast, seeds=args.seeds,
                 jobs=args.jobs,
@@ -260,10 +315,16 @@ def main(argv=None) -> int:
                 cpu=cpu_model(), cores=os.cpu_count(), load_start=load_start, load_end=load_average(),
                 seconds=round(time.time() - t0, 1),
                 scenes_used={k: sorted({r["meta"].get(f"n_{k}") for r in per_seed.values()}) for k in ("train", "test")},
-                steps={k: v for k, v in steps.items() if k == "generate" or k in {f"run seed {s}" for s in args.seeds}},
+                steps={k: v for k, v in steps.items() if k == "generate" or k in {f"{w} seed {s}" for s in args.seeds
+                                                                                  for w in ("run", "real")}},
+                real=real_meta,
                 data={k: m.get(k) for k in ("counts", "content_fingerprints", "code_fingerprint", "package_version",
                                             "settings")})
-    report = dict(meta=meta, tables=aggregate(per_seed),
+    tables = aggregate(per_seed)
+    if real_results:
+        tables["real"] = aggregate_metrics(real_results)
+        tables["real_moving"] = aggregate_metrics(real_results, "metrics_moving")
+    report = dict(meta=meta, tables=tables,
                   per_seed={str(s): dict(metrics=r["metrics"], barricade=r["barricade"]) for s, r in per_seed.items()})
     (out / "readme_results.json").write_text(json.dumps(report, indent=1) + "\n")
     (out / "readme_results.md").write_text(markdown(report))

@@ -123,3 +123,17 @@ def test_run_subprocess_records_the_step_and_keeps_the_output(tmp_path):
     assert "--n-train" in log.read_text()                     # the child's own output, kept
     with pytest.raises(SystemExit, match="failed with exit code 2"):
         rr.run_subprocess("run seed 1", ["generate", "--no-such-flag"], steps, steps_file, log, threading.Lock())
+
+
+def test_aggregate_metrics_of_real_track_results_skips_missing_columns():
+    rr = _script()
+    real = [{"metrics": _results(dict(ade=a, fde=2 * a), 0.1)["metrics"],
+             "metrics_moving": {"GoIRL": {"k6": dict(min_ade=a, min_fde=3 * a, miss=0.5, brier_min_fde=1.0, brier=0.2),
+                                          "k1": dict(min_ade=a, min_fde=4 * a, miss=1.0, brier_min_fde=4.0, brier=0.0)}}}
+            for a in (1.0, 3.0)]
+    table = rr.aggregate_metrics(real)
+    assert table["GoIRL"]["minFDE6"]["mean"] == pytest.approx(4.0, rel=1e-12)
+    assert table["GoIRL"]["minFDE6"]["std"] == pytest.approx(np.sqrt(8.0), rel=1e-12)
+    moving = rr.aggregate_metrics(real, "metrics_moving")
+    assert moving["GoIRL"]["minFDE1"]["values"] == [4.0, 12.0]
+    assert "spread6" not in moving["GoIRL"] and "spread6" in table["GoIRL"]      # the moving subset has no spread
