@@ -112,7 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     args = build_parser().parse_args(argv)
+    args.command_line = "python -m goirl_ref " + " ".join(argv)     # recorded in the results (also in-process)
     try:
         return run_command(args)
     except ValueError as exc:

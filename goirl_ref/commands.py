@@ -48,6 +48,12 @@ def _splits(args, config, names=("train", "val", "test"), limits=None):
     return out
 
 
+def _command_line(args) -> str:
+    """The command that made these results: from ``__main__.main``'s argv (right also when another script
+    calls ``main`` in its own process), else this process's ``sys.argv``."""
+    return getattr(args, "command_line", None) or " ".join(sys.argv)
+
+
 def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
     changes = {}
     if getattr(args, "steps", None):
@@ -105,7 +111,7 @@ def evaluate_main(args) -> int:
     data = _splits(args, config, ("train", args.split))
     data["test"] = data[args.split]
     with threadpool_limits(1):
-        _evaluate(run_dir, config, settings, data, args.out or run_dir / "results", " ".join(sys.argv))
+        _evaluate(run_dir, config, settings, data, args.out or run_dir / "results", _command_line(args))
     return 0
 
 
@@ -127,7 +133,7 @@ def run_main(args) -> int:
             ex.train_stage2(params1, train, val, config, run_dir, settings, ablation, cache, val_cache)
         del cache
         ex.train_bc(train, val, config, run_dir, settings)
-        _evaluate(run_dir, config, settings, data, run_dir / "results", " ".join(sys.argv))
+        _evaluate(run_dir, config, settings, data, run_dir / "results", _command_line(args))
     print(f"dataset run finished in {(time.time() - t0) / 60:.1f} min: {run_dir}")
     return 0
 

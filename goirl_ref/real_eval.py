@@ -103,6 +103,6 @@ def evaluate_real_main(args) -> int:
     from threadpoolctl import threadpool_limits
     with threadpool_limits(1):
         evaluate_real(args.run, args.logs, args.out, args.data, args.n_observed, args.n_future, args.stride,
-                      args.seed, command=" ".join(["python -m goirl_ref"] + sys.argv[1:]))
+                      args.seed, command=getattr(args, "command_line", None) or " ".join(["python -m goirl_ref"] + sys.argv[1:]))
     print((Path(args.out) / "results.md").read_text())
     return 0

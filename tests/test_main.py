@@ -62,3 +62,17 @@ def test_run_ablations_flag_sets_the_trained_variants():
     assert parse("--ablations", "no_refine", "full", "no_refine").ablations == ("no_refine", "full")
     with pytest.raises(SystemExit):
         parse("--ablations", "no_such_variant")
+
+
+def test_main_records_the_command_it_was_given(monkeypatch):
+    """Results name the command that made them, also when a script calls ``main`` in its own process."""
+    import goirl_ref.__main__ as cli
+    from goirl_ref import commands
+    seen = {}
+
+    def fake_run(args):
+        seen["command"] = commands._command_line(args)
+        return 0
+    monkeypatch.setattr(cli, "run_command", fake_run)
+    assert main(["run", "--data", "d", "--seed", 3]) == 0
+    assert seen["command"] == "python -m goirl_ref run --data d --seed 3"
