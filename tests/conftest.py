@@ -10,6 +10,15 @@ import pytest
 
 REQUIRE_TORCH = os.environ.get("GOIRL_REQUIRE_TORCH", "") == "1"
 
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # `pytest -n 2`: two worker processes already fill the two cores, so each one (and every notebook
+    # kernel or subprocess it starts, through the environment) keeps BLAS to one thread; the small
+    # matrices of these tests run slower when threads contend
+    for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_name, "1")
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(1)
+
 
 def require_torch():
     """Import torch in float64 mode, or skip (fail under ``GOIRL_REQUIRE_TORCH=1``)."""
@@ -20,6 +29,8 @@ def require_torch():
             pytest.fail("torch is required (GOIRL_REQUIRE_TORCH=1) but cannot be imported")
         pytest.skip("torch not installed")
     torch.set_default_dtype(torch.float64)
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        torch.set_num_threads(1)
     return torch
 
 
