@@ -329,7 +329,8 @@ else:
 # %% [markdown]
 # ## 4. The full run
 #
-# To run the real thing (about 30 minutes on 2 cores; the dataset takes a few minutes of that):
+# To run the real thing (on the project's 2-core Xeon one `run` took 52-53 min while two other seeds ran
+# beside it, README "Results"; the dataset takes about 3 minutes):
 #
 # ```bash
 # cd <repository>
