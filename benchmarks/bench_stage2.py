@@ -17,6 +17,7 @@ both compute the same step).
 Prints the NumPy / torch time ratios and scenes/s and writes benchmarks/results/bench_stage2.json.
 """
 import argparse
+from dataclasses import replace
 import importlib.util
 import json
 import os
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from goirl_ref.model import PAPER_SWITCHES
 from goirl_ref.decoder import (Stage2Config, Stage2Inputs, init_stage2, kmeans_assign, predict, stage2_backward,
                                stage2_forward, stage2_loss_from_outputs)
 from goirl_ref.irl.grid import Grid
@@ -97,7 +99,8 @@ def torch_predict(twin, torch, tp, inputs, config):
 def scene_step(params, inputs, gt, config, idx):
     """The training step on the scenes ``idx`` of fixed inputs -> (loss, parts, grads), a mean over them."""
     idx = np.asarray(idx)
-    shard = inputs._replace(**{k: getattr(inputs, k)[idx] for k in inputs._fields if not k.endswith("_grid")})
+    shard = inputs._replace(**{k: getattr(inputs, k)[idx] for k in inputs._fields
+                               if not k.endswith("_grid") and getattr(inputs, k) is not None})
     loss, grads = numpy_step(params, shard, gt[idx], config)
     return loss, {}, grads
 
@@ -116,8 +119,8 @@ def run(reps, threads, jobs=2):
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(threads)
     twin = load_twin()
-    config = Stage2Config()
-    rng = np.random.default_rng(0)
+    config = replace(Stage2Config(), **PAPER_SWITCHES)     # the paper's decoder at its widths (the twin's
+    rng = np.random.default_rng(0)                         # step has no plan anchors / teacher forcing)
     b, l_train, l_eval = 2, config.n_plans_train, config.n_plans_eval
     train_inputs = make_inputs(rng, twin, b, l_train)
     eval_inputs = make_inputs(rng, twin, 1, l_eval)
