@@ -5,18 +5,21 @@ every method is aggregated over the seeds.
 
     python benchmarks/readme_results.py --out DIR [--seeds 0 1 2] [--data-seed 0] [--jobs 3] [--fast]
 
-Steps (each is the documented command, run in this process; the run folders are DIR/runs/seed_<k>):
+Steps (each is the documented command, run in this process or, with ``--jobs``, in a child process; the
+run folders are DIR/runs/seed_<k>):
 
     python -m goirl_ref generate --out DIR/data --seed <data seed>
     python -m goirl_ref run --data DIR/data --run DIR/runs/seed_<k> --seed <k>      for every seed k
 
 The data seed is one setting: every training seed trains on the same generated data, so the spread is
 the spread over training seeds (initialisation, batch order, plan sampling) alone. Resumable: a seed
-whose ``results/results.json`` exists is not rerun. ``--jobs N`` runs up to N seeds at once, each as its own
-``python -m goirl_ref run`` process (one BLAS thread each; its output goes to DIR/runs/seed_<k>.log),
-so a 2-core machine trains two or three seeds side by side; the wall time and load of each seed are
-recorded as measured, under the load the other seeds make (its wall time is kept from when it ran, in
+whose ``results/results.json`` exists is not rerun (its wall time is kept from when it ran, in
 DIR/readme_results_steps.json), and ``generate`` resumes (refusing a folder made by other code).
+``--jobs N`` runs up to N seeds at once, each as its own ``python -m goirl_ref run`` process (one BLAS
+thread each; its output goes to DIR/runs/seed_<k>.log), so a 2-core machine trains two or three seeds
+side by side; each seed's wall time and load are recorded as measured, under the load the others make.
+``--real-logs DIR`` adds ``python -m goirl_ref evaluate-real`` of every seed's run on those Argoverse 2
+sensor logs and the real-track tables.
 
 Writes DIR/readme_results.md (the markdown for the README: data fingerprints, commands, git commit,
 package versions, CPU, cores, load average, wall time per step, the main and barricade tables with

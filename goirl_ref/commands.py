@@ -62,7 +62,7 @@ def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
         changes["batch_size"] = args.batch_size
     if getattr(args, "seed", None) is not None:
         changes["seed"] = args.seed
-    if getattr(args, "workers", None):
+    if getattr(args, "workers", None) is not None:
         changes["workers"] = args.workers
     if getattr(args, "ablations", None):
         changes["ablations"] = tuple(ABLATIONS) if "all" in args.ablations else tuple(dict.fromkeys(args.ablations))
