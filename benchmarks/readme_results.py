@@ -126,6 +126,23 @@ def run_subprocess(name: str, argv: list, steps: dict, steps_file: Path, log: Pa
     print(f"== {name}: finished in {record['seconds'] / 60:.1f} min", flush=True)
 
 
+def run_all(todo, jobs: int, steps: dict, steps_file: Path, extra=None) -> None:
+    """Run every ``(name, argv, log)`` of ``todo``: in this process one after the other (``jobs == 1`` or
+    a single step), else up to ``jobs`` at once, each in its own child process writing to ``log``."""
+    if jobs > 1 and len(todo) > 1:
+        import threading
+        from concurrent.futures import ThreadPoolExecutor
+        lock = threading.Lock()
+        with ThreadPoolExecutor(max_workers=jobs) as pool:
+            futures = [pool.submit(run_subprocess, name, argv, steps, steps_file, log, lock, extra)
+                       for name, argv, log in todo]
+            for future in futures:
+                future.result()
+    else:
+        for name, argv, _ in todo:
+            run_step(name, argv, steps, steps_file, extra=extra)
+
+
 def stats(values) -> dict:
     """mean, sample standard deviation (None for one value), min, max, n and the values."""
     x = np.asarray(values, dtype=np.float64)
@@ -268,20 +285,8 @@ def main(argv=None) -> int:
         run = ["run", "--data", str(data), "--run", str(run_dir), "--seed", str(seed)]
         run += ["--steps", str(sizes["steps"])] if sizes["steps"] is not None else []
         run += ["--ablations", *args.ablations] if args.ablations else []
-        todo.append((name, run, run_dir))
-    extra = lambda: dict(data_fingerprints=fingerprints)              # noqa: E731
-    if args.jobs > 1 and len(todo) > 1:
-        import threading
-        from concurrent.futures import ThreadPoolExecutor
-        lock = threading.Lock()
-        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            futures = [pool.submit(run_subprocess, name, run, steps, steps_file, run_dir.with_suffix(".log"), lock,
-                                   extra) for name, run, run_dir in todo]
-            for future in futures:
-                future.result()
-    else:
-        for name, run, _ in todo:
-            run_step(name, run, steps, steps_file, extra=extra)
+        todo.append((name, run, run_dir.with_suffix(".log")))
+    run_all(todo, args.jobs, steps, steps_file, extra=lambda: dict(data_fingerprints=fingerprints))
     for seed in args.seeds:
         per_seed[seed] = json.loads((out / "runs" / f"seed_{seed}" / "results" / "results.json").read_text())
     real_meta, real_results = None, []
@@ -294,19 +299,9 @@ def main(argv=None) -> int:
                 continue
             todo.append((f"real seed {seed}", ["evaluate-real", "--run", str(run_dir), "--data", str(data), "--logs",
                                                str(args.real_logs), "--out", str(run_dir / "results_real"),
-                                               "--stride", str(args.real_stride), "--seed", str(seed)], run_dir))
-        if args.jobs > 1 and len(todo) > 1:
-            import threading
-            from concurrent.futures import ThreadPoolExecutor
-            lock = threading.Lock()
-            with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-                futures = [pool.submit(run_subprocess, name, argv_, steps, steps_file,
-                                       run_dir.parent / f"{run_dir.name}_real.log", lock) for name, argv_, run_dir in todo]
-                for future in futures:
-                    future.result()
-        else:
-            for name, argv_, _ in todo:
-                run_step(name, argv_, steps, steps_file)
+                                               "--stride", str(args.real_stride), "--seed", str(seed)],
+                         run_dir.parent / f"{run_dir.name}_real.log"))
+        run_all(todo, args.jobs, steps, steps_file)
         real_results = [json.loads((out / "runs" / f"seed_{s}" / "results_real" / "results.json").read_text())
                         for s in args.seeds]
         first = real_results[0]["meta"]

@@ -137,3 +137,13 @@ def test_aggregate_metrics_of_real_track_results_skips_missing_columns():
     moving = rr.aggregate_metrics(real, "metrics_moving")
     assert moving["GoIRL"]["minFDE1"]["values"] == [4.0, 12.0]
     assert "spread6" not in moving["GoIRL"] and "spread6" in table["GoIRL"]      # the moving subset has no spread
+
+
+def test_run_all_runs_the_steps_side_by_side_and_records_each(tmp_path):
+    rr = _script()
+    steps, steps_file = {}, tmp_path / "steps.json"
+    todo = [(f"run seed {k}", ["generate", "--help"], tmp_path / f"seed_{k}.log") for k in (0, 1)]
+    rr.run_all(todo, 2, steps, steps_file)
+    recorded = json.loads(steps_file.read_text())
+    assert set(recorded) == {"run seed 0", "run seed 1"} and all(r["parallel_jobs"] for r in recorded.values())
+    assert all("--n-train" in (tmp_path / f"seed_{k}.log").read_text() for k in (0, 1))
