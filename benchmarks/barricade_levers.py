@@ -15,6 +15,13 @@ plain scenes), so a variant costs a `run` minus BC.
 ``--reuse NAME=RUN_DIR`` reads an already finished ``run`` folder as the row NAME instead of training
 it (e.g. the default row from the README run of the same data and seed: its config must equal the
 variant's). Resumable (each stage resumes from its checkpoint). Writes DIR/barricade_levers.{json,md}.
+
+Every row also carries its **validation** scores (the stage-1 NLL of the kept stage 1, the stage-2
+``full`` minFDE6 / MR6 / brier-minFDE6 at its kept step, on the first ``n_val`` validation scenes): a
+lever is chosen on those, never on the test columns. ``--combine DIR ...`` reads the outputs of several
+seeds (one DIR per seed) and writes mean ± sd per variant and column to ``--out``:
+
+    python benchmarks/barricade_levers.py --combine DIR_SEED0 DIR_SEED1 DIR_SEED2 --out DIR
 """
 import argparse
 import json
@@ -24,6 +31,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex
@@ -69,16 +77,37 @@ def run_variant(name, data_dir, run_dir, settings, data) -> dict:
     return ex.write_results(run_dir / "results", rows, barricade, meta)
 
 
+VALIDATION = (("val stage-1 NLL", "nll"), ("val minFDE6", "min_fde6"), ("val MR6", "mr6"),
+              ("val brier-minFDE6", "brier_min_fde6"))
+
+
+def validation_of(run_dir) -> dict:
+    """The validation scores a run kept: stage 1's best NLL and stage 2 ``full``'s scores at its best step
+    (``best.json`` names the step; ``log.json`` holds that validation)."""
+    out = {}
+    for stage, keys in (("stage1", ("nll",)), ("stage2_full", ("min_fde6", "mr6", "brier_min_fde6"))):
+        folder = Path(run_dir) / stage
+        best = json.loads((folder / "best.json").read_text())["step"]
+        entry = [v for v in json.loads((folder / "log.json").read_text())["validation"] if v["step"] == best]
+        if not entry:
+            raise ValueError(f"{folder}: best.json names step {best}, which log.json has no validation of")
+        out.update({k: float(entry[-1][k]) for k in keys})
+    return out
+
+
 def markdown(rows: dict, meta: dict) -> str:
     lines = ["# Drivability levers (stage 1) and the barricade experiment", "",
              f"`{meta['command']}`; data `{meta['data']}`, seed {meta['seed']}, one training seed (an anecdote, "
-             "not a spread); GoIRL = stage 2 `full` on each variant's stage 1.", "",
-             "| variant | stage-1 switches | " + " | ".join(c for c, _ in METRICS + MEASURES) + " | mean R, blocked "
-             "cells, before -> after | mean R, off-road |", "|---" * (len(METRICS) + len(MEASURES) + 4) + "|"]
+             "not a spread); GoIRL = stage 2 `full` on each variant's stage 1. Validation columns: the kept "
+             "models' scores on the validation split (choose on these); the others: test split.", "",
+             "| variant | stage-1 switches | " + " | ".join(c for c, _ in VALIDATION + METRICS + MEASURES) + " | mean R, blocked "
+             "cells, before -> after | mean R, off-road |",
+             "|---" * (len(VALIDATION) + len(METRICS) + len(MEASURES) + 4) + "|"]
     for name, r in rows.items():
         g, b = r["metrics"]["GoIRL"]["k6"], r["barricade"].get("GoIRL", {})
         ro = r["barricade"].get("reward_ordering", {})
-        cells = [f"{g[k]:.3f}" for _, k in METRICS] + [f"{b[k]:.3f}" if k in b else "-" for _, k in MEASURES]
+        val = r.get("validation", {})
+        cells = [f"{val[k]:.3f}" if k in val else "-" for _, k in VALIDATION] + [f"{g[k]:.3f}" for _, k in METRICS] + [f"{b[k]:.3f}" if k in b else "-" for _, k in MEASURES]
         rb, ra = ro.get("before", {}), ro.get("after", {})
         blocked = f"{rb['blocked']:.2f} -> {ra['blocked']:.2f}" if "blocked" in rb and "blocked" in ra else "-"
         offroad = f"{rb['off_road']:.2f}" if "off_road" in rb else "-"
@@ -90,10 +119,48 @@ def markdown(rows: dict, meta: dict) -> str:
     return "\n".join(lines)
 
 
+def _mean_sd(values) -> str:
+    v = np.asarray(values, dtype=float)
+    return f"{v.mean():.3f} ± {v.std(ddof=1):.3f}" if len(v) > 1 else f"{v.mean():.3f} (1 seed)"
+
+
+def combine(dirs, out) -> str:
+    """Mean ± sd over seeds (one ``barricade_levers`` output folder per seed) of every variant's
+    validation, test and barricade columns; writes ``out``/barricade_levers_seeds.{json,md}."""
+    reports = [json.loads((Path(d) / "barricade_levers.json").read_text()) for d in dirs]
+    seeds = [r["meta"]["seed"] for r in reports]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--combine: every folder must hold another seed, got seeds {seeds}")
+    names = [n for n in VARIANTS if all(n in r["rows"] for r in reports)]
+    table = {}
+    for name in names:
+        rows = [r["rows"][name] for r in reports]
+        cols = {c: [row["validation"][k] for row in rows] for c, k in VALIDATION}
+        cols.update({c: [row["metrics"]["GoIRL"]["k6"][k] for row in rows] for c, k in METRICS})
+        cols.update({c: [row["barricade"]["GoIRL"][k] for row in rows] for c, k in MEASURES[:2]})
+        cols["relative drop"] = [1 - row["barricade"]["GoIRL"]["mass_after"] / row["barricade"]["GoIRL"]["mass_before"]
+                                 for row in rows]
+        table[name] = cols
+    columns = list(next(iter(table.values()))) if table else []
+    lines = ["# Drivability levers over training seeds", "",
+             f"Seeds {seeds}, same data; mean ± sd over the seeds. Choose on the `val` columns (validation split); "
+             "the others are the test split and the barricade experiment.", "",
+             "| variant | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    lines += [f"| {name} | " + " | ".join(_mean_sd(v) for v in cols.values()) + " |" for name, cols in table.items()]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "barricade_levers_seeds.json").write_text(json.dumps(dict(seeds=seeds, dirs=[str(d) for d in dirs],
+                                                                     table=table), indent=1) + "\n")
+    text = "\n".join(lines) + "\n"
+    (out / "barricade_levers_seeds.md").write_text(text)
+    return text
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", required=True)
+    ap.add_argument("--data")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--combine", nargs="+", metavar="DIR", help="per-seed output folders to summarise")
     ap.add_argument("--variants", nargs="+", default=["occupancy_augment"], choices=tuple(VARIANTS))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reuse", nargs="*", default=[], help="NAME=RUN_DIR: a finished run read as row NAME")
@@ -101,6 +168,11 @@ def main(argv=None) -> int:
     ap.add_argument("--n-barricade", type=int, default=None, help="barricade scenes (default: RunSettings)")
     ap.add_argument("--allow-stale", action="store_true")
     args = ap.parse_args(argv)
+    if args.combine:
+        print(combine(args.combine, args.out))
+        return 0
+    if not args.data:
+        ap.error("--data is required unless --combine is given")
     provenance.check_data(argparse.Namespace(data=args.data, av2_dir=None, allow_stale=args.allow_stale))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -118,6 +190,7 @@ def main(argv=None) -> int:
         if config != variant_config(name):
             raise SystemExit(f"--reuse {item}: that run's config is not variant {name!r}")
         rows[name] = json.loads((Path(folder) / "results" / "results.json").read_text())
+        rows[name]["validation"] = validation_of(folder)
     todo = [v for v in args.variants if v not in rows]
     if todo:
         config = GoIRLConfig.named("small")
@@ -126,7 +199,8 @@ def main(argv=None) -> int:
             scenes, kept, _ = ex.prepare(ex.load_split_scenarios(args.data, split), config)
             data[split] = (scenes, kept)
         for name in todo:
-            rows[name] = run_variant(name, args.data, out / name, settings, data)
+            rows[name] = {**run_variant(name, args.data, out / name, settings, data),
+                          "validation": validation_of(out / name)}
     rows = {k: rows[k] for k in VARIANTS if k in rows}
     meta = dict(command="python benchmarks/barricade_levers.py " + " ".join(sys.argv[1:] if argv is None else argv),
                 data=args.data, seed=args.seed, settings={k: getattr(settings, k) for k in

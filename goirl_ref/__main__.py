@@ -82,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ablations", nargs="+", default=None, choices=tuple(ABLATIONS) + ("all",),
                    help="stage-2 variants to train (default: full paper; all: every row of the ablation "
                         "table, Table 4 and the miniature's levers)")
+    p.add_argument("--side-by-side", action="store_true",
+                   help="train BC beside the GoIRL stages and run the barricade experiment beside the test "
+                        "metrics, in a second process (same numbers; for one run on an idle 2-core machine)")
     provenance.add_allow_stale(p)
 
     p = add_command("evaluate", help="metrics of GoIRL and the baselines: JSON + markdown + figures")

@@ -73,19 +73,22 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
     methods = {}
     if (run_dir / "stage2_full" / "best.npz").exists():
         params1, params2 = load_best(run_dir / "stage1"), load_best(run_dir / "stage2_full")
+        # stage 1 runs once per scene set: its outputs feed both GoIRL and the reward probe
+        memos = {"before": Stage1Memo(params1, before, config), "after": Stage1Memo(params1, after, config)}
 
-        def goirl(scenes):
-            memo = Stage1Memo(params1, scenes, config)
+        def goirl(tag, scenes):
+            memo = memos[tag]
             pred, prob = goirl_predict_all(params2, memo, scenes, config, seed=settings.seed)
             _, plans, lengths = model.sample_from_policy(memo.all(), config, np.random.default_rng([settings.seed, 9]), L)
             return pred, prob, plans, lengths
         methods["GoIRL"] = goirl
-        out["reward_ordering"] = reward_ordering(params1, before, config, after, regions)
+        out["reward_ordering"] = reward_ordering(params1, before, config, after, regions,
+                                                 rewards=(memos["before"].all()["reward"], memos["after"].all()["reward"]))
     if (run_dir / "bc" / "best.npz").exists():
         params_bc = load_best(run_dir / "bc")
-        methods["BC (same encoder)"] = lambda scenes: bc_predict_all(params_bc, scenes, config) + (None, None)
+        methods["BC (same encoder)"] = lambda tag, scenes: bc_predict_all(params_bc, scenes, config) + (None, None)
 
-    def cv6(scenes):
+    def cv6(tag, scenes):
         valid = np.stack([s.agent_history_valid[0] for s in scenes])
         return constant_velocity_multimodal(model.focal_history(scenes), t_f, valid=valid) + (None, None)
     methods["CV-6"] = cv6
@@ -93,7 +96,7 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
     for name, fn in methods.items():
         row = {}
         for tag, scenes in (("before", before), ("after", after)):
-            pred, prob, plans, lengths = fn(scenes)
+            pred, prob, plans, lengths = fn(tag, scenes)
             m = [barricade_measures(pred[i], prob[i], regions[i], *routes[i],
                                     plans=None if plans is None else plans[i],
                                     plan_lengths=None if plans is None else lengths[i], coarse_grid=coarse)

@@ -18,9 +18,10 @@ from goirl_ref import experiments as ex, viz
 from goirl_ref.barricade_experiment import barricade_experiment
 from goirl_ref.model import ABLATIONS, GoIRLConfig
 from goirl_ref.scene import provenance
+from goirl_ref.train import side_by_side
 
 DEMO_SETTINGS = ex.RunSettings(stage1_steps=40, stage2_steps=60, bc_steps=40, batch_size=4, validate_every=20,
-                               n_val=16, n_barricade=24, ablations=("full",))
+                               n_val=16, n_barricade=24, ablations=("full",), side_by_side=True)
 
 
 def _config_for(run_dir: Path, name: str = "small") -> GoIRLConfig:
@@ -64,6 +65,8 @@ def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
         changes["seed"] = args.seed
     if getattr(args, "workers", None) is not None:
         changes["workers"] = args.workers
+    if getattr(args, "side_by_side", False):
+        changes["side_by_side"] = True
     if getattr(args, "ablations", None):
         changes["ablations"] = tuple(ABLATIONS) if "all" in args.ablations else tuple(dict.fromkeys(args.ablations))
     return replace(base, **changes)
@@ -88,12 +91,41 @@ def train_main(args) -> int:
     return 0
 
 
+def _train_all(train, val, train_scenarios, config, run_dir, settings):
+    """Stage 1, stage 2 for every ablation in ``settings.ablations``, and BC (beside the GoIRL stages,
+    in a second process, with ``settings.side_by_side``)."""
+    def goirl():
+        params1 = ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
+        cache = ex.Stage1Memo(params1, train, config, settings.batch_size)     # shared by every ablation
+        val_cache = ex.Stage1Memo(params1, val[:settings.n_val], config)
+        for ablation in settings.ablations:
+            ex.train_stage2(params1, train, val, config, run_dir, settings, ablation, cache, val_cache)
+
+    def bc():
+        ex.train_bc(train, val, config, run_dir, settings, progress=not settings.side_by_side)
+
+    if settings.side_by_side:
+        side_by_side(goirl, bc)
+    else:
+        goirl()
+        bc()
+
+
 def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True):
     (train, _), (test, test_scenarios) = data["train"], data["test"]
     t0 = time.time()
-    rows, preds = ex.evaluate_all(run_dir, config, train, test, settings, progress=progress)
-    barricade, examples = barricade_experiment(run_dir, config, test_scenarios, test, settings,
-                                               limit=settings.n_barricade)
+
+    def test_metrics():
+        return ex.evaluate_all(run_dir, config, train, test, settings, progress=progress)
+
+    def barricade_run():
+        return barricade_experiment(run_dir, config, test_scenarios, test, settings, limit=settings.n_barricade)
+
+    if settings.side_by_side:        # the metrics (the smaller job) in the second process
+        (barricade, examples), (rows, preds) = side_by_side(barricade_run, test_metrics)
+    else:
+        rows, preds = test_metrics()
+        barricade, examples = barricade_run()
     meta = {"command": command, "n_train": len(train), "n_test": len(test), "seed": settings.seed,
             "seconds": round(time.time() - t0, 1), "n_plans_eval": config.stage2.n_plans_eval}
     result = ex.write_results(out_dir, rows, barricade, meta)
@@ -126,13 +158,7 @@ def run_main(args) -> int:
     (train, train_scenarios), (val, _) = data["train"], data["val"]
     print(f"preprocessed {sum(len(v[0]) for v in data.values())} scenes in {time.time() - t0:.0f} s")
     with threadpool_limits(1):
-        params1 = ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
-        cache = ex.Stage1Memo(params1, train, config, settings.batch_size)     # shared by every ablation
-        val_cache = ex.Stage1Memo(params1, val[:settings.n_val], config)
-        for ablation in settings.ablations:
-            ex.train_stage2(params1, train, val, config, run_dir, settings, ablation, cache, val_cache)
-        del cache
-        ex.train_bc(train, val, config, run_dir, settings)
+        _train_all(train, val, train_scenarios, config, run_dir, settings)
         _evaluate(run_dir, config, settings, data, run_dir / "results", _command_line(args))
     print(f"dataset run finished in {(time.time() - t0) / 60:.1f} min: {run_dir}")
     return 0
@@ -151,9 +177,7 @@ def demo_main(args) -> int:
     data = _splits(args, config)
     (train, train_scenarios), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
-        params1 = ex.train_stage1(train, val, config, out, settings, scenarios=train_scenarios)
-        ex.train_stage2(params1, train, val, config, out, settings, "full")
-        ex.train_bc(train, val, config, out, settings)
+        _train_all(train, val, train_scenarios, config, out, settings)
         _evaluate(out, config, settings, data, out / "results", "python -m goirl_ref demo", progress=False)
     print(f"demo finished in {time.time() - t0:.0f} s; results in {out / 'results'}")
     return 0

@@ -49,12 +49,14 @@ def cell_classes(scene, region=None) -> dict:
             "off_road": (share == 0) & ~blocked, "blocked": blocked}
 
 
-def reward_ordering(params1, scenes, config, blocked_scenes=None, regions=None) -> dict:
+def reward_ordering(params1, scenes, config, blocked_scenes=None, regions=None, rewards=None) -> dict:
     """Mean stage-1 reward per cell class, before (and after) blocking.
 
     Inputs: params1 stage-1 parameters; scenes list of SceneInputs (recorded); config GoIRLConfig or
     Stage1Config; blocked_scenes the same scenes preprocessed with their barricade, regions their (P, 2)
-    polygons in each scene's agent frame (both or neither).
+    polygons in each scene's agent frame (both or neither); rewards: optional (before (N, h, w), after
+    (N, h, w) or None) reward maps already computed with ``params1`` (a caller that ran stage 1 on the
+    same scenes anyway), used instead of running stage 1 again.
     Returns {"before": {class: mean R}, "after": {...} (with blocked scenes), "blocked_change": mean of
     R_after - R_before over blocked cells, "n_scenes": N, "cells_per_scene": {class: mean count}}.
     A class mean is the mean over scenes that have cells of that class of the per-scene mean (NaN if none).
@@ -71,11 +73,17 @@ def reward_ordering(params1, scenes, config, blocked_scenes=None, regions=None) 
             out[name] = float(np.mean(per_scene)) if per_scene else float("nan")
         return out
 
-    before = stage1_rewards(params1, scenes, config)
+    if rewards is not None:
+        shape = (len(scenes),) + scenes[0].coarse_grid.shape
+        given = [rewards[0]] + ([rewards[1]] if blocked_scenes is not None else [])
+        if any(r is None or np.shape(r) != shape for r in given):
+            raise ValueError(f"reward_ordering: rewards must be reward maps of shape {shape}, got "
+                             f"{[None if r is None else np.shape(r) for r in given]}")
+    before = stage1_rewards(params1, scenes, config) if rewards is None else np.asarray(rewards[0])
     result = {"before": means(before), "n_scenes": len(scenes),
               "cells_per_scene": {n: float(np.mean([c[n].sum() for c in classes])) for n in CLASSES}}
     if blocked_scenes is not None:
-        after = stage1_rewards(params1, blocked_scenes, config)
+        after = stage1_rewards(params1, blocked_scenes, config) if rewards is None else np.asarray(rewards[1])
         result["after"] = means(after)
         change = [(a - b)[c["blocked"]].mean() for a, b, c in zip(after, before, classes) if c["blocked"].any()]
         result["blocked_change"] = float(np.mean(change)) if change else float("nan")

@@ -229,3 +229,62 @@ def parallel_loss_and_grads(loss_and_grads, batch, n_jobs: int, backend: str | N
     grads = {k: sum(r[2][k] for r in results) / total for k in results[0][2]}
     parts = _merge_parts([r[1] for r in results], sizes, total)
     return loss, parts, grads
+
+
+# ----------------------------------------------------------------------------- two jobs side by side
+
+def side_by_side(main_job, beside_job):
+    """Run two independent jobs at once: ``beside_job()`` in a forked child process, ``main_job()``
+    here; returns ``(main_job(), beside_job())``.
+
+    For work that does not depend on each other (BC training beside the GoIRL stages, the barricade
+    experiment beside the test metrics): each job keeps its own seeds, checkpoints and files, so the
+    numbers are exactly those of running them one after the other, and a crash of either loses
+    nothing the job had checkpointed. The child inherits this process's memory (fork: nothing is
+    copied or pickled on the way in) and its BLAS thread limit; its result comes back pickled through
+    a pipe. An exception in the child is raised here, after ``main_job`` finished, with the child's
+    traceback attached. Where ``fork`` does not exist (Windows; macOS defaults to spawn) the jobs run
+    one after the other in this process.
+    """
+    import multiprocessing as mp
+    import sys
+    import traceback
+
+    if "fork" not in mp.get_all_start_methods():
+        return main_job(), beside_job()
+    ctx = mp.get_context("fork")
+    receive, send = ctx.Pipe(duplex=False)
+    sys.stdout.flush()
+    sys.stderr.flush()
+
+    def child():
+        try:
+            message = ("ok", beside_job())
+        except BaseException as exc:           # noqa: BLE001 -- everything goes back to the parent
+            message = ("error", (exc, traceback.format_exc()))
+        try:
+            send.send(message)
+        except Exception as exc:                # an unpicklable result or exception
+            send.send(("error", (RuntimeError(f"side_by_side: cannot return the result: {exc}"),
+                                 traceback.format_exc())))
+
+    process = ctx.Process(target=child, daemon=False)
+    process.start()
+    send.close()
+    try:
+        main_result = main_job()
+    except BaseException:
+        process.terminate()
+        process.join()
+        raise
+    try:
+        status, payload = receive.recv()
+    except EOFError:                            # the child died without a word (killed, out of memory)
+        process.join()
+        raise RuntimeError(f"side_by_side: the beside job's process ended with exit code {process.exitcode} "
+                           "and no result") from None
+    process.join()
+    if status == "error":
+        exc, text = payload
+        raise exc from RuntimeError("in the beside job's process:\n" + text)
+    return main_result, payload

@@ -67,6 +67,31 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
             assert all(np.isfinite(entry[k]) for k in keys), (stage, entry)
 
 
+def test_side_by_side_run_gives_the_same_numbers_as_one_process(tiny_data, tmp_path, monkeypatch):
+    """BC beside the GoIRL stages and the barricade experiment beside the metrics (a forked process):
+    every checkpoint and every reported number equals the one-process run."""
+    base = ex.RunSettings(stage1_steps=2, stage2_steps=2, bc_steps=2, batch_size=2, validate_every=2,
+                          n_val=2, n_barricade=3, ablations=("full",))
+    results = {}
+    for name, together in (("one", False), ("two", True)):
+        settings = replace(base, side_by_side=together)
+        monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
+        run = tmp_path / name
+        run.mkdir()
+        (run / "config.json").write_text(TINY.to_json())
+        args = argparse.Namespace(data=str(tiny_data), av2_dir=None, run=str(run), config="small",
+                                  steps=None, batch_size=None, seed=None)
+        assert commands.run_main(args) == 0
+        results[name] = json.loads((run / "results" / "results.json").read_text())
+    assert results["one"]["metrics"] == results["two"]["metrics"]
+    assert results["one"]["barricade"] == results["two"]["barricade"]
+    for stage in ("stage1", "stage2_full", "bc"):
+        a, b = nn.load_npz(tmp_path / "one" / stage / "best.npz"), nn.load_npz(tmp_path / "two" / stage / "best.npz")
+        assert set(a) == set(b)
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=f"{stage} {key}")
+
+
 def test_stage1_training_resumes_after_a_crash_exactly(tiny_data, tmp_path, monkeypatch):
     config = TINY
     scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)

@@ -49,3 +49,18 @@ def test_reward_ordering_equals_the_per_scene_means(rng):
     assert "after" not in reward_ordering(params, scenes, config)
     with pytest.raises(ValueError, match="both"):
         reward_ordering(params, scenes, config, blocked)
+
+
+def test_reward_ordering_reads_given_reward_maps(rng):
+    scenes, blocked = _pairs(rng)
+    config = tiny_stage1_config()
+    params = init_stage1(rng, config)
+    R0, R1 = stage1_rewards(params, scenes, config), stage1_rewards(params, blocked, config)
+    computed = reward_ordering(params, scenes, config, blocked, [REGION] * 3)
+    assert reward_ordering(params, scenes, config, blocked, [REGION] * 3, rewards=(R0, R1)) == computed
+    shifted = reward_ordering(params, scenes, config, blocked, [REGION] * 3, rewards=(R0 - 1.0, R1))
+    assert shifted["before"]["blocked"] == pytest.approx(computed["before"]["blocked"] - 1.0)   # the maps are used
+    with pytest.raises(ValueError, match="reward maps of shape"):
+        reward_ordering(params, scenes, config, blocked, [REGION] * 3, rewards=(R0[:2], R1))
+    with pytest.raises(ValueError, match="reward maps of shape"):
+        reward_ordering(params, scenes, config, blocked, [REGION] * 3, rewards=(R0, None))

@@ -86,3 +86,21 @@ def test_corrupt_or_mismatched_checkpoint_raises(tmp_path):
     bad = {"w": np.zeros(4), "b": np.zeros(1)}
     with pytest.raises(ValueError, match="shape"):
         load_checkpoint(other / "checkpoint.npz", bad, AdamW(bad))
+
+
+def test_side_by_side_returns_both_results_and_raises_the_beside_error():
+    import os
+    from goirl_ref.train import side_by_side
+    here, there = side_by_side(lambda: ("main", os.getpid()), lambda: ("beside", os.getpid(), np.arange(3.0)))
+    assert here == ("main", os.getpid())
+    assert there[0] == "beside" and there[1] != os.getpid()      # the beside job ran in another process
+    np.testing.assert_array_equal(there[2], [0.0, 1.0, 2.0])
+
+    def bad():
+        raise ValueError("bad input: field x")
+
+    with pytest.raises(ValueError, match="bad input: field x") as info:
+        side_by_side(lambda: 1, bad)
+    assert "in the beside job's process" in str(info.value.__cause__)
+    with pytest.raises(KeyError):                                 # the main job's error wins, child stopped
+        side_by_side(lambda: {}["k"], lambda: 2)

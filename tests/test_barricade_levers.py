@@ -1,0 +1,57 @@
+"""benchmarks/barricade_levers.py: the validation scores a run kept, and the mean ± sd over seeds."""
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("barricade_levers", REPO / "benchmarks" / "barricade_levers.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _fake_run(folder: Path, nll_best_step, s2_best_step):
+    """A run folder holding only the stage logs validation_of reads: step 10 and 20 of each stage."""
+    for stage, best, entries in (
+            ("stage1", nll_best_step, [{"step": 10, "nll": 5.0}, {"step": 20, "nll": 4.0}]),
+            ("stage2_full", s2_best_step, [{"step": 10, "min_fde6": 2.5, "mr6": 0.5, "brier_min_fde6": 3.0},
+                                           {"step": 20, "min_fde6": 2.0, "mr6": 0.25, "brier_min_fde6": 2.75}])):
+        (folder / stage).mkdir(parents=True)
+        (folder / stage / "best.json").write_text(json.dumps({"score": 0.0, "step": best}))
+        (folder / stage / "log.json").write_text(json.dumps({"validation": entries}))
+
+
+def test_validation_of_reads_the_kept_steps(tmp_path):
+    bl = _script()
+    _fake_run(tmp_path / "a", 20, 10)
+    assert bl.validation_of(tmp_path / "a") == {"nll": 4.0, "min_fde6": 2.5, "mr6": 0.5, "brier_min_fde6": 3.0}
+    _fake_run(tmp_path / "b", 30, 10)
+    with pytest.raises(ValueError, match="names step 30"):
+        bl.validation_of(tmp_path / "b")
+
+
+def test_combine_gives_mean_and_sd_over_seeds(tmp_path):
+    bl = _script()
+    dirs = []
+    for seed, (nll, fde, before, after) in enumerate([(4.0, 2.0, 0.2, 0.1), (5.0, 3.0, 0.4, 0.3)]):
+        row = {"validation": {"nll": nll, "min_fde6": fde, "mr6": 0.5, "brier_min_fde6": fde + 0.5},
+               "metrics": {"GoIRL": {"k6": {"min_fde": fde, "miss": 0.5, "brier_min_fde": fde + 0.5}}},
+               "barricade": {"GoIRL": {"mass_before": before, "mass_after": after}}}
+        d = tmp_path / f"s{seed}"
+        d.mkdir()
+        (d / "barricade_levers.json").write_text(json.dumps({"meta": {"seed": seed}, "rows": {"default": row}}))
+        dirs.append(d)
+    text = bl.combine(dirs, tmp_path / "out")
+    table = json.loads((tmp_path / "out" / "barricade_levers_seeds.json").read_text())["table"]["default"]
+    assert table["val stage-1 NLL"] == [4.0, 5.0]
+    np.testing.assert_allclose(table["relative drop"], [0.5, 0.25])
+    assert f"4.500 ± {np.std([4.0, 5.0], ddof=1):.3f}" in text          # mean ± sample sd of the two seeds
+    assert "| default |" in (tmp_path / "out" / "barricade_levers_seeds.md").read_text()
+    with pytest.raises(ValueError, match="another seed"):
+        bl.combine([dirs[0], dirs[0]], tmp_path / "out2")
