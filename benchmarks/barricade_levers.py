@@ -44,7 +44,7 @@ VARIANTS = {
     "occupancy": {"occupancy_channel": True},
     "augment": {"barricade_augment": 0.5},
     "occupancy_augment": {"occupancy_channel": True, "barricade_augment": 0.5},
-}
+}  # stage-1 switches per variant (fine_mdp: GRID_VARIANTS below)
 METRICS = (("minFDE6", "min_fde"), ("MR6", "miss"), ("brier-minFDE6", "brier_min_fde"))
 MEASURES = (("mass entering, before", "mass_before"), ("mass entering, after", "mass_after"),
             ("mass on free routes, before", "mass_remaining_before"),
@@ -52,9 +52,27 @@ MEASURES = (("mass entering, before", "mass_before"), ("mass entering, after", "
             ("plans entering, before", "plan_share_before"), ("plans entering, after", "plan_share_after"))
 
 
+# variants that change the MDP grid itself: preprocessing and the stage-1 sizes that follow from it
+GRID_VARIANTS = {
+    # issue 11's "finer (2 m) MDP grid": 50 x 50 coarse cells of 2 m over the same 100-m window (the reward
+    # head halves the 100 x 100 fine grid once instead of twice), plans of up to 30 cells (60 m)
+    "fine_mdp": ({"coarse_factor": 2, "horizon": 30}, {"coarse_size": 50, "horizon": 30, "n_iters": 30}),
+}
+VARIANTS["fine_mdp"] = {}
+
+
 def variant_config(name: str) -> GoIRLConfig:
     base = GoIRLConfig.named("small")
-    return replace(base, stage1=replace(base.stage1, **VARIANTS[name]))
+    pre, grid = GRID_VARIANTS.get(name, ({}, {}))
+    return replace(base, preprocess=replace(base.preprocess, **pre),
+                   stage1=replace(base.stage1, **VARIANTS[name], **grid))
+
+
+def describe(name: str) -> str:
+    """The variant's changes from the small config, for the table."""
+    pre, grid = GRID_VARIANTS.get(name, ({}, {}))
+    items = {**VARIANTS.get(name, {}), **pre, **{f"stage1.{k}": v for k, v in grid.items()}}
+    return ", ".join(f"{k}={v}" for k, v in items.items()) or "none (the paper)"
 
 
 def run_variant(name, data_dir, run_dir, settings, data) -> dict:
@@ -72,7 +90,7 @@ def run_variant(name, data_dir, run_dir, settings, data) -> dict:
         ex.train_stage2(params1, train, val, config, run_dir, settings, "full")
         rows, _ = ex.evaluate_all(run_dir, config, train, test, replace(settings, ablations=("full",)))
         barricade, _ = barricade_experiment(run_dir, config, test_scenarios, test, settings, limit=settings.n_barricade)
-    meta = {"variant": name, "stage1_switches": VARIANTS[name], "seconds": round(time.time() - t0, 1),
+    meta = {"variant": name, "changes": describe(name), "seconds": round(time.time() - t0, 1),
             "load_end": [round(x, 2) for x in os.getloadavg()]}
     return ex.write_results(run_dir / "results", rows, barricade, meta)
 
@@ -111,7 +129,7 @@ def markdown(rows: dict, meta: dict) -> str:
         rb, ra = ro.get("before", {}), ro.get("after", {})
         blocked = f"{rb['blocked']:.2f} -> {ra['blocked']:.2f}" if "blocked" in rb and "blocked" in ra else "-"
         offroad = f"{rb['off_road']:.2f}" if "off_road" in rb else "-"
-        switches = ", ".join(f"{k}={v}" for k, v in VARIANTS.get(name, {}).items()) or "none (the paper)"
+        switches = describe(name)
         lines.append(f"| {name} | {switches} | " + " | ".join(cells) + f" | {blocked} | {offroad} |")
     n = {name: r["barricade"].get("n_scenes", 0) for name, r in rows.items()}
     lines += ["", f"Barricade scenes per row: {n}. CV-6 (cannot react) and the per-variant details: "
@@ -192,15 +210,14 @@ def main(argv=None) -> int:
         rows[name] = json.loads((Path(folder) / "results" / "results.json").read_text())
         rows[name]["validation"] = validation_of(folder)
     todo = [v for v in args.variants if v not in rows]
-    if todo:
-        config = GoIRLConfig.named("small")
-        data = {}
-        for split in ("train", "val", "test"):
-            scenes, kept, _ = ex.prepare(ex.load_split_scenarios(args.data, split), config)
-            data[split] = (scenes, kept)
-        for name in todo:
-            rows[name] = {**run_variant(name, args.data, out / name, settings, data),
-                          "validation": validation_of(out / name)}
+    raw, prepared = {}, {}
+    for name in todo:
+        config = variant_config(name)
+        if config.preprocess not in prepared:              # one preprocessing per MDP grid
+            raw = raw or {split: ex.load_split_scenarios(args.data, split) for split in ("train", "val", "test")}
+            prepared[config.preprocess] = {split: ex.prepare(scenarios, config)[:2] for split, scenarios in raw.items()}
+        rows[name] = {**run_variant(name, args.data, out / name, settings, prepared[config.preprocess]),
+                      "validation": validation_of(out / name)}
     rows = {k: rows[k] for k in VARIANTS if k in rows}
     meta = dict(command="python benchmarks/barricade_levers.py " + " ".join(sys.argv[1:] if argv is None else argv),
                 data=args.data, seed=args.seed, settings={k: getattr(settings, k) for k in
