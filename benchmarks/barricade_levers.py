@@ -57,8 +57,12 @@ GRID_VARIANTS = {
     # issue 11's "finer (2 m) MDP grid": 50 x 50 coarse cells of 2 m over the same 100-m window (the reward
     # head halves the 100 x 100 fine grid once instead of twice), plans of up to 30 cells (60 m)
     "fine_mdp": ({"coarse_factor": 2, "horizon": 30}, {"coarse_size": 50, "horizon": 30, "n_iters": 30}),
+    # issue 12's "coarser drivable-area lattice": 2-m lattice instead of 1 m (about a quarter of the nodes,
+    # the edge offsets 1, 2, 4, 8 now span 2-16 m); the adaptor reaches 1.5 m so every fine cell on the
+    # road still finds a node (a 1-m cell centre lies up to 1.41 m from the nearest 2-m lattice node)
+    "coarse_da": ({"da_resolution": 2.0, "adaptor_max_distance": 1.5}, {}),
 }
-VARIANTS["fine_mdp"] = {}
+VARIANTS.update(fine_mdp={}, coarse_da={})
 
 
 def variant_config(name: str) -> GoIRLConfig:
