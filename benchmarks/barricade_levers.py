@@ -10,7 +10,7 @@ plans entering, the stage-1 reward by cell class). No BC (the levers do not touc
 plain scenes), so a variant costs a `run` minus BC.
 
     python benchmarks/barricade_levers.py --data DATA --out DIR [--variants occupancy_augment ...]
-        [--seed 0] [--reuse default=RUN_DIR] [--steps N] [--n-barricade N]
+        [--seed 0] [--reuse default=RUN_DIR] [--steps N [--validate-every N]] [--n-barricade N]
 
 ``--reuse NAME=RUN_DIR`` reads an already finished ``run`` folder as the row NAME instead of training
 it (e.g. the default row from the README run of the same data and seed: its config must equal the
@@ -187,6 +187,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reuse", nargs="*", default=[], help="NAME=RUN_DIR: a finished run read as row NAME")
     ap.add_argument("--steps", type=int, default=None, help="stage-1 and stage-2 steps (default: RunSettings)")
+    ap.add_argument("--validate-every", type=int, default=None,
+                    help="steps between validations (default: RunSettings; with --steps alone: only at the end)")
     ap.add_argument("--n-barricade", type=int, default=None, help="barricade scenes (default: RunSettings)")
     ap.add_argument("--allow-stale", action="store_true")
     args = ap.parse_args(argv)
@@ -201,6 +203,8 @@ def main(argv=None) -> int:
     settings = replace(ex.RunSettings(), seed=args.seed)
     if args.steps:
         settings = replace(settings, stage1_steps=args.steps, stage2_steps=args.steps, validate_every=args.steps)
+    if args.validate_every:
+        settings = replace(settings, validate_every=args.validate_every)
     if args.n_barricade:
         settings = replace(settings, n_barricade=args.n_barricade)
     rows = {}
