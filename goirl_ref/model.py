@@ -237,7 +237,7 @@ def stage2_loss_and_grads(params2: dict, s1out: dict, gt, grids, config: GoIRLCo
     _, cells, lengths = sample_from_policy(s1out, config, rng, config.stage2.n_plans_train)
     feature, cache_a = agent_feature(params2, s1out, config)
     inputs = stage2_inputs(s1out, cells, lengths, grids, feature, demo=config.stage2.demo_plan_weight > 0)
-    outputs2, cache2 = stage2_forward(decoder_params(params2), inputs, config.stage2, rng)
+    outputs2, cache2 = stage2_forward(decoder_params(params2), inputs, config.stage2, rng, training=True)
     loss, parts, d_outputs = stage2_loss_from_outputs(outputs2, gt, config.stage2)
     grads, d_inputs = stage2_backward(d_outputs, cache2)
     if cache_a is not None:

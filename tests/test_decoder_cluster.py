@@ -43,6 +43,27 @@ def test_kmeans_recovers_separated_clusters(rng):
     np.testing.assert_allclose(p_mcmc, 1 / 3)
 
 
+def test_kmeans_on_endpoints_groups_by_where_proposals_end(rng):
+    """Two endpoints, each reached along two very different paths: clustered on the endpoints the two
+    groups are the two ends (modes = means of whole member trajectories); on the trajectories K = 2
+    need not split them so."""
+    t = np.linspace(0.0, 1.0, 8)[:, None]
+    ends = np.array([[20.0, 0.0], [20.0, 3.0]])                   # 3 m apart at the end
+    bends = np.array([[0.0, 12.0], [0.0, -12.0]])                 # 24 m apart half-way
+    paths = [t * e + np.sin(np.pi * t) * b for e in ends for b in bends]          # end-major: 0, 0, 1, 1
+    props = np.stack([np.stack(paths * 5)]) + 0.01 * rng.normal(size=(1, 20, 8, 2))
+    end_of = np.tile([0, 0, 1, 1], 5)
+    a_end = kmeans_assign(props, 2, 0, on="endpoint")[0]
+    assert len(set(zip(end_of.tolist(), a_end.tolist()))) == 2     # the partition = the two ends
+    a_traj = kmeans_assign(props, 2, 0)[0]
+    assert len(set(zip(end_of.tolist(), a_traj.tolist()))) == 4     # trajectories: split by the bend instead
+    (modes, p_mcmc), _ = cluster_mean_forward(props, a_end[None], 2)
+    np.testing.assert_allclose(np.sort(modes[0, :, -1, 1]), [0.0, 3.0], atol=0.02)
+    np.testing.assert_allclose(p_mcmc, 0.5)
+    with pytest.raises(ValueError, match="on must be one of"):
+        kmeans_assign(props, 2, 0, on="goal")
+
+
 def test_kmeans_is_deterministic_for_a_seed(rng):
     props = rng.normal(size=(2, 20, 6, 2))
     np.testing.assert_array_equal(kmeans_assign(props, 4, 7), kmeans_assign(props, 4, 7))

@@ -173,6 +173,29 @@ def test_predict_is_deterministic_and_rng_only_moves_kmeans_init(rng):
     check_valid_outputs(c, config, 12)
 
 
+def test_predict_cluster_on_changes_prediction_only(rng):
+    """``predict_cluster_on="endpoint"``: the prediction's K-means sees endpoints; the training step
+    (``stage2_loss``) clusters trajectories whatever the switch says."""
+    from dataclasses import replace
+    from goirl_ref.decoder.cluster import kmeans_assign
+    from goirl_ref.decoder.stage2 import stage2_loss
+    config = twin.tiny_config()
+    inputs, params, gt = setup(rng, config)
+    ends = replace(config, predict_cluster_on="endpoint")
+    out = predict(params, inputs, ends)
+    np.testing.assert_array_equal(out.assignments, kmeans_assign(out.proposals, config.n_modes, config.kmeans_seed,
+                                                                 on="endpoint"))
+    np.testing.assert_array_equal(predict(params, inputs, config).assignments,
+                                  kmeans_assign(out.proposals, config.n_modes, config.kmeans_seed))
+    a = stage2_loss(params, inputs, gt, config, rng=np.random.default_rng(3))
+    b = stage2_loss(params, inputs, gt, ends, rng=np.random.default_rng(3))
+    assert a[0] == b[0]
+    for k in a[2]:
+        np.testing.assert_array_equal(a[2][k], b[2][k])
+    with pytest.raises(ValueError, match="predict_cluster_on"):
+        Stage2Config(predict_cluster_on="goal")
+
+
 def test_parameter_key_layout():
     config = Stage2Config()
     params = init_stage2(np.random.default_rng(0), config, 128, 32, 32)

@@ -7,7 +7,9 @@ clustered modality, P_mcmc". Here (DESIGN.md section 5):
 * ``kmeans_assign``: scikit-learn ``KMeans(n_clusters=K, n_init=1, random_state=seed)`` (Lloyd,
   k-means++ init, run on one thread) on the flattened proposals ``(L, 2 t_f)`` of each scene (a loop
   over the B scenes; assignments are not differentiable, the clustering is a discrete choice made in
-  the forward pass).
+  the forward pass). ``on="endpoint"`` clusters the proposals' final points ``(L, 2)`` instead (the
+  modes stay means of whole member trajectories): the paper does not say which representation its
+  K-means sees, and endpoints are what minFDE and the miss rate score (``Stage2Config.predict_cluster_on``).
 * ``cluster_mean_forward``: mode ``k`` is the mean of its members and ``P_mcmc(k) = |members_k| / L``.
 
     forward   \\bar Y_k = (1 / |S_k|) \\sum_{l \\in S_k} \\bar y_l,      P_mcmc(k) = |S_k| / L
@@ -48,12 +50,16 @@ def _complete_clusters(x, labels, n_modes):
     return rank[labels]
 
 
-def kmeans_assign(proposals, n_modes, seeds):
+CLUSTER_ON = ("trajectory", "endpoint")
+
+
+def kmeans_assign(proposals, n_modes, seeds, on: str = "trajectory"):
     """Cluster each scene's proposals with scikit-learn K-means.
 
     Inputs:
         proposals: (B, L, t_f, 2) float; n_modes: K; seeds: int (all scenes) or (B,) ints, the
-        ``random_state`` of each scene's ``KMeans(n_init=1)``.
+        ``random_state`` of each scene's ``KMeans(n_init=1)``; on: ``"trajectory"`` (the flattened
+        proposals, (L, 2 t_f) per scene) or ``"endpoint"`` (their last points, (L, 2)).
     Returns:
         assignments (B, L) int64 in [0, K), every cluster non-empty, cluster 0 the largest.
     """
@@ -68,8 +74,10 @@ def kmeans_assign(proposals, n_modes, seeds):
         raise ValueError(f"kmeans_assign: need at least K={n_modes} proposals per scene, got L={l_}")
     if not np.all(np.isfinite(proposals)):
         raise ValueError("kmeans_assign: proposals hold NaN or inf")
+    if on not in CLUSTER_ON:
+        raise ValueError(f"kmeans_assign: on must be one of {CLUSTER_ON}, got {on!r}")
     seeds = np.broadcast_to(np.asarray(seeds, dtype=np.int64), (b_,))
-    flat = proposals.reshape(b_, l_, -1)
+    flat = proposals.reshape(b_, l_, -1) if on == "trajectory" else proposals[:, :, -1, :]
     assignments = np.empty((b_, l_), dtype=np.int64)
     for b in range(b_):                                                   # sklearn: one call per scene
         # distinct up to 1 nm: copies of a plan may differ in the last bit after BLAS kernels

@@ -25,7 +25,7 @@ import numpy as np
 
 from goirl_ref import nn
 from goirl_ref.decoder.anchor import plan_anchors
-from goirl_ref.decoder.cluster import cluster_mean_backward, cluster_mean_forward, kmeans_assign
+from goirl_ref.decoder.cluster import CLUSTER_ON, cluster_mean_backward, cluster_mean_forward, kmeans_assign
 from goirl_ref.decoder.loss import stage2_loss_from_outputs
 from goirl_ref.decoder.plan_encoder import init_plan_encoder, plan_encoder_backward, plan_encoder_forward
 from goirl_ref.decoder.proposal import init_proposal, n_points_of, proposal_backward, proposal_forward
@@ -59,6 +59,9 @@ class Stage2Config:
     * ``train_agent_fusion``: stage 2 also trains L2A + A2A, the fusion steps that lie only on the
       path to ``h_0`` (``model``; the paper does not say stage 2 freezes them, and nothing in stage 1
       trains them). Read by ``model``; the decoder itself only sees the agent feature.
+    * ``predict_cluster_on``: what K-means clusters when predicting (``"trajectory"``: the flattened
+      proposals; ``"endpoint"``: their final points; ``decoder.cluster``). Training always clusters
+      the trajectories (``stage2_forward(training=True)``), so this switch needs no retraining.
     """
     n_bezier: int = 5
     n_modes: int = 6
@@ -91,6 +94,7 @@ class Stage2Config:
     proposal_wta: bool = True
     demo_plan_weight: float = 1.0
     train_agent_fusion: bool = True
+    predict_cluster_on: str = "trajectory"
 
     def __post_init__(self):
         for name in ("n_bezier", "n_modes", "t_f", "t_obs", "n_plans_train", "n_plans_eval", "d_state_coarse",
@@ -106,6 +110,9 @@ class Stage2Config:
             raise ValueError("Stage2Config: refine=False and use_p_mcmc=False leave no probability source")
         if not self.demo_plan_weight >= 0:
             raise ValueError(f"Stage2Config.demo_plan_weight must be >= 0, got {self.demo_plan_weight}")
+        if self.predict_cluster_on not in CLUSTER_ON:
+            raise ValueError(f"Stage2Config.predict_cluster_on must be one of {CLUSTER_ON}, got "
+                             f"{self.predict_cluster_on!r}")
         if not self.position_scale > 0:
             raise ValueError(f"Stage2Config.position_scale must be > 0, got {self.position_scale}")
 
@@ -194,12 +201,15 @@ def check_inputs(params, inputs: Stage2Inputs, config: Stage2Config):
                          f"unexpected {extra[:5]}, wrong shape {wrong[:5]}")
 
 
-def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None, assignments=None):
+def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None, assignments=None,
+                   training: bool = False):
     """Plans -> K trajectories with probabilities.
 
     ``rng`` (np.random.Generator or None): draws each scene's K-means ``random_state``; None uses
     ``config.kmeans_seed`` for every scene (deterministic, what ``predict`` does). ``assignments``
     (B, L) int: skip K-means and use this clustering (the torch twin reuses the NumPy one).
+    ``training``: K-means clusters the flattened proposals (the training step's clustering);
+    otherwise what ``config.predict_cluster_on`` says.
     With ``inputs.demo_cells`` given and ``config.demo_plan_weight > 0`` the demonstration plan is
     decoded too, as plan L + 1 that K-means never sees (``outputs.demo_proposal``).
     Returns (Stage2Outputs, Stage2Cache).
@@ -233,7 +243,8 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     b_ = proposals.shape[0]
     if assignments is None:
         seeds = c.kmeans_seed if rng is None else rng.integers(0, 2**31 - 1, size=b_)
-        assignments = kmeans_assign(proposals, c.n_modes, seeds)
+        assignments = kmeans_assign(proposals, c.n_modes, seeds,
+                                    on="trajectory" if training else c.predict_cluster_on)
     (modes, p_mcmc), c_cl = cluster_mean_forward(proposals, assignments, c.n_modes)
     c_ref, c_fuse = (), ()
     if c.refine:
@@ -310,7 +321,7 @@ def stage2_backward(d_outputs, cache: Stage2Cache):
 def stage2_loss(params, inputs: Stage2Inputs, gt, config: Stage2Config, rng=None, assignments=None):
     """Forward + Eq. (12) loss (``decoder.loss``) + backward -> (loss, parts, grads); grads has exactly
     the keys of params."""
-    outputs, cache = stage2_forward(params, inputs, config, rng, assignments)
+    outputs, cache = stage2_forward(params, inputs, config, rng, assignments, training=True)
     loss, parts, d_outputs = stage2_loss_from_outputs(outputs, gt, config)
     grads, _ = stage2_backward(d_outputs, cache)
     return loss, parts, grads
