@@ -3,7 +3,9 @@
 Issue 11's levers are `Stage1Config` switches, off by default (the paper's configuration):
 ``occupancy_channel`` (one more `C_fine` channel, 1 where a drivable-area node feeds the cell) and
 ``barricade_augment`` (the probability that a stage-1 training scene gets a random barricade off its
-demonstrated path). For every variant this script trains stage 1 with the switches, stage 2 (``full``)
+demonstrated path). Two more variants change the grids themselves (``GRID_VARIANTS``): ``fine_mdp``
+(2-m MDP cells, issue 11) and ``coarse_da`` (a 2-m drivable-area lattice, issue 12's cheaper
+preprocessing; it makes a stage-1 step about 4 x faster). For every variant this script trains stage 1 with the switches, stage 2 (``full``)
 on top, and measures on the same scenes what ``run`` measures: the test metrics and the barricade
 experiment (mass entering the blocked arm before / after, the mass on the free routes, the share of
 plans entering, the stage-1 reward by cell class). No BC (the levers do not touch it: BC keeps the
@@ -122,7 +124,7 @@ def markdown(rows: dict, meta: dict) -> str:
              f"`{meta['command']}`; data `{meta['data']}`, seed {meta['seed']}, one training seed (an anecdote, "
              "not a spread); GoIRL = stage 2 `full` on each variant's stage 1. Validation columns: the kept "
              "models' scores on the validation split (choose on these); the others: test split.", "",
-             "| variant | stage-1 switches | " + " | ".join(c for c, _ in VALIDATION + METRICS + MEASURES) + " | mean R, blocked "
+             "| variant | changes from the small config | " + " | ".join(c for c, _ in VALIDATION + METRICS + MEASURES) + " | mean R, blocked "
              "cells, before -> after | mean R, off-road |",
              "|---" * (len(VALIDATION) + len(METRICS) + len(MEASURES) + 4) + "|"]
     for name, r in rows.items():

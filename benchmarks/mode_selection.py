@@ -46,13 +46,14 @@ def score_run(run_dir, data_dir, split, train=None, limit=None) -> dict:
     params1, params2 = ex.load_best(run_dir / "stage1"), ex.load_best(run_dir / "stage2_full")
     memo = ex.Stage1Memo(params1, scenes, config)
     gt, _ = model.focal_future(scenes, config.stage2.t_f)
+    seed = json.loads((run_dir / "stage2_full" / "log.json").read_text())["config"]["seed"]   # the run's plan seed
     rows, oracle = {}, []
     for rule in RULES:
         cfg = replace(config, stage2=replace(config.stage2, predict_cluster_on=rule))
         preds, probs = [], []
         for i in range(0, len(scenes), 8):            # the batches and plan seeds of goirl_predict_all
             pred, prob, extras = model.predict_from_stage1(params2, memo.rows(slice(i, i + 8)), ex._grids(scenes),
-                                                           cfg, np.random.default_rng([0, i]))
+                                                           cfg, np.random.default_rng([seed, i]))
             preds.append(pred)
             probs.append(prob)
             if rule == RULES[0]:

@@ -1,0 +1,73 @@
+"""benchmarks/mode_selection.py on a tiny finished run: the paper's rule reproduces the run's own test
+metrics, the endpoint rule is scored on the same plans, and the tables aggregate over runs."""
+import argparse
+import importlib.util
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from goirl_ref import commands, experiments as ex
+from goirl_ref.model import GoIRLConfig
+from goirl_ref.scene.preprocess import PreprocessConfig
+from goirl_ref.scene.synthetic.dataset import generate_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+BASE = GoIRLConfig()
+TINY = replace(BASE, preprocess=PreprocessConfig(grid_size=40, horizon=10, da_resolution=2.0, lane_radius=40.0,
+                                                 agent_radius=40.0),
+               stage1=replace(BASE.stage1, fine_size=40, coarse_size=10, horizon=10, n_iters=10),
+               stage2=replace(BASE.stage2, n_plans_eval=50))
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("mode_selection", REPO / "benchmarks" / "mode_selection.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    data = tmp_path_factory.mktemp("data")
+    generate_dataset(data, n_train=8, n_val=4, n_test=6, seed=5, progress=False, report=False)
+    run = tmp_path_factory.mktemp("run")
+    (run / "config.json").write_text(TINY.to_json())
+    settings = ex.RunSettings(stage1_steps=2, stage2_steps=2, bc_steps=1, batch_size=2, validate_every=2, n_val=2,
+                              n_barricade=2, ablations=("full",), seed=1)
+    mp = pytest.MonkeyPatch()
+    mp.setattr(ex, "RunSettings", lambda **kw: settings)
+    args = argparse.Namespace(data=str(data), av2_dir=None, run=str(run), config="small", steps=None,
+                              batch_size=None, seed=None)
+    assert commands.run_main(args) == 0
+    mp.undo()
+    return data, run
+
+
+def test_paper_rule_reproduces_the_runs_test_metrics(tiny_run):
+    ms = _script()
+    data, run = tiny_run
+    result = ms.score_run(run, data, "test")
+    rows = result["rows"]
+    own = json.loads((run / "results" / "results.json").read_text())["metrics"]
+    for key in ("min_fde", "miss", "brier_min_fde"):
+        assert rows[ms.LABELS["trajectory"]][key] == pytest.approx(own["GoIRL"]["k6"][key], rel=1e-12)
+        assert rows["constant velocity (K=6)"][key] == pytest.approx(
+            own["constant velocity (K=6: speed x yaw rate)"]["k6"][key], rel=1e-12)
+    ends = rows[ms.LABELS["endpoint"]]
+    assert np.isfinite(ends["min_fde"]) and ends != rows[ms.LABELS["trajectory"]]
+    oracle = rows["best of the L proposals (oracle)"]
+    assert 0 <= oracle["min_fde"] and 0 <= oracle["miss"] <= 1 and result["n_scenes"] == 6
+
+
+def test_main_writes_mean_and_sd_over_runs(tiny_run, tmp_path):
+    ms = _script()
+    data, run = tiny_run
+    assert ms.main(["--data", str(data), "--runs", str(run), str(run), "--out", str(tmp_path), "--splits", "val"]) == 0
+    report = json.loads((tmp_path / "mode_selection.json").read_text())
+    row = report["tables"]["val"][ms.LABELS["trajectory"]]["minFDE6"]
+    assert row["std"] == 0.0                                   # the same run twice: no spread
+    assert row["mean"] == pytest.approx(report["per_run"][str(run)]["val"][ms.LABELS["trajectory"]]["min_fde"])
+    assert "| GoIRL, K-means on the endpoints |" in (tmp_path / "mode_selection.md").read_text()
