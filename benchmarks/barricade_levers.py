@@ -38,7 +38,7 @@ from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex
 from goirl_ref.barricade_experiment import barricade_experiment
-from goirl_ref.model import GoIRLConfig
+from goirl_ref.model import COARSE_DA, GoIRLConfig
 from goirl_ref.scene import provenance
 
 VARIANTS = {
@@ -62,7 +62,7 @@ GRID_VARIANTS = {
     # issue 12's "coarser drivable-area lattice": 2-m lattice instead of 1 m (about a quarter of the nodes,
     # the edge offsets 1, 2, 4, 8 now span 2-16 m); the adaptor reaches 1.5 m so every fine cell on the
     # road still finds a node (a 1-m cell centre lies up to 1.41 m from the nearest 2-m lattice node)
-    "coarse_da": ({"da_resolution": 2.0, "adaptor_max_distance": 1.5}, {}),
+    "coarse_da": (COARSE_DA, {}),
 }
 VARIANTS.update(fine_mdp={}, coarse_da={})
 

@@ -29,7 +29,7 @@ def _add_window_args(p):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from goirl_ref.model import ABLATIONS
+    from goirl_ref.model import ABLATIONS, CONFIG_NAMES
     parser = argparse.ArgumentParser(prog="python -m goirl_ref", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="1: encoders + reward head (MaxEnt); 2: decoder on the frozen stage 1; bc: the "
                         "behaviour-cloning baseline (same encoder, regression head)")
     p.add_argument("--run", default="runs/default", help="run folder (checkpoints, logs); resumes if present")
-    p.add_argument("--config", default="small", choices=("small", "paper"))
+    p.add_argument("--config", default="small", choices=CONFIG_NAMES)
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 "evaluation on test, the barricade experiment")
     _add_data_args(p)
     p.add_argument("--run", default="runs/dataset")
-    p.add_argument("--config", default="small", choices=("small", "paper"))
+    p.add_argument("--config", default="small", choices=CONFIG_NAMES)
     p.add_argument("--steps", type=int, default=None, help="steps of every training (default: RunSettings)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)

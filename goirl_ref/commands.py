@@ -20,6 +20,9 @@ from goirl_ref.model import ABLATIONS, GoIRLConfig
 from goirl_ref.scene import provenance
 from goirl_ref.train import side_by_side
 
+# the demo's model: the small config on the 2-m drivable-area lattice (model.COARSE_DA; a stage-1 step
+# about 4 x faster, README "Stage-1 levers"), so the demo fits in about 3 minutes on 2 cores
+DEMO_CONFIG = "small_da2"
 DEMO_SETTINGS = ex.RunSettings(stage1_steps=40, stage2_steps=60, bc_steps=40, batch_size=4, validate_every=20,
                                n_val=16, n_barricade=24, ablations=("full",), side_by_side=True)
 
@@ -172,7 +175,7 @@ def demo_main(args) -> int:
     data_dir = out / "data"
     generate_dataset(data_dir, n_train=96, n_val=16, n_test=32, seed=args.seed, progress=False)
     args.data, args.av2_dir = str(data_dir), None
-    config = _config_for(out, "small")
+    config = _config_for(out, DEMO_CONFIG)
     settings = replace(DEMO_SETTINGS, seed=args.seed)
     data = _splits(args, config)
     (train, train_scenarios), (val, _) = data["train"], data["val"]

@@ -64,6 +64,14 @@ ABLATIONS = {
 }
 
 
+# The 2-m drivable-area lattice (App. A.1 uses 1 m): a quarter of the DA nodes, a stage-1 step about
+# 4 x faster; the adaptor reaches 1.5 m so every 1-m fine cell on the road still finds a node (a cell
+# centre lies up to 1.41 m from the nearest 2-m node). ``GoIRLConfig.named("small_da2")``; measured in
+# the README ("Stage-1 levers", ``coarse_da``); the demo uses it.
+COARSE_DA = {"da_resolution": 2.0, "adaptor_max_distance": 1.5}
+CONFIG_NAMES = ("small", "paper", "small_da2")
+
+
 @dataclass(frozen=True)
 class GoIRLConfig:
     """Everything that fixes a model: preprocessing, stage 1, stage 2, and the BC head width."""
@@ -74,12 +82,14 @@ class GoIRLConfig:
 
     @classmethod
     def named(cls, name: str, ablation: str = "full") -> "GoIRLConfig":
-        if name not in ("small", "paper"):
-            raise ValueError(f"GoIRLConfig.named: unknown config {name!r} (small, paper)")
+        if name not in CONFIG_NAMES:
+            raise ValueError(f"GoIRLConfig.named: unknown config {name!r} ({', '.join(CONFIG_NAMES)})")
         if ablation not in ABLATIONS:
             raise ValueError(f"GoIRLConfig.named: unknown ablation {ablation!r} ({', '.join(ABLATIONS)})")
-        s1, s2 = (SMALL, STAGE2_SMALL) if name == "small" else (PAPER, STAGE2_PAPER)
-        return cls(stage1=s1, stage2=replace(s2, **ABLATIONS[ablation]), bc_hidden=64 if name == "small" else 128)
+        s1, s2 = (PAPER, STAGE2_PAPER) if name == "paper" else (SMALL, STAGE2_SMALL)
+        preprocess = PreprocessConfig(**(COARSE_DA if name == "small_da2" else {}))
+        return cls(preprocess=preprocess, stage1=s1, stage2=replace(s2, **ABLATIONS[ablation]),
+                   bc_hidden=128 if name == "paper" else 64)
 
     def with_ablation(self, ablation: str) -> "GoIRLConfig":
         return replace(self, stage2=replace(self.stage2, **ABLATIONS[ablation]))

@@ -192,3 +192,15 @@ def test_stage1_with_two_workers_takes_the_single_process_steps(tiny_data, tmp_p
     assert max(np.abs(one[k] - model.init_goirl(np.random.default_rng([0, 1]), config)[0][k]).max() for k in one) > 1e-4
     with pytest.raises(ValueError, match="workers must be an int >= 1"):
         ex.train_stage1(scenes, scenes, config, tmp_path / "bad", replace(settings, workers=0), progress=False)
+
+
+def test_named_configs():
+    """small / paper / small_da2 (the small model on the 2-m drivable-area lattice); unknown names refused."""
+    small, paper, da2 = (GoIRLConfig.named(n) for n in ("small", "paper", "small_da2"))
+    assert small == GoIRLConfig() and small.preprocess.da_resolution == 1.0
+    assert (da2.preprocess.da_resolution, da2.preprocess.adaptor_max_distance) == (2.0, 1.5)
+    assert replace(da2, preprocess=small.preprocess) == small                 # nothing else differs
+    assert paper.stage2.decoder_hidden == 128 and paper.preprocess.da_resolution == 1.0 and paper.bc_hidden == 128
+    assert GoIRLConfig.from_json(da2.to_json()) == da2
+    with pytest.raises(ValueError, match="unknown config"):
+        GoIRLConfig.named("tiny")
