@@ -185,7 +185,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data")
     ap.add_argument("--out", required=True)
     ap.add_argument("--combine", nargs="+", metavar="DIR", help="per-seed output folders to summarise")
-    ap.add_argument("--variants", nargs="+", default=["occupancy_augment"], choices=tuple(VARIANTS))
+    ap.add_argument("--variants", nargs="+", default=None, choices=tuple(VARIANTS),
+                    help="variants to train (default: occupancy_augment, or none when --reuse is given)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reuse", nargs="*", default=[], help="NAME=RUN_DIR: a finished run read as row NAME")
     ap.add_argument("--steps", type=int, default=None, help="stage-1 and stage-2 steps (default: RunSettings)")
@@ -219,7 +220,8 @@ def main(argv=None) -> int:
             raise SystemExit(f"--reuse {item}: that run's config is not variant {name!r}")
         rows[name] = json.loads((Path(folder) / "results" / "results.json").read_text())
         rows[name]["validation"] = validation_of(folder)
-    todo = [v for v in args.variants if v not in rows]
+    variants = args.variants if args.variants is not None else ([] if args.reuse else ["occupancy_augment"])
+    todo = [v for v in variants if v not in rows]
     raw, prepared = {}, {}
     for name in todo:
         config = variant_config(name)
