@@ -1,10 +1,15 @@
 """Shared test fixtures: small hand-built scenes, lane graphs and DA lattices used by several test files
 (test modules import these from here, never from each other)."""
+import importlib.util
+from dataclasses import replace
+from pathlib import Path
+
 import numpy as np
 from scipy import sparse
 
 from goirl_ref.encoder.lane import lane_relations
-from goirl_ref.scene.preprocess import dilated_powers
+from goirl_ref.model import GoIRLConfig
+from goirl_ref.scene.preprocess import PreprocessConfig, dilated_powers
 from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
 
 
@@ -150,3 +155,23 @@ def lattice(rng, n_side=4, dilations=(1, 2), drop=2):
     dst, src = np.nonzero(ok)
     positions = cells[:, ::-1] + 0.5 + 0.01 * rng.standard_normal(cells.shape)
     return positions, np.stack([src, dst])
+
+
+# ----------------------------------------------------------------- tiny end-to-end runs and benchmark scripts
+
+REPO = Path(__file__).resolve().parents[1]
+# the tiny sizes of test_experiments (a 40 x 40 m grid: 10 x 10 MDP, horizon 10; 50 evaluation plans), and a
+# 2-m drivable-area lattice within 40 m (half the CPU time of the 1-m lattice within 80 m)
+_BASE = GoIRLConfig()
+TINY_RUN_CONFIG = replace(_BASE, preprocess=PreprocessConfig(grid_size=40, horizon=10, da_resolution=2.0,
+                                                             lane_radius=40.0, agent_radius=40.0),
+                          stage1=replace(_BASE.stage1, fine_size=40, coarse_size=10, horizon=10, n_iters=10),
+                          stage2=replace(_BASE.stage2, n_plans_eval=50))
+
+
+def benchmark_script(name: str):
+    """Import ``benchmarks/<name>.py`` (not a package) as a module."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -1,19 +1,15 @@
 """benchmarks/barricade_levers.py: the validation scores a run kept, and the mean ± sd over seeds."""
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import benchmark_script
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("barricade_levers", REPO / "benchmarks" / "barricade_levers.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_script("barricade_levers")
 
 
 def _fake_run(folder: Path, nll_best_step, s2_best_step):

@@ -1,32 +1,20 @@
 """benchmarks/mode_selection.py on a tiny finished run: the paper's rule reproduces the run's own test
 metrics, the endpoint rule is scored on the same plans, and the tables aggregate over runs."""
 import argparse
-import importlib.util
 import json
-from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from goirl_ref import commands, experiments as ex
-from goirl_ref.model import GoIRLConfig
-from goirl_ref.scene.preprocess import PreprocessConfig
 from goirl_ref.scene.synthetic.dataset import generate_dataset
+from helpers import TINY_RUN_CONFIG, benchmark_script
 
-REPO = Path(__file__).resolve().parents[1]
-BASE = GoIRLConfig()
-TINY = replace(BASE, preprocess=PreprocessConfig(grid_size=40, horizon=10, da_resolution=2.0, lane_radius=40.0,
-                                                 agent_radius=40.0),
-               stage1=replace(BASE.stage1, fine_size=40, coarse_size=10, horizon=10, n_iters=10),
-               stage2=replace(BASE.stage2, n_plans_eval=50))
+TINY = TINY_RUN_CONFIG
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("mode_selection", REPO / "benchmarks" / "mode_selection.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_script("mode_selection")
 
 
 @pytest.fixture(scope="module")

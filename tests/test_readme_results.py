@@ -1,33 +1,19 @@
 """benchmarks/readme_results.py: generate + one run per training seed + mean / spread tables, resumable."""
 import functools
-import importlib.util
 import json
-from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from goirl_ref import commands, experiments as ex, viz
-from goirl_ref.model import GoIRLConfig
 from goirl_ref.scene.synthetic import dataset
-from goirl_ref.scene.preprocess import PreprocessConfig
+from helpers import TINY_RUN_CONFIG, benchmark_script
 
-REPO = Path(__file__).resolve().parents[1]
-# the tiny sizes of test_experiments (a 40 x 40 m grid: 10 x 10 MDP, horizon 10; 50 evaluation plans), and a
-# 2-m drivable-area lattice within 40 m (half the CPU time of the 1-m lattice within 80 m)
-BASE = GoIRLConfig()
-TINY = replace(BASE, preprocess=PreprocessConfig(grid_size=40, horizon=10, da_resolution=2.0, lane_radius=40.0,
-                                                 agent_radius=40.0),
-               stage1=replace(BASE.stage1, fine_size=40, coarse_size=10, horizon=10, n_iters=10),
-               stage2=replace(BASE.stage2, n_plans_eval=50))
+TINY = TINY_RUN_CONFIG
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("readme_results", REPO / "benchmarks" / "readme_results.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_script("readme_results")
 
 
 def _results(values: dict, mass: float) -> dict:
