@@ -29,7 +29,7 @@ def _add_window_args(p):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from goirl_ref.model import ABLATIONS, CONFIG_NAMES
+    from goirl_ref.model import ABLATIONS, CONFIG_NAMES, RUN_CONFIG
     parser = argparse.ArgumentParser(prog="python -m goirl_ref", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
@@ -59,7 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="1: encoders + reward head (MaxEnt); 2: decoder on the frozen stage 1; bc: the "
                         "behaviour-cloning baseline (same encoder, regression head)")
     p.add_argument("--run", default="runs/default", help="run folder (checkpoints, logs); resumes if present")
-    p.add_argument("--config", default="small", choices=CONFIG_NAMES)
+    p.add_argument("--config", default=RUN_CONFIG, choices=CONFIG_NAMES,
+                   help=f"model (default {RUN_CONFIG}: small widths on a 2-m drivable-area lattice; small: the same on the paper's 1-m lattice; paper: the paper's widths, App. A)")
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
@@ -73,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 "evaluation on test, the barricade experiment")
     _add_data_args(p)
     p.add_argument("--run", default="runs/dataset")
-    p.add_argument("--config", default="small", choices=CONFIG_NAMES)
+    p.add_argument("--config", default=RUN_CONFIG, choices=CONFIG_NAMES,
+                   help=f"model (default {RUN_CONFIG}: small widths on a 2-m drivable-area lattice; small: the same on the paper's 1-m lattice; paper: the paper's widths, App. A)")
     p.add_argument("--steps", type=int, default=None, help="steps of every training (default: RunSettings)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)

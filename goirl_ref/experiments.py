@@ -41,13 +41,13 @@ except ImportError:  # pragma: no cover
 @dataclass(frozen=True)
 class RunSettings:
     """Sizes of a training run (the numbers the CLI's flags set)."""
-    stage1_steps: int = 250
-    stage2_steps: int = 300
-    bc_steps: int = 250
+    stage1_steps: int = 750     # 750 / 750 / 750 on the 2-m lattice (README "GoIRL ahead of the baselines";
+    stage2_steps: int = 750     # was 250 / 300 / 250 on the 1-m lattice: both stages' validation curves were
+    bc_steps: int = 750         # still falling; BC gets as many steps as the decoder)
     batch_size: int = 4
     lr: float = 2e-3
     weight_decay: float = 1e-4
-    validate_every: int = 50
+    validate_every: int = 150
     checkpoint_every: int = 25
     n_val: int = 64             # validation scenes used for model picking
     n_barricade: int = 60       # scenes of the barricade experiment (qualifying test scenes, topped up)

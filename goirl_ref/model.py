@@ -67,9 +67,11 @@ ABLATIONS = {
 # The 2-m drivable-area lattice (App. A.1 uses 1 m): a quarter of the DA nodes, a stage-1 step about
 # 4 x faster; the adaptor reaches 1.5 m so every 1-m fine cell on the road still finds a node (a cell
 # centre lies up to 1.41 m from the nearest 2-m node). ``GoIRLConfig.named("small_da2")``; measured in
-# the README ("Stage-1 levers", ``coarse_da``); the demo uses it.
+# the README ("Stage-1 levers", ``coarse_da``). The default of ``train`` / ``run`` and the demo's model:
+# spent on 3 x the stage-1 steps it is what puts GoIRL ahead of the baselines (README "Choices").
 COARSE_DA = {"da_resolution": 2.0, "adaptor_max_distance": 1.5}
 CONFIG_NAMES = ("small", "paper", "small_da2")
+RUN_CONFIG = "small_da2"     # `train` / `run` / `evaluate` of a folder without config.json
 
 
 @dataclass(frozen=True)
