@@ -66,6 +66,22 @@ GRID_VARIANTS = {
 }
 VARIANTS.update(fine_mdp={}, coarse_da={})
 
+# the run sizes every lever row was measured at (the README's lever tables): `run`'s defaults until the
+# 2-m lattice with 750 steps became the default; pinned here so the study keeps its meaning
+LEVER_SETTINGS = ex.RunSettings(stage1_steps=250, stage2_steps=300, bc_steps=250, validate_every=50)
+STEP_KEYS = {"stage1": "stage1_steps", "stage2_full": "stage2_steps"}
+
+
+def reused_steps(folder) -> dict:
+    """{settings field: value} of a finished run's stage 1 and stage 2 ``full``, from their log.json."""
+    out = {}
+    for stage, key in STEP_KEYS.items():
+        log = Path(folder) / stage / "log.json"
+        if log.exists():
+            recorded = json.loads(log.read_text()).get("config", {})
+            out.update({k: recorded[k] for k in (key, "validate_every") if k in recorded})
+    return out
+
 
 def variant_config(name: str) -> GoIRLConfig:
     base = GoIRLConfig.named("small")
@@ -189,10 +205,10 @@ def main(argv=None) -> int:
                     help="variants to train (default: occupancy_augment, or none when --reuse is given)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reuse", nargs="*", default=[], help="NAME=RUN_DIR: a finished run read as row NAME")
-    ap.add_argument("--steps", type=int, default=None, help="stage-1 and stage-2 steps (default: RunSettings)")
+    ap.add_argument("--steps", type=int, default=None, help="stage-1 and stage-2 steps (default: LEVER_SETTINGS, 250 / 300)")
     ap.add_argument("--validate-every", type=int, default=None,
-                    help="steps between validations (default: RunSettings; with --steps alone: only at the end)")
-    ap.add_argument("--n-barricade", type=int, default=None, help="barricade scenes (default: RunSettings)")
+                    help="steps between validations (default: LEVER_SETTINGS, 50; with --steps alone: only at the end)")
+    ap.add_argument("--n-barricade", type=int, default=None, help="barricade scenes (default: LEVER_SETTINGS)")
     ap.add_argument("--allow-stale", action="store_true")
     args = ap.parse_args(argv)
     if args.combine:
@@ -203,7 +219,7 @@ def main(argv=None) -> int:
     provenance.check_data(argparse.Namespace(data=args.data, av2_dir=None, allow_stale=args.allow_stale))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    settings = replace(ex.RunSettings(), seed=args.seed)
+    settings = replace(LEVER_SETTINGS, seed=args.seed)
     if args.steps:
         settings = replace(settings, stage1_steps=args.steps, stage2_steps=args.steps, validate_every=args.steps)
     if args.validate_every:
@@ -218,6 +234,11 @@ def main(argv=None) -> int:
         config = GoIRLConfig.from_json((Path(folder) / "config.json").read_text())
         if config != variant_config(name):
             raise SystemExit(f"--reuse {item}: that run's config is not variant {name!r}")
+        wanted = {k: getattr(settings, k) for k in ("stage1_steps", "stage2_steps", "validate_every")}
+        recorded = reused_steps(folder)
+        if any(recorded.get(k, v) != v for k, v in wanted.items()):
+            raise SystemExit(f"--reuse {item}: that run was trained with {recorded}, this study uses {wanted} "
+                             "(--steps / --validate-every)")
         rows[name] = json.loads((Path(folder) / "results" / "results.json").read_text())
         rows[name]["validation"] = validation_of(folder)
     variants = args.variants if args.variants is not None else ([] if args.reuse else ["occupancy_augment"])

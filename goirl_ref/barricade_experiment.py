@@ -20,6 +20,11 @@ from goirl_ref.scene.barricade import barricade_case, barricade_measures, block
 from goirl_ref.scene.barricade_data import junction_barricade_set
 from goirl_ref.scene.preprocess import preprocess
 
+# the generated top-up scenes are one fixed set, whatever the training seed, so a spread over training
+# seeds is the spread of training alone (earlier revisions drew them with the training seed; seed 0 is
+# unchanged)
+TOP_UP_SEED = 0
+
 
 def _barricade_cases(config, test_scenarios, test_scenes, limit, seed, top_up):
     """(scenario, scene, BarricadeCase) triples: the qualifying test scenes, topped up from
@@ -49,14 +54,14 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
 
     Scenes: the test scenes that qualify (``scene.barricade.barricade_case``: the block starts where the
     truth's lane route has left the others and spans its exit arm; another route stays free), topped
-    up to ``limit`` with generated junction scenes (``junction_barricade_set(settings.seed)``) unless
+    up to ``limit`` with generated junction scenes (``junction_barricade_set(TOP_UP_SEED)``) unless
     ``top_up`` is False. For GoIRL, BC and CV-6 (``constant_velocity_multimodal``, which cannot react),
     before and after blocking (``barricade_measures``, agent frame): the mass of predicted
     trajectories entering the block, the mass on the remaining routes and, for GoIRL, the share of
     sampled plans (L = ``n_plans_eval``) with a cell centre inside the block.
     Returns (summary dict, examples for figures)."""
     run_dir = Path(run_dir)
-    chosen, counts = _barricade_cases(config, test_scenarios, test_scenes, limit, settings.seed, top_up)
+    chosen, counts = _barricade_cases(config, test_scenarios, test_scenes, limit, TOP_UP_SEED, top_up)
     if not chosen:
         return {"n_scenes": 0, "counts": counts}, []
     before = [c[1] for c in chosen]

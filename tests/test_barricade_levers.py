@@ -51,3 +51,16 @@ def test_combine_gives_mean_and_sd_over_seeds(tmp_path):
     assert "| default |" in (tmp_path / "out" / "barricade_levers_seeds.md").read_text()
     with pytest.raises(ValueError, match="another seed"):
         bl.combine([dirs[0], dirs[0]], tmp_path / "out2")
+
+
+def test_reused_steps_reads_what_the_stages_were_trained_with(tmp_path):
+    """--reuse refuses a run trained at other sizes than the study's (README run now: 750 steps)."""
+    bl = _script()
+    assert (bl.LEVER_SETTINGS.stage1_steps, bl.LEVER_SETTINGS.stage2_steps, bl.LEVER_SETTINGS.validate_every) == \
+        (250, 300, 50)                                # the sizes the README's lever tables were measured at
+    for stage, steps in (("stage1", 750), ("stage2_full", 600)):
+        (tmp_path / stage).mkdir()
+        (tmp_path / stage / "log.json").write_text(json.dumps(
+            {"config": {"stage1_steps": 750, "stage2_steps": steps, "validate_every": 150}, "validation": []}))
+    assert bl.reused_steps(tmp_path) == {"stage1_steps": 750, "stage2_steps": 600, "validate_every": 150}
+    assert bl.reused_steps(tmp_path / "missing") == {}

@@ -248,3 +248,21 @@ def test_arm_barricade_covers_the_later_ground_truth_and_spares_the_approach():
 
 def test_no_barricade_when_the_truth_never_leaves_the_approach():
     assert arm_barricade(_left_turn_scene(future_turns=False)) is None
+
+
+def test_barricade_experiment_tops_up_from_one_set_whatever_the_training_seed(monkeypatch, tmp_path):
+    """Every training seed is scored on the same generated top-up scenes (spread = training alone)."""
+    from goirl_ref import barricade_experiment as be
+    from goirl_ref.experiments import RunSettings
+    from goirl_ref.model import GoIRLConfig
+    seen = []
+
+    def fake_set(n, seed):
+        seen.append((n, seed))
+        return [], [], {}
+    monkeypatch.setattr(be, "junction_barricade_set", fake_set)
+    for seed in (0, 3):
+        summary, examples = be.barricade_experiment(tmp_path, GoIRLConfig.named("small"), [], [],
+                                                    RunSettings(seed=seed), limit=5)
+        assert summary["n_scenes"] == 0 and examples == []
+    assert seen == [(5, be.TOP_UP_SEED), (5, be.TOP_UP_SEED)]
