@@ -176,6 +176,69 @@ def aggregate(per_seed: dict) -> dict:
     return dict(main=main, barricade=barricade, barricade_scenes=scenes, barricade_removed_nodes=removed)
 
 
+def kept_validation(stage_dir: Path) -> dict:
+    """The validation report of the step a stage kept (best.json), plus that step and the last step."""
+    best = json.loads((stage_dir / "best.json").read_text())
+    log = json.loads((stage_dir / "log.json").read_text())
+    entries = log.get("validation", [])
+    kept = next((e for e in entries if e.get("step") == best["step"]), None)
+    if kept is None:
+        raise ValueError(f"{stage_dir}: best.json names step {best['step']}, which log.json has no validation for")
+    return {**kept, "kept_step": best["step"], "last_step": max(e["step"] for e in entries)}
+
+
+DIAGNOSTICS = ("stage 1: kept step / last", "stage 2: kept step / last", "val demo FDE", "test demo FDE",
+               "test demo plan end", "plans entering, before", "plans entering, after", "R demonstrated",
+               "R road ahead", "R off road", "R blocked, before -> after")   # diagnostics() columns
+
+
+def diagnostics(out: Path, per_seed: dict) -> dict:
+    """{variant: {seed: {column: value}}} for every GoIRL variant of every seed's run: the steps the
+    stages kept (validation), the decoded-demonstration FDE (plan-following: on validation at the kept
+    step, on test; and the demonstration's last cell, what a perfect decoder could reach) and, for
+    ``full``, the barricade's share of sampled plans entering the block and the stage-1 reward by cell
+    class (``reward_probe.reward_ordering``). Missing figures are None."""
+    table = {}
+    for seed, result in per_seed.items():
+        run = out / "runs" / f"seed_{seed}"
+        s1 = kept_validation(run / "stage1")
+        for name, row in result["metrics"].items():
+            if "demo" not in row:                                  # not a GoIRL variant
+                continue
+            ablation = "full" if name == "GoIRL" else name[len("GoIRL ("):-1].replace(" ", "_")
+            s2 = kept_validation(run / f"stage2_{ablation}")
+            values = dict.fromkeys(DIAGNOSTICS)
+            values.update({"stage 1: kept step / last": f"{s1['kept_step']} / {s1['last_step']}",
+                           "stage 2: kept step / last": f"{s2['kept_step']} / {s2['last_step']}",
+                           "val demo FDE": s2.get("demo_fde"), "test demo FDE": row["demo"]["demo_fde"],
+                           "test demo plan end": row["demo"]["demo_plan_end"]})
+            barricade = result["barricade"].get("GoIRL", {})
+            ordering = result["barricade"].get("reward_ordering")
+            if ablation == "full" and "plan_share_before" in barricade:
+                values["plans entering, before"] = barricade["plan_share_before"]
+                values["plans entering, after"] = barricade["plan_share_after"]
+            if ablation == "full" and ordering:
+                before, after = ordering["before"], ordering.get("after", {})
+                values.update({"R demonstrated": before["demonstrated"], "R road ahead": before["road_ahead"],
+                               "R off road": before["off_road"],
+                               "R blocked, before -> after": f"{before['blocked']:.3f} -> "
+                                                             f"{after.get('blocked', float('nan')):.3f}"})
+            table.setdefault(name, {})[str(seed)] = values
+    return table
+
+
+def diagnostics_markdown(table: dict) -> list:
+    lines = ["Per seed, from the run folders (kept step: picked on validation; demo FDE: the decoded "
+             "demonstration plan's final error, m; R: mean stage-1 reward per coarse cell class on the "
+             "barricade scenes):", "", "| variant | seed | " + " | ".join(DIAGNOSTICS) + " |",
+             "|---" * (len(DIAGNOSTICS) + 2) + "|"]
+    show = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731
+    for name, rows in table.items():
+        for seed, values in rows.items():
+            lines.append(f"| {name} | {seed} | " + " | ".join(show(values[c]) for c in DIAGNOSTICS) + " |")
+    return lines + [""]
+
+
 def cell(s: dict, percent=False) -> str:
     f = (lambda v: f"{100 * v:.1f}%") if percent else (lambda v: f"{v:.3f}")
     if s["std"] is None:
@@ -224,6 +287,8 @@ def markdown(report: dict) -> str:
                                                    for c in BARRICADE_COLUMNS) + " |")
     lines += ["", f"{agg['barricade_scenes']['mean']:.0f} test scenes whose ground truth enters a junction arm; "
               f"the barricade removes {agg['barricade_removed_nodes']['mean']:.0f} drivable-area nodes on average.", ""]
+    if report.get("diagnostics"):
+        lines += diagnostics_markdown(report["diagnostics"])
     if agg.get("real"):
         real = meta["real"]
         lines += [f"Real tracks (`evaluate-real` of every seed's run on {real['n_evaluated']} windows of the "
@@ -322,7 +387,7 @@ def main(argv=None) -> int:
     if real_results:
         tables["real"] = aggregate_metrics(real_results)
         tables["real_moving"] = aggregate_metrics(real_results, "metrics_moving")
-    report = dict(meta=meta, tables=tables,
+    report = dict(meta=meta, tables=tables, diagnostics=diagnostics(out, per_seed),
                   per_seed={str(s): dict(metrics=r["metrics"], barricade=r["barricade"]) for s, r in per_seed.items()})
     (out / "readme_results.json").write_text(json.dumps(report, indent=1) + "\n")
     (out / "readme_results.md").write_text(markdown(report))

@@ -87,6 +87,19 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
     assert "over 2 training seeds" in md
     assert meta["scenes_used"]["test"] == [per_seed[0]["meta"]["n_test"]] and per_seed[0]["meta"]["n_test"] > 0
     assert f"{per_seed[0]['meta']['n_test']} test scenes kept by preprocessing" in md
+    # the per-seed diagnostics come from the run folders: the kept step's validation and results.json
+    diag = report["diagnostics"]["GoIRL"]
+    for seed in (0, 1):
+        run = out / "runs" / f"seed_{seed}" / "stage2_full"
+        best = json.loads((run / "best.json").read_text())["step"]
+        kept = next(e for e in json.loads((run / "log.json").read_text())["validation"] if e["step"] == best)
+        assert diag[str(seed)]["val demo FDE"] == kept["demo_fde"]
+        assert diag[str(seed)]["stage 2: kept step / last"] == f"{best} / 3"
+        assert diag[str(seed)]["test demo FDE"] == per_seed[seed]["metrics"]["GoIRL"]["demo"]["demo_fde"]
+        ordering = per_seed[seed]["barricade"]["reward_ordering"]["before"]
+        assert diag[str(seed)]["R off road"] == ordering["off_road"]
+        assert diag[str(seed)]["plans entering, after"] == per_seed[seed]["barricade"]["GoIRL"]["plan_share_after"]
+    assert f"| GoIRL | 1 | {diag['1']['stage 1: kept step / last']} |" in md
     # resume: both seeds have results.json, so no training runs again and the tables are the same
     monkeypatch.setattr(commands, "run_main", lambda args: pytest.fail("a finished seed was rerun"))
     assert rr.main(argv) == 0
