@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import twin_stage2 as twin
-from gradcheck import assert_close, numerical_grad, rel_error
+from gradcheck import assert_close, numerical_grad
 from goirl_ref import nn
 from goirl_ref.decoder import (Stage2Config, Stage2Inputs, init_stage2, predict, stage2_backward, stage2_forward,
                                stage2_loss, stage2_loss_from_outputs)
@@ -41,8 +41,14 @@ def compare_with_twin(torch, params, inputs, gt, config, rtol=1e-8):
     t_inputs = {k: torch.tensor(getattr(inputs, k), requires_grad=True) for k in FLOAT_INPUTS}
     out_t = twin.forward(tp, inputs, config, outputs.assignments, torch, t_inputs)
     total, parts_t, winner = twin.loss(out_t, gt, config, torch)
+    if not np.array_equal(parts["winner"], winner):
+        # only a tie may differ: modes that coincide (e.g. identical plans) end equally far from the
+        # truth, and which one the arg-min picks is round-off (it differs between CPUs' BLAS kernels)
+        fde = np.linalg.norm(outputs.trajectories[:, :, -1] - np.asarray(gt)[:, None, -1], axis=-1)
+        rows = np.arange(len(fde))
+        np.testing.assert_allclose(fde[rows, winner], fde[rows, parts["winner"]], rtol=0, atol=1e-9)
+        total, parts_t, winner = twin.loss(out_t, gt, config, torch, winner=parts["winner"])
     total.backward()
-    np.testing.assert_array_equal(parts["winner"], winner)
     for name in ("proposals", "modes", "p_mcmc", "offsets", "trajectories", "p") + (("p_cls",) if config.refine else ()):
         assert_close(getattr(outputs, name), out_t[name].detach().numpy(), rtol=1e-10, name=name)
     assert ("demo" in parts) == ("demo" in parts_t) == (config.demo_plan_weight > 0)
@@ -113,7 +119,11 @@ def test_gradient_by_finite_differences_through_the_clusters(rng):
             return np.array([stage2_loss(moved, inputs, gt, config, assignments=assignments)[0]])
 
         num = numerical_grad(along, np.zeros(1), np.ones(1), h=1e-5)[0]
-        assert rel_error(np.sum(grads[key] * direction), num) < 1e-7, key
+        # relative error < 1e-7, above the differences' round-off floor (about eps |loss| / h: a
+        # directional derivative of 3e-4 carries ~1e-10 of it, which moves with the CPU's BLAS kernels)
+        floor = 10 * np.finfo(np.float64).eps * abs(loss) / 1e-5
+        analytic = np.sum(grads[key] * direction)
+        assert abs(analytic - num) <= 1e-7 * abs(num) + floor, (key, analytic, num, floor)
 
 
 def test_five_adamw_steps_follow_the_twin_loss_curve(torch, rng):

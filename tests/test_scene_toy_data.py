@@ -1,4 +1,5 @@
-"""The committed toy scenes regenerate byte for byte; they load; the barricade closes an unused exit."""
+"""The committed toy scenes regenerate (to round-off: the last bits move with the CPU), they load, and
+the barricade closes an unused exit."""
 from pathlib import Path
 
 import numpy as np
@@ -11,12 +12,27 @@ from goirl_ref.scene.synthetic.toy_data import main, write_toy_data
 TOY = Path(__file__).resolve().parents[1] / "toy_data"
 
 
-def test_regeneration_is_byte_identical(tmp_path):
+def test_regeneration_matches_the_committed_files(tmp_path):
+    """Text files byte for byte; every array of every scene with the same key, dtype and shape, integers
+    and strings equal, floats within 1e-9 (metres, radians, m/s): the generator's last bits differ
+    between CPUs (seen: 6e-14 m between an Intel Xeon and an AMD EPYC), nothing else may."""
     written = write_toy_data(tmp_path)
     names = sorted(p.name for p in written)
     assert names == sorted(p.name for p in TOY.iterdir() if p.is_file())
     for name in names:
-        assert (tmp_path / name).read_bytes() == (TOY / name).read_bytes(), f"toy_data/{name} differs"
+        new, old = tmp_path / name, TOY / name
+        if new.suffix != ".npz":
+            assert new.read_bytes() == old.read_bytes(), f"toy_data/{name} differs"
+            continue
+        with np.load(new) as a, np.load(old) as b:
+            assert sorted(a.files) == sorted(b.files), name
+            for key in a.files:
+                x, y = a[key], b[key]
+                assert (x.dtype, x.shape) == (y.dtype, y.shape), (name, key)
+                if x.dtype.kind == "f":
+                    np.testing.assert_allclose(x, y, rtol=0, atol=1e-9, err_msg=f"toy_data/{name}: {key}")
+                else:
+                    np.testing.assert_array_equal(x, y, err_msg=f"toy_data/{name}: {key}")
     assert sum((TOY / n).stat().st_size for n in names) < 2 * 1024 ** 2
 
 

@@ -178,12 +178,16 @@ def huber(pred, target, torch):
     return torch.where(d < 1, 0.5 * d ** 2, d - 0.5).mean(-1)
 
 
-def loss(out, gt, config, torch):
-    """Eq. (12) loss (Sec. 3.6) -> (total, parts dict of tensors, winner)."""
+def loss(out, gt, config, torch, winner=None):
+    """Eq. (12) loss (Sec. 3.6) -> (total, parts dict of tensors, winner). ``winner`` (B,) int: use this
+    choice instead of the twin's own arg-min (for ties between coinciding modes, decided by round-off)."""
     gt = torch.tensor(np.asarray(gt))
     traj, modes = out["trajectories"], out["modes"]
     b_, k_ = modes.shape[:2]
-    winner = torch.argmin(torch.linalg.norm(traj[:, :, -1] - gt[:, None, -1], dim=-1), dim=1)
+    if winner is None:
+        winner = torch.argmin(torch.linalg.norm(traj[:, :, -1] - gt[:, None, -1], dim=-1), dim=1)
+    else:
+        winner = torch.as_tensor(np.asarray(winner))
     rows = torch.arange(b_)
     if config.proposal_wta:                        # the best of the L proposals (min FDE)
         props = out["proposals"]

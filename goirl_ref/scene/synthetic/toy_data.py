@@ -1,6 +1,6 @@
 """The committed toy scenes in ``toy_data/``: two per synthetic layout family plus one barricaded crossing.
 
-Regenerate (byte-identical) with::
+Regenerate (identical up to the floats' last bits, which differ between CPUs) with::
 
     python -m goirl_ref.scene.synthetic.toy_data            # writes ./toy_data next to the package
     python -m goirl_ref.scene.synthetic.toy_data --out DIR
@@ -71,7 +71,7 @@ Small synthetic scenes committed with goirl-ref (generated, do not edit by hand)
 
 {files}
 
-Regenerate (byte-identical) from the repository root with
+Regenerate (identical up to the floats' last bits, which differ between CPUs) from the repository root with
 
     python -m goirl_ref.scene.synthetic.toy_data
 
