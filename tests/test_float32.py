@@ -75,3 +75,73 @@ def test_stage1_five_float32_adamw_steps_follow_float64(setup):
         curves[dtype] = np.array(curve)
     np.testing.assert_allclose(curves["float32"], curves["float64"], rtol=LOSS_RTOL)
     assert curves["float64"][-1] < curves["float64"][0]
+
+
+# ----------------------------------------------------------------------------------------- stage 2
+# ``Stage2Config.dtype = "float32"`` casts the decoder's parameters and float inputs once at the top of
+# ``stage2_forward``; the same tolerances as stage 1 (the K-means choice is shared: ``assignments``).
+
+def _stage2_setup(rng, **kw):
+    import twin_stage2 as twin
+    from goirl_ref.decoder import init_stage2
+    config = twin.tiny_config(**kw)
+    inputs = twin.random_inputs(rng, config)               # with a demonstration plan (teacher forcing)
+    params = init_stage2(rng, config, inputs.agent_feature.shape[1], inputs.coarse_features.shape[1],
+                         inputs.fine_features.shape[1])
+    params = {k: (0.3 * rng.normal(size=v.shape) if not v.any() else v) for k, v in params.items()}  # zero-init layers
+    return config, inputs, params, twin.random_gt(rng, inputs.agent_feature.shape[0], config.t_f)
+
+
+def _stage2_step(params, inputs, gt, config, assignments=None):
+    from goirl_ref.decoder import stage2_backward, stage2_forward, stage2_loss_from_outputs
+    outputs, cache = stage2_forward(params, inputs, config, assignments=assignments, training=True)
+    loss, _, d_outputs = stage2_loss_from_outputs(outputs, gt, config)
+    grads, d_inputs = stage2_backward(d_outputs, cache)
+    return loss, grads, d_inputs, outputs
+
+
+def test_stage2_config_dtype_is_checked():
+    from goirl_ref.decoder import Stage2Config
+    assert Stage2Config().dtype == "float64" and Stage2Config(dtype=np.float32).dtype == "float32"
+    with pytest.raises(ValueError, match="Stage2Config.dtype must be 'float32' or 'float64'"):
+        Stage2Config(dtype="int8")
+
+
+@pytest.mark.parametrize("switches", [{}, {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False,
+                                            "demo_plan_weight": 0.0}, {"bezier": False, "recurrent": False}],
+                         ids=["miniature", "paper", "one_shot_points"])
+def test_stage2_float32_forward_backward_match_float64(rng, switches):
+    config, inputs, params, gt = _stage2_setup(rng, **switches)
+    loss64, grads64, din64, out64 = _stage2_step(params, inputs, gt, config)
+    loss32, grads32, din32, out32 = _stage2_step(params, inputs, gt, replace(config, dtype="float32"),
+                                                 assignments=out64.assignments)
+    for k in ("proposals", "points", "modes", "p_mcmc", "offsets", "trajectories", "p_cls", "p"):
+        assert getattr(out32, k).dtype == np.float32, k               # no silent upcast in the decoder
+        assert getattr(out64, k).dtype == np.float64, k
+    assert all(g.dtype == np.float32 for g in grads32.values()) and set(grads32) == set(grads64)
+    assert all(din32[k].dtype == np.float32 for k in din32)
+    assert abs(loss32 - loss64) <= LOSS_RTOL * abs(loss64)
+    err = rel_l2(grads32, grads64)
+    assert 0.0 < err < GRAD_REL_L2, err
+    err_in = rel_l2(din32, din64)
+    assert 0.0 < err_in < GRAD_REL_L2, err_in
+    np.testing.assert_allclose(out32.trajectories, out64.trajectories, rtol=1e-3, atol=1e-3)
+
+
+def test_stage2_five_float32_adamw_steps_follow_float64(rng):
+    config, inputs, params, gt = _stage2_setup(rng)
+    curves, assignments = {}, []
+    for dtype in ("float64", "float32"):
+        p = {k: v.copy() for k, v in params.items()}
+        opt = AdamW(p, lr=3e-3, weight_decay=1e-2)
+        curve = []
+        for step in range(5):
+            shared = assignments[step] if dtype == "float32" else None     # the float64 run's K-means
+            loss, grads, _, out = _stage2_step(p, inputs, gt, replace(config, dtype=dtype), shared)
+            if dtype == "float64":
+                assignments.append(out.assignments)
+            opt.step(grads)
+            curve.append(loss)
+        curves[dtype] = np.array(curve)
+    np.testing.assert_allclose(curves["float32"], curves["float64"], rtol=LOSS_RTOL)
+    assert curves["float64"][-1] < curves["float64"][0]

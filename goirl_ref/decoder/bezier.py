@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from goirl_ref.nn import DTYPE
+from goirl_ref.nn import DTYPE, as_float
 from goirl_ref.scene.geometry import bernstein_basis  # Eq. (8), shared with the synthetic layouts
 
 
@@ -43,19 +43,19 @@ def bezier_forward(control_points, t_f):
     Returns:
         trajectory (..., t_f, 2), cache.
     """
-    control_points = np.asarray(control_points)
+    control_points = as_float(control_points)              # float32 stays float32 (Stage2Config.dtype)
     if control_points.ndim < 2 or control_points.shape[-1] != 2 or control_points.shape[-2] < 2:
         raise ValueError("bezier_forward: control_points must have shape (..., n+1, 2) with n >= 1, "
                          f"got {control_points.shape}")
     n = control_points.shape[-2] - 1
-    basis = bernstein_basis(n, bezier_times(t_f))                           # t_f, n+1
+    basis = bernstein_basis(n, bezier_times(t_f)).astype(control_points.dtype, copy=False)   # t_f, n+1
     trajectory = np.einsum("si,...ic->...sc", basis, control_points)        # ..., t_f, 2
     return trajectory, BezierCache(basis)
 
 
 def bezier_backward(dtrajectory, cache: BezierCache):
     """``dp = M^T dy``: (..., t_f, 2) -> (..., n+1, 2)."""
-    dtrajectory = np.asarray(dtrajectory, dtype=DTYPE)
+    dtrajectory = as_float(dtrajectory)
     if dtrajectory.shape[-2:] != (cache.basis.shape[0], 2):
         raise ValueError(f"bezier_backward: dtrajectory must end in ({cache.basis.shape[0]}, 2), "
                          f"got {dtrajectory.shape}")

@@ -28,7 +28,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from goirl_ref.nn import DTYPE
+from goirl_ref.nn import as_float
 
 
 class BilinearCache(NamedTuple):
@@ -52,8 +52,8 @@ def bilinear_sample_forward(features, points, grid):
         values (B, P, C), cache.
     NaN in ``points`` raises ValueError (a NaN cannot be placed on the grid).
     """
-    features = np.asarray(features)
-    points = np.asarray(points, dtype=DTYPE)
+    features = as_float(features)
+    points = as_float(points).astype(features.dtype, copy=False)     # the map's float type throughout
     if features.ndim != 4:
         raise ValueError(f"bilinear_sample_forward: features must be (B, C, H, W), got {features.shape}")
     b_, c_, h_, w_ = features.shape
@@ -65,8 +65,9 @@ def bilinear_sample_forward(features, points, grid):
     if not np.all(np.isfinite(points)):
         raise ValueError("bilinear_sample_forward: points hold NaN or inf")
     res = grid.resolution
-    u = (points[..., 0] - grid.origin[0]) / res - 0.5                   # B, P  (column coordinate)
-    v = (points[..., 1] - grid.origin[1]) / res - 0.5                   # B, P  (row coordinate)
+    origin = np.asarray(grid.origin, dtype=points.dtype)
+    u = (points[..., 0] - origin[0]) / res - 0.5                        # B, P  (column coordinate)
+    v = (points[..., 1] - origin[1]) / res - 0.5                        # B, P  (row coordinate)
     c0 = np.floor(u)
     r0 = np.floor(v)
     a = u - c0
@@ -92,14 +93,14 @@ def bilinear_sample_forward(features, points, grid):
 
 def bilinear_sample_backward(dvalues, cache: BilinearCache):
     """Backward of ``bilinear_sample_forward``: (B, P, C) -> (dfeatures (B, C, H, W), dpoints (B, P, 2))."""
-    dvalues = np.asarray(dvalues, dtype=DTYPE)
+    dvalues = as_float(dvalues)
     b_, c_, h_, w_ = cache.shape
     if dvalues.shape != cache.corners.shape[:2] + (c_,):
         raise ValueError(f"bilinear_sample_backward: dvalues must be {cache.corners.shape[:2] + (c_,)}, "
                          f"got {dvalues.shape}")
     # features: scatter w_jk * dg into the four corner cells (outside corners have w = 0)
     contrib = cache.weights[..., None] * dvalues[:, :, None, :]          # B, P, 4, C
-    dfmap = np.zeros((b_, h_, w_, c_), dtype=DTYPE)
+    dfmap = np.zeros((b_, h_, w_, c_), dtype=contrib.dtype)
     batch = np.broadcast_to(np.arange(b_)[:, None, None], cache.rows.shape)
     np.add.at(dfmap, (batch, cache.rows, cache.cols), contrib)
     dfeatures = dfmap.transpose(0, 3, 1, 2)                               # B, C, H, W

@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from goirl_ref.nn import DTYPE
+from goirl_ref.nn import DTYPE, as_float
 
 
 def _complete_clusters(x, labels, n_modes):
@@ -99,14 +99,14 @@ class ClusterCache(NamedTuple):
     weights: np.ndarray     # (B, K, L) membership / |S_k|, the mean operator
 
 
-def membership_weights(assignments, n_modes):
+def membership_weights(assignments, n_modes, dtype=DTYPE):
     """(B, L) int -> (A (B, K, L), counts (B, K)): ``A[b, k, l] = [k(l) = k] / |S_k|`` (0 rows for empty k)."""
     assignments = np.asarray(assignments)
     if assignments.ndim != 2 or assignments.dtype.kind not in "iu":
         raise ValueError(f"cluster: assignments must be int (B, L), got {assignments.dtype} {assignments.shape}")
     if np.any(assignments < 0) or np.any(assignments >= n_modes):
         raise ValueError(f"cluster: assignments must lie in [0, K={n_modes})")
-    onehot = (assignments[:, None, :] == np.arange(n_modes)[None, :, None]).astype(DTYPE)   # B, K, L
+    onehot = (assignments[:, None, :] == np.arange(n_modes)[None, :, None]).astype(dtype)   # B, K, L
     counts = onehot.sum(axis=2, keepdims=True)
     return onehot / np.maximum(counts, 1.0), counts[..., 0]
 
@@ -119,11 +119,11 @@ def cluster_mean_forward(proposals, assignments, n_modes):
     Returns: ((modes (B, K, t_f, 2), p_mcmc (B, K)), cache).
     An empty cluster (only possible with a hand-made assignment) gives a zero mode and P_mcmc = 0.
     """
-    proposals = np.asarray(proposals, dtype=DTYPE)
+    proposals = as_float(proposals)
     if proposals.ndim != 4 or proposals.shape[:2] != np.shape(assignments):
         raise ValueError(f"cluster_mean_forward: proposals (B, L, t_f, 2) {proposals.shape} do not match "
                          f"assignments {np.shape(assignments)}")
-    weights, counts = membership_weights(assignments, n_modes)
+    weights, counts = membership_weights(assignments, n_modes, proposals.dtype)
     modes = np.einsum("bkl,bltc->bktc", weights, proposals)                 # B, K, t_f, 2
     p_mcmc = counts / proposals.shape[1]                                    # B, K
     return (modes, p_mcmc), ClusterCache(weights)
@@ -131,7 +131,7 @@ def cluster_mean_forward(proposals, assignments, n_modes):
 
 def cluster_mean_backward(dmodes, cache: ClusterCache):
     """``d\\bar y_l = d\\bar Y_{k(l)} / |S_{k(l)}|``: (B, K, t_f, 2) -> (B, L, t_f, 2)."""
-    dmodes = np.asarray(dmodes, dtype=DTYPE)
+    dmodes = as_float(dmodes)
     if dmodes.ndim != 4 or dmodes.shape[:2] != cache.weights.shape[:2]:
         raise ValueError(f"cluster_mean_backward: dmodes must be (B, K, t_f, 2), got {dmodes.shape}")
     return np.einsum("bkl,bktc->bltc", cache.weights, dmodes)

@@ -25,7 +25,6 @@ import numpy as np
 
 from goirl_ref import nn
 
-from goirl_ref.nn import DTYPE
 
 
 def wta_loss(trajectories, gt, config, *, modes=None, p_cls=None):
@@ -44,7 +43,7 @@ def wta_loss(trajectories, gt, config, *, modes=None, p_cls=None):
         ``p_cls`` gradients of the loss (the dict ``decoder.stage2_backward`` takes).
     """
     c = config
-    gt = np.asarray(gt, dtype=DTYPE)
+    gt = np.asarray(gt, dtype=trajectories.dtype)        # the outputs' float type (Stage2Config.dtype)
     b_, k_, t_f, _ = trajectories.shape
     if gt.shape != (b_, t_f, 2):
         raise ValueError(f"stage2_loss: gt must be (B={b_}, t_f={t_f}, 2), got {gt.shape}")
@@ -52,7 +51,7 @@ def wta_loss(trajectories, gt, config, *, modes=None, p_cls=None):
     fde = np.linalg.norm(trajectories[:, :, -1] - gt[:, None, -1], axis=-1)             # B, K
     winner = np.argmin(fde, axis=1)
     rows = np.arange(b_)
-    ones = np.full(b_, 1.0 / b_)
+    ones = np.full(b_, 1.0 / b_, dtype=gt.dtype)
     parts, d_outputs = {}, {}
     if modes is not None:
         l_p, c_p = nn.huber_distance_forward(modes[rows, winner], gt)                   # B
@@ -86,7 +85,7 @@ def best_proposal_loss(proposals, gt):
     best = np.argmin(np.linalg.norm(proposals[:, :, -1] - gt[:, None, -1], axis=-1), axis=1)
     l_p, c_p = nn.huber_distance_forward(proposals[rows, best], gt)
     dproposals = np.zeros_like(proposals)
-    dproposals[rows, best] = nn.huber_distance_backward(np.full(b_, 1.0 / b_), c_p)
+    dproposals[rows, best] = nn.huber_distance_backward(np.full(b_, 1.0 / b_, dtype=proposals.dtype), c_p)
     return float(l_p.mean()), dproposals
 
 
@@ -100,7 +99,7 @@ def stage2_loss_from_outputs(outputs, gt, config):
     (teacher forcing: the decoder learns to follow the plan that produced the truth), ``parts["demo"]``.
     """
     c = config
-    gt = np.asarray(gt, dtype=DTYPE)
+    gt = np.asarray(gt, dtype=outputs.trajectories.dtype)
     loss, parts, d_outputs = wta_loss(outputs.trajectories, gt, c, modes=None if c.proposal_wta else outputs.modes,
                                       p_cls=outputs.p_cls)
     if c.proposal_wta:
@@ -110,7 +109,8 @@ def stage2_loss_from_outputs(outputs, gt, config):
         b_ = gt.shape[0]
         l_d, c_d = nn.huber_distance_forward(outputs.demo_proposal, gt)
         parts["demo"] = float(l_d.mean())
-        d_outputs["demo_proposal"] = c.demo_plan_weight * nn.huber_distance_backward(np.full(b_, 1.0 / b_), c_d)
+        d_outputs["demo_proposal"] = c.demo_plan_weight * nn.huber_distance_backward(
+            np.full(b_, 1.0 / b_, dtype=gt.dtype), c_d)
         loss += c.demo_plan_weight * parts["demo"]
     parts["total"] = loss
     return loss, parts, d_outputs

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from goirl_ref import nn
-from goirl_ref.nn import DTYPE
+from goirl_ref.nn import as_float
 
 
 class PlanEncoderCache(NamedTuple):
@@ -86,8 +86,8 @@ def plan_encoder_forward(plan_cells, plan_lengths, coarse_features, reward, grid
         Plans are flattened scene-major: row ``b * L + l`` is plan ``l`` of scene ``b``.
     """
     plan_cells, plan_lengths = check_plans(plan_cells, plan_lengths, grid)
-    coarse_features = np.asarray(coarse_features, dtype=DTYPE)
-    reward = np.asarray(reward, dtype=DTYPE)
+    coarse_features = as_float(coarse_features)                 # float32 stays float32 (Stage2Config.dtype)
+    reward = as_float(reward).astype(coarse_features.dtype, copy=False)
     b_, l_, h_, _ = plan_cells.shape
     if coarse_features.ndim != 4 or coarse_features.shape[0] != b_ or coarse_features.shape[2:] != grid.shape:
         raise ValueError(f"plan_encoder: coarse_features must be (B={b_}, F_c, {grid.height}, {grid.width}), "
@@ -102,7 +102,7 @@ def plan_encoder_forward(plan_cells, plan_lengths, coarse_features, reward, grid
     coarse_rows = coarse_features.transpose(0, 2, 3, 1).reshape(b_ * hw, f_c)      # B*Hg*Wg, F_c
     c_state, g_coarse = nn.gather_forward(coarse_rows, index)                      # B*L*H, F_c
     r_state, g_reward = nn.gather_forward(reward.reshape(b_ * hw, 1), index)       # B*L*H, 1
-    loc = grid.center_of(plan_cells).reshape(-1, 2) / position_scale              # B*L*H, 2
+    loc = (grid.center_of(plan_cells).reshape(-1, 2) / position_scale).astype(coarse_features.dtype)  # B*L*H, 2
     e1, m1 = nn.mlp_forward(c_state, nn.subparams(params, "f_coarse"))
     e2, m2 = nn.mlp_forward(r_state, nn.subparams(params, "f_reward"))
     e3, m3 = nn.mlp_forward(loc, nn.subparams(params, "f_loc"))

@@ -43,7 +43,7 @@ import numpy as np
 
 from goirl_ref import nn
 from goirl_ref.decoder.bezier import bezier_backward, bezier_forward
-from goirl_ref.nn import DTYPE
+from goirl_ref.nn import as_float
 
 
 class ProposalCache(NamedTuple):
@@ -103,8 +103,9 @@ def proposal_forward(plan_features, mask, agent_feature, params, *, n_points, t_
         ((proposals (B, L, t_f, 2), points (B, L, n_points, 2)), cache); ``points`` are the control
         points (``bezier=True``) or the trajectory itself.
     """
-    plan_features = np.asarray(plan_features, dtype=DTYPE)
-    agent_feature = np.asarray(agent_feature, dtype=DTYPE)
+    plan_features = as_float(plan_features)                     # float32 stays float32 (Stage2Config.dtype)
+    dt = plan_features.dtype
+    agent_feature = as_float(agent_feature).astype(dt, copy=False)
     nl, h_, d_ = plan_features.shape
     b_ = agent_feature.shape[0]
     if agent_feature.ndim != 2 or nl % b_:
@@ -114,7 +115,7 @@ def proposal_forward(plan_features, mask, agent_feature, params, *, n_points, t_
     if not bezier and n_points != t_f:
         raise ValueError(f"proposal_forward: without the Bezier curve n_points must equal t_f={t_f}")
     if anchors is not None:
-        anchors = np.asarray(anchors, dtype=DTYPE)
+        anchors = as_float(anchors).astype(dt, copy=False)
         if anchors.shape != (nl, n_points, 2):
             raise ValueError(f"proposal_forward: anchors must be (B*L={nl}, {n_points}, 2), got {anchors.shape}")
     h0_scene, c_h0 = nn.linear_forward(agent_feature, nn.subparams(params, "h0"))   # B, Hd
@@ -122,7 +123,7 @@ def proposal_forward(plan_features, mask, agent_feature, params, *, n_points, t_
     steps, oneshot = (), ()
     if recurrent:
         p_att, p_gru, p_phi = (nn.subparams(params, k) for k in ("attention", "gru", "phi"))
-        prev = np.zeros((nl, 2), dtype=DTYPE)                   # p_{-1} = present position (origin)
+        prev = np.zeros((nl, 2), dtype=dt)                      # p_{-1} = present position (origin)
         points, steps = [], []
         projected = nn.project_keys(plan_features, mask, p_att)    # W_k k_t + b: the same at every step
         for i in range(n_points):
@@ -137,8 +138,8 @@ def proposal_forward(plan_features, mask, agent_feature, params, *, n_points, t_
         points = np.stack(points, axis=1)                        # N, n_points, 2
         steps = tuple(steps)
     else:
-        counts = mask.sum(axis=1, keepdims=True).astype(DTYPE)  # N, 1 (>= 1: plans hold >= 1 state)
-        pooled = np.einsum("nh,nhd->nd", mask.astype(DTYPE), plan_features) / counts
+        counts = mask.sum(axis=1, keepdims=True).astype(dt)     # N, 1 (>= 1: plans hold >= 1 state)
+        pooled = np.einsum("nh,nhd->nd", mask.astype(dt), plan_features) / counts
         flat, c_mlp = nn.mlp_forward(np.concatenate([h, pooled], axis=1), nn.subparams(params, "oneshot"),
                                      norm=None)
         points = flat.reshape(nl, n_points, 2)
@@ -161,13 +162,14 @@ def proposal_backward(dproposals, cache: ProposalCache):
     """
     b_, l_, h_, d_ = cache.shape
     nl = b_ * l_
-    dproposals = np.asarray(dproposals, dtype=DTYPE).reshape(nl, -1, 2)
+    dproposals = as_float(dproposals).reshape(nl, -1, 2)
+    dt = dproposals.dtype
     dpoints = bezier_backward(dproposals, cache.bezier) if cache.bezier else dproposals
     grads = {}
-    dplan = np.zeros((nl, h_, d_), dtype=DTYPE)
+    dplan = np.zeros((nl, h_, d_), dtype=dt)
     if cache.steps:
         dh = None                                          # dL/dh_{i+1} from later steps
-        dprev_next = np.zeros((nl, 2), dtype=DTYPE)         # dL/dp_i through the GRU input of step i+1
+        dprev_next = np.zeros((nl, 2), dtype=dt)            # dL/dp_i through the GRU input of step i+1
         for i in reversed(range(cache.n_points)):
             c_att, c_gru, c_phi = cache.steps[i]
             dh_phi, g_phi = nn.mlp_backward(dpoints[:, i] + dprev_next, c_phi)

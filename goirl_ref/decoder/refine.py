@@ -28,7 +28,7 @@ import numpy as np
 
 from goirl_ref import nn
 from goirl_ref.decoder.bilinear import bilinear_sample_backward, bilinear_sample_forward
-from goirl_ref.nn import DTYPE
+from goirl_ref.nn import as_float
 
 
 class RefineCache(NamedTuple):
@@ -71,9 +71,9 @@ def refine_forward(modes, history, fine_features, fine_grid, agent_feature, para
     Returns:
         ((trajectories Y (B, K, t_f, 2), offsets (B, K, t_f, 2), p_cls (B, K)), cache).
     """
-    modes = np.asarray(modes, dtype=DTYPE)
-    history = np.asarray(history, dtype=DTYPE)
-    agent_feature = np.asarray(agent_feature, dtype=DTYPE)
+    modes = as_float(modes)                                     # float32 stays float32 (Stage2Config.dtype)
+    history = as_float(history).astype(modes.dtype, copy=False)
+    agent_feature = as_float(agent_feature).astype(modes.dtype, copy=False)
     b_, k_, t_f, _ = modes.shape
     if history.ndim != 3 or history.shape[0] != b_ or history.shape[2] != 2:
         raise ValueError(f"refine_forward: history must be (B={b_}, T_obs, 2), got {history.shape}")
@@ -108,9 +108,9 @@ def refine_backward(dtrajectories, dp_cls, cache: RefineCache):
     """
     b_, k_, t_obs, t_f, f_d, f_a = cache.shape
     n_pts = t_obs + t_f
-    dtrajectories = np.asarray(dtrajectories, dtype=DTYPE)
+    dtrajectories = as_float(dtrajectories)
     grads = {}
-    dlogits = nn.softmax_backward(np.asarray(dp_cls, dtype=DTYPE), cache.softmax).reshape(b_ * k_, 1)
+    dlogits = nn.softmax_backward(as_float(dp_cls), cache.softmax).reshape(b_ * k_, 1)
     dz_cls, g_cls = nn.linear_backward(dlogits, cache.cls)
     dz_reg, g_reg = nn.linear_backward(dtrajectories.reshape(b_ * k_, 2 * t_f), cache.reg)
     nn.accumulate(grads, g_cls, "cls")
@@ -144,8 +144,8 @@ def fuse_probabilities_forward(p_cls, p_mcmc):
     ``P_mcmc > 0`` for every mode (``decoder.cluster``) and ``P_cls > 0`` (softmax), so the sum is
     positive; a zero sum (impossible from this pipeline) raises ValueError instead of dividing by 0.
     """
-    p_cls = np.asarray(p_cls, dtype=DTYPE)
-    p_mcmc = np.asarray(p_mcmc, dtype=DTYPE)
+    p_cls = as_float(p_cls)
+    p_mcmc = as_float(p_mcmc).astype(p_cls.dtype, copy=False)
     if p_cls.shape != p_mcmc.shape or p_cls.ndim != 2:
         raise ValueError(f"fuse_probabilities: p_cls {p_cls.shape} and p_mcmc {p_mcmc.shape} must both be (B, K)")
     q = p_cls * p_mcmc
@@ -158,6 +158,6 @@ def fuse_probabilities_forward(p_cls, p_mcmc):
 
 def fuse_probabilities_backward(dp, cache: FusionCache):
     """(B, K) -> (dp_cls (B, K), dp_mcmc (B, K)); see the module docstring."""
-    dp = np.asarray(dp, dtype=DTYPE)
+    dp = as_float(dp)
     dq = (dp - np.sum(dp * cache.p, axis=1, keepdims=True)) / cache.total
     return dq * cache.p_mcmc, dq * cache.p_cls

@@ -31,7 +31,6 @@ from goirl_ref.decoder.plan_encoder import init_plan_encoder, plan_encoder_backw
 from goirl_ref.decoder.proposal import init_proposal, n_points_of, proposal_backward, proposal_forward
 from goirl_ref.decoder.refine import (fuse_probabilities_backward, fuse_probabilities_forward, init_refine,
                                       refine_backward, refine_forward)
-from goirl_ref.nn import DTYPE
 
 
 @dataclass(frozen=True)
@@ -62,6 +61,11 @@ class Stage2Config:
     * ``predict_cluster_on``: what K-means clusters when predicting (``"trajectory"``: the flattened
       proposals; ``"endpoint"``: their final points; ``decoder.cluster``). Training always clusters
       the trajectories (``stage2_forward(training=True)``), so this switch needs no retraining.
+
+    ``dtype`` ("float64" or "float32"): the compute type of the forward and backward. The parameters
+    and the float inputs are cast to it once at the top of ``stage2_forward``, every op keeps it, and the
+    gradients come back in it (``nn.AdamW`` keeps float64 master weights). K-means always clusters a
+    float64 copy (its choice is discrete). float64 is the default and what every gradient check runs.
     """
     n_bezier: int = 5
     n_modes: int = 6
@@ -95,8 +99,10 @@ class Stage2Config:
     demo_plan_weight: float = 1.0
     train_agent_fusion: bool = True
     predict_cluster_on: str = "trajectory"
+    dtype: str = "float64"
 
     def __post_init__(self):
+        object.__setattr__(self, "dtype", nn.check_dtype("Stage2Config.dtype", self.dtype).name)
         for name in ("n_bezier", "n_modes", "t_f", "t_obs", "n_plans_train", "n_plans_eval", "d_state_coarse",
                      "d_state_reward", "d_state_loc", "plan_hidden", "decoder_hidden", "attention_dim",
                      "phi_hidden", "d_loc", "d_refine", "n_res_blocks"):
@@ -216,6 +222,10 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     """
     check_inputs(params, inputs, config)
     c = config
+    dt = np.dtype(c.dtype)
+    params = nn.cast_params(params, dt)                      # no copy when they already are
+    inputs = inputs._replace(**{k: np.asarray(getattr(inputs, k), dtype=dt) for k in
+                                ("coarse_features", "reward", "fine_features", "agent_feature", "history")})
     cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
     n_demo = int(inputs.demo_cells is not None and c.demo_plan_weight > 0)
     if n_demo:
@@ -229,6 +239,7 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     anchors = None
     if c.plan_anchor:
         anchors = plan_anchors(cells, lengths, inputs.coarse_grid, n_points, c.bezier).reshape(-1, n_points, 2)
+        anchors = anchors.astype(dt, copy=False)
     (plan_features, _, mask), c_pe = plan_encoder_forward(
         cells, lengths, inputs.coarse_features, inputs.reward, inputs.coarse_grid,
         nn.subparams(params, "plan_encoder"), c.position_scale)
@@ -277,10 +288,11 @@ def stage2_backward(d_outputs, cache: Stage2Cache):
         raise ValueError(f"stage2_backward: no gradient flows through {sorted(unknown)}")
     c = cache.config
     grads, d_inputs = {}, {}
-    dmodes = np.array(d_outputs.get("modes", 0.0), dtype=DTYPE)
+    dt = np.dtype(c.dtype)
+    dmodes = np.array(d_outputs.get("modes", 0.0), dtype=dt)
     dtraj = d_outputs.get("trajectories")
     if c.refine:
-        dp_cls = np.array(d_outputs.get("p_cls", 0.0), dtype=DTYPE)
+        dp_cls = np.array(d_outputs.get("p_cls", 0.0), dtype=dt)
         if "p" in d_outputs:
             if cache.fusion:
                 dp_cls = dp_cls + fuse_probabilities_backward(d_outputs["p"], cache.fusion)[0]
@@ -305,7 +317,7 @@ def stage2_backward(d_outputs, cache: Stage2Cache):
         dproposals = dproposals + d_outputs["proposals"]
     if cache.n_demo:                                            # the demonstration plan is plan L + 1
         d_demo = np.zeros_like(dproposals[:, :1]) if "demo_proposal" not in d_outputs \
-            else np.asarray(d_outputs["demo_proposal"], dtype=DTYPE)[:, None]
+            else np.asarray(d_outputs["demo_proposal"], dtype=dt)[:, None]
         dproposals = np.concatenate([dproposals, d_demo], axis=1)
     elif "demo_proposal" in d_outputs:
         raise ValueError("stage2_backward: the forward decoded no demonstration plan")

@@ -61,7 +61,9 @@ def project_keys(keys, mask, params):
     """The query-independent half of the scores, ``W_k k_t + b`` (B, T, A), for a decoder that attends
     to the same keys at every step (Eq. 7): compute once, pass as ``projected`` to every
     ``additive_attention_forward`` call. Same numbers as without it (no gradient path changes)."""
-    _, keys, mask, p = _check(np.zeros((np.shape(keys)[0], np.shape(params["w_query"])[1])), keys, mask, params)
+    keys = as_float(keys)
+    query = np.zeros((keys.shape[0], np.shape(params["w_query"])[1]), dtype=keys.dtype)   # its dtype casts params
+    _, keys, mask, p = _check(query, keys, mask, params)
     keys = np.where(mask[..., None], keys, 0.0)                          # B, T, Hk  padding never enters
     key_part = _rows_matmul(keys, p["w_key"].T) + p["bias"]
     return ProjectedKeys(keys, key_part)
