@@ -8,6 +8,9 @@ the twin under ``torch.no_grad``). Both sides run in the same process, alternati
 BLAS thread count (``--threads``, default 1: on a shared 2-core machine multi-threaded OpenBLAS on
 these small matrices is up to 10x slower than one thread); the median of ``--reps`` runs is reported.
 
+float32, same run: the same step and inference with ``Stage2Config.dtype = "float32"`` against the twin
+with float32 tensors (same thread count, same dtype), and their float64 / float32 speed-ups.
+
 Training throughput, same run: the training step on B = 4 scenes in one process vs split over ``--jobs``
 worker processes (``train.parallel_loss_and_grads``, 1 BLAS thread each; deterministic K-means seed so
 both compute the same step).
@@ -96,6 +99,22 @@ def torch_predict(twin, torch, tp, inputs, config):
         return traj, fused / fused.sum(1, keepdim=True)
 
 
+class _Float32Torch:
+    """``torch`` with ``float64`` meaning ``float32``: the twin (which names torch.float64) in float32."""
+    def __init__(self, torch):
+        self._torch = torch
+
+    def __getattr__(self, name):
+        return self._torch.float32 if name == "float64" else getattr(self._torch, name)
+
+
+FLOAT_INPUTS = ("coarse_features", "reward", "fine_features", "agent_feature", "history")
+
+
+def as_float32(inputs):
+    return inputs._replace(**{k: np.asarray(getattr(inputs, k), dtype=np.float32) for k in FLOAT_INPUTS})
+
+
 def scene_step(params, inputs, gt, config, idx):
     """The training step on the scenes ``idx`` of fixed inputs -> (loss, parts, grads), a mean over them."""
     idx = np.asarray(idx)
@@ -146,6 +165,22 @@ def run(reps, threads, jobs=2):
                 times[side].append(wall)
                 times[side + "_cpu"].append(cpu)
         assert eval_assign.shape == (1, l_eval)
+        # float32: Stage2Config.dtype against the twin in float32 tensors, alternating as above
+        config32, t32 = replace(config, dtype="float32"), _Float32Torch(torch)
+        torch.set_default_dtype(torch.float32)             # the twin's unnamed allocations (zeros, modules)
+        train32, eval32, gt32 = as_float32(train_inputs), as_float32(eval_inputs), gt.astype(np.float32)
+        tp32 = twin.leaves(params, t32)
+        loss32 = numpy_step(params, train32, gt32, config32)[0]
+        loss32_t = torch_step(twin, t32, tp32, train32, gt32, config32)
+        assert abs(loss32 - loss_np) <= 1e-3 * abs(loss_np) and abs(loss32_t - loss_np) <= 1e-3 * abs(loss_np)
+        for _ in range(reps):
+            for side, fn in (("numpy_train32", lambda: numpy_step(params, train32, gt32, config32)),
+                             ("torch_train32", lambda: torch_step(twin, t32, tp32, train32, gt32, config32)),
+                             ("numpy_infer32", lambda: predict(params, eval32, config32)),
+                             ("torch_infer32", lambda: torch_predict(twin, t32, tp32, eval32, config32))):
+                _, wall, cpu = timed(fn)
+                times.setdefault(side, []).append(wall)
+        torch.set_default_dtype(torch.float64)
         b_tp = 4                                       # throughput: B = 4 scenes, 1 process vs `jobs` workers
         tp_inputs, tp_gt = make_inputs(rng, twin, b_tp, l_train), twin.random_gt(rng, b_tp, config.t_f)
         fn, idx = partial(scene_step, params, tp_inputs, tp_gt, config), np.arange(b_tp)
@@ -167,7 +202,11 @@ def run(reps, threads, jobs=2):
         "ratio_numpy_over_torch": {"train_step": med["numpy_train"] / med["torch_train"],
                                    "inference": med["numpy_infer"] / med["torch_infer"],
                                    "train_step_cpu": med["numpy_train_cpu"] / med["torch_train_cpu"],
-                                   "inference_cpu": med["numpy_infer_cpu"] / med["torch_infer_cpu"]},
+                                   "inference_cpu": med["numpy_infer_cpu"] / med["torch_infer_cpu"],
+                                   "train_step_float32": med["numpy_train32"] / med["torch_train32"],
+                                   "inference_float32": med["numpy_infer32"] / med["torch_infer32"]},
+        "float32_speedup_numpy": {"train_step": med["numpy_train"] / med["numpy_train32"],
+                                  "inference": med["numpy_infer"] / med["numpy_infer32"]},
         "scenes_per_s": {"numpy_train": b / med["numpy_train"] * 1e3, "torch_train": b / med["torch_train"] * 1e3,
                          "numpy_infer": 1e3 / med["numpy_infer"], "torch_infer": 1e3 / med["torch_infer"]},
         "n_params": int(sum(v.size for v in params.values())),
@@ -190,6 +229,11 @@ def main():
     print(f"  CPU time   train numpy {med['numpy_train_cpu']:8.1f} ms  torch {med['torch_train_cpu']:8.1f} ms  "
           f"ratio {ratio['train_step_cpu']:.2f};  inference numpy {med['numpy_infer_cpu']:8.1f} ms  torch "
           f"{med['torch_infer_cpu']:8.1f} ms  ratio {ratio['inference_cpu']:.2f}  (less sensitive to other load)")
+    print(f"  float32    train numpy {med['numpy_train32']:8.1f} ms  torch {med['torch_train32']:8.1f} ms  "
+          f"ratio {ratio['train_step_float32']:.2f};  inference numpy {med['numpy_infer32']:8.1f} ms  torch "
+          f"{med['torch_infer32']:8.1f} ms  ratio {ratio['inference_float32']:.2f};  numpy float64 / float32 "
+          f"x{result['float32_speedup_numpy']['train_step']:.2f} (train), "
+          f"x{result['float32_speedup_numpy']['inference']:.2f} (inference)")
     tp = result["throughput_scenes_per_s"]
     one, many = tp["1proc_float64"], tp[f"{args.jobs}proc_float64"]
     print(f"  train throughput B=4 float64: 1 process {one:.2f} scenes/s, {args.jobs} processes {many:.2f} "

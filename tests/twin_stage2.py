@@ -47,7 +47,7 @@ def plan_encoder(p, cells, lengths, coarse, reward, grid, scale, torch):
     bidx = torch.arange(b_)[:, None, None]
     c_state = coarse.permute(0, 2, 3, 1)[bidx, rows, cols]                    # B, L, H, F_c
     r_state = reward[bidx, rows, cols][..., None]
-    loc = torch.tensor(grid.center_of(cells) / scale)
+    loc = torch.tensor(grid.center_of(cells) / scale, dtype=torch.float64)
     e = torch.cat([mlp(c_state, sub(p, "f_coarse"), torch), mlp(r_state, sub(p, "f_reward"), torch),
                    mlp(loc, sub(p, "f_loc"), torch)], dim=-1).reshape(b_ * l_, h_, -1)
     bigru = sub(p, "bigru")
@@ -72,7 +72,7 @@ def bernstein(n, t_f, torch):
     from math import comb
     t = torch.arange(1, t_f + 1, dtype=torch.float64) / t_f
     i = torch.arange(n + 1, dtype=torch.float64)
-    binom = torch.tensor([float(comb(n, k)) for k in range(n + 1)])
+    binom = torch.tensor([float(comb(n, k)) for k in range(n + 1)], dtype=torch.float64)
     return binom * t[:, None] ** i * (1 - t[:, None]) ** (n - i)
 
 
