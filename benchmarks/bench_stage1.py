@@ -16,7 +16,9 @@ over ``--jobs`` worker processes (``train.parallel_loss_and_grads``, each worker
 scenes pickled to the workers every step: all included) in float64 and float32. The NumPy / torch
 ratios compare the same thread count and dtype (the float32 twin runs with ``torch.float32`` tensors;
 its unrolled value iteration then runs in float32 too, ours in float64). The multi-process figures need
-an otherwise idle machine: under Linux's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``)
+an otherwise idle machine. The same four throughput figures are measured again on the same scenes
+preprocessed on the 2-m drivable-area lattice of ``run``'s default model (``model.COARSE_DA``,
+``small_da2``), against the same 1-m single-process float64 baseline: under Linux's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``)
 the workers share their session's CPU share with the parent, so on a busy machine they gain nothing.
 
     pip install -e . && python benchmarks/bench_stage1.py [--reps 5] [--threads 1] [--batch 4] [--jobs 2]
@@ -36,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from goirl_ref.encoder import SMALL, collate, count_parameters, init_stage1
-from goirl_ref.model import stage1_loss
+from goirl_ref.model import COARSE_DA, stage1_loss
 from goirl_ref.encoder.fusion import build_fusion_graph
 from goirl_ref.scene.preprocess import PreprocessConfig, preprocess
 from goirl_ref.scene.synthetic import make_scenarios
@@ -113,7 +115,9 @@ def run(reps, threads, n_scenes, jobs=2):
     twin = load_twin()
     config = SMALL
     rng = np.random.default_rng(0)
-    scenes = [preprocess(s, PreprocessConfig()) for s in make_scenarios(rng, n_scenes)]
+    scenarios = make_scenarios(rng, n_scenes)
+    scenes = [preprocess(s, PreprocessConfig()) for s in scenarios]
+    scenes_da2 = [preprocess(s, PreprocessConfig(**COARSE_DA)) for s in scenarios]      # run's default lattice
     batch = collate(scenes)
     params = init_stage1(rng, config)
     P = twin.to_torch(params, torch)
@@ -143,6 +147,7 @@ def run(reps, threads, n_scenes, jobs=2):
                 times[side].append(wall)
                 times[side + "_cpu"].append(cpu)
         scenes_per_s = throughput(params, config, scenes, reps, jobs)    # workers pin themselves to 1 thread
+        scenes_per_s.update({f"{k}_da2": v for k, v in throughput(params, config, scenes_da2, reps, jobs).items()})
     med = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
     return {
         "throughput_scenes_per_s": scenes_per_s,
@@ -187,9 +192,12 @@ def main():
     base = tp["1proc_float64"]
     print(f"  throughput (collate + step, scenes/s; x = vs 1 process float64), load average "
           f"{result['load_average'][0]:.2f}:")
-    for key, label in (("1proc_float64", "1 process  float64"), ("1proc_float32", "1 process  float32"),
-                       (f"{j}proc_float64", f"{j} processes float64"), (f"{j}proc_float32", f"{j} processes float32")):
-        print(f"    {label:22s} {tp[key]:6.2f}  x{tp[key] / base:.2f}")
+    rows = (("1proc_float64", "1 process  float64"), ("1proc_float32", "1 process  float32"),
+            (f"{j}proc_float64", f"{j} processes float64"), (f"{j}proc_float32", f"{j} processes float32"))
+    for lattice, suffix in (("1-m DA lattice (the paper's)", ""), ("2-m DA lattice (run's default)", "_da2")):
+        print(f"   {lattice}:")
+        for key, label in rows:
+            print(f"    {label:22s} {tp[key + suffix]:6.2f}  x{tp[key + suffix] / base:.2f}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {RESULTS}")
