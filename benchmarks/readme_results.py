@@ -187,15 +187,16 @@ def kept_validation(stage_dir: Path) -> dict:
     return {**kept, "kept_step": best["step"], "last_step": max(e["step"] for e in entries)}
 
 
-DIAGNOSTICS = ("stage 1: kept step / last", "stage 2: kept step / last", "val demo FDE", "test demo FDE",
-               "test demo plan end", "plans entering, before", "plans entering, after", "R demonstrated",
+DIAGNOSTICS = ("stage 1: kept step / last", "stage 2: kept step / last", "val demo FDE", "val demo FDE, proposal",
+               "test demo FDE", "test demo FDE, proposal", "test demo plan end", "plans entering, before", "plans entering, after", "R demonstrated",
                "R road ahead", "R off road", "R blocked, before -> after")   # diagnostics() columns
 
 
 def diagnostics(out: Path, per_seed: dict) -> dict:
     """{variant: {seed: {column: value}}} for every GoIRL variant of every seed's run: the steps the
     stages kept (validation), the decoded-demonstration FDE (plan-following: on validation at the kept
-    step, on test; and the demonstration's last cell, what a perfect decoder could reach) and, for
+    step, on test; refined and as the proposal before refinement; and the demonstration's last cell,
+    what a perfect decoder could reach) and, for
     ``full``, the barricade's share of sampled plans entering the block and the stage-1 reward by cell
     class (``reward_probe.reward_ordering``). Missing figures are None."""
     table = {}
@@ -210,7 +211,9 @@ def diagnostics(out: Path, per_seed: dict) -> dict:
             values = dict.fromkeys(DIAGNOSTICS)
             values.update({"stage 1: kept step / last": f"{s1['kept_step']} / {s1['last_step']}",
                            "stage 2: kept step / last": f"{s2['kept_step']} / {s2['last_step']}",
-                           "val demo FDE": s2.get("demo_fde"), "test demo FDE": row["demo"]["demo_fde"],
+                           "val demo FDE": s2.get("demo_fde"), "val demo FDE, proposal": s2.get("demo_fde_proposal"),
+                           "test demo FDE": row["demo"]["demo_fde"],
+                           "test demo FDE, proposal": row["demo"].get("demo_fde_proposal"),
                            "test demo plan end": row["demo"]["demo_plan_end"]})
             barricade = result["barricade"].get("GoIRL", {})
             ordering = result["barricade"].get("reward_ordering")
@@ -228,9 +231,10 @@ def diagnostics(out: Path, per_seed: dict) -> dict:
 
 
 def diagnostics_markdown(table: dict) -> list:
-    lines = ["Per seed, from the run folders (kept step: picked on validation; demo FDE: the decoded "
-             "demonstration plan's final error, m; R: mean stage-1 reward per coarse cell class on the "
-             "barricade scenes):", "", "| variant | seed | " + " | ".join(DIAGNOSTICS) + " |",
+    lines = ["Per seed, from the run folders (kept step: picked on validation; demo FDE: the final error of "
+             "the decoded demonstration plan, m, after refinement and, 'proposal', before it; demo plan end: "
+             "that plan's last cell centre; R: mean stage-1 reward per coarse cell class on the barricade "
+             "scenes):", "", "| variant | seed | " + " | ".join(DIAGNOSTICS) + " |",
              "|---" * (len(DIAGNOSTICS) + 2) + "|"]
     show = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731
     for name, rows in table.items():
