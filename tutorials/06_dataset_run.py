@@ -21,23 +21,25 @@
 #
 # ```bash
 # python -m goirl_ref generate --out data/synthetic --seed 0        # 2000 / 300 / 300 scenes + realism report
-# python -m goirl_ref run --data data/synthetic --run runs/dataset  # ~30 min on 2 cores
+# python -m goirl_ref run --data data/synthetic --run runs/dataset  # README "Results" gives the time
 # ```
 #
-# `run` trains stage 1 (MaxEnt IRL), stage 2 once per ablation of Table 4 (`full`, `no_refine`,
-# `no_bezier`, `no_recurrent`, `no_p_mcmc`), and the behaviour-cloning (BC) baseline on the same
-# encoder; picks every model by its validation score; scores all of them plus nearest neighbour
-# and constant velocity on the test split; runs the barricade experiment; and writes
-# `runs/dataset/results/results.json`, `results.md` and `figures/*.png`.
+# `run` trains stage 1 (MaxEnt IRL), stage 2 for the decoder variants `full` (the miniature's levers
+# on) and `paper` (the paper's decoder; `--ablations all` trains every row of the ablation table,
+# Table 4 and the levers), and the behaviour-cloning (BC) baseline on the same encoder; picks every
+# model by its validation score; scores all of them plus nearest neighbour and constant velocity on
+# the test split; runs the barricade experiment; and writes `runs/dataset/results/results.json`,
+# `results.md` and `figures/*.png`. Its model is `model.RUN_CONFIG` (`small_da2`: the small widths on
+# a 2-m drivable-area lattice, a stage-1 step about 4 x cheaper than on the paper's 1-m lattice; README
+# "Choices"); this notebook uses the same.
 #
 # **This notebook runs the same steps small** (a dataset of a few dozen scenes in a temporary folder,
 # tens of optimizer steps), so it finishes in a few minutes and shows every file the command
 # writes. The numbers of such a tiny run say little about the method; they show the machinery.
 #
 # **The full run** is behind one switch: with `GOIRL_FULL_RUN=1` in the environment the notebook
-# runs exactly the two commands above (the default `RunSettings` printed below: a few hundred steps
-# per stage, the stage-2 variants `full` and `paper`, `--ablations all` for every row of the ablation
-# table; the default dataset sizes 2000 / 300 / 300), writing into
+# runs exactly the two commands above (the default `RunSettings` printed below: 750 steps per stage,
+# the stage-2 variants `full` and `paper`; the default dataset sizes 2000 / 300 / 300), writing into
 # `data/synthetic` and `runs/dataset` of the repository (both git-ignored). Both steps resume if
 # interrupted. The last section displays a finished full run when `runs/dataset/results/results.json`
 # exists, whichever way it was made.
@@ -151,7 +153,7 @@ if FULL:
     settings = ex.RunSettings()
 else:
     settings = SETTINGS
-    config = model.GoIRLConfig.named("small")
+    config = model.GoIRLConfig.named(model.RUN_CONFIG)
     RUN_DIR.mkdir(parents=True, exist_ok=True)
     (RUN_DIR / "config.json").write_text(config.to_json())
     with threadpool_limits(1):

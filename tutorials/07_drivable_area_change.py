@@ -81,7 +81,7 @@ from goirl_ref.scene.preprocess import preprocess
 FAST = os.environ.get("GOIRL_FAST") == "1"
 plt.rcParams["figure.dpi"] = 72          # keeps the committed notebook small
 T_START = time.process_time()
-config = model.GoIRLConfig.named("small")
+config = model.GoIRLConfig.named(model.RUN_CONFIG)   # what `run` trains: small widths, 2-m DA lattice
 N_TRAIN, N_VAL, N_TEST = (12, 4, 4) if FAST else (96, 16, 16)
 settings = ex.RunSettings(stage1_steps=6 if FAST else 80, stage2_steps=24 if FAST else 200,
                           bc_steps=6 if FAST else 80, batch_size=4, lr=3e-3, validate_every=50,
@@ -394,3 +394,22 @@ print({k: f"{v:.0f} s" for k, v in timings.items()},
 # `occupancy_channel` (one more `C_fine` channel, 1 where a DA node feeds the cell) and
 # `barricade_augment` (random barricades off the demonstrated path in stage-1 training scenes,
 # `scene.barricade_data.augment_barricades`).
+#
+# **The documented dataset run** (README "Results": `python benchmarks/readme_results.py --out
+# runs/readme --seeds 0 1 2 --data-seed 0 --jobs 3`, three training seeds on the same 2000 / 300 / 300
+# scenes, the same model and experiment as here with 750 steps per stage; 60 barricade scenes: the 46
+# qualifying test scenes and 14 generated junction scenes) gives, mean ± sd over the seeds:
+#
+# | | mass entering the block, before | after | mass on the free routes, before | after |
+# |---|---|---|---|---|
+# | GoIRL | 0.307 ± 0.022 | 0.106 ± 0.049 | 0.339 ± 0.085 | 0.526 ± 0.112 |
+# | BC (same encoder) | 0.206 ± 0.034 | 0.206 ± 0.034 | 0.462 ± 0.043 | 0.462 ± 0.043 |
+# | CV-6 | 0.238 | 0.238 | 0.379 | 0.379 |
+#
+# GoIRL's mass entering the blocked arm falls to 0.39 x / 0.44 x / 0.18 x of its value before blocking
+# and moves to the free routes; its sampled plans entering the block fall from 0.202 ± 0.020 to
+# 0.027 ± 0.006. BC and CV-6 do not change at all. Against BC's mass after blocking GoIRL's is 0.74 x / 0.62 x
+# / 0.23 x (BC puts less mass on the true exit to begin with). The first link of the mechanism holds
+# there: the stage-1 reward ranks demonstrated cells (-2.5 to -3.0) above the road ahead (-4.7 to -5.4)
+# above off-road (-5.2 to -5.9) in every seed, and the blocked cells lose 0.9 to 1.4 when blocked, to
+# -4.5 to -5.2: most of the way to the off-road level.
