@@ -205,9 +205,10 @@ def main(argv=None) -> int:
                     help="variants to train (default: occupancy_augment, or none when --reuse is given)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reuse", nargs="*", default=[], help="NAME=RUN_DIR: a finished run read as row NAME")
-    ap.add_argument("--steps", type=int, default=None, help="stage-1 and stage-2 steps (default: LEVER_SETTINGS, 250 / 300)")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="stage-1 and stage-2 steps (default: LEVER_SETTINGS, 250 / 300)")
     ap.add_argument("--validate-every", type=int, default=None,
-                    help="steps between validations (default: LEVER_SETTINGS, 50; with --steps alone: only at the end)")
+                    help="steps between validations (default: LEVER_SETTINGS, 50; with --steps alone: at the end)")
     ap.add_argument("--n-barricade", type=int, default=None, help="barricade scenes (default: LEVER_SETTINGS)")
     ap.add_argument("--allow-stale", action="store_true")
     args = ap.parse_args(argv)

@@ -188,17 +188,18 @@ def kept_validation(stage_dir: Path) -> dict:
 
 
 DIAGNOSTICS = ("stage 1: kept step / last", "stage 2: kept step / last", "val demo FDE", "val demo FDE, proposal",
-               "test demo FDE", "test demo FDE, proposal", "test demo plan end", "plans entering, before", "plans entering, after", "R demonstrated",
-               "R road ahead", "R off road", "R blocked, before -> after")   # diagnostics() columns
+               "test demo FDE", "test demo FDE, proposal", "test demo plan end", "plans entering, before",
+               "plans entering, after", "R demonstrated", "R road ahead", "R off road",
+               "R blocked, before -> after")                                   # diagnostics() columns
 
 
 def diagnostics(out: Path, per_seed: dict) -> dict:
     """{variant: {seed: {column: value}}} for every GoIRL variant of every seed's run: the steps the
     stages kept (validation), the decoded-demonstration FDE (plan-following: on validation at the kept
     step, on test; refined and as the proposal before refinement; and the demonstration's last cell,
-    what a perfect decoder could reach) and, for
-    ``full``, the barricade's share of sampled plans entering the block and the stage-1 reward by cell
-    class (``reward_probe.reward_ordering``). Missing figures are None."""
+    what a perfect decoder could reach) and, for ``full``, the barricade's share of sampled plans
+    entering the block and the stage-1 reward by cell class (``reward_probe.reward_ordering``).
+    Missing figures are None."""
     table = {}
     for seed, result in per_seed.items():
         run = out / "runs" / f"seed_{seed}"

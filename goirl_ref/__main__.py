@@ -30,6 +30,8 @@ def _add_window_args(p):
 
 def build_parser() -> argparse.ArgumentParser:
     from goirl_ref.model import ABLATIONS, CONFIG_NAMES, RUN_CONFIG
+    config_help = (f"model (default {RUN_CONFIG}: the small widths on a 2-m drivable-area lattice; small: "
+                   "the same on the paper's 1-m lattice; paper: the paper's widths, App. A)")
     parser = argparse.ArgumentParser(prog="python -m goirl_ref", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
@@ -60,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "behaviour-cloning baseline (same encoder, regression head)")
     p.add_argument("--run", default="runs/default", help="run folder (checkpoints, logs); resumes if present")
     p.add_argument("--config", default=RUN_CONFIG, choices=CONFIG_NAMES,
-                   help=f"model (default {RUN_CONFIG}: small widths on a 2-m drivable-area lattice; small: the same on the paper's 1-m lattice; paper: the paper's widths, App. A)")
+                   help=config_help)
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
@@ -75,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data_args(p)
     p.add_argument("--run", default="runs/dataset")
     p.add_argument("--config", default=RUN_CONFIG, choices=CONFIG_NAMES,
-                   help=f"model (default {RUN_CONFIG}: small widths on a 2-m drivable-area lattice; small: the same on the paper's 1-m lattice; paper: the paper's widths, App. A)")
+                   help=config_help)
     p.add_argument("--steps", type=int, default=None, help="steps of every training (default: RunSettings)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)

@@ -41,7 +41,7 @@ except ImportError:  # pragma: no cover
 @dataclass(frozen=True)
 class RunSettings:
     """Sizes of a training run (the numbers the CLI's flags set)."""
-    stage1_steps: int = 750     # 750 / 750 / 750 on the 2-m lattice (README "GoIRL ahead of the baselines";
+    stage1_steps: int = 750     # 750 / 750 / 750 on the 2-m lattice (README "How the default was chosen";
     stage2_steps: int = 750     # was 250 / 300 / 250 on the 1-m lattice: both stages' validation curves were
     bc_steps: int = 750         # still falling; BC gets as many steps as the decoder)
     batch_size: int = 4
