@@ -41,20 +41,25 @@ def _row(pred, prob, gt):
             "min_ade6": s["min_ade"], "spread6": float(mode_spread(pred, prob).mean())}
 
 
+# the sizes the README's decoder-lever table was measured at (`run`'s defaults then: the `small` config,
+# 300 stage-2 steps, validation every 50), pinned so the study keeps its meaning
+STUDY_SETTINGS = ex.RunSettings(stage1_steps=250, stage2_steps=300, bc_steps=250, validate_every=50)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True)
     ap.add_argument("--stage1", required=True, help="run folder with stage1/best.npz")
     ap.add_argument("--out", required=True)
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(model.ABLATIONS))
-    ap.add_argument("--steps", type=int, default=ex.RunSettings().stage2_steps)
+    ap.add_argument("--steps", type=int, default=STUDY_SETTINGS.stage2_steps)
     ap.add_argument("--n-train", type=int, default=None)
     ap.add_argument("--n-val", type=int, default=150, help="validation scenes scored (64 pick each model's best step)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     out = Path(args.out)
     config = model.GoIRLConfig.named("small")
-    settings = replace(ex.RunSettings(), stage2_steps=args.steps, seed=args.seed, ablations=tuple(args.variants))
+    settings = replace(STUDY_SETTINGS, stage2_steps=args.steps, seed=args.seed, ablations=tuple(args.variants))
     t0, load0 = time.time(), os.getloadavg()
     train, _, _ = ex.prepare(ex.load_split_scenarios(args.data, "train", limit=args.n_train), config)
     val, _, _ = ex.prepare(ex.load_split_scenarios(args.data, "val"), config)

@@ -65,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=config_help)
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--validate-every", type=int, default=None, help="steps between validations (default 150)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None,
                    help="stage 1: worker processes sharing each minibatch (data-parallel; default 1)")
@@ -80,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=config_help)
     p.add_argument("--steps", type=int, default=None, help="steps of every training (default: RunSettings)")
     p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--validate-every", type=int, default=None, help="steps between validations (default 150)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None,
                    help="stage 1: worker processes sharing each minibatch (data-parallel; default 1)")

@@ -64,6 +64,8 @@ def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
         changes.update(stage1_steps=args.steps, stage2_steps=args.steps, bc_steps=args.steps)
     if getattr(args, "batch_size", None):
         changes["batch_size"] = args.batch_size
+    if getattr(args, "validate_every", None):
+        changes["validate_every"] = args.validate_every
     if getattr(args, "seed", None) is not None:
         changes["seed"] = args.seed
     if getattr(args, "workers", None) is not None:

@@ -59,6 +59,8 @@ def test_run_ablations_flag_sets_the_trained_variants():
     parse = lambda *a: commands._settings(build_parser().parse_args(["run", "--data", "d", *a]), ex.RunSettings())  # noqa: E731
     assert parse().ablations == ("full", "paper")
     assert parse("--ablations", "all").ablations == tuple(ABLATIONS)
+    assert parse().validate_every == 150 and parse("--validate-every", "50").validate_every == 50
+    assert parse("--steps", "250").stage1_steps == parse("--steps", "250").bc_steps == 250
     assert parse("--ablations", "no_refine", "full", "no_refine").ablations == ("no_refine", "full")
     with pytest.raises(SystemExit):
         parse("--ablations", "no_such_variant")
