@@ -66,9 +66,9 @@ GRID_VARIANTS = {
 }
 VARIANTS.update(fine_mdp={}, coarse_da={})
 
-# the run sizes every lever row was measured at (the README's lever tables): `run`'s defaults until the
-# 2-m lattice with 750 steps became the default; pinned here so the study keeps its meaning
-LEVER_SETTINGS = ex.RunSettings(stage1_steps=250, stage2_steps=300, bc_steps=250, validate_every=50)
+# the run sizes every lever row was measured at (the README's lever tables), pinned so the study keeps
+# its meaning now that `run` trains longer
+LEVER_SETTINGS = ex.PREVIOUS_RUN_SETTINGS
 STEP_KEYS = {"stage1": "stage1_steps", "stage2_full": "stage2_steps"}
 
 
@@ -126,12 +126,8 @@ def validation_of(run_dir) -> dict:
     (``best.json`` names the step; ``log.json`` holds that validation)."""
     out = {}
     for stage, keys in (("stage1", ("nll",)), ("stage2_full", ("min_fde6", "mr6", "brier_min_fde6"))):
-        folder = Path(run_dir) / stage
-        best = json.loads((folder / "best.json").read_text())["step"]
-        entry = [v for v in json.loads((folder / "log.json").read_text())["validation"] if v["step"] == best]
-        if not entry:
-            raise ValueError(f"{folder}: best.json names step {best}, which log.json has no validation of")
-        out.update({k: float(entry[-1][k]) for k in keys})
+        kept = ex.kept_validation(Path(run_dir) / stage)
+        out.update({k: float(kept[k]) for k in keys})
     return out
 
 

@@ -44,6 +44,8 @@ from goirl_ref.scene.preprocess import PreprocessConfig, preprocess
 from goirl_ref.scene.synthetic import make_scenarios
 from goirl_ref.train import parallel_loss_and_grads
 
+from bench_common import Float32Torch
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "bench_stage1.json"
 
@@ -64,15 +66,6 @@ def torch_step(twin, torch, P, batch, config):
     loss, _ = twin.stage1_loss(P, batch, config, torch, edges=graph.edges)
     loss.backward()
     return loss.item()
-
-
-class _Float32Torch:
-    """``torch`` with ``float64`` meaning ``float32``: the twin (which names torch.float64 explicitly) in float32."""
-    def __init__(self, torch):
-        self._torch = torch
-
-    def __getattr__(self, name):
-        return self._torch.float32 if name == "float64" else getattr(self._torch, name)
 
 
 def as_float32_batch(batch):
@@ -133,7 +126,7 @@ def run(reps, threads, n_scenes, jobs=2):
                 times[side].append(wall)
                 times[side + "_cpu"].append(cpu)
         # float32, same thread count: NumPy (Stage1Config.dtype) vs the twin on float32 tensors
-        config32, t32 = replace(config, dtype="float32"), _Float32Torch(torch)
+        config32, t32 = replace(config, dtype="float32"), Float32Torch(torch)
         P32 = {k: torch.tensor(np.asarray(v), dtype=torch.float32, requires_grad=True) for k, v in params.items()}
         batch32 = as_float32_batch(batch)
         for side in ("numpy32", "torch32", "numpy32_cpu", "torch32_cpu"):

@@ -35,7 +35,10 @@ from goirl_ref.model import PAPER_SWITCHES
 from goirl_ref.decoder import (Stage2Config, Stage2Inputs, init_stage2, kmeans_assign, predict, stage2_backward,
                                stage2_forward, stage2_loss_from_outputs)
 from goirl_ref.irl.grid import Grid
+from goirl_ref.decoder.stage2 import FLOAT_INPUTS
 from goirl_ref.train import parallel_loss_and_grads
+
+from bench_common import Float32Torch
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "bench_stage2.json"
@@ -99,18 +102,6 @@ def torch_predict(twin, torch, tp, inputs, config):
         return traj, fused / fused.sum(1, keepdim=True)
 
 
-class _Float32Torch:
-    """``torch`` with ``float64`` meaning ``float32``: the twin (which names torch.float64) in float32."""
-    def __init__(self, torch):
-        self._torch = torch
-
-    def __getattr__(self, name):
-        return self._torch.float32 if name == "float64" else getattr(self._torch, name)
-
-
-FLOAT_INPUTS = ("coarse_features", "reward", "fine_features", "agent_feature", "history")
-
-
 def as_float32(inputs):
     return inputs._replace(**{k: np.asarray(getattr(inputs, k), dtype=np.float32) for k in FLOAT_INPUTS})
 
@@ -166,7 +157,7 @@ def run(reps, threads, jobs=2):
                 times[side + "_cpu"].append(cpu)
         assert eval_assign.shape == (1, l_eval)
         # float32: Stage2Config.dtype against the twin in float32 tensors, alternating as above
-        config32, t32 = replace(config, dtype="float32"), _Float32Torch(torch)
+        config32, t32 = replace(config, dtype="float32"), Float32Torch(torch)
         torch.set_default_dtype(torch.float32)             # the twin's unnamed allocations (zeros, modules)
         train32, eval32, gt32 = as_float32(train_inputs), as_float32(eval_inputs), gt.astype(np.float32)
         tp32 = twin.leaves(params, t32)

@@ -41,9 +41,9 @@ def _row(pred, prob, gt):
             "min_ade6": s["min_ade"], "spread6": float(mode_spread(pred, prob).mean())}
 
 
-# the sizes the README's decoder-lever table was measured at (`run`'s defaults then: the `small` config,
-# 300 stage-2 steps, validation every 50), pinned so the study keeps its meaning
-STUDY_SETTINGS = ex.RunSettings(stage1_steps=250, stage2_steps=300, bc_steps=250, validate_every=50)
+# the sizes the README's decoder-lever table was measured at (300 stage-2 steps, validation every 50),
+# pinned so the study keeps its meaning now that `run` trains longer
+STUDY_SETTINGS = ex.PREVIOUS_RUN_SETTINGS
 
 
 def main(argv=None) -> int:

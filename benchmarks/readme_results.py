@@ -176,17 +176,6 @@ def aggregate(per_seed: dict) -> dict:
     return dict(main=main, barricade=barricade, barricade_scenes=scenes, barricade_removed_nodes=removed)
 
 
-def kept_validation(stage_dir: Path) -> dict:
-    """The validation report of the step a stage kept (best.json), plus that step and the last step."""
-    best = json.loads((stage_dir / "best.json").read_text())
-    log = json.loads((stage_dir / "log.json").read_text())
-    entries = log.get("validation", [])
-    kept = next((e for e in entries if e.get("step") == best["step"]), None)
-    if kept is None:
-        raise ValueError(f"{stage_dir}: best.json names step {best['step']}, which log.json has no validation for")
-    return {**kept, "kept_step": best["step"], "last_step": max(e["step"] for e in entries)}
-
-
 DIAGNOSTICS = ("stage 1: kept step / last", "stage 2: kept step / last", "val demo FDE", "val demo FDE, proposal",
                "test demo FDE", "test demo FDE, proposal", "test demo plan end", "plans entering, before",
                "plans entering, after", "R demonstrated", "R road ahead", "R off road",
@@ -200,6 +189,7 @@ def diagnostics(out: Path, per_seed: dict) -> dict:
     what a perfect decoder could reach) and, for ``full``, the barricade's share of sampled plans
     entering the block and the stage-1 reward by cell class (``reward_probe.reward_ordering``).
     Missing figures are None."""
+    from goirl_ref.experiments import kept_validation
     table = {}
     for seed, result in per_seed.items():
         run = out / "runs" / f"seed_{seed}"

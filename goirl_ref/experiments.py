@@ -60,6 +60,11 @@ class RunSettings:
                                 # numbers, both cores busy). Off where seeds already run in parallel.
 
 
+# `run`'s sizes before the 2-m lattice with 750 steps became the default (the `small` config then): the
+# sizes the README's stage-1 lever and decoder-lever tables were measured at; those studies pin them
+PREVIOUS_RUN_SETTINGS = RunSettings(stage1_steps=250, stage2_steps=300, bc_steps=250, validate_every=50)
+
+
 # ------------------------------------------------------------------------------------------- data
 
 def load_split_scenarios(data_dir=None, split="train", av2_dir=None, limit=None) -> list:
@@ -173,6 +178,19 @@ def _keep_best(run_dir: Path, params: dict, score: float, step: int) -> dict:
         meta_path.write_text(json.dumps({"score": score, "step": step}))
         return {"best": True}
     return {"best": False}
+
+
+def kept_validation(stage_dir) -> dict:
+    """The validation report of the step a stage kept (``best.json`` names it, ``log.json`` holds it; the
+    last report of that step if a resumed run repeated it), plus ``kept_step`` and ``last_step`` (the
+    last validated step). Raises ValueError when the log has no report of the kept step."""
+    stage_dir = Path(stage_dir)
+    step = json.loads((stage_dir / "best.json").read_text())["step"]
+    entries = json.loads((stage_dir / "log.json").read_text()).get("validation", [])
+    kept = [e for e in entries if e.get("step") == step]
+    if not kept:
+        raise ValueError(f"{stage_dir}: best.json names step {step}, which log.json has no validation of")
+    return {**kept[-1], "kept_step": step, "last_step": max(e["step"] for e in entries)}
 
 
 def load_best(run_dir) -> dict:

@@ -123,6 +123,9 @@ class Stage2Config:
             raise ValueError(f"Stage2Config.position_scale must be > 0, got {self.position_scale}")
 
 
+FLOAT_INPUTS = ("coarse_features", "reward", "fine_features", "agent_feature", "history")  # cast to dtype
+
+
 class Stage2Inputs(NamedTuple):
     plan_cells: np.ndarray        # (B, L, H, 2) int coarse cells, irl.sample_plans
     plan_lengths: np.ndarray      # (B, L) int
@@ -224,8 +227,7 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     c = config
     dt = np.dtype(c.dtype)
     params = nn.cast_params(params, dt)                      # no copy when they already are
-    inputs = inputs._replace(**{k: np.asarray(getattr(inputs, k), dtype=dt) for k in
-                                ("coarse_features", "reward", "fine_features", "agent_feature", "history")})
+    inputs = inputs._replace(**{k: np.asarray(getattr(inputs, k), dtype=dt) for k in FLOAT_INPUTS})
     cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
     n_demo = int(inputs.demo_cells is not None and c.demo_plan_weight > 0)
     if n_demo:
