@@ -46,7 +46,8 @@ STAGE2_PAPER = Stage2Config()
 
 # The paper's decoder exactly: none of the miniature's levers (``Stage2Config`` docstring). The agent
 # fusion stays trained: the paper does not say stage 2 freezes it (README "Choices").
-PAPER_SWITCHES = {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False, "demo_plan_weight": 0.0}
+PAPER_SWITCHES = {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False, "demo_plan_weight": 0.0,
+                  "demo_refine_weight": 0.0}
 
 ABLATIONS = {
     "full": {},                                        # the miniature's defaults
@@ -56,7 +57,8 @@ ABLATIONS = {
     "no_recurrent": {"recurrent": False},
     "no_p_mcmc": {"use_p_mcmc": False},
     "no_plan_anchor": {"plan_anchor": False},          # ... and one row per miniature lever
-    "no_demo_plan": {"demo_plan_weight": 0.0},
+    "no_demo_plan": {"demo_plan_weight": 0.0, "demo_refine_weight": 0.0},   # no teacher forcing at all
+    "no_demo_refine": {"demo_refine_weight": 0.0},     # the decoded demonstration's proposal only
     "no_proposal_wta": {"proposal_wta": False},
     "random_init_refine": {"zero_init_refine": False},
     "frozen_agent_fusion": {"train_agent_fusion": False},
@@ -241,14 +243,14 @@ def stage2_inputs(s1out: dict, plan_cells, plan_lengths, grids, agent_feature=No
 def stage2_loss_and_grads(params2: dict, s1out: dict, gt, grids, config: GoIRLConfig, rng):
     """One stage-2 training step on frozen stage-1 outputs (``stage1_outputs``; no gradient reaches
     anything the reward depends on). Plans: ``config.stage2.n_plans_train`` per scene, fewer than at
-    evaluation, since the decoder back-propagates through every plan; with ``demo_plan_weight > 0`` the
+    evaluation, since the decoder back-propagates through every plan; with ``Stage2Config.decodes_demo`` the
     demonstration plan is decoded too (teacher forcing). With ``train_agent_fusion`` the gradient of the
     agent feature continues into ``agent_fusion.*`` (L2A + A2A).
 
     Returns (loss, parts dict, grads with the keys of params2)."""
     _, cells, lengths = sample_from_policy(s1out, config, rng, config.stage2.n_plans_train)
     feature, cache_a = agent_feature(params2, s1out, config)
-    inputs = stage2_inputs(s1out, cells, lengths, grids, feature, demo=config.stage2.demo_plan_weight > 0)
+    inputs = stage2_inputs(s1out, cells, lengths, grids, feature, demo=config.stage2.decodes_demo)
     outputs2, cache2 = stage2_forward(decoder_params(params2), inputs, config.stage2, rng, training=True)
     loss, parts, d_outputs = stage2_loss_from_outputs(outputs2, gt, config.stage2)
     grads, d_inputs = stage2_backward(d_outputs, cache2)

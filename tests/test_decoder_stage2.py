@@ -10,13 +10,17 @@ from goirl_ref import nn
 from goirl_ref.decoder import (Stage2Config, Stage2Inputs, init_stage2, predict, stage2_backward, stage2_forward,
                                stage2_loss, stage2_loss_from_outputs)
 
-PAPER = {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False, "demo_plan_weight": 0.0}
+PAPER = {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False, "demo_plan_weight": 0.0,
+         "demo_refine_weight": 0.0}
 ABLATIONS = {"miniature": {}, "paper": PAPER, "no_refine": {"refine": False}, "no_bezier": {"bezier": False},
              "no_recurrent": {"recurrent": False}, "no_p_mcmc": {"use_p_mcmc": False},
              "no_bezier_no_recurrent": {"bezier": False, "recurrent": False},
              "paper_no_refine": {**PAPER, "refine": False}, "paper_no_bezier_no_recurrent":
              {**PAPER, "bezier": False, "recurrent": False}, "no_plan_anchor": {"plan_anchor": False},
-             "no_proposal_wta": {"proposal_wta": False}, "no_demo_plan": {"demo_plan_weight": 0.0}}
+             "no_proposal_wta": {"proposal_wta": False}, "no_demo_plan": {"demo_plan_weight": 0.0},
+             "no_demo_refine": {"demo_refine_weight": 0.0},
+             "demo_refine_only": {"demo_plan_weight": 0.0}, "demo_refine_no_refine": {"refine": False},
+             "demo_refine_no_p_mcmc": {"use_p_mcmc": False, "demo_refine_weight": 2.5}}
 ZERO_INIT = ("proposal.phi.1.", "proposal.oneshot.1.", "refine.reg.")   # zero-initialised output layers
 FLOAT_INPUTS = ("coarse_features", "reward", "fine_features", "agent_feature", "history")
 
@@ -52,10 +56,17 @@ def compare_with_twin(torch, params, inputs, gt, config, rtol=1e-8):
     for name in ("proposals", "modes", "p_mcmc", "offsets", "trajectories", "p") + (("p_cls",) if config.refine else ()):
         assert_close(getattr(outputs, name), out_t[name].detach().numpy(), rtol=1e-10, name=name)
     assert ("demo" in parts) == ("demo" in parts_t) == (config.demo_plan_weight > 0)
-    for name in ("proposal", "trajectory", "goal", "cls") + (("demo",) if "demo" in parts else ()):
-        assert_close(parts[name], parts_t[name].item(), rtol=1e-10, name=f"loss part {name}")
-    if "demo" in parts:
+    assert ("demo_refined" in parts) == ("demo_refined" in parts_t) == config.refines_demo
+    assert (outputs.demo_proposal is not None) == config.decodes_demo
+    assert (outputs.demo_trajectory is not None) == config.refines_demo
+    for name in ("proposal", "trajectory", "goal", "cls", "demo", "demo_refined"):
+        if name in parts:
+            assert_close(parts[name], parts_t[name].item(), rtol=1e-10, name=f"loss part {name}")
+    if config.decodes_demo:
         assert_close(outputs.demo_proposal, out_t["demo_proposal"].detach().numpy(), rtol=1e-10, name="demo")
+    if config.refines_demo:
+        assert_close(outputs.demo_trajectory, out_t["demo_trajectory"].detach().numpy(), rtol=1e-10,
+                     name="demo refined")
     assert_close(loss, total.item(), rtol=1e-10, name="loss")
     # gradients that vanish mathematically (refine.cls.bias always: softmax is shift invariant; all of
     # refine.cls.* when the K modes coincide) are round-off on both sides: both must be below 1e-13 of
@@ -204,6 +215,43 @@ def test_predict_cluster_on_changes_prediction_only(rng):
         np.testing.assert_array_equal(a[2][k], b[2][k])
     with pytest.raises(ValueError, match="predict_cluster_on"):
         Stage2Config(predict_cluster_on="goal")
+
+
+def test_demo_refine_teacher_forces_the_refinement(rng):
+    """``demo_refine_weight``: the decoded demonstration's proposal is refined on its own (one mode);
+    with the zero-initialised offset head it comes back unchanged; its Huber term adds exactly its
+    own gradient to the offset head's bias (sum over scenes of the term's gradient) and nothing to
+    the classification head (a one-mode softmax is constant)."""
+    from dataclasses import replace
+    config = twin.tiny_config()
+    inputs = twin.random_inputs(rng, config)
+    gt = twin.random_gt(rng, inputs.agent_feature.shape[0], config.t_f)
+    fresh = init_stage2(rng, config, inputs.agent_feature.shape[1], inputs.coarse_features.shape[1],
+                        inputs.fine_features.shape[1])
+    out = stage2_forward(fresh, inputs, config, training=True)[0]
+    np.testing.assert_array_equal(out.demo_trajectory, out.demo_proposal)      # zero offsets at init
+    _, params, _ = setup(rng, config)                                        # random offset head
+    off = replace(config, demo_refine_weight=0.0)
+    out_on, cache = stage2_forward(params, inputs, config, training=True)
+    out_off = stage2_forward(params, inputs, off, training=True)[0]
+    assert out_off.demo_trajectory is None and cache.demo_refine
+    np.testing.assert_array_equal(out_on.demo_proposal, out_off.demo_proposal)
+    offsets = stage2_forward(params, inputs._replace(plan_cells=np.repeat(inputs.demo_cells[:, None], 12, axis=1),
+                                                     plan_lengths=np.repeat(inputs.demo_lengths[:, None], 12,
+                                                                            axis=1)), config)[0]
+    np.testing.assert_allclose(out_on.demo_trajectory, offsets.trajectories[:, 0], rtol=0, atol=1e-12)
+    loss_on, parts_on, d_on = stage2_loss_from_outputs(out_on, gt, config)
+    loss_off, parts_off, _ = stage2_loss_from_outputs(out_off, gt, off)
+    assert "demo_refined" not in parts_off and parts_on["demo_refined"] > 0
+    assert np.isclose(loss_on - loss_off, config.demo_refine_weight * parts_on["demo_refined"], rtol=1e-12)
+    assignments = out_on.assignments
+    g_on = stage2_loss(params, inputs, gt, config, assignments=assignments)[2]
+    g_off = stage2_loss(params, inputs, gt, off, assignments=assignments)[2]
+    np.testing.assert_allclose(g_on["refine.reg.bias"] - g_off["refine.reg.bias"],
+                               d_on["demo_trajectory"].sum(axis=0).reshape(-1), rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(g_on["refine.cls.weight"], g_off["refine.cls.weight"], rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match="demo_refine_weight"):
+        Stage2Config(demo_refine_weight=-1.0)
 
 
 def test_parameter_key_layout():

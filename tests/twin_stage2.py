@@ -144,7 +144,7 @@ def forward(p, inputs, config, assignments, torch, t_inputs=None):
     t = t_inputs or {}
     get = lambda name: t[name] if name in t else torch.tensor(np.asarray(getattr(inputs, name)))  # noqa: E731
     cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
-    demo = inputs.demo_cells is not None and config.demo_plan_weight > 0
+    demo = inputs.demo_cells is not None and config.decodes_demo
     if demo:                                       # the demonstration plan decoded as plan L + 1
         cells = np.concatenate([cells, np.asarray(inputs.demo_cells)[:, None]], axis=1)
         lengths = np.concatenate([lengths, np.asarray(inputs.demo_lengths)[:, None]], axis=1)
@@ -170,6 +170,10 @@ def forward(p, inputs, config, assignments, torch, t_inputs=None):
                    p=fused / fused.sum(1, keepdim=True) if config.use_p_mcmc else p_cls)
     else:
         out.update(trajectories=modes, offsets=torch.zeros_like(modes), p=p_mcmc)
+    if demo and config.refines_demo:               # the demonstration's proposal refined on its own
+        out["demo_trajectory"] = refine(sub(p, "refine"), out["demo_proposal"][:, None], get("history"),
+                                        get("fine_features"), inputs.fine_grid, get("agent_feature"),
+                                        config, torch)[0][:, 0]
     return out
 
 
@@ -207,9 +211,12 @@ def loss(out, gt, config, torch, winner=None):
         parts["cls"] = torch.zeros(())
     total = (parts["proposal"] + config.alpha * parts["trajectory"] + config.beta * parts["goal"]
              + config.gamma * parts["cls"])
-    if "demo_proposal" in out:
+    if "demo_proposal" in out and config.demo_plan_weight > 0:
         parts["demo"] = huber(out["demo_proposal"], gt, torch).mean()
         total = total + config.demo_plan_weight * parts["demo"]
+    if "demo_trajectory" in out:
+        parts["demo_refined"] = huber(out["demo_trajectory"], gt, torch).mean()
+        total = total + config.demo_refine_weight * parts["demo_refined"]
     return total, parts, winner.numpy()
 
 

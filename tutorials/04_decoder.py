@@ -536,10 +536,11 @@ plt.tight_layout()
 # manoeuvres. The hand computation is a loop over scenes and must equal
 # `decoder.loss.stage2_loss_from_outputs` (which also returns the gradient for the backward). This is
 # the paper's loss, so the check passes the paper's loss switches explicitly
-# (`proposal_wta=False, demo_plan_weight=0`). The miniature trains with two changes (the defaults,
-# checked by hand at the end of the cell): $\mathcal{L}^P_{reg}$ on the best of the $L$ *proposals*
-# (smallest final displacement) instead of the winning mode, and a teacher-forcing term, the same
-# Huber loss on the proposal of the demonstration plan, decoded beside the sampled plans.
+# (`proposal_wta=False, demo_plan_weight=0, demo_refine_weight=0`). The miniature trains with three
+# changes (the defaults, checked by hand at the end of the cell): $\mathcal{L}^P_{reg}$ on the best of
+# the $L$ *proposals* (smallest final displacement) instead of the winning mode, and two
+# teacher-forcing terms: the same Huber loss on the proposal of the demonstration plan, decoded beside
+# the sampled plans, and on that proposal after refinement.
 
 # %%
 batch = np.arange(4)
@@ -573,7 +574,7 @@ by_hand = {k: float(np.mean(v)) for k, v in by_hand.items()}
 by_hand["total"] = (by_hand["proposal"] + s2cfg.alpha * by_hand["trajectory"] + s2cfg.beta * by_hand["goal"]
                     + s2cfg.gamma * by_hand["cls"])
 
-paper_loss = replace(s2cfg, proposal_wta=False, demo_plan_weight=0.0)          # Eq. (12) as the paper writes it
+paper_loss = replace(s2cfg, proposal_wta=False, demo_plan_weight=0.0, demo_refine_weight=0.0)  # Eq. (12) as written
 loss, parts, d_outputs = stage2_loss_from_outputs(outputs, gt[batch], paper_loss)
 print(f"{'part':11s} {'by hand':>10s} {'library':>10s}")
 for name in ("proposal", "trajectory", "goal", "cls", "total"):
@@ -586,20 +587,25 @@ losing[rows, winners] = False
 assert not np.any(d_outputs["trajectories"][losing]) and not np.any(d_outputs["modes"][losing])
 print("winners k*:", winners, "  gradients for the backward:", {k: v.shape for k, v in d_outputs.items()})
 
-# the miniature's default loss (Stage2Config.proposal_wta, demo_plan_weight): L^P from the best of the
-# L proposals instead of the winning mode, plus the teacher-forcing term of the demonstration plan
+# the miniature's default loss (Stage2Config.proposal_wta, demo_plan_weight, demo_refine_weight): L^P
+# from the best of the L proposals instead of the winning mode, plus the teacher-forcing terms of the
+# demonstration plan (its proposal, and that proposal refined)
 best = np.argmin(np.linalg.norm(outputs.proposals[:, :, -1] - gt[batch][:, None, -1], axis=-1), axis=1)
 wta_by_hand = np.mean([huber(np.linalg.norm(outputs.proposals[b, best[b]] - gt[batch[b]], axis=-1)).mean()
                        for b in range(len(batch))])
 demo_by_hand = np.mean([huber(np.linalg.norm(outputs.demo_proposal[b] - gt[batch[b]], axis=-1)).mean()
                         for b in range(len(batch))])
+refined_by_hand = np.mean([huber(np.linalg.norm(outputs.demo_trajectory[b] - gt[batch[b]], axis=-1)).mean()
+                           for b in range(len(batch))])
 loss_default, parts_default, _ = stage2_loss_from_outputs(outputs, gt[batch], s2cfg)
 print(f"default loss: best-proposal L^P {wta_by_hand:.6f} (library {parts_default['proposal']:.6f}), "
-      f"demonstration term {demo_by_hand:.6f} (library {parts_default['demo']:.6f}), total {loss_default:.6f}")
+      f"demonstration term {demo_by_hand:.6f} (library {parts_default['demo']:.6f}), refined "
+      f"{refined_by_hand:.6f} (library {parts_default['demo_refined']:.6f}), total {loss_default:.6f}")
 assert np.isclose(wta_by_hand, parts_default["proposal"], rtol=1e-12)
 assert np.isclose(demo_by_hand, parts_default["demo"], rtol=1e-12)
+assert np.isclose(refined_by_hand, parts_default["demo_refined"], rtol=1e-12)
 assert np.isclose(loss_default, wta_by_hand + by_hand["trajectory"] + by_hand["goal"] + s2cfg.gamma * by_hand["cls"]
-                  + s2cfg.demo_plan_weight * demo_by_hand, rtol=1e-12)
+                  + s2cfg.demo_plan_weight * demo_by_hand + s2cfg.demo_refine_weight * refined_by_hand, rtol=1e-12)
 print(f"notebook runtime {time.perf_counter() - t_start:.1f} s")
 
 # %% [markdown]

@@ -13,7 +13,9 @@ on row ``k*`` of the modes / trajectories and on every entry of ``P_cls``.
 Two terms the paper does not have, each a ``Stage2Config`` switch (``stage2_loss_from_outputs``):
 ``proposal_wta`` takes ``L_reg^P`` from the best of the L proposals instead of the winning cluster mean
 (``best_proposal_loss``), and ``demo_plan_weight`` adds the Huber loss of the decoded demonstration plan
-(teacher forcing); their gradients land on that proposal alone.
+(teacher forcing); their gradients land on that proposal alone. ``demo_refine_weight`` adds the Huber
+loss of that proposal after refinement (its gradient reaches the refinement and, through it, the
+proposal).
 
 One function serves GoIRL's stage 2 (``modes`` = the cluster means, ``p_cls`` = the refinement's
 classification, or None with ``refine=False``) and the behaviour-cloning baseline (no proposal
@@ -96,7 +98,9 @@ def stage2_loss_from_outputs(outputs, gt, config):
     The miniature's switches (``Stage2Config``): ``proposal_wta`` takes ``L_reg^P`` from the best of
     the L proposals (``best_proposal_loss``) instead of the winning cluster mean; a forward that decoded
     the demonstration plan adds ``demo_plan_weight * (1/t_f) sum_t Huber(||\\bar y^{demo}_t - y^GT_t||)``
-    (teacher forcing: the decoder learns to follow the plan that produced the truth), ``parts["demo"]``.
+    (teacher forcing: the decoder learns to follow the plan that produced the truth), ``parts["demo"]``,
+    and one that refined it adds ``demo_refine_weight`` times the same loss of the refined demonstration
+    (``outputs.demo_trajectory``), ``parts["demo_refined"]``.
     """
     c = config
     gt = np.asarray(gt, dtype=outputs.trajectories.dtype)
@@ -112,5 +116,12 @@ def stage2_loss_from_outputs(outputs, gt, config):
         d_outputs["demo_proposal"] = c.demo_plan_weight * nn.huber_distance_backward(
             np.full(b_, 1.0 / b_, dtype=gt.dtype), c_d)
         loss += c.demo_plan_weight * parts["demo"]
+    if outputs.demo_trajectory is not None and c.demo_refine_weight > 0:
+        b_ = gt.shape[0]
+        l_r, c_r = nn.huber_distance_forward(outputs.demo_trajectory, gt)
+        parts["demo_refined"] = float(l_r.mean())
+        d_outputs["demo_trajectory"] = c.demo_refine_weight * nn.huber_distance_backward(
+            np.full(b_, 1.0 / b_, dtype=gt.dtype), c_r)
+        loss += c.demo_refine_weight * parts["demo_refined"]
     parts["total"] = loss
     return loss, parts, d_outputs

@@ -55,6 +55,11 @@ class Stage2Config:
       of the winning cluster mean (``decoder.loss``): every proposal learns to be good for its plan.
     * ``demo_plan_weight``: weight of a teacher-forcing term: the demonstration plan is decoded beside
       the sampled ones (outside K-means) and its proposal regressed on the ground truth (0 = off).
+    * ``demo_refine_weight``: the same for the refinement: the demonstration's proposal is refined on
+      its own (a one-mode ``refine_forward``; its ``P_cls`` is 1 and gets no gradient) and the refined
+      trajectory regressed on the ground truth (0 = off; needs ``refine``). Without it the refinement
+      only ever sees the winning K-means mode, which is usually far from the truth, and learns offsets
+      that pull a good mode off its plan (the decoded demonstration's FDE rises during training).
     * ``train_agent_fusion``: stage 2 also trains L2A + A2A, the fusion steps that lie only on the
       path to ``h_0`` (``model``; the paper does not say stage 2 freezes them, and nothing in stage 1
       trains them). Read by ``model``; the decoder itself only sees the agent feature.
@@ -97,6 +102,7 @@ class Stage2Config:
     zero_init_refine: bool = True
     proposal_wta: bool = True
     demo_plan_weight: float = 1.0
+    demo_refine_weight: float = 1.0
     train_agent_fusion: bool = True
     predict_cluster_on: str = "trajectory"
     dtype: str = "float64"
@@ -114,13 +120,24 @@ class Stage2Config:
             raise ValueError("Stage2Config: n_plans_train and n_plans_eval must be >= n_modes")
         if not self.refine and not self.use_p_mcmc:
             raise ValueError("Stage2Config: refine=False and use_p_mcmc=False leave no probability source")
-        if not self.demo_plan_weight >= 0:
-            raise ValueError(f"Stage2Config.demo_plan_weight must be >= 0, got {self.demo_plan_weight}")
+        for name in ("demo_plan_weight", "demo_refine_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"Stage2Config.{name} must be >= 0, got {getattr(self, name)}")
         if self.predict_cluster_on not in CLUSTER_ON:
             raise ValueError(f"Stage2Config.predict_cluster_on must be one of {CLUSTER_ON}, got "
                              f"{self.predict_cluster_on!r}")
         if not self.position_scale > 0:
             raise ValueError(f"Stage2Config.position_scale must be > 0, got {self.position_scale}")
+
+    @property
+    def refines_demo(self) -> bool:
+        """Whether a training forward refines the decoded demonstration (``demo_refine_weight``)."""
+        return self.refine and self.demo_refine_weight > 0
+
+    @property
+    def decodes_demo(self) -> bool:
+        """Whether a training forward decodes the demonstration plan (either teacher-forcing term on)."""
+        return self.demo_plan_weight > 0 or self.refines_demo
 
 
 FLOAT_INPUTS = ("coarse_features", "reward", "fine_features", "agent_feature", "history")  # cast to dtype
@@ -151,6 +168,7 @@ class Stage2Outputs(NamedTuple):
     p_cls: Optional[np.ndarray]   # (B, K), None with refine=False
     p: np.ndarray                 # (B, K) fused probabilities, Eq. (11)
     demo_proposal: Optional[np.ndarray] = None  # (B, t_f, 2) proposal of the demonstration plan, or None
+    demo_trajectory: Optional[np.ndarray] = None  # (B, t_f, 2) that proposal refined (demo_refine_weight)
 
 
 class Stage2Cache(NamedTuple):
@@ -161,6 +179,7 @@ class Stage2Cache(NamedTuple):
     fusion: tuple                 # () unless refine and use_p_mcmc
     config: Stage2Config
     n_demo: int = 0               # 1 when the demonstration plan was decoded after the L sampled plans
+    demo_refine: tuple = ()       # refinement cache of the demonstration's proposal (refines_demo)
 
 
 def init_stage2(rng, config: Stage2Config, f_agent, f_coarse, f_fine):
@@ -219,8 +238,9 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     (B, L) int: skip K-means and use this clustering (the torch twin reuses the NumPy one).
     ``training``: K-means clusters the flattened proposals (the training step's clustering);
     otherwise what ``config.predict_cluster_on`` says.
-    With ``inputs.demo_cells`` given and ``config.demo_plan_weight > 0`` the demonstration plan is
-    decoded too, as plan L + 1 that K-means never sees (``outputs.demo_proposal``).
+    With ``inputs.demo_cells`` given and ``config.decodes_demo`` the demonstration plan is decoded too,
+    as plan L + 1 that K-means never sees (``outputs.demo_proposal``), and with ``config.refines_demo``
+    its proposal is refined on its own (``outputs.demo_trajectory``).
     Returns (Stage2Outputs, Stage2Cache).
     """
     check_inputs(params, inputs, config)
@@ -229,7 +249,7 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     params = nn.cast_params(params, dt)                      # no copy when they already are
     inputs = inputs._replace(**{k: np.asarray(getattr(inputs, k), dtype=dt) for k in FLOAT_INPUTS})
     cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
-    n_demo = int(inputs.demo_cells is not None and c.demo_plan_weight > 0)
+    n_demo = int(inputs.demo_cells is not None and c.decodes_demo)
     if n_demo:
         demo_cells, demo_lengths = np.asarray(inputs.demo_cells), np.asarray(inputs.demo_lengths)
         if demo_cells.shape != (cells.shape[0],) + cells.shape[2:] or demo_lengths.shape != cells.shape[:1]:
@@ -271,21 +291,29 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     else:
         trajectories, offsets, p_cls, p = modes.copy(), np.zeros_like(modes), None, p_mcmc.copy()
     nn.check_finite("stage2 trajectories", trajectories)
+    demo_trajectory, c_demo = None, ()
+    if n_demo and c.refines_demo:                 # one mode per scene: offsets only (its P_cls is 1)
+        (demo_trajectory, _, _), c_demo = refine_forward(
+            demo_proposal[:, None], inputs.history, inputs.fine_features, inputs.fine_grid, inputs.agent_feature,
+            nn.subparams(params, "refine"), n_blocks=c.n_res_blocks, position_scale=c.position_scale)
+        demo_trajectory = demo_trajectory[:, 0]
     outputs = Stage2Outputs(proposals, points, np.asarray(assignments), modes, p_mcmc, offsets, trajectories,
-                            p_cls, p, demo_proposal)
-    return outputs, Stage2Cache(c_pe, c_prop, c_cl, c_ref, c_fuse, c, n_demo)
+                            p_cls, p, demo_proposal, demo_trajectory)
+    return outputs, Stage2Cache(c_pe, c_prop, c_cl, c_ref, c_fuse, c, n_demo, c_demo)
 
 
 def stage2_backward(d_outputs, cache: Stage2Cache):
     """Backward from upstream gradients of the differentiable outputs.
 
     ``d_outputs``: dict with any of ``proposals``, ``modes``, ``trajectories``, ``p_cls``, ``p``,
-    ``demo_proposal`` (shapes as in Stage2Outputs; ``p_cls`` / ``p`` gradients need refine=True,
-    ``demo_proposal`` a forward that decoded the demonstration plan).
+    ``demo_proposal``, ``demo_trajectory`` (shapes as in Stage2Outputs; ``p_cls`` / ``p`` gradients need
+    refine=True, ``demo_proposal`` a forward that decoded the demonstration plan, ``demo_trajectory``
+    one that refined it).
     Returns (grads with the keys of params, d_inputs dict: ``agent_feature``, ``coarse_features``,
     ``reward``, ``history`` and ``fine_features`` (the last two only with refine=True)).
     """
-    unknown = set(d_outputs) - {"proposals", "modes", "trajectories", "p_cls", "p", "demo_proposal"}
+    unknown = set(d_outputs) - {"proposals", "modes", "trajectories", "p_cls", "p", "demo_proposal",
+                                "demo_trajectory"}
     if unknown:
         raise ValueError(f"stage2_backward: no gradient flows through {sorted(unknown)}")
     c = cache.config
@@ -320,8 +348,18 @@ def stage2_backward(d_outputs, cache: Stage2Cache):
     if cache.n_demo:                                            # the demonstration plan is plan L + 1
         d_demo = np.zeros_like(dproposals[:, :1]) if "demo_proposal" not in d_outputs \
             else np.asarray(d_outputs["demo_proposal"], dtype=dt)[:, None]
+        if "demo_trajectory" in d_outputs:
+            if not cache.demo_refine:
+                raise ValueError("stage2_backward: the forward refined no demonstration plan")
+            d_dt = np.asarray(d_outputs["demo_trajectory"], dtype=dt)[:, None]
+            dm, g_ref, dhistory, dfine, dagent_demo = refine_backward(d_dt, np.zeros(d_dt.shape[:2], dtype=dt),
+                                                                      cache.demo_refine)
+            d_demo = d_demo + dm
+            nn.accumulate(grads, g_ref, "refine")
+            d_inputs.update(history=d_inputs["history"] + dhistory, fine_features=d_inputs["fine_features"] + dfine)
+            dagent_ref = dagent_ref + dagent_demo
         dproposals = np.concatenate([dproposals, d_demo], axis=1)
-    elif "demo_proposal" in d_outputs:
+    elif {"demo_proposal", "demo_trajectory"} & set(d_outputs):
         raise ValueError("stage2_backward: the forward decoded no demonstration plan")
     dplan, dagent, g_prop = proposal_backward(dproposals, cache.proposal)
     nn.accumulate(grads, g_prop, "proposal")
