@@ -113,3 +113,25 @@ def test_integer_input_is_promoted_to_float64():
     out, _ = relu_forward(np.array([-2, 3]))
     assert out.dtype == np.float64
     np.testing.assert_array_equal(out, [0.0, 3.0])
+
+
+def test_fast_tanh_is_tanh_to_the_last_bits(torch, rng):
+    """``nn.activations.tanh`` (2 sigma(2x) - 1, the decoder's hot tanh): absolute error <= 4e-16 in
+    float64 and 2.4e-7 in float32 against np.tanh and torch.tanh over 14 decades and the extremes;
+    NaN propagates, +-inf give +-1, ``out=`` writes in place."""
+    from goirl_ref.nn.activations import tanh
+    x = np.concatenate([rng.normal(size=20000) * s for s in 10.0 ** np.arange(-12, 3)]
+                       + [np.array([0.0, -0.0, 1e-300, -1e-300, 20.0, -20.0, 709.0, -710.0, 1e308])])
+    y = tanh(x)
+    assert y.dtype == np.float64
+    assert np.max(np.abs(y - np.tanh(x))) <= 4e-16
+    assert np.max(np.abs(y - torch.tanh(torch.tensor(x)).numpy())) <= 4e-16
+    assert np.all(np.abs(y) <= 1.0)
+    x32 = x.astype(np.float32)
+    y32 = tanh(x32)
+    assert y32.dtype == np.float32 and np.max(np.abs(y32 - np.tanh(x32))) <= 2.4e-7
+    np.testing.assert_array_equal(tanh(np.array([np.inf, -np.inf])), [1.0, -1.0])
+    assert np.isnan(tanh(np.array([np.nan]))[0])
+    buf = x.copy()
+    assert tanh(buf, out=buf) is buf
+    np.testing.assert_array_equal(buf, y)

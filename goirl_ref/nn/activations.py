@@ -15,8 +15,30 @@ NaN / inf: inputs are not checked here. A NaN in ``x`` gives NaN at the same pos
 from typing import NamedTuple
 
 import numpy as np
+from scipy.special import expit
 
 from .dtypes import DTYPE, as_float
+
+
+def tanh(x, out=None):
+    """``tanh(x)`` for the decoder's hot spots (the attention score, the GRU's candidate state):
+    ``2 sigma(2x) - 1`` in one ``scipy.special.expit`` pass for float64, ``np.tanh`` for float32.
+
+    Why not ``np.tanh`` in float64: numpy's float64 tanh is a scalar loop on CPUs without AVX-512
+    (about 3 x slower than ``expit`` on the 2-core AMD EPYC of the README's figures; its float32 tanh
+    is vectorised and kept), and the decoder evaluates it on (L, H, A) arrays. Accuracy: absolute
+    error <= 4e-16 for every x (``tests/test_nn_activations.py``); the relative error is larger only
+    where |tanh x| is tiny, far below what any check of this project resolves. Overflow-free (expit
+    never overflows); NaN propagates. ``out``: optional array to write into (may be ``x`` itself).
+    """
+    x = as_float(x)
+    if x.dtype != np.float64:
+        return np.tanh(x, out=out)
+    y = np.multiply(x, 2.0, out=out)
+    expit(y, out=y)
+    y *= 2.0
+    y -= 1.0
+    return y
 
 
 # ---------------------------------------------------------------- ReLU / LeakyReLU

@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .activations import tanh
 from .dtypes import DTYPE, as_float
 
 ATTENTION_KEYS = ("w_query", "w_key", "bias", "v")
@@ -103,7 +104,7 @@ def additive_attention_forward(query, keys, mask, params, projected=None):
                          f"{projected.key_part.shape} do not fit keys {keys.shape}")
     keys = projected.keys
     pre = (query @ p["w_query"].T)[:, None, :] + projected.key_part               # B, T, A
-    u = np.tanh(pre)
+    u = tanh(pre, out=pre)                                               # float64: one expit pass
     score = u @ p["v"]                                                   # B, T
     shift = np.max(np.where(mask, score, -np.inf), axis=1, keepdims=True)
     shift = np.where(np.isfinite(shift), shift, 0.0)                     # all-masked row: any shift works

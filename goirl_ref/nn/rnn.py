@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.special import expit
 
+from .activations import tanh
 from .params import DTYPE
 
 GRU_KEYS = ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
@@ -81,23 +82,36 @@ def gru_cell_forward(x, h, params):
     if h.shape[1] != hidden:
         raise ValueError(f"gru_cell_forward: h has {h.shape[1]} features, params have hidden = {hidden}")
     w_ih, w_hh, b_ih, b_hh = (np.asarray(params[k], dtype=x.dtype) for k in GRU_KEYS)
-    gi = x @ w_ih.T + b_ih                               # B, 3H   input part of the gates
-    h_new, (r, z, n, hn) = _recurrent_step(gi, h, w_hh, b_hh)
+    gi = x @ w_ih.T + _input_bias(b_ih, b_hh)            # B, 3H   input part of the gates
+    h_new, (r, z, n, hn) = _recurrent_step(gi, h, w_hh, b_hh[2 * hidden:])
     return h_new, GRUCellCache(x, h, w_ih, w_hh, r, z, n, hn)
 
 
-def _recurrent_step(gi, h, w_hh, b_hh, out=None):
-    """The gates from the input part ``gi = x W_ih^T + b_ih`` (B, 3H) and the state h (B, H).
+def _input_bias(b_ih, b_hh):
+    """The bias folded into the input half of the gates: ``b_ih + [b_hr, b_hz, 0]`` (3H,). ``b_hn``
+    stays on the hidden side, inside ``r * (W_hn h + b_hn)``."""
+    H = b_hh.shape[0] // 3
+    return b_ih + np.concatenate([b_hh[:2 * H], np.zeros(H, dtype=b_hh.dtype)])
 
-    ``out``: four (B, H) arrays to write (r, z, n, hn) into (the sequence op's per-step storage), or None."""
+
+def _recurrent_step(gi, h, w_hh, b_hn, out=None, h_new=None):
+    """The gates from the input part ``gi = x W_ih^T + _input_bias(b_ih, b_hh)`` (B, 3H) and the state
+    h (B, H); ``b_hn = b_hh[2H:]``.
+
+    ``out``: four (B, H) arrays to write (r, z, n, hn) into (the sequence op's per-step storage), or
+    None; ``h_new``: a (B, H) array for the new state, or None. ``h' = n + z (h - n)``, the same
+    number as ``(1 - z) n + z h`` in three passes instead of four (torch's CPU cell writes it so too)."""
     H = h.shape[1]
-    gh = h @ w_hh.T + b_hh                               # B, 3H   hidden part of the gates
+    gh = h @ w_hh.T                                      # B, 3H   hidden part of the gates
     r, z, n, hn = out if out is not None else tuple(np.empty_like(h) for _ in range(4))
     _sigmoid(np.add(gi[:, :H], gh[:, :H], out=r), out=r)
     _sigmoid(np.add(gi[:, H:2 * H], gh[:, H:2 * H], out=z), out=z)
-    hn[...] = gh[:, 2 * H:]
-    np.tanh(np.add(gi[:, 2 * H:], np.multiply(r, hn, out=n), out=n), out=n)
-    return (1.0 - z) * n + z * h, (r, z, n, hn)
+    np.add(gh[:, 2 * H:], b_hn, out=hn)
+    tanh(np.add(gi[:, 2 * H:], np.multiply(r, hn, out=n), out=n), out=n)        # activations.tanh
+    h_new = np.subtract(h, n, out=h_new)
+    h_new *= z
+    h_new += n
+    return h_new, (r, z, n, hn)
 
 
 def _gate_grads(dh_new, h, r, z, n, hn):
@@ -184,17 +198,22 @@ def gru_forward(x, mask, h0, params):
     x_shape = x.shape
     x = np.where(mask.T[..., None], x.transpose(1, 0, 2), 0.0).astype(x.dtype, copy=False)   # T, B, F_in
     n_steps = x_shape[1]                                                # (padded input never enters)
-    gi = (x.reshape(-1, x_shape[2]) @ w_ih.T + b_ih).reshape(n_steps, x_shape[0], -1)   # T, B, 3H: one GEMM
+    gi = (x.reshape(-1, x_shape[2]) @ w_ih.T + _input_bias(b_ih, b_hh)).reshape(n_steps, x_shape[0], -1)  # one GEMM
+    b_hn = b_hh[2 * hidden:]
     outputs = np.zeros((n_steps,) + h.shape, dtype=x.dtype)             # T, B, H
     h_prev, gates = np.empty_like(outputs), [np.empty_like(outputs) for _ in range(4)]
+    all_valid = mask.all(axis=0)                                        # T: no row masked at step t
     for t in range(n_steps):
-        valid = mask[:, t, None]                                        # B, 1
         h_prev[t] = h
-        h_step, _ = _recurrent_step(gi[t], h, w_hh, b_hh, out=tuple(g[t] for g in gates))
+        if all_valid[t]:                                                # the common case: no select
+            h = _recurrent_step(gi[t], h, w_hh, b_hn, out=tuple(g[t] for g in gates), h_new=outputs[t])[0]
+            continue
+        valid = mask[:, t, None]                                        # B, 1
+        h_step, _ = _recurrent_step(gi[t], h, w_hh, b_hn, out=tuple(g[t] for g in gates))
         h = np.where(valid, h_step, h)
         outputs[t] = np.where(valid, h_step, 0.0)
     cache = GRUCache(x, h_prev, tuple(gates), w_ih, w_hh, mask, x_shape)
-    return outputs.transpose(1, 0, 2), h, cache
+    return outputs.transpose(1, 0, 2), h.copy(), cache                 # h may be a view of outputs
 
 
 def gru_backward(doutputs, dh_last, cache):
