@@ -102,7 +102,7 @@ class Stage2Config:
     zero_init_refine: bool = True
     proposal_wta: bool = True
     demo_plan_weight: float = 1.0
-    demo_refine_weight: float = 1.0
+    demo_refine_weight: float = 3.0   # chosen on validation over 1 and 0 (README "Choices")
     train_agent_fusion: bool = True
     predict_cluster_on: str = "trajectory"
     dtype: str = "float64"
