@@ -7,6 +7,7 @@ with threads contending).
 """
 from __future__ import annotations
 
+import json
 import sys
 import time
 from dataclasses import replace
@@ -36,6 +37,17 @@ def _config_for(run_dir: Path, name: str = RUN_CONFIG) -> GoIRLConfig:
     run_dir.mkdir(parents=True, exist_ok=True)
     path.write_text(config.to_json())
     return config
+
+
+def _refuse_other_config(run_dir: Path, config: GoIRLConfig, command: str):
+    """A folder whose ``config.json`` is not ``config`` field for field (e.g. a demo folder of an older
+    version, whose file lacks a newer field) would be resumed with its old checkpoints and report their
+    numbers as this version's: raise ValueError instead."""
+    path = run_dir / "config.json"
+    if path.exists() and json.loads(path.read_text()) != json.loads(config.to_json()):
+        raise ValueError(f"{run_dir} holds a run of another model config (its config.json differs from what "
+                         f"`{command}` trains now, e.g. made by an older version): remove the folder or "
+                         f"pass --out NEW_DIR")
 
 
 def _splits(args, config, names=("train", "val", "test"), limits=None):
@@ -174,6 +186,7 @@ def demo_main(args) -> int:
     from goirl_ref.scene.synthetic.dataset import generate_dataset
     out = Path(args.out)
     t0 = time.time()
+    _refuse_other_config(out, GoIRLConfig.named(DEMO_CONFIG), "python -m goirl_ref demo")
     data_dir = out / "data"
     generate_dataset(data_dir, n_train=96, n_val=16, n_test=32, seed=args.seed, progress=False)
     args.data, args.av2_dir = str(data_dir), None

@@ -78,3 +78,17 @@ def test_main_records_the_command_it_was_given(monkeypatch):
     monkeypatch.setattr(cli, "run_command", fake_run)
     assert main(["run", "--data", "d", "--seed", 3]) == 0
     assert seen["command"] == "python -m goirl_ref run --data d --seed 3"
+
+
+def test_demo_refuses_a_folder_of_another_config(tmp_path, capsys):
+    """An older demo folder (its config.json lacks a field the current model has) is not resumed."""
+    import json
+    from goirl_ref.commands import DEMO_CONFIG
+    from goirl_ref.model import GoIRLConfig
+    old = json.loads(GoIRLConfig.named(DEMO_CONFIG).to_json())
+    del old["stage2"]["demo_refine_weight"]                     # what a demo folder of the previous revision holds
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert main(["demo", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "another model config" in err and "--out NEW_DIR" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "data").exists()                     # refused before generating anything
