@@ -15,7 +15,8 @@ import platform
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from goirl_ref.encoder import SMALL, collate, init_stage1, stage1_loss
+from goirl_ref.encoder import SMALL, collate, init_stage1
+from goirl_ref.model import stage1_loss
 from goirl_ref.scene.preprocess import PreprocessConfig, preprocess
 from goirl_ref.scene.synthetic import make_scenarios
 
