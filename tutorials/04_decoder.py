@@ -149,11 +149,13 @@ axes[1].set(title="stage 2: loss parts per batch (Eq. 12)", xlabel="step", yscal
 axes[1].legend(fontsize=8)
 plt.tight_layout()
 assert np.mean(stage1_losses[-2:]) < stage1_losses[0]
-assert last < 0.6 * first            # measured: ~0.3 (FAST) and ~0.2 (full)
+assert last < 0.9 * first            # measured: 0.50 (FAST), 0.80 (full; the teacher-forcing terms included)
 
 # %% [markdown]
-# The stage-2 loss is noisy (every step draws new plans and a new batch) but falls quickly: the
-# decoder first learns where trajectories go in metres, then the refinement. `cls` (the hinge) starts
+# The stage-2 loss is noisy (every step draws new plans and a new batch) but falls: the decoder first
+# learns where trajectories go in metres, then the refinement (the two teacher-forcing terms, `demo`
+# and `demo_refined`, are in the total but not drawn: they start small, the anchored decoder already
+# follows the demonstration plan). `cls` (the hinge) starts
 # at its margin $\varepsilon = 0.2$: with equal $P_{cls}$ every rival violates the margin by exactly
 # 0.2, and it moves last.
 #
@@ -163,6 +165,9 @@ assert last < 0.6 * first            # measured: ~0.3 (FAST) and ~0.2 (full)
 # point is that the pictures below come from a decoder that has learnt something, not a benchmark.
 # After this little training its modes differ mostly in *speed* along the road and bend only a little
 # towards the turns; separate turning modes need far more data and steps (tutorial 06, `python -m goirl_ref run`).
+# At this size the default `demo_refine_weight = 3` (README "Choices") costs accuracy: the same cell
+# with weight 1 or 0 reached minFDE6 3.22 / 3.27 m against 4.13 m (a script of this cell's steps, full
+# setting); in the dataset run's validation the cost of 3 against 1 is 0.05 m.
 
 # %%
 with threadpool_limits(1):
@@ -174,7 +179,7 @@ with threadpool_limits(1):
 for name, m in metrics.items():
     print(f"{name:18s} minADE6 {m['min_ade']:6.2f} m   minFDE6 {m['min_fde']:6.2f} m   "
           f"brier-minFDE6 {m['brier_min_fde']:6.2f}   miss rate {m['miss']:.2f}")
-assert metrics["trained decoder"]["min_fde"] < 0.6 * metrics["untrained decoder"]["min_fde"]
+assert metrics["trained decoder"]["min_fde"] < 0.8 * metrics["untrained decoder"]["min_fde"]   # measured: 0.24 (FAST), 0.74 (full)
 
 # %% [markdown]
 # For the rest of the notebook we look at one training scene: the one whose K predicted endpoints lie

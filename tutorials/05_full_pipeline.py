@@ -491,6 +491,7 @@ assert np.isclose(default["before"]["demo_fde_proposal"], plan_end, atol=1e-9)  
 assert default["after"]["demo_fde_proposal"] < 1.5 * plan_end       # measured: ~1.07 x (default), ~1.02 x (FAST)
 assert paper["after"]["demo_fde_proposal"] < 0.7 * paper["before"]["demo_fde_proposal"]   # ~0.45, ~0.40
 assert default["after"]["demo_fde_proposal"] < 0.5 * paper["after"]["demo_fde_proposal"]  # ~0.14, ~0.20
+assert default["after"]["demo_fde"] < 3.0 * plan_end                # the refined one: 1.30 x (full), 2.56 x (FAST)
 assert all(np.isfinite(v) for by_when in faithfulness.values() for m in by_when.values() for v in m.values())
 
 # %% [markdown]
@@ -501,11 +502,13 @@ assert all(np.isfinite(v) for by_when in faithfulness.values() for m in by_when.
 #   that (about 1.1-1.6 m from the truth).
 # * **The paper's decoder has to learn to follow the plan**, and after this little training it has
 #   not: its untrained proposals stay near the agent (~18-21 m off), trained they are ~8 m off.
-# * **The refinement undoes it.** The default decoder's *refined* demonstration ends far from the
-#   truth after training (9 m FAST, 15 m in the default setting, against 1.1-1.6 m before refinement):
-#   the zero-initialised refinement learns offsets of several metres (notebook 04, section 7) that
-#   carry the trajectory away from a correct plan. This is the miniature's open problem, not asserted
-#   on: a refined demonstration FDE that grows with training is a defect to fix, not a property.
+# * **The refinement keeps to it.** The default decoder's *refined* demonstration ends about as close
+#   to the truth as its proposal (1.40 m against 1.10 m in the rendered run; under FAST, a few dozen
+#   steps, 4.0 m against 1.6 m: the term needs training to take hold). That needs the
+#   teacher-forcing term on the refinement (`Stage2Config.demo_refine_weight`, README "Choices"):
+#   without it the refinement learns only from the winning K-means mode, which is usually far from
+#   the truth, and its offsets of several metres carried a correct plan away (15 m in this notebook's
+#   default setting before the term existed).
 
 # %% [markdown]
 # ### The modes at a junction

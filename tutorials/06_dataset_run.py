@@ -38,7 +38,7 @@
 # writes. The numbers of such a tiny run say little about the method; they show the machinery.
 #
 # **The full run** is behind one switch: with `GOIRL_FULL_RUN=1` in the environment the notebook
-# runs exactly the two commands above (the default `RunSettings` printed below: 750 steps per stage,
+# runs exactly the two commands above (the default `RunSettings` printed below: 1200 steps per stage,
 # the stage-2 variants `full` and `paper`; the default dataset sizes 2000 / 300 / 300), writing into
 # `data/synthetic` and `runs/dataset` of the repository (both git-ignored). Both steps resume if
 # interrupted. The last section displays a finished full run when `runs/dataset/results/results.json`
