@@ -397,19 +397,18 @@ print({k: f"{v:.0f} s" for k, v in timings.items()},
 #
 # **The documented dataset run** (README "Results": `python benchmarks/readme_results.py --out
 # runs/readme --seeds 0 1 2 --data-seed 0 --jobs 3`, three training seeds on the same 2000 / 300 / 300
-# scenes, the same model and experiment as here with 750 steps per stage; 60 barricade scenes: the 46
+# scenes, the same model and experiment as here with 1200 steps per stage; 60 barricade scenes: the 46
 # qualifying test scenes and 14 generated junction scenes) gives, mean ± sd over the seeds:
 #
 # | | mass entering the block, before | after | mass on the free routes, before | after |
 # |---|---|---|---|---|
-# | GoIRL | 0.307 ± 0.022 | 0.106 ± 0.049 | 0.339 ± 0.085 | 0.526 ± 0.112 |
-# | BC (same encoder) | 0.206 ± 0.034 | 0.206 ± 0.034 | 0.462 ± 0.043 | 0.462 ± 0.043 |
+# | GoIRL | 0.292 ± 0.036 | 0.038 ± 0.024 | 0.367 ± 0.020 | 0.640 ± 0.025 |
+# | BC (same encoder) | 0.196 ± 0.052 | 0.196 ± 0.052 | 0.464 ± 0.046 | 0.464 ± 0.046 |
 # | CV-6 | 0.238 | 0.238 | 0.379 | 0.379 |
 #
-# GoIRL's mass entering the blocked arm falls to 0.39 x / 0.44 x / 0.18 x of its value before blocking
-# and moves to the free routes; its sampled plans entering the block fall from 0.202 ± 0.020 to
-# 0.027 ± 0.006. BC and CV-6 do not change at all. Against BC's mass after blocking GoIRL's is 0.74 x / 0.62 x
-# / 0.23 x (BC puts less mass on the true exit to begin with). The first link of the mechanism holds
-# there: the stage-1 reward ranks demonstrated cells (-2.5 to -3.0) above the road ahead (-4.7 to -5.4)
-# above off-road (-5.2 to -5.9) in every seed, and the blocked cells lose 0.9 to 1.4 when blocked, to
-# -4.5 to -5.2: most of the way to the off-road level.
+# GoIRL's mass entering the blocked arm falls to 0.06 x / 0.13 x / 0.19 x of its value before blocking
+# and moves to the free routes; its sampled plans entering the block fall from 0.244 to 0.035. BC and
+# CV-6 do not change at all. Against BC's mass after blocking GoIRL's is 0.12 x / 0.15 x / 0.29 x. The
+# first link of the mechanism holds there: the stage-1 reward ranks demonstrated cells (-2.8 to -3.1)
+# above the road ahead (-6.0 to -6.3) above off-road (-6.5 to -7.4) in every seed, and the blocked
+# cells lose 0.9 to 1.7 when blocked, to -5.8 to -6.0: the level of the road ahead.
