@@ -141,6 +141,7 @@ def test_five_adamw_steps_follow_the_twin_loss_curve(torch, rng):
     config = twin.tiny_config()
     inputs, params, gt = setup(rng, config)
     params = {k: v.copy() for k, v in params.items()}
+    start = {k: v.copy() for k, v in params.items()}
     tp = twin.leaves(params, torch)
     opt = nn.AdamW(params, lr=3e-2, betas=(0.9, 0.999), eps=1e-8, weight_decay=1e-2)
     opt_t = torch.optim.AdamW(list(tp.values()), lr=3e-2, betas=(0.9, 0.999), eps=1e-8, weight_decay=1e-2)
@@ -159,6 +160,14 @@ def test_five_adamw_steps_follow_the_twin_loss_curve(torch, rng):
     assert_close(np.array(curve), np.array(curve_t), rtol=1e-8, name="loss curve")
     assert curve[-1] < curve[0]                                       # training does something
     for k in params:
+        if k == "refine.cls.bias":
+            # its exact gradient is 0 (the softmax over the modes is shift invariant); both sides get
+            # round-off (~1e-15), which Adam divides by eps = 1e-8 into steps of up to ~lr * 1e-7 that
+            # differ between the two: check it moved by weight decay alone, to that size, on both sides
+            decayed = start[k] * (1 - 3e-2 * 1e-2) ** 5
+            for name, value in (("numpy", params[k]), ("torch", tp[k].detach().numpy())):
+                assert np.max(np.abs(value - decayed)) < 5 * 3e-2 * 1e-6, f"{k} ({name}) moved without a gradient"
+            continue
         assert_close(params[k], tp[k].detach().numpy(), rtol=1e-8, name=f"param {k} after 5 steps")
 
 

@@ -127,7 +127,7 @@ def test_fast_tanh_is_tanh_to_the_last_bits(torch, rng):
     assert np.max(np.abs(y - np.tanh(x))) <= 4e-16
     assert np.max(np.abs(y - torch.tanh(torch.tensor(x)).numpy())) <= 4e-16
     assert np.all(np.abs(y) <= 1.0)
-    x32 = x.astype(np.float32)
+    x32 = x[np.abs(x) < 1e38].astype(np.float32)
     y32 = tanh(x32)
     assert y32.dtype == np.float32 and np.max(np.abs(y32 - np.tanh(x32))) <= 2.4e-7
     np.testing.assert_array_equal(tanh(np.array([np.inf, -np.inf])), [1.0, -1.0])

@@ -34,7 +34,8 @@ def tanh(x, out=None):
     x = as_float(x)
     if x.dtype != np.float64:
         return np.tanh(x, out=out)
-    y = np.multiply(x, 2.0, out=out)
+    with np.errstate(over="ignore"):                 # |x| > 9e307: 2x = +-inf, expit(+-inf) = 1 or 0: right
+        y = np.multiply(x, 2.0, out=out)
     expit(y, out=y)
     y *= 2.0
     y -= 1.0
