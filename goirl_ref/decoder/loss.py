@@ -109,19 +109,14 @@ def stage2_loss_from_outputs(outputs, gt, config):
     if c.proposal_wta:
         parts["proposal"], d_outputs["proposals"] = best_proposal_loss(outputs.proposals, gt)
         loss += parts["proposal"]
-    if outputs.demo_proposal is not None and c.demo_plan_weight > 0:
-        b_ = gt.shape[0]
-        l_d, c_d = nn.huber_distance_forward(outputs.demo_proposal, gt)
-        parts["demo"] = float(l_d.mean())
-        d_outputs["demo_proposal"] = c.demo_plan_weight * nn.huber_distance_backward(
-            np.full(b_, 1.0 / b_, dtype=gt.dtype), c_d)
-        loss += c.demo_plan_weight * parts["demo"]
-    if outputs.demo_trajectory is not None and c.demo_refine_weight > 0:
-        b_ = gt.shape[0]
-        l_r, c_r = nn.huber_distance_forward(outputs.demo_trajectory, gt)
-        parts["demo_refined"] = float(l_r.mean())
-        d_outputs["demo_trajectory"] = c.demo_refine_weight * nn.huber_distance_backward(
-            np.full(b_, 1.0 / b_, dtype=gt.dtype), c_r)
-        loss += c.demo_refine_weight * parts["demo_refined"]
+    for part, output, weight in (("demo", "demo_proposal", c.demo_plan_weight),
+                                 ("demo_refined", "demo_trajectory", c.demo_refine_weight)):
+        pred = getattr(outputs, output)
+        if pred is not None and weight > 0:                  # teacher forcing: (1/t_f) sum_t Huber, batch mean
+            b_ = gt.shape[0]
+            l_d, c_d = nn.huber_distance_forward(pred, gt)
+            parts[part] = float(l_d.mean())
+            d_outputs[output] = weight * nn.huber_distance_backward(np.full(b_, 1.0 / b_, dtype=gt.dtype), c_d)
+            loss += weight * parts[part]
     parts["total"] = loss
     return loss, parts, d_outputs
