@@ -143,3 +143,28 @@ def test_projected_keys_give_identical_outputs_and_gradients(rng):
             assert np.array_equal(g0, g1)
     with pytest.raises(ValueError, match="projected keys"):
         additive_attention_forward(query, keys[:, :2], MASK[:, :2], params, projected=projected)
+
+
+def test_tanh_at_live_steps_only_gives_the_bits_of_the_dense_tanh(rng):
+    # project_keys lists the valid steps; the forward evaluates tanh there only (masked steps: u = 0).
+    # Against the dense path (tanh at every step, then masked out): the same bits in the outputs and
+    # in every gradient, at B = 60 rows of random lengths (many masked steps).
+    from goirl_ref.nn.attention import ProjectedKeys, project_keys
+    b_, t_, hk, hq, a_ = 60, 9, 5, 4, 6
+    mask = np.arange(t_)[None, :] < rng.integers(1, t_ + 1, size=b_)[:, None]
+    params = init_attention(rng, hq, hk, a_)
+    query, keys = rng.normal(size=(b_, hq)), rng.normal(size=(b_, t_, hk))
+    live = project_keys(keys, mask, params)
+    assert live.live.size == mask.sum() and live.dead.size == (~mask).sum()
+    dense = ProjectedKeys(live.keys, live.key_part, None, None)
+    (c0, a0), cache0 = additive_attention_forward(query, keys, mask, params, projected=dense)
+    (c1, a1), cache1 = additive_attention_forward(query, keys, mask, params, projected=live)
+    assert np.array_equal(c0, c1) and np.array_equal(a0, a1)
+    assert np.array_equal(cache1.u[mask], cache0.u[mask]) and np.all(cache1.u[~mask] == 0.0)
+    dcontext = rng.normal(size=c0.shape)
+    for g0, g1 in zip(additive_attention_backward(dcontext, cache0), additive_attention_backward(dcontext, cache1)):
+        if isinstance(g0, dict):
+            assert all(np.array_equal(g0[k], g1[k]) for k in g0)
+        else:
+            assert np.array_equal(g0, g1)
+    assert project_keys(keys, np.ones((b_, t_), dtype=bool), params).live is None    # all valid: dense

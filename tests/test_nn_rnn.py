@@ -275,3 +275,33 @@ def test_bigru_bad_keys_raise_value_error(rng):
     params["weight_ih_l1"] = params.pop("weight_ih_l0")
     with pytest.raises(ValueError, match=r"missing \['weight_ih_l0'\], unexpected \['weight_ih_l1'\]"):
         bigru_forward(np.zeros((B, T, F_IN)), prefix_mask(LENGTHS), params)
+
+
+def every_row_gru(x, mask, h0, params):
+    """Reference: each step's gates on every row, then ``np.where`` keeps the valid rows' new state
+    (the form before the live-rows shortcut). Returns (outputs (B, T, H), h_last)."""
+    from goirl_ref.nn.rnn import _input_bias, _recurrent_step
+    w_ih, w_hh, b_ih, b_hh = (params[k] for k in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
+    hidden = w_hh.shape[1]
+    xt = np.where(mask.T[..., None], x.transpose(1, 0, 2), 0.0)
+    gi = (xt.reshape(-1, x.shape[2]) @ w_ih.T + _input_bias(b_ih, b_hh)).reshape(x.shape[1], x.shape[0], -1)
+    h, outputs = h0, []
+    for t in range(x.shape[1]):
+        h_step = _recurrent_step(gi[t], h, w_hh, b_hh[2 * hidden:])[0]
+        outputs.append(np.where(mask[:, t, None], h_step, 0.0))
+        h = np.where(mask[:, t, None], h_step, h)
+    return np.stack(outputs, axis=1), h
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_gates_on_live_rows_only_give_the_bits_of_every_row(rng, dtype):
+    # gru_forward runs the gates of a partly masked step on the rows that take it (the product
+    # h W_hh^T stays on every row): the same bits as computing every row and selecting, at B = 150
+    # rows with random lengths, a random mask and empty rows.
+    b_, t_, f_, h_ = 150, 7, 5, 16
+    params = {k: v.astype(dtype) for k, v in init_gru_cell(rng, f_, h_).items()}
+    x, h0 = rng.normal(size=(b_, t_, f_)).astype(dtype), rng.normal(size=(b_, h_)).astype(dtype)
+    for mask in (prefix_mask(rng.integers(0, t_ + 1, size=b_), t_), rng.random((b_, t_)) < 0.5):
+        out, h_last, _ = gru_forward(x, mask, h0, params)
+        ref_out, ref_h = every_row_gru(x, mask, h0, params)
+        assert out.dtype == dtype and np.array_equal(out, ref_out) and np.array_equal(h_last, ref_h)

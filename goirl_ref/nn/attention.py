@@ -25,7 +25,7 @@ class AttentionCache(NamedTuple):
     w_query: np.ndarray  # (A, Hq)
     w_key: np.ndarray   # (A, Hk)
     v: np.ndarray       # (A,)
-    u: np.ndarray       # (B, T, A) tanh(W_q q + W_k k_t + b)
+    u: np.ndarray       # (B, T, A) tanh(W_q q + W_k k_t + b) at valid steps, 0 at masked ones
     alpha: np.ndarray   # (B, T) attention weights, 0 at masked steps
 
 
@@ -56,6 +56,8 @@ def _check(query, keys, mask, params):
 class ProjectedKeys(NamedTuple):
     keys: np.ndarray      # (B, T, Hk) the keys with masked steps zeroed
     key_part: np.ndarray  # (B, T, A) W_k k_t + b
+    live: np.ndarray      # flat indices b T + t of the valid steps, or None when every step is valid
+    dead: np.ndarray      # flat indices of the masked steps, or None
 
 
 def project_keys(keys, mask, params):
@@ -67,7 +69,9 @@ def project_keys(keys, mask, params):
     _, keys, mask, p = _check(query, keys, mask, params)
     keys = np.where(mask[..., None], keys, 0.0)                          # B, T, Hk  padding never enters
     key_part = _rows_matmul(keys, p["w_key"].T) + p["bias"]
-    return ProjectedKeys(keys, key_part)
+    flat = mask.ravel()
+    live, dead = (None, None) if flat.all() else (np.flatnonzero(flat), np.flatnonzero(~flat))
+    return ProjectedKeys(keys, key_part, live, dead)
 
 
 def _rows_matmul(a, w):
@@ -104,7 +108,12 @@ def additive_attention_forward(query, keys, mask, params, projected=None):
                          f"{projected.key_part.shape} do not fit keys {keys.shape}")
     keys = projected.keys
     pre = (query @ p["w_query"].T)[:, None, :] + projected.key_part               # B, T, A
-    u = tanh(pre, out=pre)                                               # float64: one expit pass
+    if projected.live is None:
+        u = tanh(pre, out=pre)                                           # float64: one expit pass
+    else:                              # tanh at the valid steps only; masked steps get u = 0 (never read:
+        u, rows = pre, pre.reshape(-1, pre.shape[-1])                   # their score is masked out)
+        rows[projected.live] = tanh(np.take(rows, projected.live, axis=0))
+        rows[projected.dead] = 0.0
     score = u @ p["v"]                                                   # B, T
     shift = np.max(np.where(mask, score, -np.inf), axis=1, keepdims=True)
     shift = np.where(np.isfinite(shift), shift, 0.0)                     # all-masked row: any shift works

@@ -94,15 +94,24 @@ def _input_bias(b_ih, b_hh):
     return b_ih + np.concatenate([b_hh[:2 * H], np.zeros(H, dtype=b_hh.dtype)])
 
 
-def _recurrent_step(gi, h, w_hh, b_hn, out=None, h_new=None):
+def _recurrent_step(gi, h, w_hh, b_hn, out=None, h_new=None, rows=None):
     """The gates from the input part ``gi = x W_ih^T + _input_bias(b_ih, b_hh)`` (B, 3H) and the state
     h (B, H); ``b_hn = b_hh[2H:]``.
 
-    ``out``: four (B, H) arrays to write (r, z, n, hn) into (the sequence op's per-step storage), or
-    None; ``h_new``: a (B, H) array for the new state, or None. ``h' = n + z (h - n)``, the same
-    number as ``(1 - z) n + z h`` in three passes instead of four (torch's CPU cell writes it so too)."""
+    ``out``: four arrays to write (r, z, n, hn) into (the sequence op's per-step storage), or None;
+    ``h_new``: an array for the new state, or None. ``h' = n + z (h - n)``, the same number as
+    ``(1 - z) n + z h`` in three passes instead of four (torch's CPU cell writes it so too).
+
+    ``rows``: None (every row) or the indices of the rows that take this step (a masked sequence: the
+    rows still running, like ``pack_padded_sequence``'s batch at step t). Then ``gi`` holds those rows
+    only, the gates and ``h'`` are computed for them alone (``out`` / ``h_new`` shaped (len(rows), H)),
+    and only the product ``h W_hh^T`` runs on every row: a GEMM on fewer rows can differ from the
+    full one in the last bit, and with the full product the result is the same number, bit for bit, as
+    computing every row and selecting."""
     H = h.shape[1]
     gh = h @ w_hh.T                                      # B, 3H   hidden part of the gates
+    if rows is not None:
+        gh, h = gh[rows], h[rows]
     r, z, n, hn = out if out is not None else tuple(np.empty_like(h) for _ in range(4))
     _sigmoid(np.add(gi[:, :H], gh[:, :H], out=r), out=r)
     _sigmoid(np.add(gi[:, H:2 * H], gh[:, H:2 * H], out=z), out=z)
@@ -178,7 +187,8 @@ def gru_forward(x, mask, h0, params):
     ``pack_padded_sequence``. Values of ``x`` at masked steps are ignored (they may even be NaN).
     The input half of every gate, ``x_t W_ih^T + b_ih``, does not depend on the state: it is one
     (B T, F_in) x (F_in, 3H) product before the time loop (as cuDNN does); the loop runs only
-    ``h W_hh^T`` and the gates.
+    ``h W_hh^T`` and the gates, and at a step where some rows are masked the gates run on the rows that
+    take the step alone (with the plans' lengths from 1 to the horizon, about half the work).
 
     Backward (through time): ``g_t`` = gradient reaching ``h_t`` = ``dh_last`` at t = T-1, then
         valid step:  (dgi_t, dgh_t) = gate gradients of g_t + doutputs_t,  g_{t-1} = dgh_t W_hh + g z_t
@@ -201,17 +211,21 @@ def gru_forward(x, mask, h0, params):
     gi = (x.reshape(-1, x_shape[2]) @ w_ih.T + _input_bias(b_ih, b_hh)).reshape(n_steps, x_shape[0], -1)  # one GEMM
     b_hn = b_hh[2 * hidden:]
     outputs = np.zeros((n_steps,) + h.shape, dtype=x.dtype)             # T, B, H
-    h_prev, gates = np.empty_like(outputs), [np.empty_like(outputs) for _ in range(4)]
+    h_prev, gates = np.empty_like(outputs), [np.empty_like(outputs) for _ in range(4)]   # gates: valid rows
     all_valid = mask.all(axis=0)                                        # T: no row masked at step t
     for t in range(n_steps):
         h_prev[t] = h
         if all_valid[t]:                                                # the common case: no select
             h = _recurrent_step(gi[t], h, w_hh, b_hn, out=tuple(g[t] for g in gates), h_new=outputs[t])[0]
             continue
-        valid = mask[:, t, None]                                        # B, 1
-        h_step, _ = _recurrent_step(gi[t], h, w_hh, b_hn, out=tuple(g[t] for g in gates))
-        h = np.where(valid, h_step, h)
-        outputs[t] = np.where(valid, h_step, 0.0)
+        rows = np.flatnonzero(mask[:, t])                               # the rows that take step t
+        if rows.size:                                                   # the others keep h, output 0
+            h_rows, gates_rows = _recurrent_step(gi[t, rows], h, w_hh, b_hn, rows=rows)
+            h = h.copy()                                                # h_prev[t] keeps the old state
+            h[rows] = h_rows
+            outputs[t, rows] = h_rows
+            for g, g_rows in zip(gates, gates_rows):                    # masked rows: never read
+                g[t, rows] = g_rows
     cache = GRUCache(x, h_prev, tuple(gates), w_ih, w_hh, mask, x_shape)
     return outputs.transpose(1, 0, 2), h.copy(), cache                 # h may be a view of outputs
 
@@ -226,12 +240,22 @@ def gru_backward(doutputs, dh_last, cache):
     dgi = np.zeros((n_steps, c.x_shape[0], three_h), dtype=dtype)       # T, B, 3H
     dgh = np.zeros_like(dgi)
     r, z, n, hn = c.gates
+    all_valid = c.mask.all(axis=0)
     for t in reversed(range(n_steps)):
-        valid = c.mask[:, t, None]                                      # B, 1
-        d_step = np.where(valid, dh + doutputs[:, t], 0.0)
-        dgi[t], dgh[t] = _gate_grads(d_step, c.h_prev[t], r[t], z[t], n[t], hn[t])
-        dh_prev = dgh[t] @ c.weight_hh + d_step * z[t]
-        dh = np.where(valid, dh_prev, dh)                               # masked step: h_t = h_{t-1}
+        if all_valid[t]:
+            d_step = dh + doutputs[:, t]
+            dgi[t], dgh[t] = _gate_grads(d_step, c.h_prev[t], r[t], z[t], n[t], hn[t])
+            dh = dgh[t] @ c.weight_hh + d_step * z[t]
+            continue
+        rows = np.flatnonzero(c.mask[:, t])                             # masked rows: dgi = dgh = 0,
+        if rows.size == 0:                                              # h_t = h_{t-1}, dh passes on
+            continue
+        d_step = dh[rows] + doutputs[rows, t]
+        dgi[t, rows], dgh[t, rows] = _gate_grads(d_step, c.h_prev[t, rows], r[t, rows], z[t, rows], n[t, rows],
+                                                 hn[t, rows])
+        dh_prev = dgh[t] @ c.weight_hh                                  # on every row, as in the forward
+        dh = dh.copy()
+        dh[rows] = dh_prev[rows] + d_step * z[t, rows]
     rows_i, rows_h = dgi.reshape(-1, three_h), dgh.reshape(-1, three_h)   # (T B, 3H), time-major
     dx = (rows_i @ c.weight_ih).reshape(n_steps, c.x_shape[0], -1).transpose(1, 0, 2)   # 0 at masked steps
     grads = {"weight_ih": rows_i.T @ c.x.reshape(-1, c.x_shape[2]),
