@@ -1,4 +1,6 @@
 """Activations: forward == torch, backward == torch autograd and centred differences, read-only safe."""
+import warnings
+
 import numpy as np
 import pytest
 
@@ -130,8 +132,37 @@ def test_fast_tanh_is_tanh_to_the_last_bits(torch, rng):
     x32 = x[np.abs(x) < 1e38].astype(np.float32)
     y32 = tanh(x32)
     assert y32.dtype == np.float32 and np.max(np.abs(y32 - np.tanh(x32))) <= 2.4e-7
+    assert np.all(np.abs(y32) <= 1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                          # exp(-2x) = inf must not warn
+        ext = tanh(np.array([np.inf, -np.inf, 3e38, -3e38, 50.0, -50.0, np.nan], dtype=np.float32))
+    np.testing.assert_array_equal(ext[:6], [1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
+    assert np.isnan(ext[6])
     np.testing.assert_array_equal(tanh(np.array([np.inf, -np.inf])), [1.0, -1.0])
     assert np.isnan(tanh(np.array([np.nan]))[0])
     buf = x.copy()
     assert tanh(buf, out=buf) is buf
     np.testing.assert_array_equal(buf, y)
+
+
+def test_gru_sigmoid_matches_torch_in_both_dtypes(torch, rng):
+    """The GRU gates' logistic function (``nn.rnn._sigmoid``): float64 within one ulp of 1 (2.2e-16) of torch.sigmoid,
+    float32 within 1.2e-7 absolute of the float64 value; 0 / 1 at the extremes without a warning;
+    NaN propagates; ``out=`` may be the input."""
+    from goirl_ref.nn.rnn import _sigmoid
+    x = np.concatenate([rng.normal(size=20000) * s for s in 10.0 ** np.arange(-6, 3)])
+    ref = torch.sigmoid(torch.tensor(x)).numpy()
+    assert np.max(np.abs(_sigmoid(x) - ref)) <= 2.3e-16                  # one ulp of 1
+    y32 = _sigmoid(x.astype(np.float32))
+    assert y32.dtype == np.float32 and np.max(np.abs(y32 - torch.sigmoid(torch.tensor(x.astype(np.float32)).double()).numpy())) <= 1.2e-7
+    for dtype in (np.float32, np.float64):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            ext = _sigmoid(np.array([np.inf, -np.inf, 1e30, -1e30, -200.0, np.nan], dtype=dtype))
+        np.testing.assert_array_equal(ext[:5], [1.0, 0.0, 1.0, 0.0, 0.0] if dtype == np.float32 else
+                                      [1.0, 0.0, 1.0, 0.0, ext[4]])
+        assert np.isnan(ext[5]) and 0.0 <= ext[4] < (1e-86 if dtype == np.float64 else 1e-38)
+        buf = x[:100].astype(dtype)
+        expected = _sigmoid(buf.copy())
+        assert _sigmoid(buf, out=buf) is buf
+        np.testing.assert_array_equal(buf, expected)

@@ -22,18 +22,26 @@ from .dtypes import DTYPE, as_float
 
 def tanh(x, out=None):
     """``tanh(x)`` for the decoder's hot spots (the attention score, the GRU's candidate state):
-    ``2 sigma(2x) - 1`` in one ``scipy.special.expit`` pass for float64, ``np.tanh`` for float32.
+    ``2 sigma(2x) - 1`` in one ``scipy.special.expit`` pass for float64, ``2 / (1 + exp(-2x)) - 1``
+    with numpy's ``exp`` for float32.
 
-    Why not ``np.tanh`` in float64: numpy's float64 tanh is a scalar loop on CPUs without AVX-512
-    (about 3 x slower than ``expit`` on the 2-core AMD EPYC of the README's figures; its float32 tanh
-    is vectorised and kept), and the decoder evaluates it on (L, H, A) arrays. Accuracy: absolute
-    error <= 4e-16 for every x (``tests/test_nn_activations.py``); the relative error is larger only
-    where |tanh x| is tiny, far below what any check of this project resolves. Overflow-free (expit
-    never overflows); NaN propagates. ``out``: optional array to write into (may be ``x`` itself).
+    Why not ``np.tanh``: numpy's float64 tanh is a scalar loop on CPUs without AVX-512 (about 3 x
+    slower than ``expit`` on the 2-core AMD EPYC of the README's figures), and the decoder evaluates
+    it on (L, H, A) arrays; in float32 numpy's ``exp`` is faster than both its ``tanh`` and ``expit``.
+    Accuracy: absolute error <= 4e-16 (float64) and <= 2.4e-7 (float32) for every x
+    (``tests/test_nn_activations.py``); the relative error is larger only where |tanh x| is tiny, far
+    below what any check of this project resolves. Overflow-free (``exp`` may reach inf, which gives
+    exactly -1; no warning); NaN propagates. ``out``: optional array to write into (may be ``x``).
     """
     x = as_float(x)
     if x.dtype != np.float64:
-        return np.tanh(x, out=out)
+        with np.errstate(over="ignore"):
+            y = np.multiply(x, -2.0, out=out)
+            np.exp(y, out=y)
+        y += 1.0
+        np.divide(2.0, y, out=y)
+        y -= 1.0
+        return y
     with np.errstate(over="ignore"):                 # |x| > 9e307: 2x = +-inf, expit(+-inf) = 1 or 0: right
         y = np.multiply(x, 2.0, out=out)
     expit(y, out=y)

@@ -25,7 +25,15 @@ GRU_KEYS = ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
 
 
 def _sigmoid(a, out=None):
-    """Logistic function, one C pass without overflow warnings for large |a| (``scipy.special.expit``)."""
+    """Logistic function without overflow warnings for large |a|: float64 ``scipy.special.expit`` (one
+    C pass), float32 ``1 / (1 + exp(-a))`` with numpy's ``exp`` (faster than expit in float32; ``exp``
+    reaching inf gives exactly 0). ``out`` may be ``a`` itself."""
+    if a.dtype == np.float32:
+        with np.errstate(over="ignore"):
+            y = np.negative(a, out=out)
+            np.exp(y, out=y)
+        y += 1.0
+        return np.reciprocal(y, out=y)
     return expit(a, out=out)
 
 
