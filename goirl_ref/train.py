@@ -33,6 +33,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
@@ -160,11 +161,41 @@ def train_loop(loss_and_grads, batch_for_step, params: dict, optimizer, n_steps:
 
 # --------------------------------------------------------------------------- data-parallel gradients
 
+_BLAS_CONTROLLER = None     # one threadpoolctl scan per process (a fresh scan costs ~4 ms per call)
+_POOL = None                # (n_workers, loky ProcessPoolExecutor) of parallel_loss_and_grads
+
+
+def _worker_pool(n_workers):
+    """The module's worker pool with ``n_workers`` processes, started on first use and kept across
+    calls (a fresh pool costs a second or two of interpreter start-up). Its own pool, not loky's
+    process-wide reusable one, so that joblib.Parallel calls elsewhere keep theirs."""
+    global _POOL
+    if _POOL is None or _POOL[0] != n_workers:
+        _close_worker_pool()
+        from joblib.externals.loky import ProcessPoolExecutor    # installed with scikit-learn
+        _POOL = (n_workers, ProcessPoolExecutor(max_workers=n_workers))
+    return _POOL[1]
+
+
+def _close_worker_pool():
+    global _POOL
+    if _POOL is not None:
+        _POOL[1].shutdown(wait=False, kill_workers=True)
+        _POOL = None
+
+
+def _one_blas_thread():
+    """A context that pins BLAS / OpenMP to one thread, from a controller built once per process."""
+    global _BLAS_CONTROLLER
+    if _BLAS_CONTROLLER is None:
+        from threadpoolctl import ThreadpoolController    # a scikit-learn dependency, like joblib
+        _BLAS_CONTROLLER = ThreadpoolController()
+    return _BLAS_CONTROLLER.limit(limits=1)
+
+
 def _shard_sums(loss_and_grads, shard):
     """Worker: (loss * n, parts * n, grads * n, n) of one shard, BLAS pinned to one thread."""
-    from threadpoolctl import threadpool_limits    # a scikit-learn dependency, like joblib
-
-    with threadpool_limits(limits=1):
+    with _one_blas_thread():
         loss, parts, grads = loss_and_grads(shard)
     n = len(shard)
     return float(loss) * n, parts, {k: as_float(g) * n for k, g in grads.items()}, n
@@ -186,7 +217,7 @@ def _merge_parts(shard_parts, sizes, total):
 
 
 def parallel_loss_and_grads(loss_and_grads, batch, n_jobs: int, backend: str | None = "loky"):
-    """The full-batch ``(loss, parts, grads)`` of a mini-batch computed in ``n_jobs`` worker processes.
+    """The full-batch ``(loss, parts, grads)`` of a mini-batch computed in ``n_jobs`` processes.
 
     With ``loss_and_grads(items) -> (loss, parts, grads)`` the *mean* over ``items`` (every stage's
     loss is a mean over its scenes), shard s of size n_s returns ``n_s * (loss_s, parts_s, grads_s)``
@@ -207,7 +238,9 @@ def parallel_loss_and_grads(loss_and_grads, batch, n_jobs: int, backend: str | N
       backend         a joblib backend name ("loky": processes on this machine), or None for the active
                       ``joblib.parallel_backend`` context (e.g. "dask", module docstring)
     Returns: (loss float, parts dict, grads dict) as one process would return for the whole batch.
-    Each worker pins BLAS to one thread (``threadpoolctl``): with 2 cores, 2 workers x 1 thread.
+    With the default "loky" backend shard 0 runs in the calling process while n_jobs - 1 worker
+    processes run the others (2 cores: this process and one worker); any other backend runs every
+    shard in its workers. Each shard pins BLAS to one thread (``threadpoolctl``).
     """
     n_items = len(batch)
     if n_items < 1:
@@ -219,6 +252,19 @@ def parallel_loss_and_grads(loss_and_grads, batch, n_jobs: int, backend: str | N
     shards = [batch[bounds[i]:bounds[i + 1]] for i in range(n_jobs)]
     if n_jobs == 1:
         results = [_shard_sums(loss_and_grads, shards[0])]
+    elif backend == "loky":
+        # This process computes shard 0 while n_jobs - 1 worker processes compute the others: nobody
+        # sits idle waiting, and one pickling round trip per step is saved. The workers are a loky
+        # process pool of this module's own (loky is the engine of joblib's "loky" backend, vendored
+        # with joblib); submitting to it skips the dispatch and memmapping machinery of a
+        # joblib.Parallel call, which cost tens of ms on a 0.2-s step.
+        pool = _worker_pool(n_jobs - 1)
+        futures = [pool.submit(_shard_sums, loss_and_grads, s) for s in shards[1:]]
+        try:
+            results = [_shard_sums(loss_and_grads, shards[0])] + [f.result() for f in futures]
+        except BrokenProcessPool:                   # a worker died (e.g. out of memory): next call starts anew
+            _close_worker_pool()
+            raise
     else:
         from joblib import Parallel, delayed      # installed with scikit-learn
         kwargs = {} if backend is None else {"backend": backend}

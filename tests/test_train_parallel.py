@@ -108,3 +108,33 @@ def test_local_dask_cluster_equals_one_process(stage1_problem):
             distributed.Client(cluster), joblib.parallel_backend("dask"):
         par = parallel_loss_and_grads(fn, scenes, n_jobs=2, backend=None)
     assert_same(par, full)
+
+
+def test_three_shards_and_the_joblib_path_equal_one_process(stage1_problem):
+    # loky: shard 0 here, shards 1-2 in a pool of 2 workers; backend=None: every shard through
+    # joblib.Parallel (the active backend, loky by default). Same sums either way.
+    fn, scenes = stage1_problem
+    full = fn(scenes)
+    assert_same(parallel_loss_and_grads(fn, scenes, n_jobs=3), full)
+    assert_same(parallel_loss_and_grads(fn, scenes, n_jobs=2, backend=None), full)
+
+
+def _fails_on_item_two(items):
+    if 2 in list(items):
+        raise ValueError("item 2 is malformed")
+    return 0.0, {}, {"w": np.zeros(1)}
+
+
+def test_worker_error_reaches_the_caller_and_the_pool_stays_usable():
+    with pytest.raises(ValueError, match="item 2 is malformed"):          # raised in the worker's shard
+        parallel_loss_and_grads(_fails_on_item_two, np.array([0, 1, 2]), n_jobs=2)
+    loss, _, grads = parallel_loss_and_grads(_fails_on_item_two, np.array([0, 1, 3]), n_jobs=2)
+    assert loss == 0.0 and grads["w"].shape == (1,)
+
+
+def test_joblib_parallel_still_works_after_the_pool():
+    # the module keeps a loky pool of its own; joblib's process-wide one must stay usable beside it
+    from joblib import Parallel, delayed
+    parallel_loss_and_grads(_fails_on_item_two, np.array([0, 1]), n_jobs=2)
+    assert Parallel(n_jobs=2)(delayed(abs)(-i) for i in range(3)) == [0, 1, 2]
+    assert parallel_loss_and_grads(_fails_on_item_two, np.array([0, 1]), n_jobs=2)[0] == 0.0
