@@ -12,8 +12,9 @@ BLAS on these small matrices is slower than one thread); the median of ``--reps`
 
 Training throughput, side by side in the same run: the whole step (``collate`` + forward + NLL +
 backward) single-process float64, single-process float32 (``Stage1Config.dtype``), and data-parallel
-over ``--jobs`` worker processes (``train.parallel_loss_and_grads``, each worker 1 BLAS thread, the
-scenes pickled to the workers every step: all included) in float64 and float32. The NumPy / torch
+over ``--jobs`` processes (``train.parallel_loss_and_grads``: shard 0 in this process, the others in
+``--jobs`` - 1 worker processes, 1 BLAS thread each, the scenes pickled to the workers every step: all
+included) in float64 and float32. The NumPy / torch
 ratios compare the same thread count and dtype (the float32 twin runs with ``torch.float32`` tensors;
 its unrolled value iteration then runs in float32 too, ours in float64). The multi-process figures need
 an otherwise idle machine. The same four throughput figures are measured again on the same scenes

@@ -17,7 +17,9 @@ both compute the same step).
 
     pip install -e . && python benchmarks/bench_stage2.py [--reps 5] [--threads 1] [--jobs 2]
 
-Prints the NumPy / torch time ratios and scenes/s and writes benchmarks/results/bench_stage2.json.
+Prints the NumPy / torch time ratios (of the medians, and the range of the per-pair ratios: on a
+shared machine a slow spell hits one pair, not the median of each side alike) and scenes/s, and writes
+benchmarks/results/bench_stage2.json.
 """
 import argparse
 from dataclasses import replace
@@ -181,7 +183,12 @@ def run(reps, threads, jobs=2):
             step()
             throughput[f"{n_jobs}proc_float64"] = b_tp / float(np.median([timed(step)[1] for _ in range(reps)]))
     med = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
+    paired = {name: np.array(times["numpy_" + key]) / np.array(times["torch_" + key])   # each NumPy run over
+              for name, key in (("train_step", "train"), ("inference", "infer"),     # the torch run right
+                                ("train_step_float32", "train32"), ("inference_float32", "infer32"))}   # after it
     return {
+        "paired_ratios": {k: {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max())}
+                          for k, v in paired.items()},
         "throughput_scenes_per_s": throughput, "jobs": jobs, "load_average": os.getloadavg(),
         "setting": {"train": {"batch": b, "n_plans": l_train}, "infer": {"batch": 1, "n_plans": l_eval},
                     "horizon": 25, "n_bezier": config.n_bezier, "n_modes": config.n_modes, "t_f": config.t_f,
@@ -225,6 +232,9 @@ def main():
           f"{med['torch_infer32']:8.1f} ms  ratio {ratio['inference_float32']:.2f};  numpy float64 / float32 "
           f"x{result['float32_speedup_numpy']['train_step']:.2f} (train), "
           f"x{result['float32_speedup_numpy']['inference']:.2f} (inference)")
+    pr = result["paired_ratios"]
+    print("  paired ratios (each NumPy run / the torch run right after it; min / median / max): "
+          + ";  ".join(f"{k} {v['min']:.2f} / {v['median']:.2f} / {v['max']:.2f}" for k, v in pr.items()))
     tp = result["throughput_scenes_per_s"]
     one, many = tp["1proc_float64"], tp[f"{args.jobs}proc_float64"]
     print(f"  train throughput B=4 float64: 1 process {one:.2f} scenes/s, {args.jobs} processes {many:.2f} "

@@ -17,10 +17,10 @@ while writing leaves the previous checkpoint intact):
 ``<run_dir>/log.json`` holds the config, the loss curve and every validation report.
 
 Both cores (or a cluster): ``parallel_loss_and_grads`` splits a mini-batch into shards, runs one
-``loss_and_grads`` per shard in ``joblib`` worker processes (BLAS pinned to one thread each) and
-returns the size-weighted sums, i.e. exactly the full-batch means. Users who outgrow one machine run
-the same code on a Dask cluster through joblib's dask backend (``pip install dask distributed``;
-dask is optional, never a dependency of this package)::
+``loss_and_grads`` per shard (shard 0 in the calling process, the others in worker processes; BLAS
+pinned to one thread each) and returns the size-weighted sums, i.e. exactly the full-batch means.
+Users who outgrow one machine run the same code on a Dask cluster through joblib's dask backend
+(``pip install dask distributed``; dask is optional, never a dependency of this package)::
 
     from dask.distributed import Client
     import joblib
