@@ -69,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None,
                    help="stage 1: worker processes sharing each minibatch (data-parallel; default 1)")
+    p.add_argument("--dtype", default=None, choices=("float64", "float32"),
+                   help="float type of both stages for a new run folder (default float64; a folder keeps "
+                        "the one it was trained in)")
     p.add_argument("--ablation", default="full", choices=tuple(ABLATIONS),
                    help="stage 2 only: the switches of the paper's Table 4")
     provenance.add_allow_stale(p)
@@ -85,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None,
                    help="stage 1: worker processes sharing each minibatch (data-parallel; default 1)")
+    p.add_argument("--dtype", default=None, choices=("float64", "float32"),
+                   help="float type of both stages for a new run folder (default float64; a folder keeps "
+                        "the one it was trained in)")
     p.add_argument("--ablations", nargs="+", default=None, choices=tuple(ABLATIONS) + ("all",),
                    help="stage-2 variants to train (default: full paper; all: every row of the ablation "
                         "table, Table 4 and the miniature's levers)")

@@ -28,12 +28,23 @@ DEMO_SETTINGS = ex.RunSettings(stage1_steps=120, stage2_steps=120, bc_steps=40, 
                                n_val=16, n_barricade=24, ablations=("full",), side_by_side=True)
 
 
-def _config_for(run_dir: Path, name: str = RUN_CONFIG) -> GoIRLConfig:
-    """The run's config: read from ``<run>/config.json`` if present (resuming), else written there."""
+def _config_for(run_dir: Path, name: str = RUN_CONFIG, dtype: str | None = None) -> GoIRLConfig:
+    """The run's config: read from ``<run>/config.json`` if present (resuming), else written there.
+
+    ``dtype`` ("float64" / "float32", or None: the config's own, float64): the float type both stages
+    train and evaluate in (``Stage1Config.dtype``, ``Stage2Config.dtype``). A folder trained in another
+    dtype is refused rather than resumed in a mix."""
     path = run_dir / "config.json"
     if path.exists():
-        return GoIRLConfig.from_json(path.read_text())
+        config = GoIRLConfig.from_json(path.read_text())
+        if dtype is not None and (config.stage1.dtype, config.stage2.dtype) != (dtype, dtype):
+            raise ValueError(f"{run_dir} was trained in {config.stage1.dtype} (stage 1) / {config.stage2.dtype} "
+                             f"(stage 2), not {dtype}: drop --dtype to resume it, or pass a new --run folder")
+        return config
     config = GoIRLConfig.named(name)
+    if dtype is not None:
+        config = replace(config, stage1=replace(config.stage1, dtype=dtype),
+                         stage2=replace(config.stage2, dtype=dtype))
     run_dir.mkdir(parents=True, exist_ok=True)
     path.write_text(config.to_json())
     return config
@@ -92,7 +103,7 @@ def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
 def train_main(args) -> int:
     provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
     run_dir = Path(args.run)
-    config = _config_for(run_dir, args.config)
+    config = _config_for(run_dir, args.config, args.dtype)
     settings = _settings(args, ex.RunSettings())
     data = _splits(args, config, ("train", "val"))
     (train, train_scenarios), (val, _) = data["train"], data["val"]
@@ -168,7 +179,7 @@ def run_main(args) -> int:
     """The scaled-down dataset run: stage 1, stage 2 for every ablation, BC, evaluation, barricade."""
     provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
     run_dir = Path(args.run)
-    config = _config_for(run_dir, args.config)
+    config = _config_for(run_dir, args.config, args.dtype)
     settings = _settings(args, ex.RunSettings())
     t0 = time.time()
     data = _splits(args, config)

@@ -92,3 +92,21 @@ def test_demo_refuses_a_folder_of_another_config(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "another model config" in err and "--out NEW_DIR" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "data").exists()                     # refused before generating anything
+
+
+def test_dtype_flag_makes_a_float32_run_folder_and_refuses_a_mix(tmp_path):
+    """``train`` / ``run --dtype float32``: both stages' dtype in the run's config.json; resuming keeps it;
+    asking another dtype of an existing folder is a ValueError, not a run in two float types."""
+    from goirl_ref.commands import _config_for
+    for command in ("train", "run"):
+        argv = [command, "--run", str(tmp_path / "x"), "--dtype", "float32"] + (["--stage", "1"] if command == "train" else [])
+        assert build_parser().parse_args(argv).dtype == "float32"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["run", "--dtype", "float16"])
+    config = _config_for(tmp_path / "r", dtype="float32")
+    assert (config.stage1.dtype, config.stage2.dtype) == ("float32", "float32")
+    again = _config_for(tmp_path / "r")                                     # resuming: the folder's dtype
+    assert again == config and _config_for(tmp_path / "r", dtype="float32") == config
+    with pytest.raises(ValueError, match="trained in float32 .* not float64"):
+        _config_for(tmp_path / "r", dtype="float64")
+    assert _config_for(tmp_path / "d").stage1.dtype == "float64"           # the default
