@@ -103,7 +103,7 @@ def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
 def train_main(args) -> int:
     provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
     run_dir = Path(args.run)
-    config = _config_for(run_dir, args.config, args.dtype)
+    config = _config_for(run_dir, args.config, getattr(args, "dtype", None))
     settings = _settings(args, ex.RunSettings())
     data = _splits(args, config, ("train", "val"))
     (train, train_scenarios), (val, _) = data["train"], data["val"]
@@ -179,7 +179,7 @@ def run_main(args) -> int:
     """The scaled-down dataset run: stage 1, stage 2 for every ablation, BC, evaluation, barricade."""
     provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
     run_dir = Path(args.run)
-    config = _config_for(run_dir, args.config, args.dtype)
+    config = _config_for(run_dir, args.config, getattr(args, "dtype", None))
     settings = _settings(args, ex.RunSettings())
     t0 = time.time()
     data = _splits(args, config)
