@@ -126,6 +126,15 @@ def test_attention_bad_input_raises_value_error(rng):
         additive_attention_forward(query, np.zeros((B, T, 3)), MASK, params)
 
 
+def assert_same_backward(dcontext, cache0, cache1):
+    """The two caches' backwards give the same bits: dquery, dkeys and every parameter gradient."""
+    for g0, g1 in zip(additive_attention_backward(dcontext, cache0), additive_attention_backward(dcontext, cache1)):
+        if isinstance(g0, dict):
+            assert set(g0) == set(g1) and all(np.array_equal(g0[k], g1[k]) for k in g0)
+        else:
+            assert np.array_equal(g0, g1)
+
+
 def test_projected_keys_give_identical_outputs_and_gradients(rng):
     # a decoder attending to the same keys at every step projects them once (project_keys)
     from goirl_ref.nn.attention import project_keys
@@ -135,12 +144,7 @@ def test_projected_keys_give_identical_outputs_and_gradients(rng):
     (c0, a0), cache0 = additive_attention_forward(query, keys, MASK, params)
     (c1, a1), cache1 = additive_attention_forward(query, keys, MASK, params, projected=projected)
     assert np.array_equal(c0, c1) and np.array_equal(a0, a1) and np.all(np.isfinite(c1))
-    dcontext = rng.normal(size=c0.shape)
-    for g0, g1 in zip(additive_attention_backward(dcontext, cache0), additive_attention_backward(dcontext, cache1)):
-        if isinstance(g0, dict):
-            assert all(np.array_equal(g0[k], g1[k]) for k in g0)
-        else:
-            assert np.array_equal(g0, g1)
+    assert_same_backward(rng.normal(size=c0.shape), cache0, cache1)
     with pytest.raises(ValueError, match="projected keys"):
         additive_attention_forward(query, keys[:, :2], MASK[:, :2], params, projected=projected)
 
@@ -161,10 +165,5 @@ def test_tanh_at_live_steps_only_gives_the_bits_of_the_dense_tanh(rng):
     (c1, a1), cache1 = additive_attention_forward(query, keys, mask, params, projected=live)
     assert np.array_equal(c0, c1) and np.array_equal(a0, a1)
     assert np.array_equal(cache1.u[mask], cache0.u[mask]) and np.all(cache1.u[~mask] == 0.0)
-    dcontext = rng.normal(size=c0.shape)
-    for g0, g1 in zip(additive_attention_backward(dcontext, cache0), additive_attention_backward(dcontext, cache1)):
-        if isinstance(g0, dict):
-            assert all(np.array_equal(g0[k], g1[k]) for k in g0)
-        else:
-            assert np.array_equal(g0, g1)
+    assert_same_backward(rng.normal(size=c0.shape), cache0, cache1)
     assert project_keys(keys, np.ones((b_, t_), dtype=bool), params).live is None    # all valid: dense
