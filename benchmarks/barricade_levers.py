@@ -1,10 +1,10 @@
 """Drivability levers of stage 1 against the barricade experiment: one row per variant, on the same data.
 
-Issue 11's levers are `Stage1Config` switches, off by default (the paper's configuration):
+The drivability levers are `Stage1Config` switches, off by default (the paper's configuration):
 ``occupancy_channel`` (one more `C_fine` channel, 1 where a drivable-area node feeds the cell) and
 ``barricade_augment`` (the probability that a stage-1 training scene gets a random barricade off its
 demonstrated path). Two more variants change the grids themselves (``GRID_VARIANTS``): ``fine_mdp``
-(2-m MDP cells, issue 11) and ``coarse_da`` (a 2-m drivable-area lattice, issue 12's cheaper
+(2-m MDP cells) and ``coarse_da`` (a 2-m drivable-area lattice, a cheaper
 preprocessing; it makes a stage-1 step about 4 x faster). For every variant this script trains stage 1 with the switches, stage 2 (``full``)
 on top, and measures on the same scenes what ``run`` measures: the test metrics and the barricade
 experiment (mass entering the blocked arm before / after, the mass on the free routes, the share of
@@ -15,7 +15,7 @@ plain scenes), so a variant costs a `run` minus BC.
         [--seed 0] [--reuse default=RUN_DIR] [--steps N [--validate-every N]] [--n-barricade N]
 
 ``--reuse NAME=RUN_DIR`` reads an already finished ``run`` folder as the row NAME instead of training
-it (e.g. the default row from the README run of the same data and seed: its config must equal the
+it (e.g. the default row from a dataset run of the same data, seed and sizes: its config must equal the
 variant's). Resumable (each stage resumes from its checkpoint). Writes DIR/barricade_levers.{json,md}.
 
 Every row also carries its **validation** scores (the stage-1 NLL of the kept stage 1, the stage-2
@@ -56,18 +56,18 @@ MEASURES = (("mass entering, before", "mass_before"), ("mass entering, after", "
 
 # variants that change the MDP grid itself: preprocessing and the stage-1 sizes that follow from it
 GRID_VARIANTS = {
-    # issue 11's "finer (2 m) MDP grid": 50 x 50 coarse cells of 2 m over the same 100-m window (the reward
+    # a finer (2 m) MDP grid: 50 x 50 coarse cells of 2 m over the same 100-m window (the reward
     # head halves the 100 x 100 fine grid once instead of twice), plans of up to 30 cells (60 m)
     "fine_mdp": ({"coarse_factor": 2, "horizon": 30}, {"coarse_size": 50, "horizon": 30, "n_iters": 30}),
-    # issue 12's "coarser drivable-area lattice": 2-m lattice instead of 1 m (about a quarter of the nodes,
-    # the edge offsets 1, 2, 4, 8 now span 2-16 m); the adaptor reaches 1.5 m so every fine cell on the
+    # a coarser drivable-area lattice: 2-m lattice instead of 1 m (about a quarter of the nodes,
+    # the edge offsets 1, 2, 4, 8 span 2-16 m); the adaptor reaches 1.5 m so every fine cell on the
     # road still finds a node (a 1-m cell centre lies up to 1.41 m from the nearest 2-m lattice node)
     "coarse_da": (COARSE_DA, {}),
 }
 VARIANTS.update(fine_mdp={}, coarse_da={})
 
-# the run sizes every lever row was measured at (the README's lever tables), pinned so the study keeps
-# its meaning now that `run` trains longer
+# the run sizes every lever row was measured at (the lever tables of docs/results.md), pinned so the
+# study keeps its meaning whatever `run`'s defaults are
 LEVER_SETTINGS = ex.PREVIOUS_RUN_SETTINGS
 STEP_KEYS = {"stage1": "stage1_steps", "stage2_full": "stage2_steps"}
 

@@ -1,4 +1,4 @@
-"""Choosing the miniature's stage-2 levers on the validation split (issue: GoIRL follows its plans).
+"""Choosing the miniature's stage-2 levers on the validation split: does GoIRL follow its plans?
 
 Trains stage 2 once per variant of ``model.ABLATIONS`` on one frozen stage 1 (same data, same
 initialisation seed, same steps) and reports, on validation scenes only, minFDE6 / MR6 /
@@ -10,7 +10,7 @@ velocity (K = 6) and nearest neighbour on the same scenes. The test split is nev
 
 ``--stage1`` is a run folder holding ``stage1/best.npz`` (e.g. from ``python -m goirl_ref train --stage 1``).
 Resumable (each variant's stage-2 folder resumes or is reused). Writes ``<out>/plan_following.json`` and
-``.md`` (the README's results section and ``benchmarks/results/plan_following.md`` quote them).
+``.md`` (docs/results.md and ``benchmarks/results/plan_following.md`` quote them).
 """
 from __future__ import annotations
 
@@ -41,8 +41,8 @@ def _row(pred, prob, gt):
             "min_ade6": s["min_ade"], "spread6": float(mode_spread(pred, prob).mean())}
 
 
-# the sizes the README's decoder-lever table was measured at (300 stage-2 steps, validation every 50),
-# pinned so the study keeps its meaning now that `run` trains longer
+# the sizes the decoder-lever table of docs/results.md was measured at (300 stage-2 steps, validation
+# every 50), pinned so the study keeps its meaning whatever `run`'s defaults are
 STUDY_SETTINGS = ex.PREVIOUS_RUN_SETTINGS
 
 

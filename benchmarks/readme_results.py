@@ -1,4 +1,4 @@
-"""The README's result tables from an empty folder: one `generate`, one `run` per training seed, mean +- spread.
+"""docs/results.md's tables from an empty folder: one `generate`, one `run` per training seed, mean +- spread.
 
 The data is generated once, `run` trains and evaluates once per training seed, and every metric of
 every method is aggregated over the seeds.
@@ -21,11 +21,11 @@ side by side; each seed's wall time and load are recorded as measured, under the
 ``--real-logs DIR`` adds ``python -m goirl_ref evaluate-real`` of every seed's run on those Argoverse 2
 sensor logs and the real-track tables.
 
-Writes DIR/readme_results.md (the markdown for the README: data fingerprints, commands, git commit,
+Writes DIR/readme_results.md (the markdown for docs/results.md: data fingerprints, commands, git commit,
 package versions, CPU, cores, load average, wall time per step, the main and barricade tables with
 mean +- sample standard deviation and min-max over the seeds) and DIR/readme_results.json (the same
 numbers, plus every per-seed value). ``--fast`` uses the demo's sizes (96 / 16 / 32 scenes, 20 steps
-per training): a check of the tooling, not the README's numbers.
+per training): a check of the tooling, not the documented numbers.
 """
 import argparse
 import json

@@ -22,7 +22,7 @@ from goirl_ref.scene import provenance
 from goirl_ref.train import side_by_side
 
 # the demo's model is the run's: the small config on the 2-m drivable-area lattice (model.COARSE_DA; a
-# stage-1 step about 4 x faster, README "Stage-1 levers"), so the demo fits in about 3 minutes on 2 cores
+# stage-1 step about 4 x faster, docs/benchmarks.md), so the demo fits in about 3 minutes on 2 cores
 DEMO_CONFIG = RUN_CONFIG
 DEMO_SETTINGS = ex.RunSettings(stage1_steps=120, stage2_steps=120, bc_steps=40, batch_size=4, validate_every=20,
                                n_val=16, n_barricade=24, ablations=("full",), side_by_side=True)

@@ -41,9 +41,9 @@ except ImportError:  # pragma: no cover
 @dataclass(frozen=True)
 class RunSettings:
     """Sizes of a training run (the numbers the CLI's flags set)."""
-    stage1_steps: int = 1200    # 1200 / 1200 / 1200 on the 2-m lattice (README "How the default was chosen";
-    stage2_steps: int = 1200    # was 750 / 750 / 750, before that 250 / 300 / 250 on the 1-m lattice: the
-    bc_steps: int = 1200        # validation curves were still falling; BC gets as many steps as the decoder)
+    stage1_steps: int = 1200    # 1200 / 1200 / 1200 on the 2-m lattice (docs/results.md, "How the defaults were
+    stage2_steps: int = 1200    # chosen": on validation 1200 steps beat 750, which beat the 1-m lattice's 250 /
+    bc_steps: int = 1200        # 300; BC gets as many steps as the decoder)
     batch_size: int = 4
     lr: float = 2e-3
     weight_decay: float = 1e-4
@@ -60,9 +60,9 @@ class RunSettings:
                                 # numbers, both cores busy). Off where seeds already run in parallel.
 
 
-# `run`'s sizes before the 2-m lattice with 750 steps became the default (the `small` config then): the
-# sizes the README's stage-1 lever and decoder-lever tables were measured at; those studies pin them
-# (the 750-step default in between is ``RunSettings(stage1_steps=750, stage2_steps=750, bc_steps=750)``)
+# The sizes the stage-1 lever and decoder-lever tables of docs/results.md were measured at (the `small`
+# config on the 1-m lattice); those studies pin them. The 750-step rows of docs/results.md are
+# ``RunSettings(stage1_steps=750, stage2_steps=750, bc_steps=750)``.
 PREVIOUS_RUN_SETTINGS = RunSettings(stage1_steps=250, stage2_steps=300, bc_steps=250, validate_every=50)
 
 

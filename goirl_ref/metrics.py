@@ -1,4 +1,4 @@
-"""Argoverse-style forecasting metrics (Argoverse 1 definitions, DESIGN.md section 6).
+"""Argoverse-style forecasting metrics (Argoverse 1 definitions, docs/design.md "Metrics").
 
 For each scenario the predicted modes are sorted by probability (stable: ties keep their order),
 the top ``k`` are kept and their probabilities renormalised to sum to 1. Then

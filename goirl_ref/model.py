@@ -37,7 +37,7 @@ from goirl_ref.nn import check_finite
 from goirl_ref.nn import subparams as nn_subparams
 from goirl_ref.scene.preprocess import PreprocessConfig
 
-# The decoder at a size that trains in minutes on 2 cores (DESIGN: documented small default); the
+# The decoder at a size that trains in minutes on 2 cores (docs/choices.md, "Departures from the paper"); the
 # paper's widths are ``Stage2Config()``'s defaults (decoder GRU 128, refinement 128).
 STAGE2_SMALL = Stage2Config(d_state_coarse=16, d_state_reward=8, d_state_loc=8, plan_hidden=16,
                             decoder_hidden=32, attention_dim=16, phi_hidden=32, d_loc=32, d_refine=64,
@@ -45,7 +45,8 @@ STAGE2_SMALL = Stage2Config(d_state_coarse=16, d_state_reward=8, d_state_loc=8, 
 STAGE2_PAPER = Stage2Config()
 
 # The paper's decoder exactly: none of the miniature's levers (``Stage2Config`` docstring). The agent
-# fusion stays trained: the paper does not say stage 2 freezes it (README "Choices").
+# fusion stays trained: the paper does not say stage 2 freezes it (docs/choices.md, "L2A and A2A are trained
+# in stage 2").
 PAPER_SWITCHES = {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False, "demo_plan_weight": 0.0,
                   "demo_refine_weight": 0.0}
 
@@ -62,15 +63,16 @@ ABLATIONS = {
     "no_proposal_wta": {"proposal_wta": False},
     "random_init_refine": {"zero_init_refine": False},
     "frozen_agent_fusion": {"train_agent_fusion": False},
-    "no_wta_no_zero_init": {"proposal_wta": False, "zero_init_refine": False},   # the two that hurt alone (README)
+    "no_wta_no_zero_init": {"proposal_wta": False, "zero_init_refine": False},  # both hurt alone (docs/results.md)
 }
 
 
 # The 2-m drivable-area lattice (App. A.1 uses 1 m): a quarter of the DA nodes, a stage-1 step about
 # 4 x faster; the adaptor reaches 1.5 m so every 1-m fine cell on the road still finds a node (a cell
 # centre lies up to 1.41 m from the nearest 2-m node). ``GoIRLConfig.named("small_da2")``; measured in
-# the README ("Stage-1 levers", ``coarse_da``). The default of ``train`` / ``run`` and the demo's model:
-# spent on 3 x the stage-1 steps it is what puts GoIRL ahead of the baselines (README "Choices").
+# docs/results.md ("Stage-1 levers", ``coarse_da``). The default of ``train`` / ``run`` and the demo's model:
+# spent on 3 x the stage-1 steps it is what puts GoIRL ahead of the baselines (docs/choices.md, "Drivable-area
+# lattice").
 COARSE_DA = {"da_resolution": 2.0, "adaptor_max_distance": 1.5}
 CONFIG_NAMES = ("small", "paper", "small_da2")
 RUN_CONFIG = "small_da2"     # `train` / `run` / `evaluate` of a folder without config.json

@@ -1,4 +1,4 @@
-"""Metrics on hand-computed cases (Argoverse 1 definitions, DESIGN section 6)."""
+"""Metrics on hand-computed cases (Argoverse 1 definitions, docs/design.md "Metrics")."""
 import numpy as np
 import pytest
 

@@ -228,7 +228,7 @@ def stage1_forward(P, batch, config, torch, edges=None):
 
 
 def log_policies(reward, goal, n_iters, time_dependent, torch):
-    """List over decisions t of log pi_t (B, 9, H, W), unrolled soft value iteration (DESIGN section 4)."""
+    """List over decisions t of log pi_t (B, 9, H, W), unrolled soft value iteration (docs/design.md)."""
     F = torch.nn.functional
     B, H, W = reward.shape
 

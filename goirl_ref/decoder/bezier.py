@@ -2,7 +2,7 @@
 
 A proposal is not regressed point by point: the decoder emits ``n + 1`` control points
 ``p_0 .. p_n`` and the trajectory is the degree-``n`` Bezier curve through them, sampled at the
-``t_f`` future time stamps ``t = t_s / t_f``, ``t_s = 1 .. t_f`` (DESIGN.md section 5). The curve
+``t_f`` future time stamps ``t = t_s / t_f``, ``t_s = 1 .. t_f`` (docs/design.md "Decoder conventions"). The curve
 is linear in the control points, so forward and backward are one matrix product each with the
 fixed Bernstein matrix ``M (t_f, n+1)``:
 

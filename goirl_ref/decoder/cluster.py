@@ -2,7 +2,7 @@
 
 "We oversample L (L >> K) plans ... apply the K-means clustering method to derive K possible future
 trajectories from the set of L candidates ... the proportion of trajectories associated with each
-clustered modality, P_mcmc". Here (DESIGN.md section 5):
+clustered modality, P_mcmc". Here (docs/design.md "Decoder conventions"):
 
 * ``kmeans_assign``: scikit-learn ``KMeans(n_clusters=K, n_init=1, random_state=seed)`` (Lloyd,
   k-means++ init, run on one thread) on the flattened proposals ``(L, 2 t_f)`` of each scene (a loop

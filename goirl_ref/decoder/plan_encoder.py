@@ -8,7 +8,7 @@ coarse context feature, the reward and the cell location, embeds each with its o
 ``I(s)`` is the cell centre ``(x, y)`` in metres divided by ``position_scale`` (the grid half-width,
 50 m in the paper, so ``I`` lies in [-1, 1]). Each ``f_j`` is ``goirl_ref.nn.mlp`` (Linear -> LayerNorm
 -> ReLU -> Linear). The ``H`` embeddings of a plan go through a bidirectional GRU with the plan's
-validity mask (states after the plan's end are skipped, DESIGN.md section 4: the padding repeats the
+validity mask (states after the plan's end are skipped, docs/design.md "The MaxEnt IRL core": the padding repeats the
 last cell), giving the plan feature ``E(tau) (H, 2h)`` (forward || backward halves, zero rows at
 padded steps) and the final states ``(2h,)``.
 

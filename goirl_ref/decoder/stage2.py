@@ -46,7 +46,7 @@ class Stage2Config:
     point, complete trajectory); network outputs (control points, offsets) are in metres.
 
     Switches the paper does not have (the miniature's levers, each a row of the ablation table;
-    ``model.ABLATIONS["paper"]`` turns them all off; README "Choices" gives the measured effect):
+    ``model.ABLATIONS["paper"]`` turns them all off; docs/choices.md gives the measured effect):
 
     * ``plan_anchor``: every emitted point is the plan's polyline at its arc-length fraction plus a
       learned, zero-initialised residual (``decoder.anchor``), so the trajectory starts out *on* its plan.
@@ -102,7 +102,7 @@ class Stage2Config:
     zero_init_refine: bool = True
     proposal_wta: bool = True
     demo_plan_weight: float = 1.0
-    demo_refine_weight: float = 3.0   # chosen on validation over 1 and 0 (README "Choices")
+    demo_refine_weight: float = 3.0   # chosen on validation over 1 and 0 (docs/choices.md)
     train_agent_fusion: bool = True
     predict_cluster_on: str = "trajectory"
     dtype: str = "float64"

@@ -7,7 +7,7 @@
     R = logsigmoid(z_R),  R_goal = logsigmoid(z_G)                        (B, h, w), both <= 0
 
 The paper's 100 -> 50 -> 25 is S = 2. ``logsigmoid`` keeps every reward <= 0 so value iteration stays
-finite (DESIGN section 4, as P2T). GroupNorm (``num_groups`` groups, torch.nn.GroupNorm) after each
+finite (docs/design.md "The MaxEnt IRL core", as P2T). GroupNorm (``num_groups`` groups, torch.nn.GroupNorm) after each
 strided conv is a choice the paper leaves open: the adaptor writes exact zeros into undrivable cells,
 so the per-map statistics differ a lot between scenes; normalising keeps the head's input scale
 stable. ``num_groups = 0`` drops the norm (conv + ReLU only).

@@ -68,7 +68,7 @@ class Stage1Config:
     time_dependent: bool = True        # exact finite-horizon policy -> exact NLL gradient
     dtype: str = "float64"             # compute dtype of the network ("float32": about 2 x less memory
                                        # traffic; the MaxEnt planner always runs in float64)
-    # drivability levers (issue 11), off = the paper's configuration:
+    # drivability levers (docs/choices.md "Barricade experiment"), off = the paper's configuration:
     occupancy_channel: bool = False    # C_fine gets one more channel, 1 where a DA node feeds the cell (adaptor.py)
     barricade_augment: float = 0.0     # P(random barricade off the demonstrated path) per stage-1 training scene
                                        #   (applied to the scenarios: scene.barricade_data.augment_barricades)

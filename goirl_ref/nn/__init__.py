@@ -1,6 +1,6 @@
 """Autograd-free neural-network ops: pure ``*_forward`` / ``*_backward`` function pairs.
 
-Conventions (``DESIGN.md`` section 3):
+Conventions (docs/design.md, "The op convention"):
 
 * float64 by default (``DTYPE``); float32 inputs stay float32 (``dtypes.as_float``).
 * ``op_forward(x, [params,] ...) -> (out, cache)``; ``cache`` is a NamedTuple.

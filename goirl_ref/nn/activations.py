@@ -2,7 +2,7 @@
 
 Used throughout the encoders (ReLU after every Linear / LayerNorm, App. A.1), the attention score
 (tanh, Sec. 3.5 Eq. 7) and the reward head, which ends in ``logsigmoid`` so that rewards are <= 0 and
-soft value iteration stays finite (DESIGN.md section 4).
+soft value iteration stays finite (docs/design.md "The MaxEnt IRL core").
 
 All ops are parameter-free and work on arrays of any shape; ``*_backward(dout, cache) -> dx`` with
 ``dx`` shaped like ``x``. Each cache keeps the one array its derivative needs.
@@ -26,7 +26,7 @@ def tanh(x, out=None):
     with numpy's ``exp`` for float32.
 
     Why not ``np.tanh``: numpy's float64 tanh is a scalar loop on CPUs without AVX-512 (about 3 x
-    slower than ``expit`` on the 2-core AMD EPYC of the README's figures), and the decoder evaluates
+    slower than ``expit`` on the 2-core AMD EPYC of docs/benchmarks.md), and the decoder evaluates
     it on (L, H, A) arrays; in float32 numpy's ``exp`` is faster than both its ``tanh`` and ``expit``.
     Accuracy: absolute error <= 4e-16 (float64) and <= 2.4e-7 (float32) for every x
     (``tests/test_nn_activations.py``); the relative error is larger only where |tanh x| is tiny, far

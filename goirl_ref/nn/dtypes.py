@@ -6,7 +6,7 @@ Rule for every op: the float inputs set the dtype (``as_float``), parameters are
 """
 import numpy as np
 
-DTYPE = np.float64  # the project's one float type (DESIGN Sec. 3), exported as goirl_ref.nn.DTYPE
+DTYPE = np.float64  # the project's one float type (docs/design.md "Conventions"), exported as goirl_ref.nn.DTYPE
 FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 
 

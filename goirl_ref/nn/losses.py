@@ -5,7 +5,7 @@
     L_cls    = 1/(K-1) sum_{k != k*} max(P_cls(k) - P_cls(k*) + eps, 0),  eps = 0.2    hinge
 
 Huber is applied to the distance ``d``, as the appendix writes it, not per coordinate as torch's
-``smooth_l1_loss`` does (DESIGN.md section 5). The winner ``k*`` (min final displacement) is chosen by
+``smooth_l1_loss`` does (docs/design.md "Decoder conventions"). The winner ``k*`` (min final displacement) is chosen by
 the caller; these ops take it as an index.
 """
 from typing import NamedTuple

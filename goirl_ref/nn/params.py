@@ -4,7 +4,7 @@ A model's parameters are one flat dict of float64 arrays keyed like torch's ``st
 (``"agent.fpn.0.weight"``). A sub-module's op sees the sub-dict without the prefix
 (``subparams(params, "agent.fpn.0") -> {"weight": ..., "bias": ...}``) and returns a gradient dict with
 the same keys, which ``accumulate`` adds back under the prefix. Shared weights (time steps, layers,
-plans) simply accumulate several times (``+=``, DESIGN.md section 3).
+plans) simply accumulate several times (``+=``, docs/design.md "The op convention").
 
 Checkpoints are ``.npz`` archives of plain arrays, written atomically and read with
 ``allow_pickle=False``: no code is ever unpickled from a file.

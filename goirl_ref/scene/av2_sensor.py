@@ -10,7 +10,7 @@ heading in the city frame are (``R(q)`` the rotation of a unit quaternion ``q = 
 
     p_city = R(q_ego) p_ego + t_ego,        heading = yaw(R(q_ego) R(q_obj)) = atan2(M[1, 0], M[0, 0])
 
-Choices where the issue is silent:
+Choices made here:
 - Ego pose at a sweep: **interpolated** (translation linear, rotation slerp) between the two pose
   samples around the sweep time; measured on both shared logs every sweep time *is* a pose time
   (max offset 0 ns, 156 of 156 sweeps), so this is exact there and stays correct for logs whose

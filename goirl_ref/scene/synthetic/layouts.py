@@ -1,4 +1,4 @@
-"""Synthetic intersections: randomised road layouts in the Scenario map model (DESIGN Sec. 7).
+"""Synthetic intersections: randomised road layouts in the Scenario map model (docs/data.md).
 
 The paper trains on Argoverse (Sec. 4.1); this module builds small stand-in maps so the whole pipeline
 runs on a laptop. Each layout family returns a ``MapData`` with the Argoverse 2 lane vocabulary:

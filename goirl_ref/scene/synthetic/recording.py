@@ -1,7 +1,7 @@
 """Recorded scenes from traffic runs: focal choice, manoeuvre labels, tracking noise, view radius.
 
 ``scenarios_on_maps`` turns runs of the traffic model (``synthetic/traffic.py``) into recorded ``Scenario``s
-(DESIGN Sec. 7). One run per map, all simulated together; each scene is a window of ``n_observed +
+(docs/data.md). One run per map, all simulated together; each scene is a window of ``n_observed +
 n_future`` steps starting at ``warmup + window_shifts`` around a different focal vehicle:
 
 * focal choice: candidates are on the map throughout the window, no bus, faster than

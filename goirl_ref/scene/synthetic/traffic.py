@@ -1,7 +1,7 @@
 """Traffic on any lane graph: lane-graph routes, IDM car following, curvature limits, lane changes.
 
 A microscopic simulator at 10 Hz that only needs a ``MapData`` lane graph, so it runs on the synthetic
-layouts of ``synthetic/layouts.py`` and on a real Argoverse 2 map alike (DESIGN Sec. 7). Each vehicle
+layouts of ``synthetic/layouts.py`` and on a real Argoverse 2 map alike (docs/data.md). Each vehicle
 holds a *route* (a chain of lanes drawn among the successors, turns weighted by ``turn_weight``) and
 its arclength ``s`` along it. One Python loop over time steps; every step is vectorised over vehicles:
 
