@@ -165,7 +165,7 @@ assert last < 0.9 * first            # measured: 0.50 (FAST), 0.80 (full; the te
 # point is that the pictures below come from a decoder that has learnt something, not a benchmark.
 # After this little training its modes differ mostly in *speed* along the road and bend only a little
 # towards the turns; separate turning modes need far more data and steps (tutorial 06, `python -m goirl_ref run`).
-# At this size the default `demo_refine_weight = 3` (README "Choices") costs accuracy: the same cell
+# At this size the default `demo_refine_weight = 3` ([docs/choices.md](../docs/choices.md#the-decoder-levers)) costs accuracy: the same cell
 # with weight 1 or 0 reached minFDE6 3.22 / 3.27 m against 4.13 m (a script of this cell's steps, full
 # setting); in the dataset run's validation the cost of 3 against 1 is 0.05 m.
 

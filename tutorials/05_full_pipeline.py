@@ -505,10 +505,10 @@ assert all(np.isfinite(v) for by_when in faithfulness.values() for m in by_when.
 # * **The refinement keeps to it.** The default decoder's *refined* demonstration ends about as close
 #   to the truth as its proposal (1.40 m against 1.10 m in the rendered run; under FAST, a few dozen
 #   steps, 4.0 m against 1.6 m: the term needs training to take hold). That needs the
-#   teacher-forcing term on the refinement (`Stage2Config.demo_refine_weight`, README "Choices"):
+#   teacher-forcing term on the refinement (`Stage2Config.demo_refine_weight`, [docs/choices.md](../docs/choices.md#the-decoder-levers)):
 #   without it the refinement learns only from the winning K-means mode, which is usually far from
 #   the truth, and its offsets of several metres carried a correct plan away (15 m in this notebook's
-#   default setting before the term existed).
+#   default setting without the term).
 
 # %% [markdown]
 # ### The modes at a junction

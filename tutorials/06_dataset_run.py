@@ -21,7 +21,7 @@
 #
 # ```bash
 # python -m goirl_ref generate --out data/synthetic --seed 0        # 2000 / 300 / 300 scenes + realism report
-# python -m goirl_ref run --data data/synthetic --run runs/dataset  # README "Results" gives the time
+# python -m goirl_ref run --data data/synthetic --run runs/dataset  # docs/results.md gives the time
 # ```
 #
 # `run` trains stage 1 (MaxEnt IRL), stage 2 for the decoder variants `full` (the miniature's levers
@@ -30,8 +30,8 @@
 # model by its validation score; scores all of them plus nearest neighbour and constant velocity on
 # the test split; runs the barricade experiment; and writes `runs/dataset/results/results.json`,
 # `results.md` and `figures/*.png`. Its model is `model.RUN_CONFIG` (`small_da2`: the small widths on
-# a 2-m drivable-area lattice, a stage-1 step about 4 x cheaper than on the paper's 1-m lattice; README
-# "Choices"); this notebook uses the same.
+# a 2-m drivable-area lattice, a stage-1 step about 4 x cheaper than on the paper's 1-m lattice;
+# [docs/choices.md](../docs/choices.md#drivable-area-lattice)); this notebook uses the same.
 #
 # **This notebook runs the same steps small** (a dataset of a few dozen scenes in a temporary folder,
 # tens of optimizer steps), so it finishes in a few minutes and shows every file the command
@@ -291,7 +291,7 @@ print(f"notebook CPU time so far: {time.process_time() - t_start:.0f} s")
 # whose focal vehicle travels farthest, with GoIRL's six modes (this small run's model, trained on
 # synthetic traffic only) beside constant velocity (K = 6), and each one's minFDE6 on this window.
 # One window is an anecdote: `python -m goirl_ref evaluate-real` scores a run on every window of
-# both logs (the README's table on real tracks). The section is skipped when the logs are absent.
+# both logs (the real-track tables of [docs/results.md](../docs/results.md#the-scaled-down-dataset-run)). The section is skipped when the logs are absent.
 
 # %%
 from goirl_ref.baselines import constant_velocity_multimodal
@@ -331,8 +331,8 @@ else:
 # %% [markdown]
 # ## 4. The full run
 #
-# To run the real thing (on the project's 2-core Xeon one `run` took 52-53 min while two other seeds ran
-# beside it, README "Results"; the dataset takes about 3 minutes):
+# To run the real thing (on a 2-core AMD EPYC one `run` took about 75 min while two other seeds ran
+# beside it, [docs/results.md](../docs/results.md#the-scaled-down-dataset-run); the dataset takes about 3 minutes):
 #
 # ```bash
 # cd <repository>

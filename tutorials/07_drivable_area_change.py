@@ -395,7 +395,7 @@ print({k: f"{v:.0f} s" for k, v in timings.items()},
 # `barricade_augment` (random barricades off the demonstrated path in stage-1 training scenes,
 # `scene.barricade_data.augment_barricades`).
 #
-# **The documented dataset run** (README "Results": `python benchmarks/readme_results.py --out
+# **The documented dataset run** ([docs/results.md](../docs/results.md#the-scaled-down-dataset-run): `python benchmarks/readme_results.py --out
 # runs/readme --seeds 0 1 2 --data-seed 0 --jobs 3`, three training seeds on the same 2000 / 300 / 300
 # scenes, the same model and experiment as here with 1200 steps per stage; 60 barricade scenes: the 46
 # qualifying test scenes and 14 generated junction scenes) gives, mean ± sd over the seeds:
