@@ -21,8 +21,7 @@ from goirl_ref.scene.barricade_data import junction_barricade_set
 from goirl_ref.scene.preprocess import preprocess
 
 # the generated top-up scenes are one fixed set, whatever the training seed, so a spread over training
-# seeds is the spread of training alone (earlier revisions drew them with the training seed; seed 0 is
-# unchanged)
+# seeds is the spread of training alone
 TOP_UP_SEED = 0
 
 

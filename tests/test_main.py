@@ -81,12 +81,12 @@ def test_main_records_the_command_it_was_given(monkeypatch):
 
 
 def test_demo_refuses_a_folder_of_another_config(tmp_path, capsys):
-    """An older demo folder (its config.json lacks a field the current model has) is not resumed."""
+    """A demo folder whose config.json lacks a field of the model's config is not resumed."""
     import json
     from goirl_ref.commands import DEMO_CONFIG
     from goirl_ref.model import GoIRLConfig
     old = json.loads(GoIRLConfig.named(DEMO_CONFIG).to_json())
-    del old["stage2"]["demo_refine_weight"]                     # what a demo folder of the previous revision holds
+    del old["stage2"]["demo_refine_weight"]                     # a config without one of the fields
     (tmp_path / "config.json").write_text(json.dumps(old))
     assert main(["demo", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
