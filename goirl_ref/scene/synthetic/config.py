@@ -15,7 +15,9 @@ class TrafficConfig:
     slow_share: float = 0.1                # slow leaders with desired speed in ``slow_v0``
     slow_v0: tuple = (3.0, 5.0)
     bus_share: float = 0.05                # 11-12 m long, desired speed 5-9 m/s
-    stop_share: float = 0.1                # vehicles that stop once for 1-3 s
+    stop_share: float = 0.1                # vehicles that stop once, for ``stop_wait`` seconds
+    stop_wait: tuple = (1.0, 3.0)          # s, range of the waiting time of a stopping vehicle
+    parked_density: float = 0.0            # parked cars per metre beside rightmost lanes (kinematics.py)
     spawn_rate: float = 0.25               # vehicles / s entering at each lane without predecessor
     turn_weight: float = 1.5               # route choice weight of a turning successor (straight: 1)
     lc_every: int = 5                      # steps between lane-change decisions

@@ -9,9 +9,14 @@ are made in chunks of ``chunk_size``; chunk c of a split is drawn from
 and asking for more scenes later keeps the existing ones. Files are written to a temporary name and
 renamed, so a crash never leaves a truncated scene under its final name.
 
-``realism_report`` summarises a split: focal speed / acceleration percentiles, the manoeuvre shares of
-the ground-truth futures (``recording.classify_futures``), the layout mix and the constant-velocity
-baseline's minADE / minFDE @1 (extrapolating the last observed velocity).
+The manifest of a finished folder stays as it is while a rerun re-checks the files; it is rewritten
+(``complete: false``) only before the first scene file is (re)written, and always atomically
+(temporary file + rename), so an interrupted re-check never marks good data unfinished.
+
+``realism.realism_report`` summarises a split (focal speed / acceleration / yaw rate / distance,
+kinematic kinds, manoeuvre shares, layouts, the constant-velocity baseline); ``generate_dataset``
+writes it for the test split and, when the real sensor logs are there, ``realism.realism_comparison``
+of that split beside them.
 """
 from __future__ import annotations
 
@@ -25,9 +30,10 @@ from tqdm import tqdm
 from goirl_ref import __version__
 from goirl_ref.scene import provenance
 from goirl_ref.scene.npz import load_scenario_npz, save_scenario_npz
-from goirl_ref.scene.scenario import Scenario
 from goirl_ref.scene.synthetic.layouts import LAYOUT_WEIGHTS, LAYOUTS, make_scenarios
-from goirl_ref.scene.synthetic.recording import MANEUVERS, classify_futures, settings_dict, split_options
+from goirl_ref.scene.synthetic.realism import (REAL_LOGS_DIR, realism_comparison, realism_report,  # noqa: F401
+                                               real_windows, report_markdown, write_report)  # (re-exported)
+from goirl_ref.scene.synthetic.recording import settings_dict, split_options
 
 GENERATOR_VERSION = "goirl-ref-synthetic-v1"
 SPLITS = ("train", "val", "test")
@@ -52,6 +58,13 @@ def _settings(seed, chunk_size, n_observed, n_future, options) -> dict:
                 traffic=json.loads(json.dumps(settings_dict(traffic, recording))))
 
 
+def _write_manifest(path: Path, manifest: dict) -> None:
+    """Write ``manifest`` as JSON to a temporary name and rename it onto ``path`` (never half written)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
 def _loads(path: Path) -> bool:
     try:
         load_scenario_npz(path)
@@ -63,14 +76,15 @@ def _loads(path: Path) -> bool:
 def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int = DEFAULT_SIZES["val"],
                      n_test: int = DEFAULT_SIZES["test"], seed: int = 0, progress: bool = True, chunk_size: int = 48,
                      n_observed: int = 20, n_future: int = 30, report: bool = True, allow_stale: bool = False,
-                     **options) -> dict:
+                     real_logs=None, **options) -> dict:
     """Write the three splits into ``out_dir`` (resumable) and return the manifest.
 
     ``options``: ``TrafficConfig`` / ``RecordingConfig`` fields. A folder holding a manifest with other settings (seed, chunk
     size, lengths, options, generator version) or made by other generator code is refused with
     ``provenance.StaleDataError`` (a ValueError) rather than mixed, unless ``allow_stale``. With
     ``report`` the realism report of the test split (or of the largest non-empty split) is written to
-    ``realism_report.json`` / ``.md``.
+    ``realism_report.json`` / ``.md``, and, if ``real_logs`` (a folder of sensor logs; None: none) is
+    a folder, ``realism_comparison.json`` / ``.md`` / ``.png`` of that split beside the real windows.
     """
     out_dir = Path(out_dir)
     counts = dict(train=int(n_train), val=int(n_val), test=int(n_test))
@@ -82,7 +96,9 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = dict(settings=settings, counts=counts, package_version=__version__, **provenance.made_by(),
                     complete=False, **(dict(stale=stale) if stale else {}))
-    manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+    marked = not manifest_path.exists()       # a new folder is marked unfinished at once
+    if marked:
+        _write_manifest(manifest_path, manifest)
     written = skipped = 0
     for split in SPLITS:
         n = counts[split]
@@ -97,6 +113,9 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
                 rng = np.random.default_rng([int(seed), SPLIT_CODES[split], chunk])
                 scenes = make_scenarios(rng, chunk_size, n_observed=n_observed, n_future=n_future,
                                         runs_per_batch=_runs_per_batch(chunk_size), **options)
+                if not marked:                       # a file must be written: complete: false until the end
+                    _write_manifest(manifest_path, manifest)
+                    marked = True
                 for path, scenario in zip(paths, scenes):
                     tmp = path.with_name(path.name + ".tmp")
                     save_scenario_npz(scenario, tmp)
@@ -111,7 +130,10 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
             summary = realism_report(out_dir / split)
             write_report(summary, out_dir)
             manifest["report"] = dict(split=split, file="realism_report.json")
-    manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+            if real_logs is not None and Path(real_logs).is_dir():
+                realism_comparison(out_dir / split, real_windows(real_logs), out_dir)
+                manifest["report"]["comparison"] = "realism_comparison.md"
+    _write_manifest(manifest_path, manifest)
     return manifest
 
 
@@ -126,84 +148,16 @@ def load_generated_split(split_dir):
         yield load_scenario_npz(path)
 
 
-# ------------------------------------------------------------------------------------ realism report
-
-def _focal_kinematics(s: Scenario):
-    """Speeds (central differences) and accelerations (differences of those over +-0.2 s) of the focal."""
-    xy, t = s.positions[s.focal_index], s.timestamps
-    ok = s.valid[s.focal_index]
-    speed = np.hypot(*(xy[2:] - xy[:-2]).T) / (t[2:] - t[:-2])                     # at steps 1..T-2
-    speed_ok = ok[2:] & ok[:-2]
-    accel = (speed[4:] - speed[:-4]) / (t[5:-1] - t[1:-5])                          # at steps 3..T-4
-    return speed[speed_ok], accel[speed_ok[4:] & speed_ok[:-4]]
-
-
-def realism_report(split_dir_or_scenarios) -> dict:
-    """Summary numbers of a split folder (or an iterable of ``Scenario``).
-
-    Returns a dict with ``n_scenes``; ``speed`` / ``acceleration`` 5/50/95 percentiles of the focal
-    agents over all their steps (m/s, m/s^2; speeds from 0.2-s central differences of the recorded
-    positions, accelerations from differences of those speeds over 0.4 s); ``maneuvers`` shares of the
-    ground-truth futures (``classify_futures``); ``layouts`` counts (from ``city``); ``agents`` mean
-    agents per scene and valid at the present; ``constant_velocity`` minADE / minFDE @1 and miss rate
-    (FDE > 2 m) of extrapolating the focal's recorded velocity at the present step.
-    """
-    scenes = load_generated_split(split_dir_or_scenarios) if isinstance(split_dir_or_scenarios, (str, Path)) \
-        else split_dir_or_scenarios
-    speeds, accels, labels, layouts, ade, fde, n_agents, n_present = [], [], [], {}, [], [], [], []
-    for s in scenes:
-        p, f = s.n_observed - 1, s.focal_index
-        speed, accel = _focal_kinematics(s)
-        speeds.append(speed)
-        accels.append(accel)
-        labels.append(str(classify_futures(s.positions[f][None], s.n_observed)[0]))
-        layouts[s.city] = layouts.get(s.city, 0) + 1
-        horizon = s.timestamps[s.n_observed:] - s.timestamps[p]
-        prediction = s.positions[f, p] + horizon[:, None] * s.velocities[f, p]
-        error = np.hypot(*(prediction - s.positions[f, s.n_observed:]).T)
-        ade.append(error.mean())
-        fde.append(error[-1])
-        n_agents.append(s.n_agents)
-        n_present.append(int(s.valid[:, p].sum()))
-    if not labels:
-        raise ValueError("realism_report: no scenes")
-    pct = lambda x: dict(zip(("p5", "p50", "p95"), np.percentile(np.concatenate(x), [5, 50, 95]).round(3).tolist()))  # noqa: E731
-    fde = np.array(fde)
-    return dict(
-        n_scenes=len(labels), speed=pct(speeds), acceleration=pct(accels),
-        maneuvers={m: round(labels.count(m) / len(labels), 4) for m in MANEUVERS},
-        layouts=dict(sorted(layouts.items())),
-        agents=dict(mean_per_scene=round(float(np.mean(n_agents)), 2),
-                    mean_valid_at_present=round(float(np.mean(n_present)), 2)),
-        constant_velocity=dict(min_ade=round(float(np.mean(ade)), 4), min_fde=round(float(fde.mean()), 4),
-                               miss_rate=round(float(np.mean(fde > 2.0)), 4)))
-
-
-def report_markdown(report: dict) -> str:
-    """The report as a markdown table (one row per number)."""
-    rows = [("scenes", report["n_scenes"])]
-    for name, unit in (("speed", "m/s"), ("acceleration", "m/s^2")):
-        rows += [(f"focal {name} {k} ({unit})", v) for k, v in report[name].items()]
-    rows += [(f"share {m}", v) for m, v in report["maneuvers"].items()]
-    rows += [(f"layout {k}", v) for k, v in report["layouts"].items()]
-    rows += [(f"agents {k}", v) for k, v in report["agents"].items()]
-    rows += [(f"constant velocity {k}", v) for k, v in report["constant_velocity"].items()]
-    return "| quantity | value |\n|---|---|\n" + "".join(f"| {k} | {v} |\n" for k, v in rows)
-
-
-def write_report(report: dict, out_dir) -> None:
-    out_dir = Path(out_dir)
-    (out_dir / "realism_report.json").write_text(json.dumps(report, indent=2) + "\n")
-    (out_dir / "realism_report.md").write_text("# Realism report\n\n" + report_markdown(report))
-
-
 def generate_main(args) -> int:
-    """``python -m goirl_ref generate``: ``args`` has ``out``, ``n_train``, ``n_val``, ``n_test``, ``seed``."""
+    """``python -m goirl_ref generate``: ``args`` has ``out``, ``n_train``, ``n_val``, ``n_test``, ``seed``;
+    the report compares the test split with the real logs in ``REAL_LOGS_DIR`` when they are there."""
     manifest = generate_dataset(args.out, args.n_train, args.n_val, args.n_test, args.seed, progress=True,
-                                allow_stale=getattr(args, "allow_stale", False))
+                                allow_stale=getattr(args, "allow_stale", False), real_logs=REAL_LOGS_DIR)
     print(f"wrote {manifest['written']} scenes, kept {manifest['skipped']} existing ones in {args.out}")
     print(provenance.describe(manifest))
     report_file = Path(args.out) / "realism_report.md"
     if report_file.exists():
         print(report_file.read_text())
+    if "comparison" in manifest.get("report", {}):
+        print(f"synthetic beside the real logs of {REAL_LOGS_DIR}: {Path(args.out) / 'realism_comparison.md'}")
     return 0

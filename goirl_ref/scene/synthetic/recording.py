@@ -8,6 +8,11 @@ n_future`` steps starting at ``warmup + window_shifts`` around a different focal
   ``min_focal_speed`` at the present (``focal_candidates``); picks favour junction decisions (a lane
   with >= 2 successors passed into one of them early in the future) with ``junction_share`` and keep
   turns at ``turn_share`` among them (``_pick_focals``);
+* focal kinematics (``focal_mix``, default "synthetic": the choice above): with shares of the
+  ``kinematics.FOCAL_KINDS`` (moving / slow / starting / stopping / stationary, from the true window),
+  each pick is of the kind furthest below its share (``_pick_by_kind``); moving picks keep the junction
+  and turn shares. ``split_options`` then gives the traffic parked cars and longer stops
+  (``MIX_TRAFFIC``) unless those options are set;
 * manoeuvre labels of the true future: ``classify_futures`` into ``MANEUVERS`` (left / right /
   straight / lane change / stationary) from the heading change and the lateral offset;
 * recording: positions get AR(1) tracking noise, velocities and headings white noise; another vehicle
@@ -19,7 +24,7 @@ Every knob of the recording lives in ``RecordingConfig``; the traffic itself is 
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -28,9 +33,13 @@ from scipy.signal import lfilter
 from goirl_ref.scene.geometry import wrap_angle
 from goirl_ref.scene.scenario import FOCAL_TRACK, SCORED_TRACK, TRACK_FRAGMENT, UNSCORED_TRACK, Scenario
 from goirl_ref.scene.synthetic.config import TrafficConfig
+from goirl_ref.scene.synthetic.kinematics import FOCAL_KINDS, focal_kinds, focal_shares, park_vehicles
 from goirl_ref.scene.synthetic.traffic import LaneGraph, TrafficResult, simulate_traffic_batch
 
 MANEUVERS = ("left", "right", "straight", "lane_change", "stationary")
+# traffic settings a kinematic focal mix gets unless given: parked cars, and stops long enough that
+# cars stand, start and stop within a 5-s window
+MIX_TRAFFIC = dict(parked_density=1 / 40, stop_share=0.3, stop_wait=(2.0, 10.0))
 
 
 @dataclass(frozen=True)
@@ -48,18 +57,26 @@ class RecordingConfig:
     junction_share: float = 0.85           # chance to pick a focal that passes a junction decision
     turn_share: float = 0.5                # among those, the share of turning ones
     plain_scenes_per_run: int = 2          # at most this many scenes from a run without junction decisions
+    focal_mix: object = "synthetic"        # "synthetic", "real" or 5 shares of kinematics.FOCAL_KINDS
+
+    def __post_init__(self):
+        focal_shares(self.focal_mix)       # ValueError on a bad mix
 
 
 def split_options(**options) -> tuple:
-    """Keyword options -> ``(TrafficConfig, RecordingConfig)``; ValueError names unknown ones."""
+    """Keyword options -> ``(TrafficConfig, RecordingConfig)``; ValueError names unknown ones. With a
+    kinematic ``focal_mix`` the traffic options missing from ``options`` default to ``MIX_TRAFFIC``."""
     traffic_names = {f.name for f in fields(TrafficConfig)}
     recording_names = {f.name for f in fields(RecordingConfig)}
     unknown = sorted(set(options) - traffic_names - recording_names)
     if unknown:
         raise ValueError(f"unknown option(s) {unknown}; known: TrafficConfig {sorted(traffic_names)}, "
                          f"RecordingConfig {sorted(recording_names)}")
-    return (TrafficConfig(**{k: v for k, v in options.items() if k in traffic_names}),
-            RecordingConfig(**{k: v for k, v in options.items() if k in recording_names}))
+    recording = RecordingConfig(**{k: v for k, v in options.items() if k in recording_names})
+    traffic = {k: v for k, v in options.items() if k in traffic_names}
+    if focal_shares(recording.focal_mix) is not None:
+        traffic = {**MIX_TRAFFIC, **traffic}
+    return TrafficConfig(**traffic), recording
 
 
 def settings_dict(traffic: TrafficConfig, recording: RecordingConfig) -> dict:
@@ -206,13 +223,57 @@ def scenarios_on_maps(maps: list, rng: np.random.Generator, n_observed: int = 20
     id_prefixes = ["traffic"] * len(maps) if id_prefixes is None else id_prefixes
     cities = [""] * len(maps) if cities is None else cities
     balance = dict(turn=0, straight=0, other=0) if balance is None else balance
+    shares = focal_shares(config.focal_mix)
     out = []
     for map_data, result, prefix, city in zip(maps, results, id_prefixes, cities):     # loop over runs
-        candidates = [c for w in shifts for c in focal_candidates(result, config.warmup + w, n_observed, n_future,
-                                                                 config)]
-        out.append(_record(map_data, result, _pick_focals(candidates, n_scenes, rng, config, balance), rng, n_observed, t,
-                           config, traffic.dt, prefix, city, with_info))
+        if traffic.parked_density > 0:
+            result, map_data = park_vehicles(result, map_data, rng, traffic.parked_density)
+        if shares is None:
+            candidates = [c for w in shifts for c in focal_candidates(result, config.warmup + w, n_observed,
+                                                                     n_future, config)]
+            chosen = _pick_focals(candidates, n_scenes, rng, config, balance)
+        else:
+            anyone = replace(config, min_focal_speed=-np.inf)
+            candidates = [c for w in shifts for c in focal_candidates(result, config.warmup + w, n_observed,
+                                                                     n_future, anyone)]
+            chosen = _pick_by_kind(candidates, _kinds(result, candidates, t, traffic.dt), n_scenes, rng, config,
+                                   balance, shares)
+        out.append(_record(map_data, result, chosen, rng, n_observed, t, config, traffic.dt, prefix, city,
+                           with_info))
     return out
+
+
+def _kinds(result: TrafficResult, candidates: list, t: int, dt: float) -> list:
+    """``kinematics.focal_kinds`` of each candidate's true track over its window of ``t`` steps."""
+    if not candidates:
+        return []
+    return focal_kinds(np.stack([result.positions[c.track, c.start:c.start + t] for c in candidates]), dt).tolist()
+
+
+def _pick_by_kind(candidates: list, kinds: list, n: int, rng, config: RecordingConfig, balance: dict,
+                  shares: dict) -> list:
+    """Up to ``n`` focals, one scene per vehicle, each of the kind furthest below its share in the
+    running counts ``balance`` (keys ``FOCAL_KINDS``, added when missing; shared across runs). A moving
+    pick is made by ``_pick_focals`` (junction and turn shares). If the run never offered the kind that
+    is due, or it is used up, the run gives no more scenes (the caller simulates more runs), so the
+    common kinds do not crowd out the rare ones.
+    """
+    pools = {k: [c for c, kind in zip(candidates, kinds) if kind == k] for k in FOCAL_KINDS}
+    chosen, used = [], set()
+    while len(chosen) < n:
+        picked = sum(balance.get(k, 0) for k in FOCAL_KINDS) + 1
+        kind = max(FOCAL_KINDS, key=lambda k: shares[k] * picked - balance.get(k, 0))
+        pool = [c for c in pools[kind] if c.track not in used]
+        if not pool:
+            break
+        pick = (_pick_focals(pool, 1, rng, config, balance) if kind == "moving"
+                else [pool[int(rng.integers(len(pool)))]])
+        if not pick:
+            break
+        chosen += pick
+        used.add(pick[0].track)
+        balance[kind] = balance.get(kind, 0) + 1
+    return chosen
 
 
 def _record(map_data, result, chosen, rng, n_observed, t, config, dt, prefix, city, with_info) -> list:

@@ -14,7 +14,7 @@ its arclength ``s`` along it. One Python loop over time steps; every step is vec
   braked for comfortably, ``v_allow(s) = min_{s' >= s} sqrt(v_lim(s')^2 + 2 b (s' - s))``;
 * IDM (Treiber, Hennecke & Helbing 2000): ``a = a_max [1 - (v / v_des)^4 - (s*(v, dv) / gap)^2]``,
   ``s* = s0 + v T + v dv / (2 sqrt(a_max b))``, gap bumper to bumper, never below 0.2 m; a stopping
-  vehicle brakes for a virtual obstacle, waits 1-3 s and drives on (stop-and-go);
+  vehicle brakes for a virtual obstacle, waits ``stop_wait`` (1-3 s) and drives on (stop-and-go);
 * every ``lc_every`` steps a MOBIL-lite lane change (Kesting, Treiber & Helbing 2007) to a left / right
   neighbour: safe if both new gaps exceed s0 and the new follower brakes less than ``b_safe``; taken if
   ``a_new - a_old + p (a_f_new - a_f_old) > lc_threshold``, or at random (``lc_discretionary``) when
@@ -110,7 +110,7 @@ class _Fleet:
         self.headway[idx], self.s0[idx] = rng.uniform(1.0, 1.8, k), rng.uniform(1.5, 3.0, k)
         stops = rng.random(k) < cfg.stop_share
         self.stop_at[idx] = np.where(stops, step + rng.integers(0, max(n_steps - step, 1), k), -1)
-        self.stop_wait[idx] = rng.uniform(1.0, 3.0, k) / cfg.dt
+        self.stop_wait[idx] = rng.uniform(*cfg.stop_wait, k) / cfg.dt
         self.stop_steps.update(self.stop_at[idx][stops].tolist())
         self.set_routes(idx, lanes[:k])
         self.s[idx] = s_lane[:k]
@@ -314,7 +314,8 @@ def _record_step(rec: dict, t: int, f: _Fleet, lane, s_lane) -> None:
 
 
 def _stop_and_go(f: _Fleet, t: int, gap, v_lead, stopping: bool) -> tuple:
-    """A virtual obstacle (leader at speed 0) ahead of vehicles whose stop time came, gone once they waited."""
+    """A virtual obstacle (leader at speed 0) ahead of vehicles whose stop time came, gone once they waited
+    ``stop_wait``."""
     if t in f.stop_steps:
         trigger = f.active & (f.stop_at == t)
         f.s_stop = np.where(trigger, f.s + f.v ** 2 / (2 * f.b_comf) + 3.0, f.s_stop)
