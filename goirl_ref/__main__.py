@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-val", type=int, default=300)
     p.add_argument("--n-test", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--focal-mix", choices=("synthetic", "real"), default="synthetic",
+                   help="focal kinematics: moving cars only (synthetic), or the shares of moving / slow / starting "
+                        "/ stopping / parked focals measured on real Argoverse 2 logs (real)")
     provenance.add_allow_stale(p)
 
     p = add_command("train", help="train stage 1 (encoders + reward, MaxEnt) or stage 2 (decoder)")

@@ -5,6 +5,8 @@
     lane_graph  a ``MapData`` lane graph as arrays (smoothed centerlines, curve speeds, routes)
     traffic     the traffic model (IDM, route choice, lane changes) on any lane graph
     recording   scenes from traffic runs (``RecordingConfig``): focal choice, manoeuvre labels, noise
+    kinematics  focal kinds (moving / slow / starting / stopping / stationary), parked cars, ``focal_mix``
+    realism     the realism report of a split, and beside real Argoverse 2 sensor logs
     dataset     the scaled-down dataset: generated splits and their realism report
     toy_data    the committed scenes in ``toy_data/`` (``python -m goirl_ref.scene.synthetic.toy_data``)
 """

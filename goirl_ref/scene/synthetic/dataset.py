@@ -149,10 +149,13 @@ def load_generated_split(split_dir):
 
 
 def generate_main(args) -> int:
-    """``python -m goirl_ref generate``: ``args`` has ``out``, ``n_train``, ``n_val``, ``n_test``, ``seed``;
+    """``python -m goirl_ref generate``: ``args`` has ``out``, ``n_train``, ``n_val``, ``n_test``, ``seed``
+    (optional: ``allow_stale``, ``focal_mix``);
     the report compares the test split with the real logs in ``REAL_LOGS_DIR`` when they are there."""
+    mix = getattr(args, "focal_mix", "synthetic")
     manifest = generate_dataset(args.out, args.n_train, args.n_val, args.n_test, args.seed, progress=True,
-                                allow_stale=getattr(args, "allow_stale", False), real_logs=REAL_LOGS_DIR)
+                                allow_stale=getattr(args, "allow_stale", False), real_logs=REAL_LOGS_DIR,
+                                **({} if mix == "synthetic" else dict(focal_mix=mix)))
     print(f"wrote {manifest['written']} scenes, kept {manifest['skipped']} existing ones in {args.out}")
     print(provenance.describe(manifest))
     report_file = Path(args.out) / "realism_report.md"

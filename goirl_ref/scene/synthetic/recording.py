@@ -211,8 +211,10 @@ def scenarios_on_maps(maps: list, rng: np.random.Generator, n_observed: int = 20
     valid throughout 2, valid at the present 1, else 0 (fragment). Returns, per map, a list of
     ``Scenario`` (``(Scenario, FocalInfo)`` pairs with ``with_info``), possibly shorter than
     ``n_scenes`` (see ``_pick_focals``; ``balance``: running counts of the focal kinds, a dict with
-    keys turn / straight / other, to keep the turn share across several calls). The scenes of a map
-    share its ``MapData`` object.
+    keys turn / straight / other, to keep the turn share across several calls; with a kinematic
+    ``config.focal_mix`` also the kinds). With ``traffic.parked_density`` > 0 each run gets parked cars
+    (``kinematics.park_vehicles``) and its map their parking bays. The scenes of a map share its
+    ``MapData`` object.
     """
     t = n_observed + n_future
     if n_observed < 6 or n_future < 5:
