@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.path import Path as PolygonPath
 
+from goirl_ref.scene.provenance import content_fingerprint
 from goirl_ref.scene.synthetic import dataset, make_map, make_scenario, make_scenarios, simulate_traffic
 from goirl_ref.scene.synthetic.kinematics import (FOCAL_KINDS, REAL_FOCAL_SHARES, displacement_speed, focal_kinds,
                                                   focal_shares, park_vehicles)
@@ -46,7 +47,7 @@ def test_focal_mix_option_is_checked_and_sets_traffic_defaults():
     assert focal_shares("synthetic") is None
     assert focal_shares("real")["stationary"] == pytest.approx(0.666 / 0.999)
     assert focal_shares((1, 1, 0, 0, 2)) == dict(moving=0.25, slow=0.25, starting=0.0, stopping=0.0, stationary=0.5)
-    for bad in ("parked", (1, 2), (1, 0, 0, 0, -1), (0, 0, 0, 0, 0), (np.nan, 1, 1, 1, 1)):
+    for bad in ("parked", (1, 2), (1, 0, 0, 0, -1), (0, 0, 0, 0, 0), (np.nan, 1, 1, 1, 1), ["real"], None):
         with pytest.raises(ValueError, match="focal_mix"):
             RecordingConfig(focal_mix=bad)
     traffic, recording = split_options(focal_mix="real")
@@ -71,13 +72,18 @@ def _exact_fingerprint(scenes):
     return digest.hexdigest()[:16]
 
 
-@pytest.mark.parametrize("seed,layout,expected", [(0, None, "8de372672c51e10a"), (1, "crossing", "9e2f273da658972f"),
-                                                  (2, "straight", "735652c3d57d12ec")])
-def test_default_generator_output_is_bit_identical_to_before_the_option(seed, layout, expected):
-    """Fingerprints recorded with the generator before focal_mix / parked_density / stop_wait existed
-    (raw float64 bytes: bit-for-bit on the machine that recorded them)."""
+@pytest.mark.parametrize("seed,layout,rounded,exact", [(0, None, "5a3c519a515b9004", "8de372672c51e10a"),
+                                                       (1, "crossing", "c14585723bcedaf5", "9e2f273da658972f"),
+                                                       (2, "straight", "320777f9549ffd73", "735652c3d57d12ec")])
+def test_default_generator_output_is_bit_identical_to_before_the_option(seed, layout, rounded, exact):
+    """Fingerprints recorded with the generator before focal_mix / parked_density / stop_wait existed:
+    ``provenance.content_fingerprint`` (arrays rounded to 1e-6) and a sha256 of the raw float64 bytes.
+    The raw one pins the last bits, which differ between CPUs (see test_scene_toy_data); the rounded
+    one tells such a difference from a change of the generator."""
     scenes = make_scenarios(np.random.default_rng(seed), 6, layout, runs_per_batch=3)
-    assert _exact_fingerprint(scenes) == expected
+    assert content_fingerprint(scenes) == rounded, "the default generator output changed"
+    assert _exact_fingerprint(scenes) == exact, ("raw bytes differ while the 1e-6-rounded fingerprint matches: "
+                                                 "a last-bit difference of this CPU, not a generator change")
 
 
 # ------------------------------------------------------------------------------------ the mix

@@ -31,8 +31,9 @@ from goirl_ref import __version__
 from goirl_ref.scene import provenance
 from goirl_ref.scene.npz import load_scenario_npz, save_scenario_npz
 from goirl_ref.scene.synthetic.layouts import LAYOUT_WEIGHTS, LAYOUTS, make_scenarios
-from goirl_ref.scene.synthetic.realism import (REAL_LOGS_DIR, realism_comparison, realism_report,  # noqa: F401
-                                               real_windows, report_markdown, write_report)  # (re-exported)
+# realism_report / report_markdown / write_report stay importable from here (the dataset's report)
+from goirl_ref.scene.synthetic.realism import (REAL_LOGS_DIR, real_windows, realism_comparison, realism_report,
+                                               report_markdown, write_report)  # noqa: F401
 from goirl_ref.scene.synthetic.recording import settings_dict, split_options
 
 GENERATOR_VERSION = "goirl-ref-synthetic-v1"

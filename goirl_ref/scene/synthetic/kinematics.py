@@ -75,7 +75,10 @@ def focal_shares(mix) -> dict:
             mix = [REAL_FOCAL_SHARES[k] for k in FOCAL_KINDS]
         else:
             raise ValueError(f"focal_mix: expected 'synthetic', 'real' or {len(FOCAL_KINDS)} shares, got {mix!r}")
-    shares = np.asarray(mix, dtype=np.float64)
+    try:
+        shares = np.asarray(mix, dtype=np.float64)
+    except (TypeError, ValueError):
+        shares = np.full(0, np.nan)
     if shares.shape != (len(FOCAL_KINDS),) or not np.all(np.isfinite(shares)) or np.any(shares < 0) \
             or shares.sum() <= 0:
         raise ValueError(f"focal_mix: need {len(FOCAL_KINDS)} finite shares >= 0 ({', '.join(FOCAL_KINDS)}) "

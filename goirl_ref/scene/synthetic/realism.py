@@ -26,9 +26,11 @@ from goirl_ref.scene.synthetic.recording import MANEUVERS, classify_futures
 
 # the real logs read by ``real_windows`` (one log folder per subfolder)
 REAL_LOGS_DIR = Path("/work/shared/av2_sensor_logs")
-HISTOGRAMS = (("speed", "speed (m/s)", (0.0, 16.0)), ("acceleration", "acceleration (m/s^2)", (-5.0, 5.0)),
-              ("yaw_rate", "yaw rate (rad/s)", (-1.0, 1.0)), ("distance", "distance over the window (m)",
-                                                              (0.0, 70.0)))
+# (sample, axis label, range) of each histogram of ``plot_comparison``; values outside go to the end bins
+HISTOGRAMS = (("speed", "speed (m/s)", (0.0, 16.0)),
+              ("acceleration", "acceleration (m/s^2)", (-5.0, 5.0)),
+              ("yaw_rate", "yaw rate (rad/s)", (-1.0, 1.0)),
+              ("distance", "distance over the window (m)", (0.0, 70.0)))
 
 
 def _load_split(split_dir):
