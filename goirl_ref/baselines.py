@@ -1,10 +1,13 @@
-"""Baselines on the same data and metrics as GoIRL: constant velocity, nearest neighbour, and
-behaviour cloning (BC: the same stage-1 encoder with a regression head).
+"""Baselines on the same data and metrics as GoIRL: constant velocity (fixed or fitted speed x yaw-rate
+grid), nearest neighbour, lane routes, and behaviour cloning (BC: the same stage-1 encoder with a
+regression head).
 
 Constant velocity and nearest neighbour work in the agent-centric frame of ``scene.preprocess``
 (present position at the origin, heading along +x) on the focal agent's history ``(N, T_obs, 2)``
 with its validity ``(N, T_obs)``, and return ``(pred (N, K, t_f, 2), prob (N, K))`` for
-``metrics.forecasting_metrics``.
+``metrics.forecasting_metrics``. Lane routes (``lane_route_multimodal``) is the simplest map-aware
+rule: it drives the lane graph's routes from the agent at the observed speed, so it reads the raw
+``Scenario``s beside the preprocessed scenes and returns the same shapes in the same frame.
 
 BC is the paper's counterpart of GoIRL: the *same* stage-1 encoder (``encoder.stage1``) with a
 LaneGCN-style regression head (K trajectories + scores), trained end to end with the decoder's WTA loss
@@ -15,12 +18,14 @@ no planning step, which is what the barricade experiment probes.
 from __future__ import annotations
 
 import numpy as np
+from matplotlib.path import Path
 from sklearn.neighbors import NearestNeighbors
 
 from goirl_ref import nn
 from goirl_ref.decoder.loss import wta_loss
 from goirl_ref.encoder.stage1 import collate, init_stage1, stage1_backward, stage1_forward
 from goirl_ref.model import focal_future
+from goirl_ref.scene.barricade import lane_routes, start_lanes
 
 DT = 0.1  # seconds between steps (10 Hz, Argoverse)
 
@@ -126,6 +131,190 @@ class NearestNeighbour:
         pred = self.futures_[idx, :t_f]                                # N,k,t_f,2
         weight = 1.0 / (dist + 0.1)
         return pred, weight / weight.sum(axis=1, keepdims=True)
+
+
+class FittedConstantVelocity:
+    """CV-6 whose K (speed factor, yaw rate) pairs and probabilities are fitted on training futures.
+
+    Candidates: every pair of ``speed_factors`` x ``yaw_rates`` (rad/s), each a mode of
+    ``constant_velocity_multimodal``. Fit, greedy forward selection: the next mode is the candidate
+    that most lowers the mean minFDE (final-step error of the best chosen mode) over the training
+    focal futures, ties to the first candidate in grid order, until K are chosen. Probabilities: how
+    often each chosen mode is the best of the K on the training futures, plus one (Laplace
+    smoothing), normalised. ``fit`` sets ``speed_factors_``, ``yaw_rates_`` (K,) and ``prob_`` (K,).
+    """
+
+    def __init__(self, k: int = 6, speed_factors=(0.25, 0.5, 0.75, 1.0, 1.25, 1.5),
+                 yaw_rates=tuple(np.round(np.linspace(-0.6, 0.6, 13), 2))):
+        self.k = k
+        self.grid = np.array([(f, w) for f in speed_factors for w in yaw_rates], dtype=np.float64)   # C,2
+        if not 1 <= k <= len(self.grid):
+            raise ValueError(f"FittedConstantVelocity: k must be in 1..{len(self.grid)} (grid size), got {k}")
+
+    def fit(self, history, future, valid=None, chunk: int = 256):
+        """Choose the modes on training histories (N, T_obs, 2) and futures (N, t_f, 2); returns self."""
+        history, valid = _check_history(history, valid)
+        future = np.asarray(future, dtype=np.float64)
+        if future.ndim != 3 or future.shape[0] != history.shape[0] or future.shape[2] != 2 or future.shape[1] < 1:
+            raise ValueError(f"FittedConstantVelocity.fit: future must be ({history.shape[0]}, t_f, 2), got {future.shape}")
+        if not np.all(np.isfinite(future)):
+            raise ValueError("FittedConstantVelocity.fit: future holds NaN or inf")
+        t_f = future.shape[1]
+        fde = np.concatenate([                                                     # N,C final-step errors
+            np.linalg.norm(constant_velocity_multimodal(history[i:i + chunk], t_f, valid[i:i + chunk],
+                                                        self.grid[:, 0], self.grid[:, 1])[0][:, :, -1]
+                           - future[i:i + chunk, None, -1], axis=-1)
+            for i in range(0, len(history), chunk)])
+        chosen, best = [], np.full(len(fde), np.inf)
+        for _ in range(self.k):
+            score = np.minimum(best[:, None], fde).mean(axis=0)                    # C: mean minFDE with c added
+            score[chosen] = np.inf
+            chosen.append(int(np.argmin(score)))
+            best = np.minimum(best, fde[:, chosen[-1]])
+        wins = np.bincount(np.argmin(fde[:, chosen], axis=1), minlength=self.k) + 1.0
+        self.speed_factors_, self.yaw_rates_ = self.grid[chosen, 0], self.grid[chosen, 1]
+        self.prob_ = wins / wins.sum()
+        return self
+
+    def predict(self, history, t_f: int, valid=None):
+        """(pred (N, K, t_f, 2), prob (N, K)) with the fitted modes and probabilities."""
+        if not hasattr(self, "prob_"):
+            raise ValueError("FittedConstantVelocity.predict: call fit first")
+        pred, _ = constant_velocity_multimodal(history, t_f, valid, self.speed_factors_, self.yaw_rates_)
+        return pred, np.tile(self.prob_, (len(pred), 1))
+
+
+# ------------------------------------------------------------------------------------ lane routes
+
+ROUTE_SPEED_FACTORS = (1.0, 0.75, 1.25, 0.5, 1.5, 0.25)   # in the order modes are handed out
+STATIONARY_SPEED = 0.5     # m/s: below it every mode is the present position
+MERGE_LENGTH = 10.0        # metres travelled over which the agent's offset from the centerline fades out
+SAME_ROUTE = 1.0           # metres: routes whose speed-1.0 modes stay this close are one route
+
+
+def _along(points, arclength, s):
+    """Positions at arc lengths ``s`` (...,) on a polyline (P, 2), straight on along the last segment
+    past its end: (..., 2)."""
+    xy = np.stack([np.interp(s, arclength, points[:, 0]), np.interp(s, arclength, points[:, 1])], axis=-1)
+    step = points[-1] - points[-2]
+    unit = step / max(np.hypot(*step), 1e-9)
+    return xy + np.maximum(np.asarray(s) - arclength[-1], 0.0)[..., None] * unit
+
+
+def _project(points, arclength, xy):
+    """(arc length, foot point (2,)) of the point of the polyline nearest to ``xy``."""
+    a, ab = points[:-1], np.diff(points, axis=0)
+    t = np.clip(np.einsum("ij,ij->i", xy - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
+    i = int(np.argmin(np.hypot(*(a + t[:, None] * ab - xy).T)))
+    return arclength[i] + t[i] * (arclength[i + 1] - arclength[i]), a[i] + t[i] * ab[i]
+
+
+def _inside_any(polygons, points):
+    inside = np.zeros(len(points), bool)
+    for polygon in polygons:
+        inside |= Path(polygon).contains_points(points)
+    return inside
+
+
+def _drivable(scenario, points):
+    """(P,) bool: inside a drivable-area polygon of the map and inside no blocked region."""
+    return _inside_any(scenario.map.drivable_areas, points) & ~_inside_any(scenario.blocked_regions, points)
+
+
+def _route_modes(scenario, speed, t_f, k, speed_factors):
+    """World-frame modes of one moving focal agent on its lane routes: (pred (K, t_f, 2), prob (K,)),
+    or None when no lane is near it. The rule is ``lane_route_multimodal``'s docstring."""
+    starts = start_lanes(scenario)
+    if not starts:
+        return None
+    xy = scenario.positions[scenario.focal_index, scenario.n_observed - 1]
+    reach = max(speed_factors) * speed * t_f * DT
+    t = DT * np.arange(1, t_f + 1)
+    tracks, drivable = [], []                                         # per route: speed-1.0 positions, ...
+    for route in lane_routes(scenario, reach + 30.0, starts=starts):
+        s0, foot = _project(route.points, route.arclength, xy)
+        centre = _along(route.points, route.arclength, np.arange(s0, s0 + reach + 1e-9, 0.5))
+        drivable.append(bool(_drivable(scenario, centre).all()))
+        tracks.append((route, s0, xy - foot))
+    if any(drivable):                                                 # drop routes leaving the drivable area
+        tracks = [r for r, ok in zip(tracks, drivable) if ok]
+
+    def positions(track, factor):                                     # t_f,2
+        route, s0, offset = track
+        travelled = factor * speed * t
+        fade = np.maximum(0.0, 1.0 - travelled / MERGE_LENGTH)[:, None]
+        return _along(route.points, route.arclength, s0 + travelled) + fade * offset
+
+    unique, mains = [], []                                            # distinct routes and their speed-1.0 modes
+    for track in tracks:
+        main = positions(track, 1.0)
+        if all(np.max(np.hypot(*(main - m).T)) >= SAME_ROUTE for m in mains):
+            unique.append(track)
+            mains.append(main)
+    order = [0]                                                       # farthest-point order of the endpoints
+    while len(order) < len(unique):
+        gap = np.min([np.hypot(*(np.array([m[-1] for m in mains]) - mains[j][-1]).T) for j in order], axis=0)
+        gap[order] = -np.inf
+        order.append(int(np.argmax(gap)))
+    routes = [unique[j] for j in order[:k]]
+    modes = [(r, f) for f in range(len(speed_factors)) for r in range(len(routes))][:k]
+    pred = np.stack([positions(routes[r], speed_factors[f]) for r, f in modes])
+    weight = np.array([2.0 if f == 0 else 1.0 for _, f in modes])
+    route_of = np.array([r for r, _ in modes])
+    per_route = np.bincount(route_of, weights=weight)
+    return pred, weight / per_route[route_of] / len(routes)
+
+
+def lane_route_multimodal(scenarios, scenes, t_f: int, k: int = 6, speed_factors=ROUTE_SPEED_FACTORS):
+    """The map's own geometry as a predictor: K modes driven along the lane routes of the focal agent.
+
+    Routes: ``scene.barricade.lane_routes`` from every lane the agent may be on
+    (``scene.barricade.start_lanes``: aligned with its heading, centerline within about a lane
+    half-width); routes whose centerline, out to the reach of the fastest speed variant, leaves the
+    drivable area (outside every drivable-area polygon or inside a blocked region) are dropped when
+    another route stays drivable; routes whose speed-1.0 modes stay within ``SAME_ROUTE`` m of an
+    earlier route's are merged into it. Order: the first route of the nearest start lane, then
+    farthest-point order of the speed-1.0 endpoints.
+    Motion: speed ``|last_velocity|`` of the observed history times a speed factor, at constant speed
+    by arc length along the route's centerline from the agent's projection on it, straight on along
+    the last segment past the route's end. The agent's offset from the centerline (present position
+    minus its projection) is added and fades linearly to zero over the first ``MERGE_LENGTH`` m
+    travelled, so every mode starts at the present position and then drives the centerline.
+    Allocation of exactly K modes: with R >= K routes, the first K at factor 1.0; otherwise every
+    route at ``speed_factors[0]`` (1.0), then every route at ``speed_factors[1]``, ... until K.
+    Probabilities: uniform over the routes used; within a route, the factor-1.0 mode weighs 2 and
+    each other speed 1. A stationary agent (speed < ``STATIONARY_SPEED``) gets K modes at its present
+    position, probability 1/K each; an agent with no lane near it gets ``constant_velocity_multimodal``.
+
+    Inputs: ``scenarios`` the raw ``Scenario``s and ``scenes`` their ``SceneInputs`` (same order).
+    Returns (pred (N, K, t_f, 2) in each scene's agent frame, prob (N, K))."""
+    scenarios, scenes = list(scenarios), list(scenes)
+    if len(scenarios) != len(scenes) or not scenes:
+        raise ValueError(f"lane_route_multimodal: need one scenario per scene, got {len(scenarios)} and {len(scenes)}")
+    if not (isinstance(t_f, (int, np.integer)) and t_f >= 1 and isinstance(k, (int, np.integer)) and k >= 1):
+        raise ValueError(f"lane_route_multimodal: t_f and k must be ints >= 1, got {t_f!r}, {k!r}")
+    if len(speed_factors) < k or speed_factors[0] != 1.0 or min(speed_factors) <= 0:
+        raise ValueError(f"lane_route_multimodal: speed_factors must be >= {k} positive factors starting "
+                         f"with 1.0, got {speed_factors}")
+    for scenario, scene in zip(scenarios, scenes):
+        present = scenario.positions[scenario.focal_index, scenario.n_observed - 1]
+        if scenario.scenario_id != scene.scenario_id or not np.allclose(present, scene.origin):
+            raise ValueError(f"lane_route_multimodal: scenario {scenario.scenario_id} does not match scene "
+                             f"{scene.scenario_id} (ids or focal positions differ)")
+    history = np.stack([s.agent_history[0] for s in scenes])
+    valid = np.stack([s.agent_history_valid[0] for s in scenes])
+    speed = np.linalg.norm(last_velocity(history, valid), axis=1)
+    pred, prob = np.zeros((len(scenes), k, t_f, 2)), np.full((len(scenes), k), 1.0 / k)
+    for i, (scenario, scene) in enumerate(zip(scenarios, scenes)):
+        if speed[i] < STATIONARY_SPEED:
+            continue                                                  # the agent frame's origin is the agent
+        modes = _route_modes(scenario, speed[i], t_f, k, speed_factors)
+        if modes is None:
+            cv, cv_prob = constant_velocity_multimodal(history[i:i + 1], t_f, valid[i:i + 1])
+            pred[i], prob[i] = cv[0, :k], cv_prob[0, :k] / cv_prob[0, :k].sum()
+        else:
+            pred[i], prob[i] = scene.to_agent_frame(modes[0]), modes[1]
+    return pred, prob
 
 
 # ------------------------------------------------------------------------------- behaviour cloning

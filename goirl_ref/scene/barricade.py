@@ -98,16 +98,47 @@ def agent_lane(scenario: Scenario, max_angle: float = np.deg2rad(60.0)):
     return None if best is None else (best[1], best[2])
 
 
-def lane_routes(scenario: Scenario, max_length: float, max_lanes: int = 12) -> list:
-    """Every successor chain from the focal's lane (``agent_lane``), each cut at ``max_length``
-    metres of centerline from the agent or ended at a lane without successors in the map.
-    Returns a list of ``Route``, depth first, successors in the map's order."""
-    start = agent_lane(scenario)
-    if start is None:
-        return []
+def start_lanes(scenario: Scenario, max_angle: float = np.deg2rad(60.0), slack: float = 0.5) -> list:
+    """Every lane the focal may be driving on: [(lane id, vertex index), ...], nearest first.
+
+    A lane qualifies when its centerline polyline passes within its half-width (half the median
+    distance between its boundaries) plus ``slack`` metres of the focal's present position and its
+    direction there is within ``max_angle`` of the focal's heading (``focal_heading``). The vertex
+    index is the start of the centerline segment nearest to the agent, so a route from it begins at
+    or behind the agent. A qualifying lane that is a successor of another qualifying lane is dropped
+    (the routes from its predecessor pass through it; of lanes that are all each other's successors,
+    one is kept). Empty when no lane qualifies."""
+    xy = scenario.positions[scenario.focal_index, scenario.n_observed - 1]
+    heading = focal_heading(scenario)
+    u = np.array([np.cos(heading), np.sin(heading)])
+    found = {}
+    for lane in scenario.map.lanes.values():
+        a, b = lane.centerline[:-1], lane.centerline[1:]
+        ab = b - a                                                         # S,2 segments
+        t = np.clip(np.einsum("ij,ij->i", xy - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
+        dist = np.hypot(*(a + t[:, None] * ab - xy).T)
+        i = int(np.argmin(dist))
+        half = 0.5 * np.median(np.hypot(*(lane.left_boundary - lane.right_boundary).T))
+        aligned = np.dot(ab[i], u) >= np.cos(max_angle) * np.hypot(*ab[i])
+        if aligned and dist[i] <= half + slack:
+            found[lane.id] = (float(dist[i]), i)
+    successors = {s for k in found for s in scenario.map.lanes[k].successors}
+    keep = [k for k in found if k not in successors] or sorted(found, key=lambda k: found[k])[:1]   # a loop
+    return [(k, found[k][1]) for k in sorted(keep, key=lambda k: (found[k][0], k))]
+
+
+def lane_routes(scenario: Scenario, max_length: float, max_lanes: int = 12, starts=None) -> list:
+    """Every successor chain from the focal's lane, each cut at ``max_length`` metres of centerline
+    from its first point or ended at a lane without successors in the map.
+
+    ``starts``: list of (lane id, vertex index) to begin from (e.g. ``start_lanes``); default the
+    single ``agent_lane``. Returns a list of ``Route``, depth first, successors in the map's order,
+    the routes of each start in the order of ``starts``."""
+    if starts is None:
+        start = agent_lane(scenario)
+        starts = [] if start is None else [start]
     lanes = scenario.map.lanes
-    first = lanes[start[0]].centerline[start[1]:]
-    routes, stack = [], [((start[0],), first, [0.0])]
+    routes, stack = [], [((k,), lanes[k].centerline[i:], [0.0]) for k, i in reversed(starts)]
     while stack:
         ids, points, lane_start = stack.pop()
         arc = _arclength(points)
