@@ -110,8 +110,10 @@ def run_variant(name, data_dir, run_dir, settings, data) -> dict:
     with threadpool_limits(1):
         params1 = ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
         ex.train_stage2(params1, train, val, config, run_dir, settings, "full")
-        rows, _ = ex.evaluate_all(run_dir, config, train, test, replace(settings, ablations=("full",)))
-        barricade, _ = barricade_experiment(run_dir, config, test_scenarios, test, settings, limit=settings.n_barricade)
+        rows, _ = ex.evaluate_all(run_dir, config, train, test, replace(settings, ablations=("full",)),
+                                  test_scenarios=test_scenarios)
+        barricade, _ = barricade_experiment(run_dir, config, test_scenarios, test, settings, limit=settings.n_barricade,
+                                            train_scenes=train)
     meta = {"variant": name, "changes": describe(name), "seconds": round(time.time() - t0, 1),
             "load_end": [round(x, 2) for x in os.getloadavg()]}
     return ex.write_results(run_dir / "results", rows, barricade, meta)

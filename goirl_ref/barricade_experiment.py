@@ -3,8 +3,8 @@ predictions off an exit arm that becomes undrivable at test time?
 
 All barricade geometry lives in ``scene.barricade`` (routes, divergence point, the exit-arm block,
 ``barricade_measures``); the junction-heavy top-up set in ``scene.barricade_data``; the stage-1 reward
-probe in ``reward_probe``. This module runs GoIRL, BC and CV-6 on the qualifying scenes before and after
-blocking; ``experiments.barricade_table`` formats the summary.
+probe in ``reward_probe``. This module runs GoIRL, BC, lane routes, CV-6 and CV-6 with its grid fit on
+train on the qualifying scenes before and after blocking; ``experiments.barricade_table`` formats the summary.
 """
 from __future__ import annotations
 
@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from goirl_ref import model
-from goirl_ref.baselines import constant_velocity_multimodal
-from goirl_ref.experiments import RunSettings, Stage1Memo, bc_predict_all, goirl_predict_all, load_best, prepare
+from goirl_ref.baselines import constant_velocity_multimodal, lane_route_multimodal
+from goirl_ref.experiments import (
+    CV_FIT, LANE_ROUTES, RunSettings, Stage1Memo, bc_predict_all, fit_cv_grid, goirl_predict_all, load_best, prepare,
+)
 from goirl_ref.reward_probe import reward_ordering
 from goirl_ref.scene.barricade import barricade_case, barricade_measures, block
 from goirl_ref.scene.barricade_data import junction_barricade_set
@@ -49,23 +51,27 @@ def _barricade_cases(config, test_scenarios, test_scenes, limit, seed, top_up):
 
 
 def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings: RunSettings, limit=60,
-                         top_up=True):
+                         top_up=True, train_scenes=None):
     """Paper Fig. 1/5, App. C.1: block the exit arm each qualifying test ground truth takes, at test time.
 
     Scenes: the test scenes that qualify (``scene.barricade.barricade_case``: the block starts where the
     truth's lane route has left the others and spans its exit arm; another route stays free), topped
     up to ``limit`` with generated junction scenes (``junction_barricade_set(TOP_UP_SEED)``) unless
-    ``top_up`` is False. For GoIRL, BC and CV-6 (``constant_velocity_multimodal``, which cannot react),
-    before and after blocking (``barricade_measures``, agent frame): the mass of predicted
-    trajectories entering the block, the mass on the remaining routes and, for GoIRL, the share of
-    sampled plans (L = ``n_plans_eval``) with a cell centre inside the block.
+    ``top_up`` is False. For GoIRL, BC, lane routes (``lane_route_multimodal`` on the blocked Scenario:
+    it drops routes whose centerline enters the block while another route stays drivable), CV-6
+    (``constant_velocity_multimodal``, which cannot react) and, given ``train_scenes``, CV-6 with its
+    grid fit on them (``experiments.fit_cv_grid``, which cannot react either), before and after
+    blocking (``barricade_measures``, agent frame): the mass of predicted trajectories entering the
+    block, the mass on the remaining routes and, for GoIRL, the share of sampled plans
+    (L = ``n_plans_eval``) with a cell centre inside the block.
     Returns (summary dict, examples for figures)."""
     run_dir = Path(run_dir)
     chosen, counts = _barricade_cases(config, test_scenarios, test_scenes, limit, TOP_UP_SEED, top_up)
     if not chosen:
         return {"n_scenes": 0, "counts": counts}, []
     before = [c[1] for c in chosen]
-    after = [preprocess(block(s, c.polygon), config.preprocess) for s, _, c in chosen]
+    scenarios = {"before": [s for s, _, _ in chosen], "after": [block(s, c.polygon) for s, _, c in chosen]}
+    after = [preprocess(s, config.preprocess) for s in scenarios["after"]]
     regions = [scene.to_agent_frame(c.polygon) for scene, (_, _, c) in zip(before, chosen)]
     routes = [([scene.to_agent_frame(r.points) for r, b in zip(c.routes, c.blocked) if not b],
                [scene.to_agent_frame(r.points) for r, b in zip(c.routes, c.blocked) if b], c.divergence_s)
@@ -97,6 +103,11 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
         valid = np.stack([s.agent_history_valid[0] for s in scenes])
         return constant_velocity_multimodal(model.focal_history(scenes), t_f, valid=valid) + (None, None)
     methods["CV-6"] = cv6
+    methods[LANE_ROUTES] = lambda tag, scenes: lane_route_multimodal(scenarios[tag], scenes, t_f) + (None, None)
+    if train_scenes is not None:
+        fitted = fit_cv_grid(train_scenes, t_f)
+        methods[CV_FIT] = lambda tag, scenes: fitted.predict(model.focal_history(scenes), t_f, valid=np.stack(
+            [s.agent_history_valid[0] for s in scenes])) + (None, None)
     coarse = before[0].coarse_grid
     for name, fn in methods.items():
         row = {}

@@ -156,7 +156,8 @@ class FittedConstantVelocity:
         history, valid = _check_history(history, valid)
         future = np.asarray(future, dtype=np.float64)
         if future.ndim != 3 or future.shape[0] != history.shape[0] or future.shape[2] != 2 or future.shape[1] < 1:
-            raise ValueError(f"FittedConstantVelocity.fit: future must be ({history.shape[0]}, t_f, 2), got {future.shape}")
+            raise ValueError(f"FittedConstantVelocity.fit: future must be ({history.shape[0]}, t_f, 2), "
+                             f"got {future.shape}")
         if not np.all(np.isfinite(future)):
             raise ValueError("FittedConstantVelocity.fit: future holds NaN or inf")
         t_f = future.shape[1]
@@ -233,7 +234,7 @@ def _route_modes(scenario, speed, t_f, k, speed_factors):
     tracks, drivable = [], []                                         # per route: speed-1.0 positions, ...
     for route in lane_routes(scenario, reach + 30.0, starts=starts):
         s0, foot = _project(route.points, route.arclength, xy)
-        centre = _along(route.points, route.arclength, np.arange(s0, s0 + reach + 1e-9, 0.5))
+        centre = _along(route.points, route.arclength, np.arange(s0, min(s0 + reach, route.arclength[-1]) + 1e-9, 0.5))
         drivable.append(bool(_drivable(scenario, centre).all()))
         tracks.append((route, s0, xy - foot))
     if any(drivable):                                                 # drop routes leaving the drivable area
@@ -270,11 +271,11 @@ def lane_route_multimodal(scenarios, scenes, t_f: int, k: int = 6, speed_factors
 
     Routes: ``scene.barricade.lane_routes`` from every lane the agent may be on
     (``scene.barricade.start_lanes``: aligned with its heading, centerline within about a lane
-    half-width); routes whose centerline, out to the reach of the fastest speed variant, leaves the
-    drivable area (outside every drivable-area polygon or inside a blocked region) are dropped when
-    another route stays drivable; routes whose speed-1.0 modes stay within ``SAME_ROUTE`` m of an
-    earlier route's are merged into it. Order: the first route of the nearest start lane, then
-    farthest-point order of the speed-1.0 endpoints.
+    half-width); routes whose centerline (sampled every 0.5 m, out to the reach of the fastest speed
+    variant or the route's end) leaves the drivable area (outside every drivable-area polygon or
+    inside a blocked region) are dropped when another route stays drivable; routes whose speed-1.0
+    modes stay within ``SAME_ROUTE`` m of an earlier route's are merged into it. Order: the first
+    route of the nearest start lane, then farthest-point order of the speed-1.0 endpoints.
     Motion: speed ``|last_velocity|`` of the observed history times a speed factor, at constant speed
     by arc length along the route's centerline from the agent's projection on it, straight on along
     the last segment past the route's end. The agent's offset from the centerline (present position
@@ -284,15 +285,16 @@ def lane_route_multimodal(scenarios, scenes, t_f: int, k: int = 6, speed_factors
     route at ``speed_factors[0]`` (1.0), then every route at ``speed_factors[1]``, ... until K.
     Probabilities: uniform over the routes used; within a route, the factor-1.0 mode weighs 2 and
     each other speed 1. A stationary agent (speed < ``STATIONARY_SPEED``) gets K modes at its present
-    position, probability 1/K each; an agent with no lane near it gets ``constant_velocity_multimodal``.
+    position, probability 1/K each; an agent with no lane near it gets ``constant_velocity_multimodal``
+    (its first K of 6 modes, renormalised; hence K <= 6).
 
     Inputs: ``scenarios`` the raw ``Scenario``s and ``scenes`` their ``SceneInputs`` (same order).
     Returns (pred (N, K, t_f, 2) in each scene's agent frame, prob (N, K))."""
     scenarios, scenes = list(scenarios), list(scenes)
     if len(scenarios) != len(scenes) or not scenes:
         raise ValueError(f"lane_route_multimodal: need one scenario per scene, got {len(scenarios)} and {len(scenes)}")
-    if not (isinstance(t_f, (int, np.integer)) and t_f >= 1 and isinstance(k, (int, np.integer)) and k >= 1):
-        raise ValueError(f"lane_route_multimodal: t_f and k must be ints >= 1, got {t_f!r}, {k!r}")
+    if not (isinstance(t_f, (int, np.integer)) and t_f >= 1 and isinstance(k, (int, np.integer)) and 1 <= k <= 6):
+        raise ValueError(f"lane_route_multimodal: t_f must be an int >= 1 and k an int in 1..6, got {t_f!r}, {k!r}")
     if len(speed_factors) < k or speed_factors[0] != 1.0 or min(speed_factors) <= 0:
         raise ValueError(f"lane_route_multimodal: speed_factors must be >= {k} positive factors starting "
                          f"with 1.0, got {speed_factors}")

@@ -144,10 +144,11 @@ def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True):
     t0 = time.time()
 
     def test_metrics():
-        return ex.evaluate_all(run_dir, config, train, test, settings, progress=progress)
+        return ex.evaluate_all(run_dir, config, train, test, settings, progress=progress, test_scenarios=test_scenarios)
 
     def barricade_run():
-        return barricade_experiment(run_dir, config, test_scenarios, test, settings, limit=settings.n_barricade)
+        return barricade_experiment(run_dir, config, test_scenarios, test, settings, limit=settings.n_barricade,
+                                    train_scenes=train)
 
     if settings.side_by_side:        # the metrics (the smaller job) in the second process
         (barricade, examples), (rows, preds) = side_by_side(barricade_run, test_metrics)

@@ -23,7 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from goirl_ref import baselines, model, nn
-from goirl_ref.baselines import NearestNeighbour, constant_velocity, constant_velocity_multimodal
+from goirl_ref.baselines import (
+    FittedConstantVelocity, NearestNeighbour, constant_velocity, constant_velocity_multimodal, lane_route_multimodal,
+)
 from goirl_ref.metrics import forecasting_metrics, metric_table, mode_spread, summarize
 from goirl_ref.reward_probe import ordering_table
 from goirl_ref.scene.barricade_data import augment_barricades
@@ -343,9 +345,23 @@ def _both_k(pred, prob, gt) -> dict:
             "k1": summarize(forecasting_metrics(pred, prob, gt, k=1))}
 
 
-def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettings, progress=True):
-    """Metrics of every trained GoIRL variant, BC, nearest neighbour and constant velocity on the
-    test scenes. Returns (rows {method: {"k6": ..., "k1": ...}}, predictions {method: (pred, prob)})."""
+LANE_ROUTES = "lane routes (K=6: routes x speeds)"              # baselines.lane_route_multimodal
+CV_FIT = "constant velocity (K=6, grid fit on train)"           # baselines.FittedConstantVelocity
+
+
+def fit_cv_grid(train_scenes, t_f: int) -> FittedConstantVelocity:
+    """CV-6 with its speed x yaw-rate grid fitted on the training scenes' focal futures."""
+    valid = np.stack([s.agent_history_valid[0] for s in train_scenes])
+    future, _ = model.focal_future(train_scenes, t_f)
+    return FittedConstantVelocity().fit(model.focal_history(train_scenes), future, valid=valid)
+
+
+def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettings, progress=True, *,
+                 test_scenarios):
+    """Metrics of every trained GoIRL variant, BC, nearest neighbour, lane routes and constant velocity
+    (fixed and fitted grid, K = 1) on the test scenes; ``test_scenarios`` are the raw Scenarios behind
+    ``test_scenes`` (``prepare``'s kept list), which the lane routes read.
+    Returns (rows {method: {"k6": ..., "k1": ...}}, predictions {method: (pred, prob)})."""
     run_dir = Path(run_dir)
     t_f = config.stage2.t_f
     gt, _ = model.focal_future(test_scenes, t_f)
@@ -372,9 +388,13 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     knn = NearestNeighbour().fit(train_hist, train_fut, valid=train_valid)
     pred, prob = knn.predict(hist, t_f, k=6, valid=hist_valid)
     rows["nearest neighbour"], preds["nearest neighbour"] = _both_k(pred, prob, gt), (pred, prob)
+    pred, prob = lane_route_multimodal(test_scenarios, test_scenes, t_f)
+    rows[LANE_ROUTES], preds[LANE_ROUTES] = _both_k(pred, prob, gt), (pred, prob)
     pred, prob = constant_velocity_multimodal(hist, t_f, valid=hist_valid)
     rows["constant velocity (K=6: speed x yaw rate)"] = _both_k(pred, prob, gt)
     preds["constant velocity (K=6: speed x yaw rate)"] = (pred, prob)
+    pred, prob = fit_cv_grid(train_scenes, t_f).predict(hist, t_f, valid=hist_valid)
+    rows[CV_FIT], preds[CV_FIT] = _both_k(pred, prob, gt), (pred, prob)
     pred, prob = constant_velocity(hist, t_f, valid=hist_valid)
     rows["constant velocity (K=1)"], preds["constant velocity (K=1)"] = _both_k(pred, prob, gt), (pred, prob)
     return rows, preds
@@ -385,7 +405,7 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
 def barricade_table(summary: dict) -> str:
     lines = ["| method | mass entering the block, before | after | relative drop | mass on the remaining routes, "
              "before | after | plans entering, before | after |", "|---|---|---|---|---|---|---|---|"]
-    for name in ("GoIRL", "BC (same encoder)", "CV-6"):
+    for name in ("GoIRL", "BC (same encoder)", LANE_ROUTES, "CV-6", CV_FIT):
         if name in summary:
             r = summary[name]
             plans = (f"{r['plan_share_before']:.3f} | {r['plan_share_after']:.3f}" if "plan_share_before" in r
@@ -402,7 +422,10 @@ def barricade_table(summary: dict) -> str:
     return "\n".join(lines) + probe + f"\n\n{summary.get('n_scenes', 0)} scenes ({source}): the block closes the exit " \
         f"arm of the ground truth's lane route after the routes split, and another route stays free; it removes " \
         f"{summary.get('da_nodes_removed_mean', 0):.0f} drivable-area nodes on average. Plans: share with a cell " \
-        f"centre inside the block. Remaining routes: endpoint within 2 m of a free route, past the split.\n"
+        f"centre inside the block. Remaining routes: endpoint within 2 m of a free route, past the split." + \
+        (" The lane-route rule sees the block: it drops the routes whose centerline enters it within the "
+         "fastest mode's reach while another route stays drivable; the two CV-6 rows cannot react."
+         if LANE_ROUTES in summary else "") + "\n"
 
 
 def write_results(out_dir, rows, barricade, meta) -> dict:

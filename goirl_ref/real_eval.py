@@ -3,7 +3,8 @@
 No new maths: the main table's metrics (``metrics.forecasting_metrics``, Argoverse definitions: minADE6,
 minFDE6, MR6 at 2 m, brier-minFDE6, Brier6, minFDE1) of the methods ``experiments.evaluate_all``
 scores (GoIRL from ``<run>/stage1`` + ``<run>/stage2_<ablation>/best.npz``, BC from ``<run>/bc``,
-nearest neighbour fit on the run's training split, CV-6 and CV-1), on the windows that
+nearest neighbour and the CV-6 grid fit on the run's training split, lane routes on each window's
+map, CV-6 and CV-1), on the windows that
 ``scene.av2_sensor.load_sensor_log`` cuts from real logs. Windows of one log overlap (stride < window
 length) and share agents, so they are correlated: the number of windows overstates the evidence.
 
@@ -60,7 +61,7 @@ def evaluate_real(run_dir, logs_dir, out_dir, data_dir=None, n_observed=20, n_fu
     if not scenes:
         raise ValueError(f"{logs_dir}: no usable window (skipped: {skipped})")
     train, _, _ = ex.prepare(ex.load_split_scenarios(data_dir, "train"), config)
-    rows, preds = ex.evaluate_all(run_dir, config, train, scenes, settings, progress=progress)
+    rows, preds = ex.evaluate_all(run_dir, config, train, scenes, settings, progress=progress, test_scenarios=kept)
     gt, _ = ex.model.focal_future(scenes, config.stage2.t_f)
     moving = np.flatnonzero(np.linalg.norm(gt[:, -1], axis=1) > MOVING_DISTANCE)
     meta = {"command": command, "run": str(run_dir), "logs": str(logs_dir), "windows_per_log": per_log,

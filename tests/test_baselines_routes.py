@@ -151,7 +151,7 @@ def test_bad_input_raises():
         lane_route_multimodal([scenario], [scene, scene], T_F)
     with pytest.raises(ValueError, match="does not match"):
         lane_route_multimodal([replace(scenario, scenario_id="other")], [scene], T_F)
-    with pytest.raises(ValueError, match="t_f and k"):
+    with pytest.raises(ValueError, match="t_f must be an int"):
         lane_route_multimodal([scenario], [scene], 0)
     with pytest.raises(ValueError, match="speed_factors"):
         lane_route_multimodal([scenario], [scene], T_F, speed_factors=(1.0, 0.5))

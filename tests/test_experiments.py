@@ -44,7 +44,7 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
     assert commands.run_main(args) == 0
     result = json.loads((tmp_path / "run" / "results" / "results.json").read_text())
     rows = result["metrics"]
-    expected = {"GoIRL", "GoIRL (no refine)", "BC (same encoder)", "nearest neighbour",
+    expected = {"GoIRL", "GoIRL (no refine)", "BC (same encoder)", "nearest neighbour", ex.LANE_ROUTES, ex.CV_FIT,
                 "constant velocity (K=6: speed x yaw rate)", "constant velocity (K=1)"}
     assert set(rows) == expected
     for name, row in rows.items():
@@ -56,6 +56,12 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
     assert cv1["k6"]["brier"] == 0.0 and cv1["k6"]["min_fde"] == cv1["k1"]["min_fde"]
     table = (tmp_path / "run" / "results" / "results.md").read_text()
     assert all(f"| {name} |" in table for name in expected)
+    barricade = result["barricade"]
+    assert barricade["n_scenes"] > 0
+    for name in ("CV-6", ex.CV_FIT):                  # histories only: blind to the block
+        assert barricade[name]["mass_after"] == barricade[name]["mass_before"], name
+    routes = barricade[ex.LANE_ROUTES]                # drops the blocked routes while another stays free
+    assert routes["mass_after"] <= routes["mass_before"] and routes["mass_remaining_after"] >= routes["mass_remaining_before"]
     assert (tmp_path / "run" / "results" / "figures" / "predictions.png").stat().st_size > 1000
     # every stage kept its best parameters and a log with a validation entry
     for stage in ("stage1", "stage2_full", "stage2_no_refine", "bc"):

@@ -171,9 +171,10 @@ else:
                             ablation, cache, val_cache, progress=False)
         ex.train_bc(train, val, config, RUN_DIR, settings, progress=False)
         t_eval = time.process_time()
-        rows, preds = ex.evaluate_all(RUN_DIR, config, train, test, settings, progress=False)
+        rows, preds = ex.evaluate_all(RUN_DIR, config, train, test, settings, progress=False,
+                                      test_scenarios=test_scenarios)
         barricade, examples = barricade_experiment(RUN_DIR, config, test_scenarios, test, settings,
-                                                   limit=settings.n_barricade)
+                                                   limit=settings.n_barricade, train_scenes=train)
         meta = {"command": "tutorials/06_dataset_run.py (small settings)", "n_train": len(train),
                 "n_test": len(test), "seed": settings.seed, "seconds": round(time.process_time() - t_eval, 1),
                 "n_plans_eval": config.stage2.n_plans_eval}
