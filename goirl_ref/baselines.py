@@ -25,7 +25,7 @@ from goirl_ref import nn
 from goirl_ref.decoder.loss import wta_loss
 from goirl_ref.encoder.stage1 import collate, init_stage1, stage1_backward, stage1_forward
 from goirl_ref.model import focal_future
-from goirl_ref.scene.barricade import lane_routes, start_lanes
+from goirl_ref.scene.barricade import lane_routes, project_on_polyline, start_lanes
 
 DT = 0.1  # seconds between steps (10 Hz, Argoverse)
 
@@ -204,10 +204,8 @@ def _along(points, arclength, s):
 
 def _project(points, arclength, xy):
     """(arc length, foot point (2,)) of the point of the polyline nearest to ``xy``."""
-    a, ab = points[:-1], np.diff(points, axis=0)
-    t = np.clip(np.einsum("ij,ij->i", xy - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
-    i = int(np.argmin(np.hypot(*(a + t[:, None] * ab - xy).T)))
-    return arclength[i] + t[i] * (arclength[i + 1] - arclength[i]), a[i] + t[i] * ab[i]
+    i, t, _ = project_on_polyline(points, xy)
+    return arclength[i] + t * (arclength[i + 1] - arclength[i]), points[i] + t * (points[i + 1] - points[i])
 
 
 def _inside_any(polygons, points):

@@ -7,7 +7,7 @@ import pytest
 from goirl_ref.baselines import (
     DT, FittedConstantVelocity, ROUTE_SPEED_FACTORS, constant_velocity_multimodal, lane_route_multimodal,
 )
-from goirl_ref.scene.barricade import block, lane_routes, start_lanes
+from goirl_ref.scene.barricade import block, lane_routes, project_on_polyline, start_lanes
 from goirl_ref.scene.preprocess import preprocess
 from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
 
@@ -129,6 +129,8 @@ def test_a_blocked_exit_is_dropped_while_the_other_stays_drivable():
 
 
 def test_start_lanes_near_a_lane_boundary_and_the_default_routes():
+    i, t, dist = project_on_polyline(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]), np.array([13.0, 4.0]))
+    assert (i, dist) == (1, 3.0) and t == pytest.approx(0.4, rel=1e-12)
     scenario = _scenario(_straight_map())
     two = MapData({1: _lane(1, _line([-60, -1.75], [80, -1.75])), 2: _lane(2, _line([-60, 1.75], [80, 1.75]))},
                   [_box(-60, 80, -4, 4)])

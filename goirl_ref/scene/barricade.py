@@ -98,12 +98,23 @@ def agent_lane(scenario: Scenario, max_angle: float = np.deg2rad(60.0)):
     return None if best is None else (best[1], best[2])
 
 
+def project_on_polyline(points, xy) -> tuple:
+    """(segment index i, fraction t in [0, 1], distance): the point of the polyline ``points`` (P, 2)
+    nearest to ``xy`` (2,) is ``points[i] + t (points[i + 1] - points[i])``."""
+    a, ab = points[:-1], np.diff(points, axis=0)                           # S,2 segments
+    t = np.clip(np.einsum("ij,ij->i", xy - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
+    dist = np.hypot(*(a + t[:, None] * ab - xy).T)
+    i = int(np.argmin(dist))
+    return i, float(t[i]), float(dist[i])
+
+
 def start_lanes(scenario: Scenario, max_angle: float = np.deg2rad(60.0), slack: float = 0.5) -> list:
     """Every lane the focal may be driving on: [(lane id, vertex index), ...], nearest first.
 
     A lane qualifies when its centerline polyline passes within its half-width (half the median
-    distance between its boundaries) plus ``slack`` metres of the focal's present position and its
-    direction there is within ``max_angle`` of the focal's heading (``focal_heading``). The vertex
+    distance from its left boundary's points to its right boundary) plus ``slack`` metres of the
+    focal's present position and its direction there is within ``max_angle`` of the focal's heading
+    (``focal_heading``). The vertex
     index is the start of the centerline segment nearest to the agent, so a route from it begins at
     or behind the agent. A qualifying lane that is a successor of another qualifying lane is dropped
     (the routes from its predecessor pass through it; of lanes that are all each other's successors,
@@ -113,15 +124,13 @@ def start_lanes(scenario: Scenario, max_angle: float = np.deg2rad(60.0), slack: 
     u = np.array([np.cos(heading), np.sin(heading)])
     found = {}
     for lane in scenario.map.lanes.values():
-        a, b = lane.centerline[:-1], lane.centerline[1:]
-        ab = b - a                                                         # S,2 segments
-        t = np.clip(np.einsum("ij,ij->i", xy - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
-        dist = np.hypot(*(a + t[:, None] * ab - xy).T)
-        i = int(np.argmin(dist))
-        half = 0.5 * np.median(np.hypot(*(lane.left_boundary - lane.right_boundary).T))
-        aligned = np.dot(ab[i], u) >= np.cos(max_angle) * np.hypot(*ab[i])
-        if aligned and dist[i] <= half + slack:
-            found[lane.id] = (float(dist[i]), i)
+        i, _, dist = project_on_polyline(lane.centerline, xy)
+        step = lane.centerline[i + 1] - lane.centerline[i]
+        if dist > 10.0 + slack or np.dot(step, u) < np.cos(max_angle) * np.hypot(*step):
+            continue                                                       # wider than any lane, or not aligned
+        half = 0.5 * np.median(cKDTree(lane.right_boundary).query(lane.left_boundary)[0])
+        if dist <= half + slack:
+            found[lane.id] = (dist, i)
     successors = {s for k in found for s in scenario.map.lanes[k].successors}
     keep = [k for k in found if k not in successors] or sorted(found, key=lambda k: found[k])[:1]   # a loop
     return [(k, found[k][1]) for k in sorted(keep, key=lambda k: (found[k][0], k))]
