@@ -230,6 +230,7 @@ def _route_modes(scenario, speed, t_f, k, speed_factors):
     reach = max(speed_factors) * speed * t_f * DT
     t = DT * np.arange(1, t_f + 1)
     tracks, drivable = [], []                                         # per route: speed-1.0 positions, ...
+    # routes run 30 m past the reach, so the cut (at a vertex) lies beyond every mode
     for route in lane_routes(scenario, reach + 30.0, starts=starts):
         s0, foot = _project(route.points, route.arclength, xy)
         centre = _along(route.points, route.arclength, np.arange(s0, min(s0 + reach, route.arclength[-1]) + 1e-9, 0.5))

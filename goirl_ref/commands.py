@@ -144,7 +144,8 @@ def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True):
     t0 = time.time()
 
     def test_metrics():
-        return ex.evaluate_all(run_dir, config, train, test, settings, progress=progress, test_scenarios=test_scenarios)
+        return ex.evaluate_all(run_dir, config, train, test, settings, progress=progress,
+                               test_scenarios=test_scenarios)
 
     def barricade_run():
         return barricade_experiment(run_dir, config, test_scenarios, test, settings, limit=settings.n_barricade,

@@ -419,13 +419,13 @@ def barricade_table(summary: dict) -> str:
                  f"generated junction scenes" if generated else ""))
     probe = ("\n\nMean stage-1 reward by coarse cell (reward_probe.reward_ordering):\n\n"
              + ordering_table(summary["reward_ordering"])) if "reward_ordering" in summary else ""
+    routes = (" The lane-route rule sees the block: it drops the routes whose centerline enters it within the "
+              "fastest mode's reach while another route stays drivable; the two CV-6 rows cannot react."
+              if LANE_ROUTES in summary else "")
     return "\n".join(lines) + probe + f"\n\n{summary.get('n_scenes', 0)} scenes ({source}): the block closes the exit " \
         f"arm of the ground truth's lane route after the routes split, and another route stays free; it removes " \
         f"{summary.get('da_nodes_removed_mean', 0):.0f} drivable-area nodes on average. Plans: share with a cell " \
-        f"centre inside the block. Remaining routes: endpoint within 2 m of a free route, past the split." + \
-        (" The lane-route rule sees the block: it drops the routes whose centerline enters it within the "
-         "fastest mode's reach while another route stays drivable; the two CV-6 rows cannot react."
-         if LANE_ROUTES in summary else "") + "\n"
+        f"centre inside the block. Remaining routes: endpoint within 2 m of a free route, past the split.{routes}\n"
 
 
 def write_results(out_dir, rows, barricade, meta) -> dict:
