@@ -57,9 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add_command("train", help="train stage 1 (encoders + reward, MaxEnt) or stage 2 (decoder)")
     _add_data_args(p)
-    p.add_argument("--stage", choices=("1", "2", "bc"), required=True,
+    p.add_argument("--stage", choices=("1", "2", "bc", "bc_grid"), required=True,
                    help="1: encoders + reward head (MaxEnt); 2: decoder on the frozen stage 1; bc: the "
-                        "behaviour-cloning baseline (same encoder, regression head)")
+                        "behaviour-cloning baseline on the agent feature (its own encoder, from scratch, "
+                        "stage-1 + stage-2 steps); bc_grid: behaviour cloning on the frozen stage 1's grid "
+                        "features (needs a trained stage 1, stage-2 steps)")
     p.add_argument("--run", default="runs/default", help="run folder (checkpoints, logs); resumes if present")
     p.add_argument("--config", default=RUN_CONFIG, choices=CONFIG_NAMES,
                    help=config_help)

@@ -3,8 +3,8 @@ predictions off an exit arm that becomes undrivable at test time?
 
 All barricade geometry lives in ``scene.barricade`` (routes, divergence point, the exit-arm block,
 ``barricade_measures``); the junction-heavy top-up set in ``scene.barricade_data``; the stage-1 reward
-probe in ``reward_probe``. This module runs GoIRL, BC and CV-6 on the qualifying scenes before and after
-blocking; ``experiments.barricade_table`` formats the summary.
+probe in ``reward_probe``. This module runs GoIRL, both BCs and CV-6 on the qualifying scenes before and
+after blocking; ``experiments.barricade_table`` formats the summary.
 """
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ import numpy as np
 
 from goirl_ref import model
 from goirl_ref.baselines import constant_velocity_multimodal
-from goirl_ref.experiments import RunSettings, Stage1Memo, bc_predict_all, goirl_predict_all, load_best, prepare
+from goirl_ref.experiments import (BC_NAMES, RunSettings, Stage1Memo, bc_grid_predict_all, bc_predict_all,
+                                   goirl_predict_all, load_best, prepare)
 from goirl_ref.reward_probe import reward_ordering
 from goirl_ref.scene.barricade import barricade_case, barricade_measures, block
 from goirl_ref.scene.barricade_data import junction_barricade_set
@@ -55,8 +56,9 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
     Scenes: the test scenes that qualify (``scene.barricade.barricade_case``: the block starts where the
     truth's lane route has left the others and spans its exit arm; another route stays free), topped
     up to ``limit`` with generated junction scenes (``junction_barricade_set(TOP_UP_SEED)``) unless
-    ``top_up`` is False. For GoIRL, BC and CV-6 (``constant_velocity_multimodal``, which cannot react),
-    before and after blocking (``barricade_measures``, agent frame): the mass of predicted
+    ``top_up`` is False. For GoIRL, the two BCs (``experiments.BC_NAMES``; GoIRL and the grid BC read
+    the stage-1 outputs recomputed on the blocked scene) and CV-6 (``constant_velocity_multimodal``,
+    which cannot react), before and after blocking (``barricade_measures``, agent frame): the mass of predicted
     trajectories entering the block, the mass on the remaining routes and, for GoIRL, the share of
     sampled plans (L = ``n_plans_eval``) with a cell centre inside the block.
     Returns (summary dict, examples for figures)."""
@@ -76,10 +78,12 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
     examples = {"regions": regions, "before": before, "after": after}
     t_f, L = config.stage2.t_f, config.stage2.n_plans_eval
     methods = {}
-    if (run_dir / "stage2_full" / "best.npz").exists():
-        params1, params2 = load_best(run_dir / "stage1"), load_best(run_dir / "stage2_full")
-        # stage 1 runs once per scene set: its outputs feed both GoIRL and the reward probe
+    if (run_dir / "stage1" / "best.npz").exists():
+        # stage 1 runs once per scene set (lazily): its outputs feed GoIRL, the grid BC and the reward probe
+        params1 = load_best(run_dir / "stage1")
         memos = {"before": Stage1Memo(params1, before, config), "after": Stage1Memo(params1, after, config)}
+    if (run_dir / "stage2_full" / "best.npz").exists():
+        params2 = load_best(run_dir / "stage2_full")
 
         def goirl(tag, scenes):
             memo = memos[tag]
@@ -91,7 +95,10 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
                                                  rewards=(memos["before"].all()["reward"], memos["after"].all()["reward"]))
     if (run_dir / "bc" / "best.npz").exists():
         params_bc = load_best(run_dir / "bc")
-        methods["BC (same encoder)"] = lambda tag, scenes: bc_predict_all(params_bc, scenes, config) + (None, None)
+        methods[BC_NAMES["bc"]] = lambda tag, scenes: bc_predict_all(params_bc, scenes, config) + (None, None)
+    if (run_dir / "bc_grid" / "best.npz").exists():
+        params_grid = load_best(run_dir / "bc_grid")
+        methods[BC_NAMES["bc_grid"]] = lambda tag, scenes: bc_grid_predict_all(params_grid, memos[tag], config) + (None, None)
 
     def cv6(tag, scenes):
         valid = np.stack([s.agent_history_valid[0] for s in scenes])

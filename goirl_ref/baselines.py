@@ -1,26 +1,15 @@
-"""Baselines on the same data and metrics as GoIRL: constant velocity, nearest neighbour, and
-behaviour cloning (BC: the same stage-1 encoder with a regression head).
+"""Training-free baselines on the same data and metrics as GoIRL: constant velocity and nearest
+neighbour (the behaviour-cloning baselines are in ``goirl_ref.bc``).
 
 Constant velocity and nearest neighbour work in the agent-centric frame of ``scene.preprocess``
 (present position at the origin, heading along +x) on the focal agent's history ``(N, T_obs, 2)``
 with its validity ``(N, T_obs)``, and return ``(pred (N, K, t_f, 2), prob (N, K))`` for
 ``metrics.forecasting_metrics``.
-
-BC is the paper's counterpart of GoIRL: the *same* stage-1 encoder (``encoder.stage1``) with a
-LaneGCN-style regression head (K trajectories + scores), trained end to end with the decoder's WTA loss
-without the proposal term (``decoder.loss.wta_loss``: ``L_T + L_G + gamma L_cls``) and the same manual
-backprop. It sees the drivable area through the encoder (DA nodes fused into lanes and agents) but has
-no planning step, which is what the barricade experiment probes.
 """
 from __future__ import annotations
 
 import numpy as np
 from sklearn.neighbors import NearestNeighbors
-
-from goirl_ref import nn
-from goirl_ref.decoder.loss import wta_loss
-from goirl_ref.encoder.stage1 import collate, init_stage1, stage1_backward, stage1_forward
-from goirl_ref.model import focal_future
 
 DT = 0.1  # seconds between steps (10 Hz, Argoverse)
 
@@ -127,62 +116,3 @@ class NearestNeighbour:
         weight = 1.0 / (dist + 0.1)
         return pred, weight / weight.sum(axis=1, keepdims=True)
 
-
-# ------------------------------------------------------------------------------- behaviour cloning
-
-def init_bc(rng, config) -> dict:
-    """BC parameters: ``encoder.*`` (a stage-1 encoder) and ``head.*`` (LaneGCN-style regression head:
-    a residual block, a linear layer to K * t_f * 2 coordinates and a linear layer to K scores).
-    ``config``: a ``model.GoIRLConfig`` (reads ``stage1``, ``stage2.n_modes``, ``stage2.t_f``, ``bc_hidden``)."""
-    s1, s2 = config.stage1, config.stage2
-    params = {f"encoder.{k}": v for k, v in init_stage1(rng, s1).items()}
-    parts = {"block": nn.init_residual_block(rng, s1.feature, config.bc_hidden),
-             "reg": nn.init_linear(rng, config.bc_hidden, s2.n_modes * s2.t_f * 2),
-             "cls": nn.init_linear(rng, config.bc_hidden, s2.n_modes)}
-    params.update({f"head.{name}.{k}": v for name, sub in parts.items() for k, v in sub.items()})
-    return params
-
-
-def bc_forward(params: dict, scenes, config):
-    """BC forward: (trajectories (B, K, t_f, 2) in metres, p_cls (B, K)), cache.
-
-    ``h = LinearRes(C_A[target])``; ``Y = reshape(W_reg h + b_reg)``; ``P_cls = softmax(W_cls h + b_cls)``."""
-    s2 = config.stage2
-    batch = collate(scenes)
-    outputs1, c_enc = stage1_forward(nn.subparams(params, "encoder"), batch, config.stage1)
-    h, c_block = nn.residual_block_forward(outputs1.target_feature, nn.subparams(params, "head.block"))
-    flat, c_reg = nn.linear_forward(h, nn.subparams(params, "head.reg"))
-    logits, c_cls = nn.linear_forward(h, nn.subparams(params, "head.cls"))
-    p_cls, c_soft = nn.softmax_forward(logits)
-    trajectories = flat.reshape(len(scenes), s2.n_modes, s2.t_f, 2)
-    return (trajectories, p_cls), (c_enc, c_block, c_reg, c_cls, c_soft)
-
-
-def bc_loss_and_grads(params: dict, scenes, config):
-    """WTA loss ``L_T + L_G + 3 L_cls`` (Eq. 12 without the proposal term, ``decoder.loss.wta_loss``)
-    and its gradient for every BC parameter (head and encoder).
-
-    Backward: ``dY``, ``dP_cls`` from ``wta_loss`` -> softmax -> the two linear layers -> residual
-    block -> ``stage1_backward`` of ``target_feature``. Returns (loss, parts, grads)."""
-    s2 = config.stage2
-    (traj, p_cls), (c_enc, c_block, c_reg, c_cls, c_soft) = bc_forward(params, scenes, config)
-    gt, ok = focal_future(scenes, s2.t_f)
-    if not np.all(ok):
-        raise ValueError("bc_loss_and_grads: every training scene needs a fully observed focal future")
-    loss, parts, d = wta_loss(traj, gt, s2, p_cls=p_cls)
-    dlogits = nn.softmax_backward(d["p_cls"], c_soft)
-    grads = {}
-    dh_reg, g = nn.linear_backward(d["trajectories"].reshape(len(scenes), -1), c_reg)
-    nn.accumulate(grads, g, "head.reg")
-    dh_cls, g = nn.linear_backward(dlogits, c_cls)
-    nn.accumulate(grads, g, "head.cls")
-    dfeat, g = nn.residual_block_backward(dh_reg + dh_cls, c_block)
-    nn.accumulate(grads, g, "head.block")
-    nn.accumulate(grads, stage1_backward({"target_feature": dfeat}, c_enc), "encoder")
-    return loss, parts, grads
-
-
-def bc_predict(params: dict, scenes, config):
-    """BC inference: (trajectories (B, K, t_f, 2), p_cls (B, K))."""
-    (traj, p_cls), _ = bc_forward(params, scenes, config)
-    return traj, p_cls

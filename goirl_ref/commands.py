@@ -24,7 +24,7 @@ from goirl_ref.train import side_by_side
 # the demo's model is the run's: the small config on the 2-m drivable-area lattice (model.COARSE_DA; a
 # stage-1 step about 4 x faster, README "Stage-1 levers"), so the demo fits in about 3 minutes on 2 cores
 DEMO_CONFIG = RUN_CONFIG
-DEMO_SETTINGS = ex.RunSettings(stage1_steps=120, stage2_steps=120, bc_steps=40, batch_size=4, validate_every=20,
+DEMO_SETTINGS = ex.RunSettings(stage1_steps=120, stage2_steps=120, batch_size=4, validate_every=20,
                                n_val=16, n_barricade=24, ablations=("full",), side_by_side=True)
 
 
@@ -84,7 +84,7 @@ def _command_line(args) -> str:
 def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
     changes = {}
     if getattr(args, "steps", None):
-        changes.update(stage1_steps=args.steps, stage2_steps=args.steps, bc_steps=args.steps)
+        changes.update(stage1_steps=args.steps, stage2_steps=args.steps)    # the agent BC: their sum
     if getattr(args, "batch_size", None):
         changes["batch_size"] = args.batch_size
     if getattr(args, "validate_every", None):
@@ -105,14 +105,18 @@ def train_main(args) -> int:
     run_dir = Path(args.run)
     config = _config_for(run_dir, args.config, getattr(args, "dtype", None))
     settings = _settings(args, ex.RunSettings())
+    if args.stage == "bc" and getattr(args, "steps", None):       # `train --stage bc --steps N`: N BC steps
+        settings = replace(settings, bc_steps=args.steps)
+    params1 = ex.load_best(run_dir / "stage1") if args.stage in ("2", "bc_grid") else None   # before the data
     data = _splits(args, config, ("train", "val"))
     (train, train_scenarios), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
         if args.stage == "1":
             ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
         elif args.stage == "2":
-            params1 = ex.load_best(run_dir / "stage1")
             ex.train_stage2(params1, train, val, config, run_dir, settings, ablation=args.ablation)
+        elif args.stage == "bc_grid":
+            ex.train_bc_grid(params1, train, val, config, run_dir, settings)
         else:
             ex.train_bc(train, val, config, run_dir, settings)
     print(f"trained stage {args.stage}: {run_dir}")
@@ -120,14 +124,16 @@ def train_main(args) -> int:
 
 
 def _train_all(train, val, train_scenarios, config, run_dir, settings):
-    """Stage 1, stage 2 for every ablation in ``settings.ablations``, and BC (beside the GoIRL stages,
-    in a second process, with ``settings.side_by_side``)."""
+    """Stage 1, then stage 2 for every ablation in ``settings.ablations`` and the grid BC, all on the same
+    frozen stage-1 memos; and the agent-feature BC (beside the GoIRL stages, in a second process, with
+    ``settings.side_by_side``)."""
     def goirl():
         params1 = ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
         cache = ex.Stage1Memo(params1, train, config, settings.batch_size)     # shared by every ablation
         val_cache = ex.Stage1Memo(params1, val[:settings.n_val], config)
         for ablation in settings.ablations:
             ex.train_stage2(params1, train, val, config, run_dir, settings, ablation, cache, val_cache)
+        ex.train_bc_grid(params1, train, val, config, run_dir, settings, cache, val_cache)
 
     def bc():
         ex.train_bc(train, val, config, run_dir, settings, progress=not settings.side_by_side)

@@ -7,7 +7,8 @@ Run folder layout (all resumable: a rerun skips or continues what is there)::
     <run>/config.json                 GoIRLConfig + run settings
     <run>/stage1/                     checkpoint.npz, log.json, best.npz (picked by validation NLL)
     <run>/stage2_<ablation>/          the same for each decoder variant (Table 4), best by val brier-minFDE6
-    <run>/bc/                         behaviour cloning, best by val brier-minFDE6
+    <run>/bc/                         agent-feature BC (from scratch), best by val brier-minFDE6
+    <run>/bc_grid/                    grid BC on the frozen stage 1, best by val brier-minFDE6
     <run>/results/                    results.json, results.md, figures/*.png
 
 "Picked by validation": every ``validate_every`` steps the model is scored on the validation split and
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from goirl_ref import baselines, model, nn
+from goirl_ref import bc, model, nn
 from goirl_ref.baselines import NearestNeighbour, constant_velocity, constant_velocity_multimodal
 from goirl_ref.metrics import forecasting_metrics, metric_table, mode_spread, summarize
 from goirl_ref.reward_probe import ordering_table
@@ -41,9 +42,9 @@ except ImportError:  # pragma: no cover
 @dataclass(frozen=True)
 class RunSettings:
     """Sizes of a training run (the numbers the CLI's flags set)."""
-    stage1_steps: int = 1200    # 1200 / 1200 / 1200 on the 2-m lattice (README "How the default was chosen";
-    stage2_steps: int = 1200    # was 750 / 750 / 750, before that 250 / 300 / 250 on the 1-m lattice: the
-    bc_steps: int = 1200        # validation curves were still falling; BC gets as many steps as the decoder)
+    stage1_steps: int = 1200    # 1200 / 1200 on the 2-m lattice (README "How the default was chosen": the
+    stage2_steps: int = 1200    # validation curves were still falling); the grid BC trains stage2_steps
+    bc_steps: int | None = None  # agent-feature BC (from scratch); None: GoIRL's total, stage1 + stage2 steps
     batch_size: int = 4
     lr: float = 2e-3
     weight_decay: float = 1e-4
@@ -59,11 +60,20 @@ class RunSettings:
                                 # runs beside the test metrics, in a second process (train.side_by_side; same
                                 # numbers, both cores busy). Off where seeds already run in parallel.
 
+    @property
+    def agent_bc_steps(self) -> int:
+        """Steps of the agent-feature BC: ``bc_steps``, or GoIRL's whole budget when it is None."""
+        return self.stage1_steps + self.stage2_steps if self.bc_steps is None else self.bc_steps
+
 
 # `run`'s sizes before the 2-m lattice with 750 steps became the default (the `small` config then): the
 # sizes the README's stage-1 lever and decoder-lever tables were measured at; those studies pin them
 # (the 750-step default in between is ``RunSettings(stage1_steps=750, stage2_steps=750, bc_steps=750)``)
 PREVIOUS_RUN_SETTINGS = RunSettings(stage1_steps=250, stage2_steps=300, bc_steps=250, validate_every=50)
+
+
+# the two behaviour-cloning baselines (``goirl_ref.bc``) by run folder, as every table names them
+BC_NAMES = {"bc": "BC (agent feature, from scratch)", "bc_grid": "BC (stage-1 grid features, frozen encoder)"}
 
 
 # ------------------------------------------------------------------------------------------- data
@@ -181,6 +191,29 @@ def _keep_best(run_dir: Path, params: dict, score: float, step: int) -> dict:
     return {"best": False}
 
 
+def training_record(stage_dir) -> dict:
+    """How a trained stage was picked: ``steps`` trained, ``kept_step`` / ``last_step`` and the kept step's
+    ``val_brier_min_fde6`` (``kept_validation``), and ``curve``: [step, val brier-minFDE6] of every
+    validation (``log.json``)."""
+    kept = kept_validation(stage_dir)
+    entries = json.loads((Path(stage_dir) / "log.json").read_text()).get("validation", [])
+    return {"steps": len(log_steps(stage_dir)), "kept_step": kept["kept_step"], "last_step": kept["last_step"],
+            "val_brier_min_fde6": kept.get("brier_min_fde6"),
+            "curve": [[e["step"], e["brier_min_fde6"]] for e in entries if "brier_min_fde6" in e]}
+
+
+def training_table(rows: dict) -> str:
+    """Markdown: steps trained, kept step and the validation brier-minFDE6 curve of every row with ``training``."""
+    lines = ["| method | steps trained | kept step | val brier-minFDE6 at the kept step | val brier-minFDE6 by step |",
+             "|---|---|---|---|---|"]
+    for name, r in rows.items():
+        if "training" in r:
+            t = r["training"]
+            curve = ", ".join(f"{step}: {value:.3f}" for step, value in t["curve"])
+            lines.append(f"| {name} | {t['steps']} | {t['kept_step']} | {t['val_brier_min_fde6']:.3f} | {curve} |")
+    return "\n".join(lines) + "\n"
+
+
 def kept_validation(stage_dir) -> dict:
     """The validation report of the step a stage kept (``best.json`` names it, ``log.json`` holds it; the
     last report of that step if a resumed run repeated it), plus ``kept_step`` and ``last_step`` (the
@@ -295,15 +328,17 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
 
 
 def train_bc(scenes, val_scenes, config, run_dir, settings: RunSettings, progress=True) -> dict:
+    """The agent-feature BC (``bc.init_bc``: its own stage-1 encoder, from scratch) for
+    ``settings.agent_bc_steps``; kept by validation brier-minFDE6 in ``<run>/bc/``."""
     run_dir = Path(run_dir) / "bc"
-    params = baselines.init_bc(np.random.default_rng([settings.seed, 3]), config)
+    params = bc.init_bc(np.random.default_rng([settings.seed, 3]), config)
     val_scenes = val_scenes[:settings.n_val]
     val_gt, _ = model.focal_future(val_scenes, config.stage2.t_f)
     counter = {"step": len(log_steps(run_dir))}
 
     def loss_and_grads(p, idx):
         counter["step"] += 1
-        loss, _, grads = baselines.bc_loss_and_grads(p, [scenes[i] for i in idx], config)
+        loss, _, grads = bc.bc_loss_and_grads(p, [scenes[i] for i in idx], config)
         return loss, grads
 
     def validate(p):
@@ -312,14 +347,52 @@ def train_bc(scenes, val_scenes, config, run_dir, settings: RunSettings, progres
         return {**report, **_keep_best(run_dir, p, report["brier_min_fde6"], counter["step"])}
 
     train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed + 3),
-               params, _optimizer(params, settings), settings.bc_steps, run_dir,
+               params, _optimizer(params, settings), settings.agent_bc_steps, run_dir,
                validate=validate, validate_every=settings.validate_every, checkpoint_every=settings.checkpoint_every,
                config={"stage": "bc", **asdict(settings)}, progress=progress, desc="BC")
     return load_best(run_dir)
 
 
 def bc_predict_all(params, scenes, config, batch_size=8):
-    out = [baselines.bc_predict(params, scenes[i:i + batch_size], config) for i in range(0, len(scenes), batch_size)]
+    out = [bc.bc_predict(params, scenes[i:i + batch_size], config) for i in range(0, len(scenes), batch_size)]
+    return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
+
+
+def train_bc_grid(params1, scenes, val_scenes, config, run_dir, settings: RunSettings, cache=None, val_cache=None,
+                  progress=True) -> dict:
+    """The grid BC (``bc.init_bc_grid``) on the frozen stage-1 outputs of ``params1``, for the decoder's
+    budget ``settings.stage2_steps``, kept by validation brier-minFDE6 in ``<run>/bc_grid/`` (as stage 2;
+    ``cache`` / ``val_cache``: the stage-1 memos stage 2 reads, shared)."""
+    run_dir = Path(run_dir) / "bc_grid"
+    params = bc.init_bc_grid(np.random.default_rng([settings.seed, 4]), config)
+    cache = Stage1Memo(params1, scenes, config, settings.batch_size) if cache is None else cache
+    val_scenes = val_scenes[:settings.n_val]
+    val_cache = Stage1Memo(params1, val_scenes, config) if val_cache is None else val_cache
+    gt, _ = model.focal_future(scenes, config.stage2.t_f)
+    val_gt, _ = model.focal_future(val_scenes, config.stage2.t_f)
+    counter = {"step": len(log_steps(run_dir))}
+
+    def loss_and_grads(p, idx):
+        counter["step"] += 1
+        loss, _, grads = bc.bc_grid_loss_and_grads(p, cache.rows(idx), gt[idx], config)
+        return loss, grads
+
+    def validate(p):
+        pred, prob = bc_grid_predict_all(p, val_cache, config)
+        report = _val_metrics(pred, prob, val_gt)
+        return {**report, **_keep_best(run_dir, p, report["brier_min_fde6"], counter["step"])}
+
+    train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed + 4),
+               params, _optimizer(params, settings), settings.stage2_steps, run_dir,
+               validate=validate, validate_every=settings.validate_every, checkpoint_every=settings.checkpoint_every,
+               config={"stage": "bc_grid", **asdict(settings)}, progress=progress, desc="BC (grid)")
+    return load_best(run_dir)
+
+
+def bc_grid_predict_all(params, cache: Stage1Memo, config, batch_size=8):
+    """Grid BC predictions for every scene of the stage-1 memo ``cache``, ``batch_size`` scenes per call."""
+    n = len(cache.scenes)
+    out = [bc.bc_grid_predict(params, cache.rows(slice(i, i + batch_size)), config) for i in range(0, n, batch_size)]
     return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
 
 
@@ -344,8 +417,9 @@ def _both_k(pred, prob, gt) -> dict:
 
 
 def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettings, progress=True):
-    """Metrics of every trained GoIRL variant, BC, nearest neighbour and constant velocity on the
-    test scenes. Returns (rows {method: {"k6": ..., "k1": ...}}, predictions {method: (pred, prob)})."""
+    """Metrics of every trained GoIRL variant, both BCs (``BC_NAMES``), nearest neighbour and constant
+    velocity on the test scenes. Returns (rows {method: {"k6": ..., "k1": ...}}, predictions {method:
+    (pred, prob)}); the rows of trained methods also hold ``training`` (``training_record``)."""
     run_dir = Path(run_dir)
     t_f = config.stage2.t_f
     gt, _ = model.focal_future(test_scenes, t_f)
@@ -363,9 +437,14 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
         name = "GoIRL" if ablation == "full" else f"GoIRL ({ablation.replace('_', ' ')})"
         rows[name], preds[name] = _both_k(pred, prob, gt), (pred, prob)
         rows[name]["demo"] = model.demonstration_fde(params2, cache.all(), gt, _grids(test_scenes), cfg)
-    if (run_dir / "bc" / "best.npz").exists():
-        pred, prob = bc_predict_all(load_best(run_dir / "bc"), test_scenes, config)
-        rows["BC (same encoder)"], preds["BC (same encoder)"] = _both_k(pred, prob, gt), (pred, prob)
+        rows[name]["training"] = training_record(folder)
+    for folder, name in BC_NAMES.items():
+        if (run_dir / folder / "best.npz").exists():
+            params = load_best(run_dir / folder)
+            pred, prob = (bc_predict_all(params, test_scenes, config) if folder == "bc"
+                          else bc_grid_predict_all(params, cache, config))
+            rows[name], preds[name] = _both_k(pred, prob, gt), (pred, prob)
+            rows[name]["training"] = training_record(run_dir / folder)
     train_hist = model.focal_history(train_scenes)
     train_valid = np.stack([s.agent_history_valid[0] for s in train_scenes])
     train_fut, _ = model.focal_future(train_scenes, t_f)
@@ -385,7 +464,7 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
 def barricade_table(summary: dict) -> str:
     lines = ["| method | mass entering the block, before | after | relative drop | mass on the remaining routes, "
              "before | after | plans entering, before | after |", "|---|---|---|---|---|---|---|---|"]
-    for name in ("GoIRL", "BC (same encoder)", "CV-6"):
+    for name in ("GoIRL", *BC_NAMES.values(), "CV-6"):
         if name in summary:
             r = summary[name]
             plans = (f"{r['plan_share_before']:.3f} | {r['plan_share_after']:.3f}" if "plan_share_before" in r
@@ -412,7 +491,8 @@ def write_results(out_dir, rows, barricade, meta) -> dict:
     (out_dir / "results.json").write_text(json.dumps(result, indent=1))
     md = ["# goirl-ref results", "", f"Command: `{meta.get('command', '')}`", "",
           f"Test scenes: {meta.get('n_test')}; train scenes: {meta.get('n_train')}; seed {meta.get('seed')}.", "",
-          metric_table(rows), "## Barricade (drivable-area change)", "", barricade_table(barricade)]
+          metric_table(rows), "## Training (models kept by validation brier-minFDE6)", "", training_table(rows),
+          "## Barricade (drivable-area change)", "", barricade_table(barricade)]
     (out_dir / "results.md").write_text("\n".join(md))
     return result
 

@@ -2,8 +2,9 @@
 
 No new maths: the main table's metrics (``metrics.forecasting_metrics``, Argoverse definitions: minADE6,
 minFDE6, MR6 at 2 m, brier-minFDE6, Brier6, minFDE1) of the methods ``experiments.evaluate_all``
-scores (GoIRL from ``<run>/stage1`` + ``<run>/stage2_<ablation>/best.npz``, BC from ``<run>/bc``,
-nearest neighbour fit on the run's training split, CV-6 and CV-1), on the windows that
+scores (GoIRL from ``<run>/stage1`` + ``<run>/stage2_<ablation>/best.npz``, the two BCs named as in
+``experiments.BC_NAMES`` from ``<run>/bc`` and ``<run>/bc_grid``, nearest neighbour fit on the run's
+training split, CV-6 and CV-1), on the windows that
 ``scene.av2_sensor.load_sensor_log`` cuts from real logs. Windows of one log overlap (stride < window
 length) and share agents, so they are correlated: the number of windows overstates the evidence.
 
@@ -35,7 +36,7 @@ def evaluate_real(run_dir, logs_dir, out_dir, data_dir=None, n_observed=20, n_fu
                   progress=True, command="") -> dict:
     """Score a trained run on real sensor-log windows; write ``results.json`` and ``results.md`` to ``out_dir``.
 
-    Inputs: ``run_dir`` a run folder (``config.json``, ``stage1/``, ``stage2_*/``, ``bc/``);
+    Inputs: ``run_dir`` a run folder (``config.json``, ``stage1/``, ``stage2_*/``, ``bc/``, ``bc_grid/``);
     ``logs_dir`` one sensor log or a folder of them; ``data_dir`` the run's generated data (its
     ``train/`` split fits the nearest neighbour; default ``<run>/data`` as ``demo`` writes it).
     Returns the result dict: meta (window counts per log, kept / skipped), metrics on all windows and

@@ -287,7 +287,7 @@ def _prediction_panel(ax, scene, pred, prob, gt, title, region=None):
 def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4):
     """PNG figures of an evaluation (``experiments.evaluate_all`` / ``barricade_experiment`` outputs):
     ``<out_dir>/figures/predictions.png`` (examples per method) and ``barricade.png`` (before / after
-    for GoIRL and BC). Returns the list of written paths."""
+    for GoIRL and each BC). Returns the list of written paths."""
     fig_dir = Path(out_dir) / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     written = []
@@ -304,7 +304,7 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4)
     fig.savefig(path, dpi=80)
     written.append(path)
     if barricade_examples and "GoIRL" in barricade_examples:
-        names = [n for n in ("GoIRL", "BC (same encoder)") if n in barricade_examples]
+        names = ["GoIRL"] + [n for n in barricade_examples if n.startswith("BC (")]      # both BCs
         k = min(3, len(barricade_examples["regions"]))
         fig = Figure(figsize=(3.0 * 2 * k, 3.2 * len(names)))
         axes = fig.subplots(len(names), 2 * k, squeeze=False)

@@ -1,8 +1,8 @@
-"""baselines BC (stage-1 encoder + LaneGCN-style regression head) == its torch twin: forward, every
-parameter gradient, centred finite differences, and a 5-step AdamW loss curve.
+"""Agent-feature BC (``bc.py``: stage-1 encoder + LaneGCN-style regression head) == its torch twin:
+forward, every parameter gradient, centred finite differences, and a 5-step AdamW loss curve.
 
 The twin reuses ``twin_stage1.stage1_forward`` for the encoder and ``twin_stage2.residual_block`` /
-``twin_stage2.huber`` for the head and the loss; the WTA winner and the hinge are written here in torch.
+``twin_stage2.wta_no_proposal`` for the head and the loss.
 """
 from dataclasses import replace
 
@@ -11,7 +11,7 @@ import pytest
 
 import twin_stage1
 import twin_stage2
-from goirl_ref.baselines import bc_forward, bc_loss_and_grads, bc_predict, init_bc
+from goirl_ref.bc import bc_forward, bc_loss_and_grads, bc_predict, init_bc
 from goirl_ref.decoder import Stage2Config
 from goirl_ref.encoder.stage1 import collate
 from goirl_ref.model import GoIRLConfig, focal_future
@@ -52,17 +52,9 @@ def twin_forward(P, scenes, config, torch):
 
 def twin_loss(P, scenes, config, torch):
     """``L_T + L_G + gamma L_cls`` of the WTA winner (min final displacement) -> (total, winner)."""
-    s2 = config.stage2
     traj, p_cls = twin_forward(P, scenes, config, torch)
-    gt = torch.tensor(focal_future(scenes, s2.t_f)[0])
-    rows = torch.arange(len(scenes))
-    winner = torch.argmin(torch.linalg.norm(traj[:, :, -1] - gt[:, None, -1], dim=-1), dim=1)
-    l_t = twin_stage2.huber(traj[rows, winner], gt, torch).mean()
-    l_g = twin_stage2.huber(traj[rows, winner][:, -1:], gt[:, -1:], torch).mean()
-    margins = torch.relu(p_cls - p_cls[rows, winner][:, None] + s2.margin)
-    others = torch.arange(s2.n_modes)[None, :] != winner[:, None]
-    l_cls = (margins * others).sum(1).mean() / (s2.n_modes - 1)
-    return s2.alpha * l_t + s2.beta * l_g + s2.gamma * l_cls, winner.numpy()
+    return twin_stage2.wta_no_proposal(traj, p_cls, focal_future(scenes, config.stage2.t_f)[0], config.stage2,
+                                       torch)
 
 
 def tgrad(P, k):

@@ -34,7 +34,7 @@ def test_cli_help_for_every_command():
 
 
 def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
-    settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, bc_steps=2, batch_size=2, validate_every=2,
+    settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, batch_size=2, validate_every=2,
                               n_val=2, n_barricade=4, ablations=("full", "no_refine"), lr=2e-3)
     monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
     args = argparse.Namespace(data=str(tiny_data), av2_dir=None, run=str(tmp_path / "run"), config="small",
@@ -44,7 +44,9 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
     assert commands.run_main(args) == 0
     result = json.loads((tmp_path / "run" / "results" / "results.json").read_text())
     rows = result["metrics"]
-    expected = {"GoIRL", "GoIRL (no refine)", "BC (same encoder)", "nearest neighbour",
+    bc_agent, bc_grid = "BC (agent feature, from scratch)", "BC (stage-1 grid features, frozen encoder)"
+    assert ex.BC_NAMES == {"bc": bc_agent, "bc_grid": bc_grid}
+    expected = {"GoIRL", "GoIRL (no refine)", bc_agent, bc_grid, "nearest neighbour",
                 "constant velocity (K=6: speed x yaw rate)", "constant velocity (K=1)"}
     assert set(rows) == expected
     for name, row in rows.items():
@@ -56,15 +58,49 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
     assert cv1["k6"]["brier"] == 0.0 and cv1["k6"]["min_fde"] == cv1["k1"]["min_fde"]
     table = (tmp_path / "run" / "results" / "results.md").read_text()
     assert all(f"| {name} |" in table for name in expected)
+    # budgets: the agent BC from scratch gets GoIRL's total (2 + 3 steps), the grid BC the decoder's (3);
+    # each trained row reports its kept step and its validation curve (every 2 steps and the last)
+    steps = {"GoIRL": 3, "GoIRL (no refine)": 3, bc_agent: 5, bc_grid: 3}
+    for name, n in steps.items():
+        t = rows[name]["training"]
+        validated = list(range(2, n, 2)) + [n]
+        assert t["steps"] == t["last_step"] == n and t["kept_step"] in validated, name
+        assert [step for step, _ in t["curve"]] == validated, name
+        assert t["val_brier_min_fde6"] == dict(t["curve"])[t["kept_step"]], name
+        assert f"| {name} | {n} | {t['kept_step']} |" in table
+    assert "training" not in rows["nearest neighbour"]
+    barricade = result["barricade"]
+    for name in ("GoIRL", bc_agent, bc_grid, "CV-6"):
+        assert 0 <= barricade[name]["mass_before"] <= 1 and 0 <= barricade[name]["mass_after"] <= 1, name
+        assert f"| {name} |" in table.split("## Barricade")[1], name
     assert (tmp_path / "run" / "results" / "figures" / "predictions.png").stat().st_size > 1000
     # every stage kept its best parameters and a log with a validation entry
-    for stage in ("stage1", "stage2_full", "stage2_no_refine", "bc"):
+    for stage in ("stage1", "stage2_full", "stage2_no_refine", "bc", "bc_grid"):
         log = json.loads((tmp_path / "run" / stage / "log.json").read_text())
         assert log["validation"] and log["step"] > 0
         assert (tmp_path / "run" / stage / "best.npz").exists()
         keys = ("nll", "goal_mass_within_1") if stage == "stage1" else ("min_ade6", "min_fde6", "mr6", "brier_min_fde6")
         for entry in log["validation"]:
             assert all(np.isfinite(entry[k]) for k in keys), (stage, entry)
+
+
+def test_train_stage_bc_grid_reads_the_trained_stage1(tiny_data, tmp_path, capsys):
+    """``train --stage bc_grid`` needs a trained stage 1 (a one-line error before reading data), then
+    trains ``--steps`` steps into ``<run>/bc_grid/`` and keeps the best by validation brier-minFDE6."""
+    from goirl_ref.__main__ import main
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(TINY.to_json())
+    argv = lambda stage: ["train", "--stage", stage, "--run", run, "--data", tiny_data, "--steps", 2,  # noqa: E731
+                          "--batch-size", 2, "--validate-every", 1]
+    assert main(argv("bc_grid")) == 2
+    assert "stage1: no best.npz (train this stage first)" in capsys.readouterr().err
+    assert main(argv("1")) == 0 and main(argv("bc_grid")) == 0
+    log = json.loads((run / "bc_grid" / "log.json").read_text())
+    assert log["step"] == 2 and [v["step"] for v in log["validation"]] == [1, 2]
+    kept = ex.kept_validation(run / "bc_grid")
+    assert kept["brier_min_fde6"] == min(v["brier_min_fde6"] for v in log["validation"])
+    assert set(ex.load_best(run / "bc_grid")) == set(ex.bc.init_bc_grid(np.random.default_rng(0), TINY))
 
 
 def test_side_by_side_run_gives_the_same_numbers_as_one_process(tiny_data, tmp_path, monkeypatch):
@@ -85,7 +121,7 @@ def test_side_by_side_run_gives_the_same_numbers_as_one_process(tiny_data, tmp_p
         results[name] = json.loads((run / "results" / "results.json").read_text())
     assert results["one"]["metrics"] == results["two"]["metrics"]
     assert results["one"]["barricade"] == results["two"]["barricade"]
-    for stage in ("stage1", "stage2_full", "bc"):
+    for stage in ("stage1", "stage2_full", "bc", "bc_grid"):
         a, b = nn.load_npz(tmp_path / "one" / stage / "best.npz"), nn.load_npz(tmp_path / "two" / stage / "best.npz")
         assert set(a) == set(b)
         for key in a:

@@ -60,7 +60,9 @@ def test_run_ablations_flag_sets_the_trained_variants():
     assert parse().ablations == ("full", "paper")
     assert parse("--ablations", "all").ablations == tuple(ABLATIONS)
     assert parse().validate_every == 150 and parse("--validate-every", "50").validate_every == 50
-    assert parse("--steps", "250").stage1_steps == parse("--steps", "250").bc_steps == 250
+    assert parse("--steps", "250").stage1_steps == parse("--steps", "250").stage2_steps == 250
+    assert parse("--steps", "250").agent_bc_steps == 500            # the agent BC: GoIRL's total budget
+    assert ex.RunSettings().agent_bc_steps == 2400 and ex.RunSettings(bc_steps=7).agent_bc_steps == 7
     assert parse("--ablations", "no_refine", "full", "no_refine").ablations == ("no_refine", "full")
     with pytest.raises(SystemExit):
         parse("--ablations", "no_such_variant")

@@ -60,7 +60,7 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
     report = json.loads((out / "readme_results.json").read_text())
     per_seed = [json.loads((out / "runs" / f"seed_{s}" / "results" / "results.json").read_text()) for s in (0, 1)]
     main_table, barricade = report["tables"]["main"], report["tables"]["barricade"]
-    assert set(main_table) == set(per_seed[0]["metrics"]) and set(barricade) == {"GoIRL", "BC (same encoder)", "CV-6"}
+    assert set(main_table) == set(per_seed[0]["metrics"]) and set(barricade) == {"GoIRL", *ex.BC_NAMES.values(), "CV-6"}
     for method, row in main_table.items():
         for column, k, key in rr.MAIN_COLUMNS:
             values = [r["metrics"][method][k][key] for r in per_seed]

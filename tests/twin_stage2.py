@@ -220,6 +220,20 @@ def loss(out, gt, config, torch, winner=None):
     return total, parts, winner.numpy()
 
 
+def wta_no_proposal(traj, p_cls, gt, config, torch):
+    """BC's loss, Eq. (12) without the proposal term: ``alpha L_T + beta L_G + gamma L_cls`` of the WTA
+    winner (min final displacement) -> (total, winner)."""
+    gt = torch.as_tensor(np.asarray(gt))
+    rows = torch.arange(len(gt))
+    winner = torch.argmin(torch.linalg.norm(traj[:, :, -1] - gt[:, None, -1], dim=-1), dim=1)
+    l_t = huber(traj[rows, winner], gt, torch).mean()
+    l_g = huber(traj[rows, winner][:, -1:], gt[:, -1:], torch).mean()
+    margins = torch.relu(p_cls - p_cls[rows, winner][:, None] + config.margin)
+    others = torch.arange(p_cls.shape[1])[None, :] != winner[:, None]
+    l_cls = (margins * others).sum(1).mean() / (p_cls.shape[1] - 1)
+    return config.alpha * l_t + config.beta * l_g + config.gamma * l_cls, winner.numpy()
+
+
 # ---------------------------------------------------------------------------------------------------
 # random stage-2 inputs for the tests (the encoder is not imported: its outputs are random here)
 # ---------------------------------------------------------------------------------------------------
