@@ -234,6 +234,23 @@ def diagnostics_markdown(table: dict) -> list:
     return lines + [""]
 
 
+def training_markdown(per_seed: dict) -> list:
+    """Per seed, every trained method's budget and pick (``experiments.training_record`` in its results
+    row): GoIRL's decoder, the agent BC from scratch and the grid BC on the frozen stage 1."""
+    lines = ["Per seed, how each trained model was picked (steps trained; kept step: lowest validation "
+             "brier-minFDE6; the validation curve):", "",
+             "| method | seed | steps trained | kept step / last | val brier-minFDE6 at the kept step | "
+             "val brier-minFDE6 by step |", "|---|---|---|---|---|---|"]
+    for seed, result in per_seed.items():
+        for name, row in result["metrics"].items():
+            if "training" in row:
+                t = row["training"]
+                curve = ", ".join(f"{step}: {value:.3f}" for step, value in t["curve"])
+                lines.append(f"| {name} | {seed} | {t['steps']} | {t['kept_step']} / {t['last_step']} | "
+                             f"{t['val_brier_min_fde6']:.3f} | {curve} |")
+    return lines + [""] if len(lines) > 4 else []
+
+
 def cell(s: dict, percent=False) -> str:
     f = (lambda v: f"{100 * v:.1f}%") if percent else (lambda v: f"{v:.3f}")
     if s["std"] is None:
@@ -284,6 +301,7 @@ def markdown(report: dict) -> str:
               f"the barricade removes {agg['barricade_removed_nodes']['mean']:.0f} drivable-area nodes on average.", ""]
     if report.get("diagnostics"):
         lines += diagnostics_markdown(report["diagnostics"])
+    lines += training_markdown(report.get("per_seed", {}))
     if agg.get("real"):
         real = meta["real"]
         lines += [f"Real tracks (`evaluate-real` of every seed's run on {real['n_evaluated']} windows of the "

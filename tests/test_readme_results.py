@@ -46,7 +46,7 @@ def test_aggregate_is_the_mean_and_sample_std_over_seeds():
 
 def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path, monkeypatch):
     rr = _script()
-    settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, bc_steps=2, batch_size=2, validate_every=2,
+    settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, batch_size=2, validate_every=2,
                               n_val=2, n_barricade=4, ablations=("full",))
     monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
     monkeypatch.setattr(viz, "write_figures", lambda *a, **kw: [])        # figures: tested in test_experiments
@@ -85,6 +85,15 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
     assert manifest["content_fingerprints"]["test"] in md and meta["cpu"] in md and meta["git_commit"] in md
     assert f"| GoIRL | {rr.cell(main_table['GoIRL']['minADE6'])} |" in md
     assert "over 2 training seeds" in md
+    # both BCs in both tables, and each trained model's budget and kept step per seed (agent BC: 2 + 3)
+    for name in ex.BC_NAMES.values():
+        assert f"| {name} | {rr.cell(main_table[name]['minADE6'])} |" in md
+        assert f"| {name} | {rr.cell(barricade[name]['mass entering, before'])} |" in md
+    for seed in (0, 1):
+        for name, folder, n in (("GoIRL", "stage2_full", 3), (ex.BC_NAMES["bc"], "bc", 5),
+                                (ex.BC_NAMES["bc_grid"], "bc_grid", 3)):
+            kept = ex.kept_validation(out / "runs" / f"seed_{seed}" / folder)
+            assert f"| {name} | {seed} | {n} | {kept['kept_step']} / {n} | {kept['brier_min_fde6']:.3f} |" in md
     assert meta["scenes_used"]["test"] == [per_seed[0]["meta"]["n_test"]] and per_seed[0]["meta"]["n_test"] > 0
     assert f"{per_seed[0]['meta']['n_test']} test scenes kept by preprocessing" in md
     # the per-seed diagnostics come from the run folders: the kept step's validation and results.json
