@@ -223,7 +223,7 @@ table = (results_dir / "results.md").read_text()
 display(Markdown(table))
 
 expected = ["GoIRL"] + [f"GoIRL ({a.replace('_', ' ')})" for a in settings.ablations if a != "full"] + \
-           ["BC (same encoder)", "nearest neighbour", "constant velocity (K=6: speed x yaw rate)",
+           [ex.BC_NAMES["bc"], "nearest neighbour", "constant velocity (K=6: speed x yaw rate)",
             "constant velocity (K=1)"]
 assert list(result["metrics"]) == expected, list(result["metrics"])
 for name in expected:

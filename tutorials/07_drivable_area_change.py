@@ -272,7 +272,7 @@ with threadpool_limits(1):
                                                 limit=N_TEST, top_up=False)
     timings["barricade experiment"] = time.process_time() - t0
 print(ex.barricade_table(summary))
-for name in ("GoIRL", "BC (same encoder)", "CV-6"):
+for name in ("GoIRL", ex.BC_NAMES["bc"], "CV-6"):
     row = summary[name]
     assert all(0.0 <= v <= 1.0 for k, v in row.items() if k != "relative_drop")      # shares and masses
 cv = summary["CV-6"]
@@ -284,7 +284,7 @@ assert cv["mass_before"] == cv["mass_after"] and cv["mass_remaining_before"] == 
 
 # %%
 fig, axes = plt.subplots(2, 4, figsize=(12, 5))
-for r, name in enumerate(("GoIRL", "BC (same encoder)")):
+for r, name in enumerate(("GoIRL", ex.BC_NAMES["bc"])):
     pred_b, prob_b, pred_a, prob_a = examples[name]
     for col, j in enumerate(range(min(2, N_TEST))):
         for c, (scene, pred, prob, tag) in enumerate(((examples["before"][j], pred_b[j], prob_b[j], "recorded"),
@@ -403,7 +403,7 @@ print({k: f"{v:.0f} s" for k, v in timings.items()},
 # | | mass entering the block, before | after | mass on the free routes, before | after |
 # |---|---|---|---|---|
 # | GoIRL | 0.292 ± 0.036 | 0.038 ± 0.024 | 0.367 ± 0.020 | 0.640 ± 0.025 |
-# | BC (same encoder) | 0.196 ± 0.052 | 0.196 ± 0.052 | 0.464 ± 0.046 | 0.464 ± 0.046 |
+# | BC (agent feature, from scratch) | 0.196 ± 0.052 | 0.196 ± 0.052 | 0.464 ± 0.046 | 0.464 ± 0.046 |
 # | CV-6 | 0.238 | 0.238 | 0.379 | 0.379 |
 #
 # GoIRL's mass entering the blocked arm falls to 0.06 x / 0.13 x / 0.19 x of its value before blocking
