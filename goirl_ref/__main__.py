@@ -78,8 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stage 2 only: the switches of the paper's Table 4")
     provenance.add_allow_stale(p)
 
-    p = add_command("run", help="the scaled-down dataset run: stage 1, stage 2 for the chosen variants, BC, "
-                                "evaluation on test, the barricade experiment")
+    p = add_command("run", help="the scaled-down dataset run: stage 1, stage 2 for the chosen variants, both "
+                                "BCs, evaluation on test, the barricade experiment")
     _add_data_args(p)
     p.add_argument("--run", default="runs/dataset")
     p.add_argument("--config", default=RUN_CONFIG, choices=CONFIG_NAMES,
@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stage-2 variants to train (default: full paper; all: every row of the ablation "
                         "table, Table 4 and the miniature's levers)")
     p.add_argument("--side-by-side", action="store_true",
-                   help="train BC beside the GoIRL stages and run the barricade experiment beside the test "
+                   help="train the agent BC beside the GoIRL stages and run the barricade experiment beside the test "
                         "metrics, in a second process (same numbers; for one run on an idle 2-core machine)")
     provenance.add_allow_stale(p)
 

@@ -98,7 +98,8 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
         methods[BC_NAMES["bc"]] = lambda tag, scenes: bc_predict_all(params_bc, scenes, config) + (None, None)
     if (run_dir / "bc_grid" / "best.npz").exists():
         params_grid = load_best(run_dir / "bc_grid")
-        methods[BC_NAMES["bc_grid"]] = lambda tag, scenes: bc_grid_predict_all(params_grid, memos[tag], config) + (None, None)
+        methods[BC_NAMES["bc_grid"]] = lambda tag, scenes: (bc_grid_predict_all(params_grid, memos[tag], config)
+                                                            + (None, None))
 
     def cv6(tag, scenes):
         valid = np.stack([s.agent_history_valid[0] for s in scenes])

@@ -56,9 +56,10 @@ class RunSettings:
     workers: int = 1            # stage 1: processes that share each minibatch (train.parallel_loss_and_grads)
     ablations: tuple = ("full", "paper")   # stage-2 variants trained by `run` (`--ablations all`: every
                                            # row of model.ABLATIONS; about 7 min more per variant)
-    side_by_side: bool = False  # `run` / `demo`: BC trains beside the GoIRL stages and the barricade experiment
-                                # runs beside the test metrics, in a second process (train.side_by_side; same
-                                # numbers, both cores busy). Off where seeds already run in parallel.
+    side_by_side: bool = False  # `run` / `demo`: the agent BC trains beside the GoIRL stages (the grid BC, which
+                                # reads stage 1, trains after them) and the barricade experiment runs beside
+                                # the test metrics, in a second process (train.side_by_side; same numbers, both
+                                # cores busy). Off where seeds already run in parallel.
 
     @property
     def agent_bc_steps(self) -> int:

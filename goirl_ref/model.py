@@ -14,8 +14,8 @@ depends on fixed and trains the decoder with ``L_P + L_T + L_G + 3 L_cls`` (Eq. 
 plan-faithfulness diagnostic: how far from the truth does the decoder end when handed the
 demonstration plan itself?
 
-The behaviour-cloning counterpart (the same stage-1 encoder with a regression head) lives in
-``goirl_ref.baselines``.
+The behaviour-cloning counterparts (a stage-1 encoder with a regression head, and a head on the frozen
+stage 1's grid features) live in ``goirl_ref.bc``.
 
 This is the only module that knows every stage.
 """
