@@ -84,17 +84,15 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
             assert all(np.isfinite(entry[k]) for k in keys), (stage, entry)
 
 
-def test_train_stage_bc_grid_reads_the_trained_stage1(tiny_data, tmp_path, capsys):
-    """``train --stage bc_grid`` needs a trained stage 1 (a one-line error before reading data), then
-    trains ``--steps`` steps into ``<run>/bc_grid/`` and keeps the best by validation brier-minFDE6."""
+def test_train_stage_bc_grid_reads_the_trained_stage1(tiny_data, tmp_path):
+    """``train --stage bc_grid`` after ``train --stage 1`` trains ``--steps`` steps into ``<run>/bc_grid/``
+    and keeps the best by validation brier-minFDE6 (without a stage 1: test_main)."""
     from goirl_ref.__main__ import main
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(TINY.to_json())
     argv = lambda stage: ["train", "--stage", stage, "--run", run, "--data", tiny_data, "--steps", 2,  # noqa: E731
                           "--batch-size", 2, "--validate-every", 1]
-    assert main(argv("bc_grid")) == 2
-    assert "stage1: no best.npz (train this stage first)" in capsys.readouterr().err
     assert main(argv("1")) == 0 and main(argv("bc_grid")) == 0
     log = json.loads((run / "bc_grid" / "log.json").read_text())
     assert log["step"] == 2 and [v["step"] for v in log["validation"]] == [1, 2]

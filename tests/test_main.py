@@ -112,3 +112,17 @@ def test_dtype_flag_makes_a_float32_run_folder_and_refuses_a_mix(tmp_path):
     with pytest.raises(ValueError, match="trained in float32 .* not float64"):
         _config_for(tmp_path / "r", dtype="float64")
     assert _config_for(tmp_path / "d").stage1.dtype == "float64"           # the default
+
+
+def test_train_stage_bc_takes_its_steps_and_stage_bc_grid_needs_stage1(tmp_path, monkeypatch, capsys):
+    """``train --stage bc --steps N`` trains the agent BC N steps (a run's ``--steps N`` gives it 2 N);
+    ``train --stage bc_grid`` on a folder without a trained stage 1 is one line, before any data is read."""
+    from goirl_ref import commands, experiments as ex
+    seen = {}
+    monkeypatch.setattr(commands, "_splits", lambda *a, **k: {"train": ([], []), "val": ([], [])})
+    monkeypatch.setattr(ex, "train_bc", lambda *a, **k: seen.setdefault("steps", a[4].agent_bc_steps))
+    assert main(["train", "--stage", "bc", "--run", tmp_path / "run", "--steps", 7]) == 0
+    assert seen["steps"] == 7
+    assert main(["train", "--stage", "bc_grid", "--run", tmp_path / "run"]) == 2
+    err = capsys.readouterr().err
+    assert "stage1: no best.npz (train this stage first)" in err and len(err.strip().splitlines()) == 1
