@@ -60,9 +60,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add_command("train", help="train stage 1 (encoders + reward, MaxEnt) or stage 2 (decoder)")
     _add_data_args(p)
-    p.add_argument("--stage", choices=("1", "2", "bc"), required=True,
+    p.add_argument("--stage", choices=("1", "2", "bc", "bc_grid"), required=True,
                    help="1: encoders + reward head (MaxEnt); 2: decoder on the frozen stage 1; bc: the "
-                        "behaviour-cloning baseline (same encoder, regression head)")
+                        "behaviour-cloning baseline on the agent feature (its own encoder, from scratch, "
+                        "stage-1 + stage-2 steps); bc_grid: behaviour cloning on the frozen stage 1's grid "
+                        "features (needs a trained stage 1, stage-2 steps)")
     p.add_argument("--run", default="runs/default", help="run folder (checkpoints, logs); resumes if present")
     p.add_argument("--config", default=RUN_CONFIG, choices=CONFIG_NAMES,
                    help=config_help)
@@ -79,8 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stage 2 only: the switches of the paper's Table 4")
     provenance.add_allow_stale(p)
 
-    p = add_command("run", help="the scaled-down dataset run: stage 1, stage 2 for the chosen variants, BC, "
-                                "evaluation on test, the barricade experiment")
+    p = add_command("run", help="the scaled-down dataset run: stage 1, stage 2 for the chosen variants, both "
+                                "BCs, evaluation on test, the barricade experiment")
     _add_data_args(p)
     p.add_argument("--run", default="runs/dataset")
     p.add_argument("--config", default=RUN_CONFIG, choices=CONFIG_NAMES,
@@ -98,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stage-2 variants to train (default: full paper; all: every row of the ablation "
                         "table, Table 4 and the miniature's levers)")
     p.add_argument("--side-by-side", action="store_true",
-                   help="train BC beside the GoIRL stages and run the barricade experiment beside the test "
+                   help="train the agent BC beside the GoIRL stages and run the barricade experiment beside the test "
                         "metrics, in a second process (same numbers; for one run on an idle 2-core machine)")
     provenance.add_allow_stale(p)
 
