@@ -1,8 +1,7 @@
-"""Argoverse 2 reader / writer: the real sample (when ../shared/av2_sample exists), round trips of a
+"""Argoverse 2 reader / writer: the real sample scenario (toy_data/argoverse2), round trips of a
 hand-built scene, and clear errors on malformed files."""
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -10,20 +9,16 @@ import pyarrow.parquet as pq
 import pytest
 
 from goirl_ref.scene.av2 import NUM_CENTERLINE_INTERP_PTS, load_map, load_scenario, save_map, save_scenario
+from goirl_ref.scene.av2_toy_data import SAMPLE_SCENARIO_DIR, SAMPLE_SCENARIO_ID as SAMPLE_ID
 from goirl_ref.scene.geometry import resample_polyline_by_count
 from goirl_ref.scene.npz import load_scenario_npz, save_scenario_npz
 from goirl_ref.scene.scenario import MapData, validate_scenario
 from helpers import assert_scenarios_equal, make_scenario
 
-SAMPLE_ROOT = Path(__file__).resolve().parents[2] / "shared" / "av2_sample"
-SAMPLE_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
-
 
 @pytest.fixture
 def sample():
-    folder = SAMPLE_ROOT / SAMPLE_ID
-    if not folder.is_dir():
-        pytest.skip(f"Argoverse 2 sample not present at {folder}")
+    folder = SAMPLE_SCENARIO_DIR
     table = pq.read_table(folder / f"scenario_{SAMPLE_ID}.parquet").to_pydict()
     raw_map = json.loads((folder / f"log_map_archive_{SAMPLE_ID}.json").read_text())
     return folder, table, raw_map

@@ -1,5 +1,5 @@
-"""Argoverse 2 sensor logs -> forecasting scenarios: the SE(3) transform by hand, the two real logs (when
-../shared/av2_sensor_logs exists), the AV2 writer / reader round trip, the CLI, and clear errors."""
+"""Argoverse 2 sensor logs -> forecasting scenarios: the SE(3) transform by hand, the two real logs
+(toy_data/argoverse2/sensor_logs), the AV2 writer / reader round trip, the CLI, and clear errors."""
 import shutil
 from pathlib import Path
 
@@ -17,20 +17,15 @@ from goirl_ref.scene.av2_sensor import (
     ego_to_city, interpolate_poses, load_sensor_log, quat_to_rotation, read_log_tracks, track_velocities,
     window_timestamps,
 )
+from goirl_ref.scene.av2_toy_data import EGO_LOG_ID as EGO_LOG, PLAIN_LOG_ID as PLAIN_LOG, SENSOR_LOGS_DIR
 from goirl_ref.scene.scenario import FOCAL_TRACK, UNSCORED_TRACK
 from helpers import assert_scenarios_equal
 
-LOGS_ROOT = Path(__file__).resolve().parents[2] / "shared" / "av2_sensor_logs"
-EGO_LOG = "3bffdcff-c3a7-38b6-a0f2-64196d130958"      # annotations_with_ego.feather (EGO_VEHICLE rows)
-PLAIN_LOG = "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"    # annotations.feather, the ego from its poses
 WINDOWS = {EGO_LOG: 678, PLAIN_LOG: 308}               # 20 + 30 steps, stride 10
 
 
 def _log(log_id) -> Path:
-    folder = LOGS_ROOT / log_id
-    if not folder.is_dir():
-        pytest.skip(f"Argoverse 2 sensor logs not present at {folder}")
-    return folder
+    return SENSOR_LOGS_DIR / log_id
 
 
 def _yaw_quat(yaw):
@@ -177,7 +172,7 @@ CORRUPTIONS = {
                                 f"{ANN}: columns 'qw, qx, qy, qz' are not a unit quaternion on 1 rows (first: row 3"),
     "NaN": (lambda f: _edit(f, ANN, _scale_row("tx_m", 11, np.nan)), f"{ANN}: column 'tx_m' is NaN/inf on 1 rows"),
     "inf": (lambda f: _edit(f, POSE, _scale_row("ty_m", 5, np.inf)), f"{POSE}: column 'ty_m' is NaN/inf on 1 rows"),
-    "times outside the pose range": (lambda f: _edit(f, POSE, lambda t: t.slice(0, 2000)),
+    "times outside the pose range": (lambda f: _edit(f, POSE, lambda t: t.slice(0, 242)),   # sweeps 0..120
                                      f"{ANN}: column 'timestamp_ns': 35 sweep times lie outside the pose range"),
     "duplicate pose times": (lambda f: _edit(f, POSE, lambda t: pa.concat_tables([t, t.slice(9, 1)])),
                              f"{POSE}: column 'timestamp_ns' has duplicate pose timestamps"),

@@ -225,15 +225,11 @@ def test_vectorised_lattice_timing():
     assert result["total_ms"].shape == (2,) and result["n_da_nodes"][0] == 2000
 
 
-AV2_SAMPLE = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "av2_sample"
-
-
-@pytest.mark.skipif(not AV2_SAMPLE.is_dir(), reason="no Argoverse 2 sample beside the repository")
 def test_real_argoverse2_scene():
     from goirl_ref.scene.av2 import load_scenario
+    from goirl_ref.scene.av2_toy_data import SAMPLE_SCENARIO_DIR
 
-    folder = sorted(p for p in AV2_SAMPLE.iterdir() if p.is_dir())[0]
-    scenario = load_scenario(folder)
+    scenario = load_scenario(SAMPLE_SCENARIO_DIR)
     inputs = preprocess(scenario)
     present = scenario.n_observed - 1
     np.testing.assert_allclose(inputs.to_world_frame(inputs.agent_positions),

@@ -1,18 +1,18 @@
 """Traffic model: IDM by hand, realism of runs on every layout and on the real AV2 map, determinism and
 the throughput (the recording of scenes is tested in test_scene_recording.py)."""
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from goirl_ref.scene.av2 import load_map
+from goirl_ref.scene.av2_toy_data import SAMPLE_SCENARIO_DIR, SAMPLE_SCENARIO_ID
 from goirl_ref.scene.synthetic.recording import scenarios_on_map
 from goirl_ref.scene.scenario import LaneSegment, MapData, validate_scenario
 from goirl_ref.scene.synthetic import LAYOUTS, make_map, make_scenarios
 from goirl_ref.scene.synthetic.traffic import (TrafficConfig, build_lane_graph, idm_acceleration, simulate_traffic,
                                      simulate_traffic_batch)
 
-SAMPLE_ROOT = Path(__file__).resolve().parents[2] / "shared" / "av2_sample"
 CFG = TrafficConfig()
 WARMUP = 10
 
@@ -160,11 +160,7 @@ def test_throughput_is_measured(capsys):
 # ------------------------------------------------------------------------------------ real AV2 map
 
 def _av2_map():
-    paths = sorted(SAMPLE_ROOT.glob("*/log_map_archive_*.json")) if SAMPLE_ROOT.is_dir() else []
-    if not paths:
-        pytest.skip("Argoverse 2 sample not found at ../shared/av2_sample")
-    from goirl_ref.scene.av2 import load_map
-    return load_map(paths[0])
+    return load_map(SAMPLE_SCENARIO_DIR / f"log_map_archive_{SAMPLE_SCENARIO_ID}.json")
 
 
 def test_traffic_runs_on_the_real_av2_map():

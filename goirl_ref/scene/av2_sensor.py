@@ -10,16 +10,17 @@ heading in the city frame are (``R(q)`` the rotation of a unit quaternion ``q = 
 
     p_city = R(q_ego) p_ego + t_ego,        heading = yaw(R(q_ego) R(q_obj)) = atan2(M[1, 0], M[0, 0])
 
-Choices where the issue is silent:
+Choices the AV2 files leave open:
 - Ego pose at a sweep: **interpolated** (translation linear, rotation slerp) between the two pose
-  samples around the sweep time; measured on both shared logs every sweep time *is* a pose time
-  (max offset 0 ns, 156 of 156 sweeps), so this is exact there and stays correct for logs whose
-  pose clock does not hit the sweeps (a nearest pose would be up to half a pose interval, ~2.5 ms
-  here, off). Sweep times outside the pose range are an error, never extrapolated.
+  samples around the sweep time; measured on both logs in ``toy_data/argoverse2`` every sweep time
+  *is* a pose time (max offset 0 ns, 156 of 156 sweeps), so this is exact there and stays correct
+  for logs whose pose clock does not hit the sweeps (a nearest pose would be up to half a pose
+  interval off, ~2.5 ms in the full logs' 5-ms pose stream). Sweep times outside the pose range are
+  an error, never extrapolated.
 - 10 Hz: consecutive sweeps must be 0.1 s +- ``SWEEP_TOLERANCE`` apart, else ValueError (no
   resampling: a dropped sweep is reported, not papered over). Measured: 0.0964 .. 0.1033 s. The
   Scenario's ``timestamps`` (AV2 stores only start, end, count) are the uniform 0.1 s grid from the
-  window's first sweep; sweeps lie at most 3.3 ms from their grid time on the shared logs, while
+  window's first sweep; sweeps lie at most 3.3 ms from their grid time on those logs, while
   positions and velocities are those at the true sweep times.
 - Velocities: backward differences ``(p_k - p_{k-1}) / (t_k - t_{k-1})`` over consecutive observed
   sweeps of the whole log (causal: the present velocity never sees the future); the first sweep of a
