@@ -32,7 +32,6 @@
 # %%
 # %matplotlib inline
 import os
-from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -95,22 +94,18 @@ assert moved.max() > 5.0
 #
 # The reader `goirl_ref.scene.av2.load_scenario` produces the same `Scenario` from an AV2
 # `scenario_*.parquet` + `log_map_archive_*.json` folder (no `av2` package needed). The sample
-# lives outside the repository (CC BY-NC-SA 4.0 data); this section is skipped when it is absent.
+# scenario is committed in `toy_data/argoverse2/` (Argoverse 2 data by Argo AI, CC BY-NC-SA 4.0: see
+# the `LICENSE` there); `goirl_ref.scene.av2_toy_data` names its folder.
 
 # %%
-AV2_SAMPLE = Path("../../shared/av2_sample")
-av2_folders = sorted(p for p in AV2_SAMPLE.glob("*") if p.is_dir()) if AV2_SAMPLE.is_dir() else []
-if av2_folders:
-    from goirl_ref.scene.av2 import load_scenario
+from goirl_ref.scene.av2 import load_scenario
+from goirl_ref.scene.av2_toy_data import SAMPLE_SCENARIO_DIR
 
-    real = load_scenario(av2_folders[0])
-    ax = viz.plot_scenario(real, boundaries=True, title=f"Argoverse 2 {real.scenario_id[:8]}")
-    print(f"{real.n_agents} agents, {len(real.map.lanes)} lane segments, "
-          f"{len(real.map.drivable_areas)} drivable polygons, {real.n_observed} observed steps")
-    assert real.n_observed == 20 and len(real.map.lanes) > 0
-else:
-    real = None
-    print(f"no Argoverse 2 sample at {AV2_SAMPLE.resolve()}: section skipped")
+real = load_scenario(SAMPLE_SCENARIO_DIR)
+ax = viz.plot_scenario(real, boundaries=True, title=f"Argoverse 2 {real.scenario_id[:8]}")
+print(f"{real.n_agents} agents, {len(real.map.lanes)} lane segments, "
+      f"{len(real.map.drivable_areas)} drivable polygons, {real.n_observed} observed steps")
+assert real.n_observed == 20 and len(real.map.lanes) > 0
 
 # %% [markdown]
 # ## 4. A barricade (paper Fig. 1)
@@ -261,9 +256,8 @@ assert np.all(np.abs(np.diff(demo, axis=0)).max(axis=1) == 1)                   
 # the adaptor and the left/right links, an index image for the DA edges).
 
 # %%
-timing = benchmark_preprocess(list(scenes.values()) + ([real] if real is not None else []),
-                              repeats=1 if FAST else 3)
-assert timing["total_ms"].shape == (len(scenes) + (real is not None),)
+timing = benchmark_preprocess(list(scenes.values()) + [real], repeats=1 if FAST else 3)
+assert timing["total_ms"].shape == (len(scenes) + 1,)
 
 # %% [markdown]
 # ## 6. Real traffic: an Argoverse 2 sensor log
@@ -274,37 +268,34 @@ assert timing["total_ms"].shape == (len(scenes) + (real is not None),)
 # `R(q_ego) R(q_obj)`, the ego pose interpolated at the sweep time) and cuts the log into 5 s
 # forecasting windows: one `Scenario` per (vehicle track observed over the whole window, window start),
 # the ego as track "AV". `python -m goirl_ref convert-sensor-logs` writes them as AV2 scenario folders.
-# The logs live outside the repository (CC BY-NC-SA 4.0); this section is skipped when they are absent.
+# Two logs are committed in `toy_data/argoverse2/sensor_logs/` (CC BY-NC-SA 4.0, trimmed to what the
+# reader reads: see the `README.md` there).
 
 # %%
-SENSOR_LOGS = Path("../../shared/av2_sensor_logs")
-log_dirs = sorted(p for p in SENSOR_LOGS.glob("*") if (p / "city_SE3_egovehicle.feather").is_file())
-if log_dirs:
-    from goirl_ref.scene.av2 import load_map
-    from goirl_ref.scene.av2_sensor import load_sensor_log, read_log_tracks
+from goirl_ref.scene.av2 import load_map
+from goirl_ref.scene.av2_sensor import load_sensor_log, log_folders, read_log_tracks
+from goirl_ref.scene.av2_toy_data import SENSOR_LOGS_DIR
 
-    log = read_log_tracks(log_dirs[0])
-    log_map = load_map(log["map_path"])
-    fig, ax = plt.subplots(figsize=(8, 8))
-    viz.plot_drivable_areas(log_map.drivable_areas, ax)
-    for lane in log_map.lanes.values():
-        ax.plot(*lane.centerline.T, color=viz.LANE_COLOR, lw=0.8, zorder=1)
-    kinds = {"vehicle": "tab:blue", "bus": "tab:purple", "pedestrian": "tab:green"}
-    for i, kind in enumerate(log["object_types"]):
-        xy = np.where(log["valid"][i, :, None], log["positions"][i], np.nan)
-        is_av = log["track_ids"][i] == "AV"
-        ax.plot(*xy.T, color="k" if is_av else kinds.get(kind, "tab:gray"), lw=3 if is_av else 1, zorder=3)
-    seen = log["positions"][log["valid"]]
-    ax.set_aspect("equal"), ax.set_xlim(seen[:, 0].min() - 20, seen[:, 0].max() + 20)
-    ax.set_ylim(seen[:, 1].min() - 20, seen[:, 1].max() + 20)
-    ax.set_title(f"log {log['log_id'][:8]} ({log['city']}): {len(log['track_ids'])} tracks over "
-                 f"{(log['sweep_times'][-1] - log['sweep_times'][0]) / 1e9:.1f} s; the ego (AV) in black")
-    print(f"{len(log['sweep_times'])} sweeps; types:",
-          {k: log["object_types"].count(k) for k in sorted(set(log["object_types"]))})
-    assert log["track_ids"][0] == "AV" and log["valid"][0].all()
-else:
-    log = None
-    print(f"no sensor logs at {SENSOR_LOGS.resolve()}: section skipped")
+log_dirs = log_folders(SENSOR_LOGS_DIR)
+log = read_log_tracks(log_dirs[0])
+log_map = load_map(log["map_path"])
+fig, ax = plt.subplots(figsize=(8, 8))
+viz.plot_drivable_areas(log_map.drivable_areas, ax)
+for lane in log_map.lanes.values():
+    ax.plot(*lane.centerline.T, color=viz.LANE_COLOR, lw=0.8, zorder=1)
+kinds = {"vehicle": "tab:blue", "bus": "tab:purple", "pedestrian": "tab:green"}
+for i, kind in enumerate(log["object_types"]):
+    xy = np.where(log["valid"][i, :, None], log["positions"][i], np.nan)
+    is_av = log["track_ids"][i] == "AV"
+    ax.plot(*xy.T, color="k" if is_av else kinds.get(kind, "tab:gray"), lw=3 if is_av else 1, zorder=3)
+seen = log["positions"][log["valid"]]
+ax.set_aspect("equal"), ax.set_xlim(seen[:, 0].min() - 20, seen[:, 0].max() + 20)
+ax.set_ylim(seen[:, 1].min() - 20, seen[:, 1].max() + 20)
+ax.set_title(f"log {log['log_id'][:8]} ({log['city']}): {len(log['track_ids'])} tracks over "
+             f"{(log['sweep_times'][-1] - log['sweep_times'][0]) / 1e9:.1f} s; the ego (AV) in black")
+print(f"{len(log['sweep_times'])} sweeps; types:",
+      {k: log["object_types"].count(k) for k in sorted(set(log["object_types"]))})
+assert log["track_ids"][0] == "AV" and log["valid"][0].all()
 
 # %% [markdown]
 # One window of that log, with the focal vehicle that moves farthest, and the constant-velocity
@@ -312,22 +303,21 @@ else:
 # scenes runs on it; GoIRL's prediction needs a trained model (tutorials 05 and 06).
 
 # %%
-if log is not None:
-    from goirl_ref.baselines import constant_velocity_multimodal
-    from goirl_ref.metrics import forecasting_metrics
+from goirl_ref.baselines import constant_velocity_multimodal
+from goirl_ref.metrics import forecasting_metrics
 
-    windows = load_sensor_log(log_dirs[0], n_observed=20, n_future=30, stride=50)
-    travel = [np.linalg.norm(w.positions[w.focal_index, -1] - w.positions[w.focal_index, 0]) for w in windows]
-    window = windows[int(np.argmax(travel))]
-    scene = preprocess(window, PreprocessConfig())
-    pred, prob = constant_velocity_multimodal(scene.agent_history[:1], 30, valid=scene.agent_history_valid[:1])
-    fig, axes = plt.subplots(1, 2, figsize=(15, 7))
-    viz.plot_scenario(window, ax=axes[0], title=f"window {window.scenario_id[37:40]}: "
-                                                f"{window.n_agents} agents, focal {window.track_ids[window.focal_index][:8]}")
-    viz.plot_scenario(window, ax=axes[1], title="CV-6 (green) against the ground truth (magenta)")
-    viz.plot_predictions(scene.to_world_frame(pred[0]), prob[0], ax=axes[1])
-    centre = window.positions[window.focal_index, window.n_observed - 1]
-    axes[1].set_xlim(centre[0] - 40, centre[0] + 40), axes[1].set_ylim(centre[1] - 40, centre[1] + 40)
-    fde = forecasting_metrics(pred, prob, scene.focal_future[None, :30], k=6)["min_fde"][0]
-    print(f"{len(windows)} windows at stride 50; focal travels {max(travel):.1f} m; CV-6 minFDE6 {fde:.2f} m")
-    assert window.valid[window.focal_index].all() and np.isfinite(fde)
+windows = load_sensor_log(log_dirs[0], n_observed=20, n_future=30, stride=50)
+travel = [np.linalg.norm(w.positions[w.focal_index, -1] - w.positions[w.focal_index, 0]) for w in windows]
+window = windows[int(np.argmax(travel))]
+scene = preprocess(window, PreprocessConfig())
+pred, prob = constant_velocity_multimodal(scene.agent_history[:1], 30, valid=scene.agent_history_valid[:1])
+fig, axes = plt.subplots(1, 2, figsize=(15, 7))
+viz.plot_scenario(window, ax=axes[0], title=f"window {window.scenario_id[37:40]}: "
+                                            f"{window.n_agents} agents, focal {window.track_ids[window.focal_index][:8]}")
+viz.plot_scenario(window, ax=axes[1], title="CV-6 (green) against the ground truth (magenta)")
+viz.plot_predictions(scene.to_world_frame(pred[0]), prob[0], ax=axes[1])
+centre = window.positions[window.focal_index, window.n_observed - 1]
+axes[1].set_xlim(centre[0] - 40, centre[0] + 40), axes[1].set_ylim(centre[1] - 40, centre[1] + 40)
+fde = forecasting_metrics(pred, prob, scene.focal_future[None, :30], k=6)["min_fde"][0]
+print(f"{len(windows)} windows at stride 50; focal travels {max(travel):.1f} m; CV-6 minFDE6 {fde:.2f} m")
+assert window.valid[window.focal_index].all() and np.isfinite(fde)
