@@ -1,5 +1,5 @@
 """The committed Argoverse 2 files (toy_data/argoverse2): the readers give on them the numbers recorded on
-the untrimmed originals, trimming them again changes no byte, the pose-row rule by hand, the licence."""
+the untrimmed originals, trimming them again changes nothing, the pose-row rule by hand, the licence."""
 import filecmp
 
 import numpy as np
@@ -69,13 +69,17 @@ def test_trimmed_files_hold_only_what_the_reader_reads(log_id):
     assert np.array_equal(used_pose_rows(pose.column("timestamp_ns").to_numpy(), sweeps), np.arange(312))
 
 
-def test_trimming_the_committed_copy_again_changes_no_byte(tmp_path):
+def test_trimming_the_committed_copy_again_changes_nothing(tmp_path):
     written = write_av2_toy_data(SAMPLE_SCENARIO_DIR, SENSOR_LOGS_DIR, tmp_path)
     committed = sorted(p.relative_to(AV2_TOY_DIR) for p in AV2_TOY_DIR.rglob("*") if p.is_file()
                        and p.name not in ("LICENSE", "README.md"))
     assert sorted(p.relative_to(tmp_path) for p in written) == committed and len(committed) == 8
-    for rel in committed:
-        assert filecmp.cmp(tmp_path / rel, AV2_TOY_DIR / rel, shallow=False), rel
+    for rel in committed:      # feather: the same table (its bytes may move with the pyarrow / lz4 version)
+        new, old = tmp_path / rel, AV2_TOY_DIR / rel
+        if rel.suffix == ".feather":
+            assert feather.read_table(new).equals(feather.read_table(old), check_metadata=True), rel
+        else:
+            assert filecmp.cmp(new, old, shallow=False), rel
     assert sum((AV2_TOY_DIR / rel).stat().st_size for rel in committed) < 2 * 1024 ** 2
 
 

@@ -1,7 +1,8 @@
 """The real Argoverse 2 files committed in ``toy_data/argoverse2/``, and how they were cut down from the originals.
 
 Argoverse 2 data by Argo AI, CC BY-NC-SA 4.0 (``toy_data/argoverse2/LICENSE``; the code is not under that
-licence). Layout::
+licence). The paths point into the repository checkout (``toy_data/`` is not part of an installed
+package). Layout::
 
     toy_data/argoverse2/scenario/<id>/scenario_<id>.parquet          read by scene.av2.load_scenario
     toy_data/argoverse2/scenario/<id>/log_map_archive_<id>.json
@@ -15,8 +16,9 @@ every column but only the pose rows that ``av2_sensor.interpolate_poses`` uses, 
 sweep time (``used_pose_rows``), so every reader output is bitwise the same as on the full files. Both
 are rewritten as feather V2 with the originals' lz4 compression, the same dtypes and the same row order
 (without the pandas schema metadata, which named the dropped columns). The scenario parquet and all
-map JSONs are copied unchanged: their unread parts (``map_id``, ``slice_id``, pedestrian crossings,
-lane mark types, ``z``) are at most a few per cent of a file and the official ``av2`` loaders need them.
+map JSONs are copied unchanged: the official ``av2`` loaders need their unread fields (``map_id``,
+``slice_id``, every point's ``z``, lane mark types, the pedestrian-crossings key), and the rest
+(the crossings themselves) is about 1 per cent of a map.
 
     python -m goirl_ref.scene.av2_toy_data SAMPLE_DIR LOGS_DIR [--out DIR]   # rewrite the copy
 """
