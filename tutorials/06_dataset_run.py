@@ -287,46 +287,44 @@ print(f"notebook CPU time so far: {time.process_time() - t_start:.0f} s")
 #
 # Nothing in the pipeline is specific to the synthetic data: a window cut from a real Argoverse 2
 # sensor log (tutorial 02, section 6; `goirl_ref.scene.av2_sensor.load_sensor_log`) goes through the
-# same `experiments.prepare` and the same predictors. Below: the window of the first shared log
+# same `experiments.prepare` and the same predictors. Below: the window of the first committed log
 # whose focal vehicle travels farthest, with GoIRL's six modes (this small run's model, trained on
 # synthetic traffic only) beside constant velocity (K = 6), and each one's minFDE6 on this window.
 # One window is an anecdote: `python -m goirl_ref evaluate-real` scores a run on every window of
-# both logs (the README's table on real tracks). The section is skipped when the logs are absent.
+# both logs (the README's table on real tracks). The logs are in `toy_data/argoverse2/sensor_logs/`
+# (Argoverse 2 data by Argo AI, CC BY-NC-SA 4.0).
 
 # %%
 from goirl_ref.baselines import constant_velocity_multimodal
 from goirl_ref.metrics import forecasting_metrics
 from goirl_ref.scene.av2_sensor import load_sensor_log, log_folders
+from goirl_ref.scene.av2_toy_data import SENSOR_LOGS_DIR
 
-SENSOR_LOGS = ROOT.parent / "shared" / "av2_sensor_logs"
-real_logs = log_folders(SENSOR_LOGS) if SENSOR_LOGS.is_dir() else []
-if real_logs:
-    windows = load_sensor_log(real_logs[0], n_observed=20, n_future=30, stride=50)
-    real_scenes, real_kept, real_skipped = ex.prepare(windows, config)
-    travel = [np.linalg.norm(s.focal_future[29]) for s in real_scenes]
-    pick = int(np.argmax(travel))
-    scene, window = real_scenes[pick], real_kept[pick]
-    cfg = config.with_ablation("full")
-    with threadpool_limits(1):
-        pred_g, prob_g = ex.goirl_predict_all(ex.load_best(RUN_DIR / "stage2_full"),
-                                              ex.Stage1Memo(params1, [scene], cfg), [scene], cfg)
-    pred_c, prob_c = constant_velocity_multimodal(scene.agent_history[None, 0], 30,
-                                                  valid=scene.agent_history_valid[None, 0])
-    gt = scene.focal_future[None, :30]
-    fig, axes = plt.subplots(1, 2, figsize=(15, 7))
-    centre = window.positions[window.focal_index, window.n_observed - 1]
-    for ax, (name, pred, prob) in zip(axes, [("GoIRL (this small run)", pred_g, prob_g), ("CV-6", pred_c, prob_c)]):
-        fde = forecasting_metrics(pred, prob, gt, k=6)["min_fde"][0]
-        viz.plot_scenario(window, ax=ax, title=f"{name}: minFDE6 {fde:.2f} m")
-        viz.plot_predictions(scene.to_world_frame(pred[0]), prob[0], ax=ax)
-        ax.set_xlim(centre[0] - 40, centre[0] + 40), ax.set_ylim(centre[1] - 40, centre[1] + 40)
-        print(f"{name:24s} minFDE6 on this window {fde:.2f} m")
-        assert np.isfinite(fde) and np.allclose(prob.sum(axis=1), 1.0)
-    plt.show()
-    print(f"{len(windows)} windows of log {real_logs[0].name[:8]} at stride 50, {len(real_scenes)} kept "
-          f"(skipped: {real_skipped}); the focal vehicle travels {travel[pick]:.1f} m")
-else:
-    print(f"no sensor logs at {SENSOR_LOGS}: section skipped")
+real_logs = log_folders(SENSOR_LOGS_DIR)
+windows = load_sensor_log(real_logs[0], n_observed=20, n_future=30, stride=50)
+real_scenes, real_kept, real_skipped = ex.prepare(windows, config)
+travel = [np.linalg.norm(s.focal_future[29]) for s in real_scenes]
+pick = int(np.argmax(travel))
+scene, window = real_scenes[pick], real_kept[pick]
+cfg = config.with_ablation("full")
+with threadpool_limits(1):
+    pred_g, prob_g = ex.goirl_predict_all(ex.load_best(RUN_DIR / "stage2_full"),
+                                          ex.Stage1Memo(params1, [scene], cfg), [scene], cfg)
+pred_c, prob_c = constant_velocity_multimodal(scene.agent_history[None, 0], 30,
+                                              valid=scene.agent_history_valid[None, 0])
+gt = scene.focal_future[None, :30]
+fig, axes = plt.subplots(1, 2, figsize=(15, 7))
+centre = window.positions[window.focal_index, window.n_observed - 1]
+for ax, (name, pred, prob) in zip(axes, [("GoIRL (this small run)", pred_g, prob_g), ("CV-6", pred_c, prob_c)]):
+    fde = forecasting_metrics(pred, prob, gt, k=6)["min_fde"][0]
+    viz.plot_scenario(window, ax=ax, title=f"{name}: minFDE6 {fde:.2f} m")
+    viz.plot_predictions(scene.to_world_frame(pred[0]), prob[0], ax=ax)
+    ax.set_xlim(centre[0] - 40, centre[0] + 40), ax.set_ylim(centre[1] - 40, centre[1] + 40)
+    print(f"{name:24s} minFDE6 on this window {fde:.2f} m")
+    assert np.isfinite(fde) and np.allclose(prob.sum(axis=1), 1.0)
+plt.show()
+print(f"{len(windows)} windows of log {real_logs[0].name[:8]} at stride 50, {len(real_scenes)} kept "
+      f"(skipped: {real_skipped}); the focal vehicle travels {travel[pick]:.1f} m")
 
 # %% [markdown]
 # ## 4. The full run
