@@ -12,8 +12,14 @@ the top ``k`` are kept and their probabilities renormalised to sum to 1. Then
     brier-minFDE_k = minFDE_k + (1 - p_best)^2
 
 These are the definitions of the Argoverse 1 leaderboard used in the paper's Tables 1, 2, 4.
+
+Two methods scored on the same scenes are compared by ``paired_bootstrap``: the mean per-scene
+difference and its percentile interval, resampling clusters of correlated scenes (``cluster_of``: a
+synthetic traffic run, a real vehicle) rather than scenes.
 """
 from __future__ import annotations
+
+import re
 
 import numpy as np
 
@@ -124,4 +130,107 @@ def metric_table(rows: dict, ks=(6, 1)) -> str:
         if demo:
             line += f" {r['demo']['demo_fde']:.3f} |" if "demo" in r else " - |"
         lines.append(line)
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------- paired cluster bootstrap
+
+PER_SCENE_KEYS = (("minFDE6", "min_fde6"), ("MR6", "mr6"), ("brier-minFDE6", "brier_min_fde6"))  # column, key
+SYNTHETIC_ID = re.compile(r"^(?P<prefix>.+)-(?P<run>[0-9a-f]{10})-(?P<focal>\d{3,})$")
+SENSOR_ID = re.compile(r"^(?P<log>.+)_(?P<start>\d{3,})_(?P<track>[^_]+)$")
+
+
+def per_scene_metrics(pred, prob, gt) -> dict:
+    """The per-scene values the paired bootstrap compares: ``min_fde6``, ``mr6`` (miss, 0 / 1) and
+    ``brier_min_fde6``, each (N,), from ``forecasting_metrics`` at k = 6."""
+    m = forecasting_metrics(pred, prob, gt, k=6)
+    return {"min_fde6": m["min_fde"], "mr6": m["miss"], "brier_min_fde6": m["brier_min_fde"]}
+
+
+def cluster_of(scenario_id: str) -> str:
+    """The sampling unit a scene belongs to, read from its id: scenes of one cluster are correlated.
+
+    - synthetic ``"{prefix}-{run_id}-{focal:03d}"`` (``scene.synthetic.recording``): the traffic run
+      ``"{prefix}-{run_id}"``, whose focal cars share one simulation;
+    - sensor-log window ``"{log_id}_{start:03d}_{track_id}"`` (``scene.av2_sensor``): the vehicle
+      ``"{log_id}_{track_id}"``, whose overlapping windows share most of their steps;
+    - any other id (an Argoverse 2 motion-forecasting scenario is a UUID: an independent clip) is its
+      own cluster, so ``run --av2-dir`` data gets the ordinary per-scene bootstrap.
+    """
+    if not isinstance(scenario_id, str) or not scenario_id:
+        raise ValueError(f"cluster_of: scenario_id must be a non-empty str, got {scenario_id!r}")
+    synthetic = SYNTHETIC_ID.match(scenario_id)
+    if synthetic:
+        return f"{synthetic['prefix']}-{synthetic['run']}"
+    sensor = SENSOR_ID.match(scenario_id)
+    if sensor:
+        return f"{sensor['log']}_{sensor['track']}"
+    return scenario_id
+
+
+def paired_bootstrap(a, b, clusters, n_boot: int = 10000, level: float = 0.95, seed: int = 0) -> dict:
+    """Mean difference ``a - b`` of two methods on the same scenes and its cluster-bootstrap interval.
+
+    ``d_i = a_i - b_i``; each of ``n_boot`` resamples draws C clusters with replacement out of the C
+    distinct labels (all scenes of a drawn cluster come along) and takes the mean of ``d`` over the
+    drawn scenes, ``sum_c w_c D_c / sum_c w_c n_c`` (``w_c`` draws of cluster c, ``D_c`` its sum of
+    ``d``, ``n_c`` its scene count). The interval is the ``(1 - level) / 2`` and ``(1 + level) / 2``
+    percentiles of those means (Efron's percentile interval). Pairing removes the scene-to-scene
+    difficulty both methods share; clustering keeps correlated scenes (one traffic run, one vehicle)
+    together, so they count as one draw. Deterministic for a seed.
+
+    Inputs: a, b (N,) per-scene values of one metric; clusters (N,) labels (any hashable; sorted by
+    ``np.unique``). Returns dict: mean (the mean of d over the N scenes), low, high, level, n_scenes,
+    n_clusters, n_boot.
+    """
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    clusters = np.asarray(clusters)
+    if a.ndim != 1 or a.shape != b.shape or clusters.shape != a.shape:
+        raise ValueError(f"paired_bootstrap: a, b and clusters must be (N,) of one length, got {a.shape}, "
+                         f"{b.shape}, {clusters.shape}")
+    if len(a) == 0:
+        raise ValueError("paired_bootstrap: no scenes")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise ValueError("paired_bootstrap: a or b holds NaN or inf")
+    if isinstance(n_boot, bool) or not isinstance(n_boot, (int, np.integer)) or n_boot < 1:
+        raise ValueError(f"paired_bootstrap: n_boot must be an int >= 1, got {n_boot!r}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"paired_bootstrap: level must lie in (0, 1), got {level}")
+    diff = a - b
+    labels, cluster = np.unique(clusters, return_inverse=True)
+    n_clusters = len(labels)
+    sums = np.bincount(cluster, weights=diff, minlength=n_clusters)                  # C  D_c
+    sizes = np.bincount(cluster, minlength=n_clusters).astype(np.float64)           # C  n_c
+    draws = np.random.default_rng(seed).integers(0, n_clusters, size=(n_boot, n_clusters))   # B,C
+    means = sums[draws].sum(axis=1) / sizes[draws].sum(axis=1)                        # B
+    low, high = np.percentile(means, [50.0 * (1.0 - level), 50.0 * (1.0 + level)])
+    return {"mean": float(diff.mean()), "low": float(low), "high": float(high), "level": float(level),
+            "n_scenes": len(a), "n_clusters": n_clusters, "n_boot": int(n_boot)}
+
+
+def paired_differences(per_scene: dict, clusters, reference: str = "GoIRL", n_boot: int = 10000,
+                       seed: int = 0) -> dict:
+    """``{method: {key: paired_bootstrap(reference - method)}}`` for every method of ``per_scene``
+    (``{method: per_scene_metrics dict}``) other than ``reference``, keys of ``PER_SCENE_KEYS``;
+    {} when ``reference`` is missing."""
+    if reference not in per_scene:
+        return {}
+    ref = per_scene[reference]
+    return {name: {key: paired_bootstrap(ref[key], values[key], clusters, n_boot=n_boot, seed=seed)
+                   for _, key in PER_SCENE_KEYS}
+            for name, values in per_scene.items() if name != reference}
+
+
+def interval_cell(d: dict) -> str:
+    """``"mean [low, high]"`` of a ``paired_bootstrap`` result, three decimals."""
+    return f"{d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}]"
+
+
+def difference_table(differences: dict, reference: str = "GoIRL") -> str:
+    """A markdown table ``reference - method`` (mean difference [interval]) from ``paired_differences``;
+    a negative difference means ``reference`` has the lower (better) error."""
+    lines = [f"| {reference} - method | " + " | ".join(col for col, _ in PER_SCENE_KEYS) + " |",
+             "|---" * (len(PER_SCENE_KEYS) + 1) + "|"]
+    for name, row in differences.items():
+        lines.append(f"| {name} | " + " | ".join(interval_cell(row[key]) for _, key in PER_SCENE_KEYS) + " |")
     return "\n".join(lines) + "\n"
