@@ -24,7 +24,8 @@ import numpy as np
 
 from goirl_ref import baselines, model, nn
 from goirl_ref.baselines import NearestNeighbour, constant_velocity, constant_velocity_multimodal
-from goirl_ref.metrics import forecasting_metrics, metric_table, mode_spread, summarize
+from goirl_ref.metrics import (cluster_of, difference_table, forecasting_metrics, metric_table, mode_spread,
+                               paired_differences, per_scene_metrics, save_per_scene, summarize)
 from goirl_ref.reward_probe import ordering_table
 from goirl_ref.scene.barricade_data import augment_barricades
 from goirl_ref.scene.preprocess import preprocess
@@ -345,7 +346,8 @@ def _both_k(pred, prob, gt) -> dict:
 
 def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettings, progress=True):
     """Metrics of every trained GoIRL variant, BC, nearest neighbour and constant velocity on the
-    test scenes. Returns (rows {method: {"k6": ..., "k1": ...}}, predictions {method: (pred, prob)})."""
+    test scenes. Returns (rows {method: {"k6": ..., "k1": ..., "per_scene": ...}}, predictions {method: (pred, prob)});
+    ``per_scene`` holds the test scenes' ``scenario_id`` list and ``metrics.per_scene_metrics``."""
     run_dir = Path(run_dir)
     t_f = config.stage2.t_f
     gt, _ = model.focal_future(test_scenes, t_f)
@@ -377,6 +379,9 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     preds["constant velocity (K=6: speed x yaw rate)"] = (pred, prob)
     pred, prob = constant_velocity(hist, t_f, valid=hist_valid)
     rows["constant velocity (K=1)"], preds["constant velocity (K=1)"] = _both_k(pred, prob, gt), (pred, prob)
+    ids = [s.scenario_id for s in test_scenes]
+    for name, (pred, prob) in preds.items():          # per-scene values for the paired bootstrap (write_results)
+        rows[name]["per_scene"] = {"scenario_id": ids, **per_scene_metrics(pred, prob, gt)}
     return rows, preds
 
 
@@ -405,14 +410,52 @@ def barricade_table(summary: dict) -> str:
         f"centre inside the block. Remaining routes: endpoint within 2 m of a free route, past the split.\n"
 
 
+BOOTSTRAP_RESAMPLES = 10000     # paired cluster bootstrap: resamples and seed of the "GoIRL - method" intervals
+BOOTSTRAP_SEED = 0
+
+
+def split_per_scene(rows: dict) -> tuple:
+    """``evaluate_all`` rows -> (rows without ``per_scene``, scenario ids, {method: per-scene metrics}).
+    Raises ValueError when two rows were scored on different scenes."""
+    plain = {name: {k: v for k, v in row.items() if k != "per_scene"} for name, row in rows.items()}
+    scored = {name: row["per_scene"] for name, row in rows.items() if "per_scene" in row}
+    ids = next(iter(scored.values()))["scenario_id"] if scored else []
+    for name, values in scored.items():
+        if list(values["scenario_id"]) != list(ids):
+            raise ValueError(f"split_per_scene: row {name!r} was scored on other scenes than the first row")
+    return plain, list(ids), {name: {k: v for k, v in values.items() if k != "scenario_id"}
+                              for name, values in scored.items()}
+
+
+def bootstrap_section(per_scene: dict, ids: list, title: str = "GoIRL - method: paired cluster bootstrap") -> tuple:
+    """(``paired_differences`` of GoIRL against every other row over clusters ``cluster_of(id)``, markdown
+    lines: ``title`` as a heading, ``difference_table`` and what was resampled); ({}, []) without GoIRL."""
+    clusters = [cluster_of(i) for i in ids]
+    differences = paired_differences(per_scene, clusters, n_boot=BOOTSTRAP_RESAMPLES, seed=BOOTSTRAP_SEED)
+    if not differences:
+        return {}, []
+    return differences, [
+        f"## {title}", "", difference_table(differences),
+        f"Mean per-scene difference over the {len(ids)} scenes and its 95 % percentile interval: "
+        f"{len(set(clusters))} clusters (metrics.cluster_of: a synthetic traffic run, a real vehicle, else the "
+        f"scene) drawn with replacement, all scenes of a drawn cluster, "
+        f"{BOOTSTRAP_RESAMPLES} resamples (metrics.paired_bootstrap). Negative: GoIRL's error is lower.", ""]
+
+
 def write_results(out_dir, rows, barricade, meta) -> dict:
+    """results.json (without the per-scene values), per_scene.npz (``metrics.save_per_scene``) and results.md
+    of ``evaluate_all`` rows and a barricade summary."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    result = {"meta": meta, "metrics": rows, "barricade": barricade}
+    rows, ids, per_scene = split_per_scene(rows)
+    if per_scene:
+        save_per_scene(out_dir / "per_scene.npz", ids, per_scene)
+    differences, lines = bootstrap_section(per_scene, ids)
+    result = {"meta": meta, "metrics": rows, "barricade": barricade, "differences": differences}
     (out_dir / "results.json").write_text(json.dumps(result, indent=1))
     md = ["# goirl-ref results", "", f"Command: `{meta.get('command', '')}`", "",
           f"Test scenes: {meta.get('n_test')}; train scenes: {meta.get('n_train')}; seed {meta.get('seed')}.", "",
-          metric_table(rows), "## Barricade (drivable-area change)", "", barricade_table(barricade)]
+          metric_table(rows), *lines, "## Barricade (drivable-area change)", "", barricade_table(barricade)]
     (out_dir / "results.md").write_text("\n".join(md))
     return result
 

@@ -234,3 +234,28 @@ def difference_table(differences: dict, reference: str = "GoIRL") -> str:
     for name, row in differences.items():
         lines.append(f"| {name} | " + " | ".join(interval_cell(row[key]) for _, key in PER_SCENE_KEYS) + " |")
     return "\n".join(lines) + "\n"
+
+
+def save_per_scene(path, scenario_ids, per_scene: dict) -> None:
+    """Write ``{method: per_scene_metrics dict}`` of N scenes to ``path`` (npz): ``scenario_id`` (N,) str,
+    ``methods`` (M,) str and one (M, N) array per key of ``PER_SCENE_KEYS`` (row m: ``methods[m]``)."""
+    methods = list(per_scene)
+    arrays = {key: np.stack([np.asarray(per_scene[m][key], dtype=np.float64) for m in methods]).reshape(
+        len(methods), len(scenario_ids)) for _, key in PER_SCENE_KEYS}
+    np.savez_compressed(path, scenario_id=np.array(scenario_ids, dtype=str), methods=np.array(methods, dtype=str),
+                        **arrays)
+
+
+def load_per_scene(path) -> tuple:
+    """(scenario ids list, {method: {key: (N,) array}}) of a ``save_per_scene`` file; ValueError naming a
+    missing field or a shape that disagrees."""
+    with np.load(path, allow_pickle=False) as f:
+        for field in ("scenario_id", "methods") + tuple(key for _, key in PER_SCENE_KEYS):
+            if field not in f:
+                raise ValueError(f"{path}: no field {field!r} (not a save_per_scene file)")
+        ids, methods = f["scenario_id"].tolist(), f["methods"].tolist()
+        values = {key: f[key] for _, key in PER_SCENE_KEYS}
+    for key, v in values.items():
+        if v.shape != (len(methods), len(ids)):
+            raise ValueError(f"{path}: field {key!r} is {v.shape}, expected {(len(methods), len(ids))}")
+    return ids, {m: {key: values[key][i] for key in values} for i, m in enumerate(methods)}

@@ -1,8 +1,10 @@
 """Paired cluster bootstrap and the clusters read from scenario ids (metrics.paired_bootstrap, cluster_of)."""
+import json
+
 import numpy as np
 import pytest
 
-from goirl_ref.metrics import (cluster_of, difference_table, paired_bootstrap, paired_differences,
+from goirl_ref.metrics import (cluster_of, difference_table, interval_cell, paired_bootstrap, paired_differences,
                                per_scene_metrics)
 
 
@@ -101,3 +103,40 @@ def test_paired_differences_and_table():
     assert "| GoIRL - method | minFDE6 | MR6 | brier-minFDE6 |" in table
     assert "| CV | -3.000 [-3.000, -3.000] | -1.000 [-1.000, -1.000] | -3.000 [-3.000, -3.000] |" in table
     assert paired_differences({"CV": per_scene["CV"]}, np.arange(4)) == {}
+
+
+def test_write_results_keeps_per_scene_values_and_the_difference_table(tmp_path):
+    from goirl_ref import experiments as ex
+    from goirl_ref.metrics import load_per_scene
+    ids = [f"traffic-{run:010x}-{focal:03d}" for run in range(5) for focal in range(3)]      # 5 runs x 3 focals
+    rng = np.random.default_rng(0)
+    fde = {"GoIRL": rng.uniform(0, 4, 15), "BC": rng.uniform(1, 5, 15), "new row": rng.uniform(0, 4, 15)}
+    summary = dict(min_ade=1.0, min_fde=2.0, miss=0.5, brier_min_fde=2.5, brier=0.5)
+    rows = {name: {"k6": summary, "k1": summary,
+                   "per_scene": {"scenario_id": ids, "min_fde6": v, "mr6": (v > 2).astype(float),
+                                 "brier_min_fde6": v + 0.5}} for name, v in fde.items()}
+    rows["no per-scene row"] = {"k6": summary, "k1": summary}
+    result = ex.write_results(tmp_path, rows, {}, {"command": "c", "n_test": 15, "seed": 0})
+    saved_ids, saved = load_per_scene(tmp_path / "per_scene.npz")
+    assert saved_ids == ids and list(saved) == ["GoIRL", "BC", "new row"]
+    np.testing.assert_array_equal(saved["BC"]["min_fde6"], fde["BC"])
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert on_disk == result and "per_scene" not in on_disk["metrics"]["GoIRL"]
+    expected = paired_bootstrap(fde["GoIRL"], fde["BC"], [cluster_of(i) for i in ids],
+                                n_boot=ex.BOOTSTRAP_RESAMPLES, seed=ex.BOOTSTRAP_SEED)
+    assert on_disk["differences"]["BC"]["min_fde6"] == expected and expected["n_clusters"] == 5
+    assert set(on_disk["differences"]) == {"BC", "new row"}
+    md = (tmp_path / "results.md").read_text()
+    assert "| GoIRL - method | minFDE6 | MR6 | brier-minFDE6 |" in md
+    assert f"| BC | {interval_cell(expected)} |" in md and "| new row | " in md
+    assert "over the 15 scenes" in md and "5 clusters" in md
+    rows["BC"]["per_scene"] = {**rows["BC"]["per_scene"], "scenario_id": ids[::-1]}
+    with pytest.raises(ValueError, match="'BC' was scored on other scenes"):
+        ex.write_results(tmp_path, rows, {}, {})
+
+
+def test_load_per_scene_names_a_missing_field(tmp_path):
+    from goirl_ref.metrics import load_per_scene
+    np.savez(tmp_path / "x.npz", scenario_id=np.array(["a"]), methods=np.array(["GoIRL"]), min_fde6=np.zeros((1, 1)))
+    with pytest.raises(ValueError, match="no field 'mr6'"):
+        load_per_scene(tmp_path / "x.npz")

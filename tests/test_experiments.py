@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from goirl_ref import commands, experiments as ex, model, nn
+from goirl_ref.metrics import load_per_scene
 from goirl_ref.model import GoIRLConfig
 from goirl_ref.scene.synthetic.dataset import generate_dataset
 from goirl_ref.scene.preprocess import PreprocessConfig
@@ -56,6 +57,14 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
     assert cv1["k6"]["brier"] == 0.0 and cv1["k6"]["min_fde"] == cv1["k1"]["min_fde"]
     table = (tmp_path / "run" / "results" / "results.md").read_text()
     assert all(f"| {name} |" in table for name in expected)
+    # per-scene values of every row (their means are the table's) and GoIRL - method for every other row
+    ids, per_scene = load_per_scene(tmp_path / "run" / "results" / "per_scene.npz")
+    assert len(ids) == result["meta"]["n_test"] and set(per_scene) == expected
+    for name, values in per_scene.items():
+        assert np.mean(values["min_fde6"]) == pytest.approx(rows[name]["k6"]["min_fde"], rel=1e-12)
+        assert np.mean(values["mr6"]) == pytest.approx(rows[name]["k6"]["miss"], rel=1e-12, abs=1e-15)
+    assert set(result["differences"]) == expected - {"GoIRL"}
+    assert all(f"| {name} | " in table.split("| GoIRL - method |")[1] for name in expected - {"GoIRL"})
     assert (tmp_path / "run" / "results" / "figures" / "predictions.png").stat().st_size > 1000
     # every stage kept its best parameters and a log with a validation entry
     for stage in ("stage1", "stage2_full", "stage2_no_refine", "bc"):
