@@ -427,15 +427,15 @@ def split_per_scene(rows: dict) -> tuple:
                               for name, values in scored.items()}
 
 
-def bootstrap_section(per_scene: dict, ids: list, title: str = "GoIRL - method: paired cluster bootstrap") -> tuple:
+def bootstrap_section(per_scene: dict, ids: list) -> tuple:
     """(``paired_differences`` of GoIRL against every other row over clusters ``cluster_of(id)``, markdown
-    lines: ``title`` as a heading, ``difference_table`` and what was resampled); ({}, []) without GoIRL."""
+    lines: ``difference_table`` and what was resampled); ({}, []) without a GoIRL row."""
     clusters = [cluster_of(i) for i in ids]
     differences = paired_differences(per_scene, clusters, n_boot=BOOTSTRAP_RESAMPLES, seed=BOOTSTRAP_SEED)
     if not differences:
         return {}, []
     return differences, [
-        f"## {title}", "", difference_table(differences),
+        difference_table(differences),
         f"Mean per-scene difference over the {len(ids)} scenes and its 95 % percentile interval: "
         f"{len(set(clusters))} clusters (metrics.cluster_of: a synthetic traffic run, a real vehicle, else the "
         f"scene) drawn with replacement, all scenes of a drawn cluster, "
@@ -451,6 +451,7 @@ def write_results(out_dir, rows, barricade, meta) -> dict:
     if per_scene:
         save_per_scene(out_dir / "per_scene.npz", ids, per_scene)
     differences, lines = bootstrap_section(per_scene, ids)
+    lines = ["## GoIRL - method: paired cluster bootstrap", "", *lines] if lines else []
     result = {"meta": meta, "metrics": rows, "barricade": barricade, "differences": differences}
     (out_dir / "results.json").write_text(json.dumps(result, indent=1))
     md = ["# goirl-ref results", "", f"Command: `{meta.get('command', '')}`", "",
