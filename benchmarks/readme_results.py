@@ -26,6 +26,13 @@ package versions, CPU, cores, load average, wall time per step, the main and bar
 mean +- sample standard deviation and min-max over the seeds) and DIR/readme_results.json (the same
 numbers, plus every per-seed value). ``--fast`` uses the demo's sizes (96 / 16 / 32 scenes, 20 steps
 per training): a check of the tooling, not the README's numbers.
+
+The +- over seeds says nothing about the sampling error of the test scenes, so beside it stands a
+"GoIRL - method" table: each scene's metric (minFDE6, MR6, brier-minFDE6, from every seed's
+``per_scene.npz``) is averaged over the seeds, then ``metrics.paired_bootstrap`` resamples clusters of
+scenes (``metrics.cluster_of``: the synthetic traffic run, the real vehicle) for the mean difference and
+its 95 % interval; printed beside it, the sample standard deviation over the seeds of each seed's own
+mean difference. The real-track tables get the same for all windows and each history subset.
 """
 import argparse
 import json
@@ -38,6 +45,8 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+
+from goirl_ref.metrics import PER_SCENE_KEYS, cluster_of, interval_cell, load_per_scene, paired_differences
 
 REPO = Path(__file__).resolve().parents[1]
 MAIN_COLUMNS = (("minADE6", "k6", "min_ade"), ("minFDE6", "k6", "min_fde"), ("MR6", "k6", "miss"),
@@ -150,11 +159,11 @@ def stats(values) -> dict:
                 min=float(x.min()), max=float(x.max()), n=len(x), values=x.tolist())
 
 
-def aggregate_metrics(results: list, key: str = "metrics") -> dict:
-    """{method: {column: stats}} over a list of result dicts' ``key`` tables (methods in first-seen order)."""
+def aggregate_metrics(tables: list) -> dict:
+    """{method: {column: stats}} over a list of metric tables ({method: row}; methods in first-seen order)."""
     out = {}
-    for method in dict.fromkeys(m for r in results for m in r[key]):
-        rows = [r[key][method] for r in results if method in r[key]]
+    for method in dict.fromkeys(m for t in tables for m in t):
+        rows = [t[method] for t in tables if method in t]
         out[method] = {col: stats([row[k][kk] for row in rows]) for col, k, kk in MAIN_COLUMNS
                        if all(kk in row[k] for row in rows)}
     return out
@@ -174,6 +183,55 @@ def aggregate(per_seed: dict) -> dict:
     scenes = stats([r["barricade"].get("n_scenes", 0) for r in results])
     removed = stats([r["barricade"].get("da_nodes_removed_mean", 0.0) for r in results])
     return dict(main=main, barricade=barricade, barricade_scenes=scenes, barricade_removed_nodes=removed)
+
+
+BOOTSTRAP_RESAMPLES = 10000     # as experiments.BOOTSTRAP_RESAMPLES / BOOTSTRAP_SEED
+BOOTSTRAP_SEED = 0
+
+
+def seed_bootstrap(paths: list, index=None) -> dict:
+    """"GoIRL - method" over the seeds: ``{method: {key: paired_bootstrap dict + seed_std, seed_values}}``.
+
+    ``paths``: one ``per_scene.npz`` per seed (the same scenes in the same order); ``index`` the scenes
+    used (default all). Each scene's value is averaged over the seeds, then ``paired_differences`` over
+    ``cluster_of`` clusters; ``seed_values`` are the seeds' own mean differences, ``seed_std`` their sample
+    standard deviation (None for one seed). Methods missing from a seed are left out; {} without GoIRL.
+    """
+    loaded = [load_per_scene(p) for p in paths]
+    ids = loaded[0][0]
+    for path, (other, _) in zip(paths, loaded):
+        if other != ids:
+            raise ValueError(f"seed_bootstrap: {path} holds other scenes than {paths[0]}")
+    idx = np.arange(len(ids)) if index is None else np.asarray(index, dtype=int)
+    methods = [m for m in loaded[0][1] if all(m in values for _, values in loaded)]
+    stacked = {m: {key: np.stack([values[m][key][idx] for _, values in loaded]) for _, key in PER_SCENE_KEYS}
+               for m in methods}                                                    # method -> key -> S, N
+    mean = {m: {key: v.mean(axis=0) for key, v in by_key.items()} for m, by_key in stacked.items()}
+    differences = paired_differences(mean, [cluster_of(ids[i]) for i in idx], n_boot=BOOTSTRAP_RESAMPLES,
+                                     seed=BOOTSTRAP_SEED)
+    for method, by_key in differences.items():
+        for key, d in by_key.items():
+            per_seed = (stacked["GoIRL"][key] - stacked[method][key]).mean(axis=1)            # S
+            d.update(seed_values=per_seed.tolist(), seed_std=float(per_seed.std(ddof=1)) if len(per_seed) > 1
+                     else None)
+    return differences
+
+
+def bootstrap_markdown(differences: dict, unit: str) -> list:
+    """The "GoIRL - method" table of ``seed_bootstrap`` and what it resampled (``unit``: the clusters)."""
+    if not differences:
+        return []
+    first = next(iter(next(iter(differences.values())).values()))
+    show = lambda d: interval_cell(d) + (f" ± {d['seed_std']:.3f}" if d["seed_std"] is not None  # noqa: E731
+                                         else " (1 seed)")
+    lines = ["| GoIRL - method | " + " | ".join(c for c, _ in PER_SCENE_KEYS) + " |", "|---" * (len(PER_SCENE_KEYS) + 1) + "|"]
+    lines += [f"| {name} | " + " | ".join(show(row[key]) for _, key in PER_SCENE_KEYS) + " |"
+              for name, row in differences.items()]
+    return lines + ["", f"Mean difference [95 % interval] of the per-scene metric averaged over the "
+                    f"{len(first['seed_values'])} seeds: paired bootstrap over {first['n_clusters']} {unit} "
+                    f"({first['n_scenes']} scenes; {first['n_boot']} resamples of the clusters, all scenes of a drawn "
+                    f"one); ± the sample standard deviation over the seeds of each seed's mean difference. "
+                    f"Negative: GoIRL's error is lower.", ""]
 
 
 DIAGNOSTICS = ("stage 1: kept step / last", "stage 2: kept step / last", "val demo FDE", "val demo FDE, proposal",
@@ -275,6 +333,11 @@ def markdown(report: dict) -> str:
               "| method | " + " | ".join(c[0] for c in MAIN_COLUMNS) + " |", "|---" * (len(MAIN_COLUMNS) + 1) + "|"]
     for method, row in agg["main"].items():
         lines.append(f"| {method} | " + " | ".join(cell(row[c[0]]) for c in MAIN_COLUMNS) + " |")
+    if report.get("bootstrap"):
+        lines += ["", "Differences on the test scenes:", ""] + bootstrap_markdown(report["bootstrap"], "traffic runs")
+    elif report.get("bootstrap_missing"):
+        lines += ["", f"No GoIRL - method table: no per_scene.npz in {', '.join(report['bootstrap_missing'])} "
+                  "(rerun `python -m goirl_ref evaluate --run` on those runs)."]
     lines += ["", f"Barricade: probability mass entering the blocked region ({spread}):", "",
               "| method | " + " | ".join(c[0] for c in BARRICADE_COLUMNS) + " |", "|---" * (len(BARRICADE_COLUMNS) + 1) + "|"]
     for method, row in agg["barricade"].items():
@@ -289,13 +352,16 @@ def markdown(report: dict) -> str:
         lines += [f"Real tracks (`evaluate-real` of every seed's run on {real['n_evaluated']} windows of the "
                   f"Argoverse 2 sensor logs in `{real['logs']}`, stride {real['stride']}: {real['windows_per_log']}; "
                   f"{spread}; the windows overlap and share agents, so they are correlated):", ""]
-        for title, key in (("all windows", "real"), (f"moving focal agent ({real['n_moving']} windows)", "real_moving")):
+        subsets = [(f"{name} ({real['n_subset'][name]} windows: {rule})", name)
+                   for name, rule in (real.get("subset_rules") or {}).items() if name in agg["real_subsets"]]
+        for title, key in [("all windows", None)] + subsets:
             lines += [f"*{title}*", "", "| method | " + " | ".join(c[0] for c in MAIN_COLUMNS) + " |",
                       "|---" * (len(MAIN_COLUMNS) + 1) + "|"]
-            for method, row in agg[key].items():
+            for method, row in (agg["real"] if key is None else agg["real_subsets"][key]).items():
                 lines.append(f"| {method} | " + " | ".join(cell(row[c[0]]) if c[0] in row else "-"
                                                            for c in MAIN_COLUMNS) + " |")
             lines.append("")
+            lines += bootstrap_markdown(report.get("real_bootstrap", {}).get(key or "all", {}), "vehicles")
     return "\n".join(lines)
 
 
@@ -365,7 +431,8 @@ def main(argv=None) -> int:
         real_results = [json.loads((out / "runs" / f"seed_{s}" / "results_real" / "results.json").read_text())
                         for s in args.seeds]
         first = real_results[0]["meta"]
-        real_meta = {k: first[k] for k in ("logs", "stride", "windows_per_log", "n_windows", "n_evaluated", "n_moving")}
+        real_meta = {k: first.get(k) for k in ("logs", "stride", "windows_per_log", "n_windows", "n_evaluated",
+                                               "n_vehicles", "n_subset", "subset_rules")}
     m = manifest()
     meta = dict(command="python benchmarks/readme_results.py " + " ".join(argv), fast=args.fast, seeds=args.seeds,
                 jobs=args.jobs,
@@ -379,10 +446,20 @@ def main(argv=None) -> int:
                 data={k: m.get(k) for k in ("counts", "content_fingerprints", "code_fingerprint", "package_version",
                                             "settings")})
     tables = aggregate(per_seed)
+    per_scene = [out / "runs" / f"seed_{s}" / "results" / "per_scene.npz" for s in args.seeds]
+    missing = [str(p.parent) for p in per_scene if not p.exists()]
+    bootstrap = seed_bootstrap(per_scene) if not missing else {}
+    real_bootstrap = {}
     if real_results:
-        tables["real"] = aggregate_metrics(real_results)
-        tables["real_moving"] = aggregate_metrics(real_results, "metrics_moving")
-    report = dict(meta=meta, tables=tables, diagnostics=diagnostics(out, per_seed),
+        tables["real"] = aggregate_metrics([r["metrics"] for r in real_results])
+        tables["real_subsets"] = {name: aggregate_metrics([r["subsets"][name]["metrics"] for r in real_results])
+                                  for name in real_results[0].get("subsets", {})}
+        paths = [out / "runs" / f"seed_{s}" / "results_real" / "per_scene.npz" for s in args.seeds]
+        if all(p.exists() for p in paths):
+            real_bootstrap = {"all": seed_bootstrap(paths), **{
+                name: seed_bootstrap(paths, report["index"]) for name, report in real_results[0]["subsets"].items()}}
+    report = dict(meta=meta, tables=tables, diagnostics=diagnostics(out, per_seed), bootstrap=bootstrap,
+                  bootstrap_missing=missing, real_bootstrap=real_bootstrap,
                   per_seed={str(s): dict(metrics=r["metrics"], barricade=r["barricade"]) for s, r in per_seed.items()})
     (out / "readme_results.json").write_text(json.dumps(report, indent=1) + "\n")
     (out / "readme_results.md").write_text(markdown(report))

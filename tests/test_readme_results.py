@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from goirl_ref import commands, experiments as ex, viz
+from goirl_ref.metrics import load_per_scene, paired_bootstrap, cluster_of, save_per_scene
 from goirl_ref.scene.synthetic import dataset
 from helpers import TINY_RUN_CONFIG, benchmark_script
 
@@ -100,6 +101,19 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
         assert diag[str(seed)]["R off road"] == ordering["off_road"]
         assert diag[str(seed)]["plans entering, after"] == per_seed[seed]["barricade"]["GoIRL"]["plan_share_after"]
     assert f"| GoIRL | 1 | {diag['1']['stage 1: kept step / last']} |" in md
+    # GoIRL - method: each scene's metric averaged over the two seeds, then the paired cluster bootstrap
+    loaded = [load_per_scene(out / "runs" / f"seed_{s}" / "results" / "per_scene.npz") for s in (0, 1)]
+    ids = loaded[0][0]
+    assert set(report["bootstrap"]) == set(main_table) - {"GoIRL"}
+    for method, row in report["bootstrap"].items():
+        mean = [np.mean([values[m]["brier_min_fde6"] for _, values in loaded], axis=0) for m in ("GoIRL", method)]
+        expected = paired_bootstrap(*mean, [cluster_of(i) for i in ids], n_boot=rr.BOOTSTRAP_RESAMPLES,
+                                    seed=rr.BOOTSTRAP_SEED)
+        assert {k: row["brier_min_fde6"][k] for k in expected} == expected
+        per_seed = [main_table["GoIRL"]["brier-minFDE6"]["values"][s] - main_table[method]["brier-minFDE6"]["values"][s]
+                    for s in (0, 1)]
+        assert row["brier_min_fde6"]["seed_values"] == pytest.approx(per_seed, rel=1e-9, abs=1e-12)
+        assert f"| {method} | " in md.split("| GoIRL - method |")[1]
     # resume: both seeds have results.json, so no training runs again and the tables are the same
     monkeypatch.setattr(commands, "run_main", lambda args: pytest.fail("a finished seed was rerun"))
     assert rr.main(argv) == 0
@@ -127,13 +141,14 @@ def test_run_subprocess_records_the_step_and_keeps_the_output(tmp_path):
 def test_aggregate_metrics_of_real_track_results_skips_missing_columns():
     rr = _script()
     real = [{"metrics": _results(dict(ade=a, fde=2 * a), 0.1)["metrics"],
-             "metrics_moving": {"GoIRL": {"k6": dict(min_ade=a, min_fde=3 * a, miss=0.5, brier_min_fde=1.0, brier=0.2),
-                                          "k1": dict(min_ade=a, min_fde=4 * a, miss=1.0, brier_min_fde=4.0, brier=0.0)}}}
+             "subsets": {"moving": {"metrics": {"GoIRL": {
+                 "k6": dict(min_ade=a, min_fde=3 * a, miss=0.5, brier_min_fde=1.0, brier=0.2),
+                 "k1": dict(min_ade=a, min_fde=4 * a, miss=1.0, brier_min_fde=4.0, brier=0.0)}}}}}
             for a in (1.0, 3.0)]
-    table = rr.aggregate_metrics(real)
+    table = rr.aggregate_metrics([r["metrics"] for r in real])
     assert table["GoIRL"]["minFDE6"]["mean"] == pytest.approx(4.0, rel=1e-12)
     assert table["GoIRL"]["minFDE6"]["std"] == pytest.approx(np.sqrt(8.0), rel=1e-12)
-    moving = rr.aggregate_metrics(real, "metrics_moving")
+    moving = rr.aggregate_metrics([r["subsets"]["moving"]["metrics"] for r in real])
     assert moving["GoIRL"]["minFDE1"]["values"] == [4.0, 12.0]
     assert "spread6" not in moving["GoIRL"] and "spread6" in table["GoIRL"]      # the moving subset has no spread
 
@@ -146,3 +161,32 @@ def test_run_all_runs_the_steps_side_by_side_and_records_each(tmp_path):
     recorded = json.loads(steps_file.read_text())
     assert set(recorded) == {"run seed 0", "run seed 1"} and all(r["parallel_jobs"] for r in recorded.values())
     assert all("--n-train" in (tmp_path / f"seed_{k}.log").read_text() for k in (0, 1))
+
+
+def test_seed_bootstrap_averages_each_scene_over_the_seeds(tmp_path):
+    """Seed 0: GoIRL 1 m better on every scene, seed 1: 3 m: the seed-averaged difference is exactly -2
+    (a zero-width interval) and the spread over seeds is std(-1, -3) = sqrt(2)."""
+    rr = _script()
+    ids = [f"traffic-{run:010x}-{focal:03d}" for run in range(4) for focal in range(3)]
+    base = np.linspace(1.0, 4.0, 12)
+    paths = []
+    for seed, gain in ((0, 1.0), (1, 3.0)):
+        per_scene = {name: {"min_fde6": v, "mr6": (v > 2).astype(float), "brier_min_fde6": v + 0.5}
+                     for name, v in (("GoIRL", base), ("CV", base + gain), ("only seed 0", base))[:3 - seed]}
+        paths.append(tmp_path / f"seed_{seed}.npz")
+        save_per_scene(paths[-1], ids, per_scene)
+    table = rr.seed_bootstrap(paths)
+    assert set(table) == {"CV"}                                        # a row missing from a seed is left out
+    d = table["CV"]["min_fde6"]
+    assert d["mean"] == pytest.approx(-2.0, rel=1e-12) and d["low"] == pytest.approx(-2.0, rel=1e-12)
+    assert d["high"] == pytest.approx(-2.0, rel=1e-12) and d["n_clusters"] == 4 and d["n_scenes"] == 12
+    assert d["seed_values"] == pytest.approx([-1.0, -3.0], rel=1e-12)
+    assert d["seed_std"] == pytest.approx(np.sqrt(2.0), rel=1e-12)
+    sub = rr.seed_bootstrap(paths, index=[0, 1, 2])                    # one traffic run
+    assert sub["CV"]["min_fde6"]["n_clusters"] == 1 and sub["CV"]["min_fde6"]["n_scenes"] == 3
+    md = "\n".join(rr.bootstrap_markdown(table, "traffic runs"))
+    assert "| CV | -2.000 [-2.000, -2.000] ± 1.414 |" in md and "over 4 traffic runs (12 scenes" in md
+    assert "averaged over the 2 seeds" in md
+    save_per_scene(tmp_path / "other.npz", ids[::-1], {"GoIRL": {k: base for k in ("min_fde6", "mr6", "brier_min_fde6")}})
+    with pytest.raises(ValueError, match="other scenes"):
+        rr.seed_bootstrap([paths[0], tmp_path / "other.npz"])
