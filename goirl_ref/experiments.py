@@ -8,7 +8,7 @@ Run folder layout (all resumable: a rerun skips or continues what is there)::
     <run>/stage1/                     checkpoint.npz, log.json, best.npz (picked by validation NLL)
     <run>/stage2_<ablation>/          the same for each decoder variant (Table 4), best by val brier-minFDE6
     <run>/bc/                         behaviour cloning, best by val brier-minFDE6
-    <run>/results/                    results.json, results.md, figures/*.png
+    <run>/results/                    results.json, results.md, per_scene.npz, figures/*.png
 
 "Picked by validation": every ``validate_every`` steps the model is scored on the validation split and
 the best parameters so far are kept in ``best.npz``; the test split is only read by ``evaluate``.
@@ -427,19 +427,11 @@ def split_per_scene(rows: dict) -> tuple:
                               for name, values in scored.items()}
 
 
-def bootstrap_section(per_scene: dict, ids: list) -> tuple:
-    """(``paired_differences`` of GoIRL against every other row over clusters ``cluster_of(id)``, markdown
-    lines: ``difference_table`` and what was resampled); ({}, []) without a GoIRL row."""
-    clusters = [cluster_of(i) for i in ids]
-    differences = paired_differences(per_scene, clusters, n_boot=BOOTSTRAP_RESAMPLES, seed=BOOTSTRAP_SEED)
-    if not differences:
-        return {}, []
-    return differences, [
-        difference_table(differences),
-        f"Mean per-scene difference over the {len(ids)} scenes and its 95 % percentile interval: "
-        f"{len(set(clusters))} clusters (metrics.cluster_of: a synthetic traffic run, a real vehicle, else the "
-        f"scene) drawn with replacement, all scenes of a drawn cluster, "
-        f"{BOOTSTRAP_RESAMPLES} resamples (metrics.paired_bootstrap). Negative: GoIRL's error is lower.", ""]
+def bootstrap_differences(per_scene: dict, ids: list) -> dict:
+    """``metrics.paired_differences`` of GoIRL against every other row ({} without a GoIRL row), clusters
+    ``metrics.cluster_of(id)``, ``BOOTSTRAP_RESAMPLES`` resamples, seed ``BOOTSTRAP_SEED``."""
+    return paired_differences(per_scene, [cluster_of(i) for i in ids], n_boot=BOOTSTRAP_RESAMPLES,
+                              seed=BOOTSTRAP_SEED)
 
 
 def write_results(out_dir, rows, barricade, meta) -> dict:
@@ -450,8 +442,12 @@ def write_results(out_dir, rows, barricade, meta) -> dict:
     rows, ids, per_scene = split_per_scene(rows)
     if per_scene:
         save_per_scene(out_dir / "per_scene.npz", ids, per_scene)
-    differences, lines = bootstrap_section(per_scene, ids)
-    lines = ["## GoIRL - method: paired cluster bootstrap", "", *lines] if lines else []
+    differences = bootstrap_differences(per_scene, ids)
+    lines = ["## GoIRL - method: paired cluster bootstrap", "", difference_table(differences),
+             f"Mean per-scene difference over the {len(ids)} scenes and its 95 % percentile interval: "
+             f"{len({cluster_of(i) for i in ids})} clusters (metrics.cluster_of: a synthetic traffic run, a real "
+             f"vehicle, else the scene) drawn with replacement, all scenes of a drawn cluster, {BOOTSTRAP_RESAMPLES} "
+             f"resamples (metrics.paired_bootstrap). Negative: GoIRL's error is lower.", ""] if differences else []
     result = {"meta": meta, "metrics": rows, "barricade": barricade, "differences": differences}
     (out_dir / "results.json").write_text(json.dumps(result, indent=1))
     md = ["# goirl-ref results", "", f"Command: `{meta.get('command', '')}`", "",

@@ -48,7 +48,7 @@ def history_subsets(hist, valid, dt) -> dict:
     ``displacement = || x_present - x_first ||`` (first observed step), ``speed = || x_present -
     x_{present - PRESENT_SPEED_STEPS} || / (PRESENT_SPEED_STEPS dt)``; the rules are ``SUBSET_RULES``.
     A window whose present step or step ``present - PRESENT_SPEED_STEPS`` is unobserved is in neither.
-    Windows in between (slow, 0.5-2 m/s, or stationary speed after moving > 1 m) are in neither.
+    So is a window with a present speed in [0.5, 2) m/s, or below 0.5 m/s after a displacement of 1 m or more.
 
     Inputs: hist (N, T_obs, 2) focal history (metres, any frame), valid (N, T_obs) bool, dt (N,) or scalar
     seconds per step. Returns: dict of (N,) bool.
@@ -78,8 +78,8 @@ def _subset_report(preds: dict, gt: np.ndarray, ids: list, per_scene: dict, inde
     rows = {name: {f"k{k}": summarize(forecasting_metrics(pred[index], prob[index], gt[index], k=k)) for k in (6, 1)}
             for name, (pred, prob) in preds.items()}
     sub_ids = [ids[i] for i in index]
-    differences, _ = ex.bootstrap_section({m: {k: v[index] for k, v in values.items()}
-                                           for m, values in per_scene.items()}, sub_ids)
+    differences = ex.bootstrap_differences({m: {k: v[index] for k, v in values.items()}
+                                            for m, values in per_scene.items()}, sub_ids)
     return {"n": int(len(index)), "n_vehicles": len({cluster_of(i) for i in sub_ids}), "index": index.tolist(),
             "metrics": rows, "differences": differences}
 
@@ -122,7 +122,7 @@ def evaluate_real(run_dir, logs_dir, out_dir, data_dir=None, n_observed=20, n_fu
     dt = np.array([s.timestamps[1] - s.timestamps[0] for s in kept])
     masks = history_subsets(ex.model.focal_history(scenes), np.stack([s.agent_history_valid[0] for s in scenes]), dt)
     logs = np.array([log_of[i] for i in ids])
-    differences, _ = ex.bootstrap_section(per_scene, ids)
+    differences = ex.bootstrap_differences(per_scene, ids)
     subsets = {name: _subset_report(preds, gt, ids, per_scene, np.flatnonzero(mask)) for name, mask in masks.items()
                if mask.any()}
     by_log = {log: _subset_report(preds, gt, ids, per_scene, np.flatnonzero(logs == log)) for log in per_log
