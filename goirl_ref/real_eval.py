@@ -31,10 +31,12 @@ from goirl_ref.scene.av2_sensor import load_sensor_log, log_folders
 
 # Subsets of the windows by the focal agent's observed history (metres, m/s). The present speed is the
 # displacement over the last PRESENT_SPEED_STEPS steps divided by their duration: 0.5 s at 10 Hz averages
-# out the step-to-step jitter of tracked positions (a few cm, i.e. ~0.5 m/s on one 0.1 s step).
+# out the jitter of tracked positions, which alone reaches ~0.5 m/s on one 0.1 s step (the 99th percentile
+# for parked focal cars of the two Argoverse 2 sensor logs of the tests). On those logs the present speeds
+# of the 986 windows cluster below 0.5 m/s (704) and above 2 m/s (228), with 54 in between.
 PRESENT_SPEED_STEPS = 5
 STATIONARY_DISTANCE = 1.0  # history displacement (first -> present) below it, and ...
-STATIONARY_SPEED = 0.5     # ... present speed below it: parked or waiting (tracker jitter stays within both)
+STATIONARY_SPEED = 0.5     # ... present speed below it: parked or waiting
 MOVING_SPEED = 2.0         # present speed at or above it (7 km/h, faster than walking): "moving"
 SUBSET_RULES = {
     "stationary": f"history displacement < {STATIONARY_DISTANCE:g} m and present speed < {STATIONARY_SPEED:g} m/s",
