@@ -224,7 +224,8 @@ def bootstrap_markdown(differences: dict, unit: str) -> list:
     first = next(iter(next(iter(differences.values())).values()))
     show = lambda d: interval_cell(d) + (f" ± {d['seed_std']:.3f}" if d["seed_std"] is not None  # noqa: E731
                                          else " (1 seed)")
-    lines = ["| GoIRL - method | " + " | ".join(c for c, _ in PER_SCENE_KEYS) + " |", "|---" * (len(PER_SCENE_KEYS) + 1) + "|"]
+    lines = ["| GoIRL - method | " + " | ".join(c for c, _ in PER_SCENE_KEYS) + " |",
+             "|---" * (len(PER_SCENE_KEYS) + 1) + "|"]
     lines += [f"| {name} | " + " | ".join(show(row[key]) for _, key in PER_SCENE_KEYS) + " |"
               for name, row in differences.items()]
     return lines + ["", f"Mean difference [95 % interval] of the per-scene metric averaged over the "

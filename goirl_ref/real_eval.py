@@ -144,6 +144,7 @@ def evaluate_real(run_dir, logs_dir, out_dir, data_dir=None, n_observed=20, n_fu
 
 
 def _differences_lines(differences: dict, n: int, n_vehicles: int) -> list:
+    """Markdown lines: the ``difference_table`` of ``n`` windows and what its bootstrap resampled ([] if none)."""
     if not differences:
         return []
     return [difference_table(differences), f"Mean per-window difference over {n} windows and its 95 % interval: "
@@ -171,11 +172,13 @@ def results_markdown(result: dict) -> str:
           *_differences_lines(result.get("differences", {}), m["n_evaluated"], m["n_vehicles"])]
     if m.get("subset_rules"):
         md += ["## Subsets by the observed history", "",
-               f"Present speed: the displacement over the last {PRESENT_SPEED_STEPS} history steps divided by their duration. "
+               f"Present speed: the displacement over the last {PRESENT_SPEED_STEPS} history steps divided by "
+               "their duration. "
                + "; ".join(f"{name}: {rule} ({m['n_subset'].get(name, 0)} of {m['n_evaluated']} windows)"
                            for name, rule in m["subset_rules"].items()) + ".", ""]
     for name, report in result.get("subsets", {}).items():
-        md += [f"### {name} ({report['n']} windows, {report['n_vehicles']} vehicles)", "", metric_table(report["metrics"]),
+        md += [f"### {name} ({report['n']} windows, {report['n_vehicles']} vehicles)", "",
+               metric_table(report["metrics"]),
                *_differences_lines(report["differences"], report["n"], report["n_vehicles"])]
     if result.get("per_log"):
         md += ["## Per log", ""]

@@ -187,6 +187,7 @@ def test_seed_bootstrap_averages_each_scene_over_the_seeds(tmp_path):
     md = "\n".join(rr.bootstrap_markdown(table, "traffic runs"))
     assert "| CV | -2.000 [-2.000, -2.000] ± 1.414 |" in md and "over 4 traffic runs (12 scenes" in md
     assert "averaged over the 2 seeds" in md
-    save_per_scene(tmp_path / "other.npz", ids[::-1], {"GoIRL": {k: base for k in ("min_fde6", "mr6", "brier_min_fde6")}})
+    save_per_scene(tmp_path / "other.npz", ids[::-1],
+                   {"GoIRL": {k: base for k in ("min_fde6", "mr6", "brier_min_fde6")}})
     with pytest.raises(ValueError, match="other scenes"):
         rr.seed_bootstrap([paths[0], tmp_path / "other.npz"])

@@ -68,7 +68,8 @@ def test_results_markdown_states_counts_correlation_subsets_and_logs():
     meta = {"command": "python -m goirl_ref evaluate-real", "run": "r", "logs": "l", "n_train": 96,
             "windows_per_log": {"3bffdcff-c3a7": 678, "adcf7d18-0510": 308}, "n_windows": 986, "n_evaluated": 980,
             "skipped": {"focal off the grid": 6}, "n_observed": 20, "n_future": 30, "stride": 10, "n_vehicles": 61,
-            "subset_rules": {"stationary": "rule s", "moving": "rule m"}, "n_subset": {"stationary": 500, "moving": 230}}
+            "subset_rules": {"stationary": "rule s", "moving": "rule m"},
+            "n_subset": {"stationary": 500, "moving": 230}}
     report = {"n": 230, "n_vehicles": 20, "index": [], "metrics": {"GoIRL": ROW, "CV-1": ROW},
               "differences": {"CV-1": DIFF}}
     md = results_markdown({"meta": meta, "metrics": {"GoIRL": ROW, "CV-1": ROW}, "differences": {"CV-1": DIFF},
