@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from goirl_ref.experiments import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED
 from goirl_ref.metrics import PER_SCENE_KEYS, cluster_of, interval_cell, load_per_scene, paired_differences
 
 REPO = Path(__file__).resolve().parents[1]
@@ -183,10 +184,6 @@ def aggregate(per_seed: dict) -> dict:
     scenes = stats([r["barricade"].get("n_scenes", 0) for r in results])
     removed = stats([r["barricade"].get("da_nodes_removed_mean", 0.0) for r in results])
     return dict(main=main, barricade=barricade, barricade_scenes=scenes, barricade_removed_nodes=removed)
-
-
-BOOTSTRAP_RESAMPLES = 10000     # as experiments.BOOTSTRAP_RESAMPLES / BOOTSTRAP_SEED
-BOOTSTRAP_SEED = 0
 
 
 def seed_bootstrap(paths: list, index=None) -> dict:
