@@ -9,7 +9,7 @@ Run folder layout (all resumable: a rerun skips or continues what is there)::
     <run>/stage2_<ablation>/          the same for each decoder variant (Table 4), best by val brier-minFDE6
     <run>/bc/                         agent-feature BC (from scratch), best by val brier-minFDE6
     <run>/bc_grid/                    grid BC on the frozen stage 1, best by val brier-minFDE6
-    <run>/results/                    results.json, results.md, figures/*.png
+    <run>/results/                    results.json, results.md, per_scene.npz, figures/*.png
 
 "Picked by validation": every ``validate_every`` steps the model is scored on the validation split and
 the best parameters so far are kept in ``best.npz``; the test split is only read by ``evaluate``.
@@ -27,7 +27,8 @@ from goirl_ref import bc, model, nn
 from goirl_ref.baselines import (
     FittedConstantVelocity, NearestNeighbour, constant_velocity, constant_velocity_multimodal, lane_route_multimodal,
 )
-from goirl_ref.metrics import forecasting_metrics, metric_table, mode_spread, summarize
+from goirl_ref.metrics import (cluster_of, difference_table, forecasting_metrics, metric_table, mode_spread,
+                               paired_differences, per_scene_metrics, save_per_scene, summarize)
 from goirl_ref.reward_probe import ordering_table
 from goirl_ref.scene.barricade_data import augment_barricades
 from goirl_ref.scene.preprocess import preprocess
@@ -435,8 +436,9 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     """Metrics of every trained GoIRL variant, both BCs (``BC_NAMES``), nearest neighbour, lane routes
     and constant velocity (fixed and fitted grid, K = 1) on the test scenes; ``test_scenarios`` are the
     raw Scenarios behind ``test_scenes`` (``prepare``'s kept list), which the lane routes read.
-    Returns (rows {method: {"k6": ..., "k1": ...}}, predictions {method: (pred, prob)}); the rows of
-    trained methods also hold ``training`` (``training_record``)."""
+    Returns (rows {method: {"k6": ..., "k1": ..., "per_scene": ...}}, predictions {method: (pred, prob)});
+    ``per_scene`` holds the test scenes' ``scenario_id`` list and ``metrics.per_scene_metrics``; the rows
+    of trained methods also hold ``training`` (``training_record``)."""
     run_dir = Path(run_dir)
     t_f = config.stage2.t_f
     gt, _ = model.focal_future(test_scenes, t_f)
@@ -477,6 +479,9 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     rows[CV_FIT], preds[CV_FIT] = _both_k(pred, prob, gt), (pred, prob)
     pred, prob = constant_velocity(hist, t_f, valid=hist_valid)
     rows["constant velocity (K=1)"], preds["constant velocity (K=1)"] = _both_k(pred, prob, gt), (pred, prob)
+    ids = [s.scenario_id for s in test_scenes]
+    for name, (pred, prob) in preds.items():          # per-scene values for the paired bootstrap (write_results)
+        rows[name]["per_scene"] = {"scenario_id": ids, **per_scene_metrics(pred, prob, gt)}
     return rows, preds
 
 
@@ -508,15 +513,50 @@ def barricade_table(summary: dict) -> str:
         f"centre inside the block. Remaining routes: endpoint within 2 m of a free route, past the split.{routes}\n"
 
 
+BOOTSTRAP_RESAMPLES = 10000     # paired cluster bootstrap: resamples and seed of the "GoIRL - method" intervals
+BOOTSTRAP_SEED = 0
+
+
+def split_per_scene(rows: dict) -> tuple:
+    """``evaluate_all`` rows -> (rows without ``per_scene``, scenario ids, {method: per-scene metrics}).
+    Raises ValueError when two rows were scored on different scenes."""
+    plain = {name: {k: v for k, v in row.items() if k != "per_scene"} for name, row in rows.items()}
+    scored = {name: row["per_scene"] for name, row in rows.items() if "per_scene" in row}
+    ids = next(iter(scored.values()))["scenario_id"] if scored else []
+    for name, values in scored.items():
+        if list(values["scenario_id"]) != list(ids):
+            raise ValueError(f"split_per_scene: row {name!r} was scored on other scenes than the first row")
+    return plain, list(ids), {name: {k: v for k, v in values.items() if k != "scenario_id"}
+                              for name, values in scored.items()}
+
+
+def bootstrap_differences(per_scene: dict, ids: list) -> dict:
+    """``metrics.paired_differences`` of GoIRL against every other row ({} without a GoIRL row), clusters
+    ``metrics.cluster_of(id)``, ``BOOTSTRAP_RESAMPLES`` resamples, seed ``BOOTSTRAP_SEED``."""
+    return paired_differences(per_scene, [cluster_of(i) for i in ids], n_boot=BOOTSTRAP_RESAMPLES,
+                              seed=BOOTSTRAP_SEED)
+
+
 def write_results(out_dir, rows, barricade, meta) -> dict:
+    """results.json (without the per-scene values), per_scene.npz (``metrics.save_per_scene``) and results.md
+    of ``evaluate_all`` rows and a barricade summary."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    result = {"meta": meta, "metrics": rows, "barricade": barricade}
+    rows, ids, per_scene = split_per_scene(rows)
+    if per_scene:
+        save_per_scene(out_dir / "per_scene.npz", ids, per_scene)
+    differences = bootstrap_differences(per_scene, ids)
+    lines = ["## GoIRL - method: paired cluster bootstrap", "", difference_table(differences),
+             f"Mean per-scene difference over the {len(ids)} scenes and its 95 % percentile interval: "
+             f"{len({cluster_of(i) for i in ids})} clusters (metrics.cluster_of: a synthetic traffic run, a real "
+             f"vehicle, else the scene) drawn with replacement, all scenes of a drawn cluster, {BOOTSTRAP_RESAMPLES} "
+             f"resamples (metrics.paired_bootstrap). Negative: GoIRL's error is lower.", ""] if differences else []
+    result = {"meta": meta, "metrics": rows, "barricade": barricade, "differences": differences}
     (out_dir / "results.json").write_text(json.dumps(result, indent=1))
     md = ["# goirl-ref results", "", f"Command: `{meta.get('command', '')}`", "",
           f"Test scenes: {meta.get('n_test')}; train scenes: {meta.get('n_train')}; seed {meta.get('seed')}.", "",
-          metric_table(rows), "## Training (models kept by validation brier-minFDE6)", "", training_table(rows),
-          "## Barricade (drivable-area change)", "", barricade_table(barricade)]
+          metric_table(rows), *lines, "## Training (models kept by validation brier-minFDE6)", "",
+          training_table(rows), "## Barricade (drivable-area change)", "", barricade_table(barricade)]
     (out_dir / "results.md").write_text("\n".join(md))
     return result
 
