@@ -12,7 +12,7 @@ BLAS on these small matrices is slower than one thread); the median of ``--reps`
 
 Training throughput, side by side in the same run: the whole step (``collate`` + forward + NLL +
 backward) single-process float64, single-process float32 (``Stage1Config.dtype``), and data-parallel
-over ``--jobs`` processes (``train.parallel_loss_and_grads``: shard 0 in this process, the others in
+over ``--jobs`` processes (``parallel.parallel_loss_and_grads``: shard 0 in this process, the others in
 ``--jobs`` - 1 worker processes, 1 BLAS thread each, the scenes pickled to the workers every step: all
 included) in float64 and float32. The NumPy / torch
 ratios compare the same thread count and dtype (the float32 twin runs with ``torch.float32`` tensors;
@@ -43,7 +43,7 @@ from goirl_ref.model import COARSE_DA, stage1_loss
 from goirl_ref.encoder.fusion import build_fusion_graph
 from goirl_ref.scene.preprocess import PreprocessConfig, preprocess
 from goirl_ref.scene.synthetic import make_scenarios
-from goirl_ref.train import parallel_loss_and_grads
+from goirl_ref.parallel import parallel_loss_and_grads
 
 from bench_common import Float32Torch
 

@@ -12,7 +12,7 @@ float32, same run: the same step and inference with ``Stage2Config.dtype = "floa
 with float32 tensors (same thread count, same dtype), and their float64 / float32 speed-ups.
 
 Training throughput, same run: the training step on B = 4 scenes in one process vs split over ``--jobs``
-worker processes (``train.parallel_loss_and_grads``, 1 BLAS thread each; deterministic K-means seed so
+worker processes (``parallel.parallel_loss_and_grads``, 1 BLAS thread each; deterministic K-means seed so
 both compute the same step).
 
     pip install -e . && python benchmarks/bench_stage2.py [--reps 5] [--threads 1] [--jobs 2]
@@ -38,7 +38,7 @@ from goirl_ref.decoder import (Stage2Config, Stage2Inputs, init_stage2, kmeans_a
                                stage2_forward, stage2_loss_from_outputs)
 from goirl_ref.irl.grid import Grid
 from goirl_ref.decoder.stage2 import FLOAT_INPUTS
-from goirl_ref.train import parallel_loss_and_grads
+from goirl_ref.parallel import parallel_loss_and_grads
 
 from bench_common import Float32Torch
 

@@ -30,8 +30,13 @@ def _add_window_args(p):
 
 def build_parser() -> argparse.ArgumentParser:
     from goirl_ref.model import ABLATIONS, CONFIG_NAMES, RUN_CONFIG
-    config_help = (f"model (default {RUN_CONFIG}: the small widths on a 2-m drivable-area lattice; small: "
-                   "the same on the paper's 1-m lattice; paper: the paper's widths, App. A)")
+    from goirl_ref.parallel import BACKENDS
+    config_help = (f"model of a new run folder (default {RUN_CONFIG}: the small widths on a 2-m drivable-area "
+                   "lattice; small: the same on the paper's 1-m lattice; paper: the paper's widths, App. A); a "
+                   "folder keeps the one it was trained with and refuses another")
+    backend_help = ("where --workers shards run: loky (processes on this machine, the default) or dask (the "
+                    "workers of a Dask cluster; needs dask and distributed installed, and --scheduler)")
+    scheduler_help = "address of the Dask scheduler for --backend dask, e.g. tcp://HOST:8786"
     parser = argparse.ArgumentParser(prog="python -m goirl_ref", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
@@ -61,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="1: encoders + reward head (MaxEnt); 2: decoder on the frozen stage 1; bc: the "
                         "behaviour-cloning baseline (same encoder, regression head)")
     p.add_argument("--run", default="runs/default", help="run folder (checkpoints, logs); resumes if present")
-    p.add_argument("--config", default=RUN_CONFIG, choices=CONFIG_NAMES,
+    p.add_argument("--config", default=None, choices=CONFIG_NAMES,
                    help=config_help)
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None)
@@ -69,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None,
                    help="stage 1: worker processes sharing each minibatch (data-parallel; default 1)")
+    p.add_argument("--backend", default=None, choices=BACKENDS, help=backend_help)
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help=scheduler_help)
     p.add_argument("--dtype", default=None, choices=("float64", "float32"),
                    help="float type of both stages for a new run folder (default float64; a folder keeps "
                         "the one it was trained in)")
@@ -80,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 "evaluation on test, the barricade experiment")
     _add_data_args(p)
     p.add_argument("--run", default="runs/dataset")
-    p.add_argument("--config", default=RUN_CONFIG, choices=CONFIG_NAMES,
+    p.add_argument("--config", default=None, choices=CONFIG_NAMES,
                    help=config_help)
     p.add_argument("--steps", type=int, default=None, help="steps of every training (default: RunSettings)")
     p.add_argument("--batch-size", type=int, default=None)
@@ -88,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None,
                    help="stage 1: worker processes sharing each minibatch (data-parallel; default 1)")
+    p.add_argument("--backend", default=None, choices=BACKENDS, help=backend_help)
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help=scheduler_help)
     p.add_argument("--dtype", default=None, choices=("float64", "float32"),
                    help="float type of both stages for a new run folder (default float64; a folder keeps "
                         "the one it was trained in)")

@@ -17,9 +17,9 @@ from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex, viz
 from goirl_ref.barricade_experiment import barricade_experiment
-from goirl_ref.model import ABLATIONS, RUN_CONFIG, GoIRLConfig
+from goirl_ref.model import ABLATIONS, CONFIG_NAMES, RUN_CONFIG, GoIRLConfig
 from goirl_ref.scene import provenance
-from goirl_ref.train import side_by_side
+from goirl_ref.parallel import check_backend, side_by_side
 
 # the demo's model is the run's: the small config on the 2-m drivable-area lattice (model.COARSE_DA; a
 # stage-1 step about 4 x faster, README "Stage-1 levers"), so the demo fits in about 3 minutes on 2 cores
@@ -28,23 +28,41 @@ DEMO_SETTINGS = ex.RunSettings(stage1_steps=120, stage2_steps=120, bc_steps=40, 
                                n_val=16, n_barricade=24, ablations=("full",), side_by_side=True)
 
 
-def _config_for(run_dir: Path, name: str = RUN_CONFIG, dtype: str | None = None) -> GoIRLConfig:
-    """The run's config: read from ``<run>/config.json`` if present (resuming), else written there.
+def _with_dtypes(config: GoIRLConfig, stage1_dtype: str, stage2_dtype: str) -> GoIRLConfig:
+    return replace(config, stage1=replace(config.stage1, dtype=stage1_dtype),
+                   stage2=replace(config.stage2, dtype=stage2_dtype))
+
+
+def _config_name(config: GoIRLConfig) -> str:
+    """"config NAME" for the named config ``config`` is (in whatever dtype), else what it is not."""
+    for name in CONFIG_NAMES:
+        if config == _with_dtypes(GoIRLConfig.named(name), config.stage1.dtype, config.stage2.dtype):
+            return f"config {name}"
+    return f"a config that is none of {', '.join(CONFIG_NAMES)} (see its config.json)"
+
+
+def _config_for(run_dir: Path, name: str | None = None, dtype: str | None = None) -> GoIRLConfig:
+    """The run's config: read from ``<run>/config.json`` if present (resuming), else
+    ``GoIRLConfig.named(name)`` (``name`` None: ``RUN_CONFIG``) written there.
 
     ``dtype`` ("float64" / "float32", or None: the config's own, float64): the float type both stages
     train and evaluate in (``Stage1Config.dtype``, ``Stage2Config.dtype``). A folder trained in another
-    dtype is refused rather than resumed in a mix."""
+    dtype, or with another config than ``name`` (``--config``), is refused rather than resumed as a model
+    it is not; None for either (the flag not given) resumes the folder as it was trained."""
     path = run_dir / "config.json"
     if path.exists():
         config = GoIRLConfig.from_json(path.read_text())
         if dtype is not None and (config.stage1.dtype, config.stage2.dtype) != (dtype, dtype):
             raise ValueError(f"{run_dir} was trained in {config.stage1.dtype} (stage 1) / {config.stage2.dtype} "
                              f"(stage 2), not {dtype}: drop --dtype to resume it, or pass a new --run folder")
+        if name is not None and config != _with_dtypes(GoIRLConfig.named(name), config.stage1.dtype,
+                                                       config.stage2.dtype):
+            raise ValueError(f"{run_dir} was trained with {_config_name(config)}, not --config {name}: "
+                             f"drop --config to resume it, or pass a new --run folder")
         return config
-    config = GoIRLConfig.named(name)
+    config = GoIRLConfig.named(name or RUN_CONFIG)
     if dtype is not None:
-        config = replace(config, stage1=replace(config.stage1, dtype=dtype),
-                         stage2=replace(config.stage2, dtype=dtype))
+        config = _with_dtypes(config, dtype, dtype)
     run_dir.mkdir(parents=True, exist_ok=True)
     path.write_text(config.to_json())
     return config
@@ -93,18 +111,23 @@ def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
         changes["seed"] = args.seed
     if getattr(args, "workers", None) is not None:
         changes["workers"] = args.workers
+    for flag in ("backend", "scheduler"):
+        if getattr(args, flag, None) is not None:
+            changes[flag] = getattr(args, flag)
     if getattr(args, "side_by_side", False):
         changes["side_by_side"] = True
     if getattr(args, "ablations", None):
         changes["ablations"] = tuple(ABLATIONS) if "all" in args.ablations else tuple(dict.fromkeys(args.ablations))
-    return replace(base, **changes)
+    settings = replace(base, **changes)
+    check_backend(settings.backend, settings.scheduler, settings.workers)     # before a folder or data is touched
+    return settings
 
 
 def train_main(args) -> int:
     provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
     run_dir = Path(args.run)
-    config = _config_for(run_dir, args.config, getattr(args, "dtype", None))
     settings = _settings(args, ex.RunSettings())
+    config = _config_for(run_dir, getattr(args, "config", None), getattr(args, "dtype", None))
     data = _splits(args, config, ("train", "val"))
     (train, train_scenarios), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
@@ -179,8 +202,8 @@ def run_main(args) -> int:
     """The scaled-down dataset run: stage 1, stage 2 for every ablation, BC, evaluation, barricade."""
     provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
     run_dir = Path(args.run)
-    config = _config_for(run_dir, args.config, getattr(args, "dtype", None))
     settings = _settings(args, ex.RunSettings())
+    config = _config_for(run_dir, getattr(args, "config", None), getattr(args, "dtype", None))
     t0 = time.time()
     data = _splits(args, config)
     (train, train_scenarios), (val, _) = data["train"], data["val"]

@@ -29,7 +29,8 @@ from goirl_ref.reward_probe import ordering_table
 from goirl_ref.scene.barricade_data import augment_barricades
 from goirl_ref.scene.preprocess import preprocess
 from goirl_ref.scene.npz import load_scenario_npz
-from goirl_ref.train import epoch_order, parallel_loss_and_grads, train_loop
+from goirl_ref.parallel import check_backend, joblib_backend, parallel_loss_and_grads
+from goirl_ref.train import epoch_order, train_loop
 
 try:
     from tqdm import tqdm
@@ -52,11 +53,13 @@ class RunSettings:
     n_val: int = 64             # validation scenes used for model picking
     n_barricade: int = 60       # scenes of the barricade experiment (qualifying test scenes, topped up)
     seed: int = 0
-    workers: int = 1            # stage 1: processes that share each minibatch (train.parallel_loss_and_grads)
+    workers: int = 1            # stage 1: processes that share each minibatch (parallel.parallel_loss_and_grads)
+    backend: str = "loky"       # where those shards run: "loky" (this machine) or "dask" (a cluster at `scheduler`,
+    scheduler: str | None = None  # e.g. "tcp://HOST:8786"; parallel.joblib_backend)
     ablations: tuple = ("full", "paper")   # stage-2 variants trained by `run` (`--ablations all`: every
                                            # row of model.ABLATIONS; about 7 min more per variant)
     side_by_side: bool = False  # `run` / `demo`: BC trains beside the GoIRL stages and the barricade experiment
-                                # runs beside the test metrics, in a second process (train.side_by_side; same
+                                # runs beside the test metrics, in a second process (parallel.side_by_side; same
                                 # numbers, both cores busy). Off where seeds already run in parallel.
 
 
@@ -216,6 +219,7 @@ def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, pro
                          config)[0]
     if isinstance(settings.workers, bool) or not isinstance(settings.workers, int) or settings.workers < 1:
         raise ValueError(f"train_stage1: RunSettings.workers must be an int >= 1, got {settings.workers!r}")
+    check_backend(settings.backend, settings.scheduler, settings.workers)
     run_dir = Path(run_dir) / "stage1"
     params = model.init_goirl(np.random.default_rng([settings.seed, 1]), config)[0]
     val_batches = [model.collate(val_scenes[i:i + 8]) for i in range(0, min(len(val_scenes), settings.n_val), 8)]
@@ -226,7 +230,7 @@ def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, pro
         batch = [scenes[i] for i in idx]
         if settings.workers > 1:          # data-parallel: each worker takes a shard, the parent averages
             loss, _, grads = parallel_loss_and_grads(partial(stage1_shard_loss, p, config.stage1), batch,
-                                                     settings.workers)
+                                                     settings.workers, backend)
         else:
             loss, grads, _ = model.stage1_loss(p, model.collate(batch), config.stage1)
         return loss, grads
@@ -235,10 +239,12 @@ def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, pro
         report = model.stage1_validation(p, val_batches, config.stage1)
         return {**report, **_keep_best(run_dir, p, report["nll"], counter["step"])}
 
-    train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed),
-               params, _optimizer(params, settings), settings.stage1_steps, run_dir,
-               validate=validate, validate_every=settings.validate_every, checkpoint_every=settings.checkpoint_every,
-               config={"stage": 1, **asdict(settings)}, progress=progress, desc="stage 1")
+    with joblib_backend(settings.backend, settings.scheduler) as backend:     # read by loss_and_grads
+        train_loop(loss_and_grads, lambda s: epoch_order(len(scenes), s, settings.batch_size, settings.seed),
+                   params, _optimizer(params, settings), settings.stage1_steps, run_dir,
+                   validate=validate, validate_every=settings.validate_every,
+                   checkpoint_every=settings.checkpoint_every, config={"stage": 1, **asdict(settings)},
+                   progress=progress, desc="stage 1")
     return load_best(run_dir)
 
 

@@ -90,7 +90,7 @@ def test_corrupt_or_mismatched_checkpoint_raises(tmp_path):
 
 def test_side_by_side_returns_both_results_and_raises_the_beside_error():
     import os
-    from goirl_ref.train import side_by_side
+    from goirl_ref.parallel import side_by_side
     here, there = side_by_side(lambda: ("main", os.getpid()), lambda: ("beside", os.getpid(), np.arange(3.0)))
     assert here == ("main", os.getpid())
     assert there[0] == "beside" and there[1] != os.getpid()      # the beside job ran in another process

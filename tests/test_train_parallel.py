@@ -13,7 +13,7 @@ import pytest
 import twin_stage2
 from goirl_ref.decoder import Stage2Config, init_stage2, stage2_loss
 from goirl_ref.encoder import collate, init_stage1
-from goirl_ref.train import parallel_loss_and_grads
+from goirl_ref.parallel import parallel_loss_and_grads
 from stage1_scenes import tiny_scenes, tiny_stage1_config
 from test_float32 import stage1_step
 
