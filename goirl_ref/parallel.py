@@ -198,6 +198,9 @@ def joblib_backend(backend: str = "loky", scheduler: str | None = None, timeout:
     import joblib                                  # installed with scikit-learn
     try:
         client = distributed.Client(scheduler, timeout=timeout, set_as_default=False)
+    except ValueError as exc:                      # distributed's word for an address it cannot parse
+        raise ValueError(f"--scheduler {scheduler} is not a Dask scheduler address ({exc}); "
+                         "expected e.g. tcp://HOST:8786") from None
     except (OSError, TimeoutError) as exc:
         reason = " ".join(str(exc).split()) or type(exc).__name__
         raise ValueError(f"cannot reach the Dask scheduler at {scheduler} within {timeout:g} s ({reason})") from None

@@ -37,7 +37,7 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
     settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, bc_steps=2, batch_size=2, validate_every=2,
                               n_val=2, n_barricade=4, ablations=("full", "no_refine"), lr=2e-3)
     monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
-    args = argparse.Namespace(data=str(tiny_data), av2_dir=None, run=str(tmp_path / "run"), config="small",
+    args = argparse.Namespace(data=str(tiny_data), av2_dir=None, run=str(tmp_path / "run"),
                               steps=None, batch_size=None, seed=None)
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.json").write_text(TINY.to_json())      # the run reads its config from here
@@ -79,7 +79,7 @@ def test_side_by_side_run_gives_the_same_numbers_as_one_process(tiny_data, tmp_p
         run = tmp_path / name
         run.mkdir()
         (run / "config.json").write_text(TINY.to_json())
-        args = argparse.Namespace(data=str(tiny_data), av2_dir=None, run=str(run), config="small",
+        args = argparse.Namespace(data=str(tiny_data), av2_dir=None, run=str(run),
                                   steps=None, batch_size=None, seed=None)
         assert commands.run_main(args) == 0
         results[name] = json.loads((run / "results" / "results.json").read_text())

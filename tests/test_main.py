@@ -110,3 +110,38 @@ def test_dtype_flag_makes_a_float32_run_folder_and_refuses_a_mix(tmp_path):
     with pytest.raises(ValueError, match="trained in float32 .* not float64"):
         _config_for(tmp_path / "r", dtype="float64")
     assert _config_for(tmp_path / "d").stage1.dtype == "float64"           # the default
+
+
+def test_config_flag_of_an_existing_folder_must_be_the_one_it_was_trained_with(tmp_path, capsys):
+    """``--config`` (default None: not given) makes a new folder's model; for a folder that has a config.json
+    another name is refused, naming both, and the same name or no flag resumes it."""
+    import json
+    from dataclasses import replace
+    from goirl_ref.commands import _config_for
+    from goirl_ref.model import RUN_CONFIG, GoIRLConfig
+    assert build_parser().parse_args(["run"]).config is None
+    assert build_parser().parse_args(["train", "--stage", "1"]).config is None
+    assert _config_for(tmp_path / "new") == GoIRLConfig.named(RUN_CONFIG)       # no flag, new folder: the default
+    run = tmp_path / "r"
+    small = _config_for(run, "small")
+    assert small == GoIRLConfig.named("small") != GoIRLConfig.named(RUN_CONFIG)
+    assert _config_for(run) == small and _config_for(run, "small") == small      # resuming
+    with pytest.raises(ValueError, match="r was trained with config small, not --config paper: drop --config"):
+        _config_for(run, "paper")
+    f32 = _config_for(tmp_path / "f", "small", dtype="float32")                   # the name in another dtype
+    assert _config_for(tmp_path / "f", "small") == f32
+    with pytest.raises(ValueError, match="trained with config small, not --config small_da2"):
+        _config_for(tmp_path / "f", "small_da2")
+    hand = tmp_path / "h"
+    hand.mkdir()
+    (hand / "config.json").write_text(replace(GoIRLConfig.named("small"), bc_hidden=7).to_json())
+    with pytest.raises(ValueError, match="trained with a config that is none of small, paper, small_da2 .*"
+                                         "not --config small"):
+        _config_for(hand, "small")
+    assert _config_for(hand).bc_hidden == 7
+    before = (run / "config.json").read_text()                                   # the command line: one line, 2
+    assert main(["run", "--run", str(run), "--config", "paper", "--data", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "was trained with config small, not --config paper" in err, err
+    assert (run / "config.json").read_text() == before
+    assert json.loads(before) == json.loads(small.to_json())

@@ -27,7 +27,7 @@ def tiny_run(tmp_path_factory):
                               n_barricade=2, ablations=("full",), seed=1)
     mp = pytest.MonkeyPatch()
     mp.setattr(ex, "RunSettings", lambda **kw: settings)
-    args = argparse.Namespace(data=str(data), av2_dir=None, run=str(run), config="small", steps=None,
+    args = argparse.Namespace(data=str(data), av2_dir=None, run=str(run), steps=None,
                               batch_size=None, seed=None)
     assert commands.run_main(args) == 0
     mp.undo()

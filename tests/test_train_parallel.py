@@ -1,9 +1,8 @@
-"""train.parallel_loss_and_grads: data-parallel shards in joblib workers == one process (float64, 1e-12).
+"""parallel.parallel_loss_and_grads: data-parallel shards in joblib workers == one process (float64, 1e-12).
 
 Stage 1 (the MaxEnt loss, at the stage forward / backward level) and stage 2 (``stage2_loss`` with a
 fixed K-means seed, so every shard clusters its scenes as the full batch does) on 2 loky worker
-processes; the same with a local Dask cluster where ``dask.distributed`` is installed (skipped, not
-failed, elsewhere: dask is optional).
+processes; ``test_dask.py`` runs the same problems on a local Dask cluster.
 """
 from functools import partial
 
@@ -97,17 +96,6 @@ def test_bad_arguments_raise_value_error():
         parallel_loss_and_grads(fn, [], n_jobs=2)
     with pytest.raises(ValueError, match="n_jobs must be an int >= 1"):
         parallel_loss_and_grads(fn, [1, 2], n_jobs=0)
-
-
-def test_local_dask_cluster_equals_one_process(stage1_problem):
-    distributed = pytest.importorskip("dask.distributed")     # optional: skips cleanly without dask
-    import joblib
-    fn, scenes = stage1_problem
-    full = fn(scenes)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            distributed.Client(cluster), joblib.parallel_backend("dask"):
-        par = parallel_loss_and_grads(fn, scenes, n_jobs=2, backend=None)
-    assert_same(par, full)
 
 
 def test_three_shards_and_the_joblib_path_equal_one_process(stage1_problem):
