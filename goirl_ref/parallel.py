@@ -1,8 +1,8 @@
 """Process machinery: data-parallel gradients over worker processes (or a Dask cluster), two jobs side by side.
 
 ``parallel_loss_and_grads`` splits a mini-batch into shards, runs one ``loss_and_grads`` per shard
-(shard 0 in the calling process, the others in worker processes; BLAS pinned to one thread each) and
-returns the size-weighted sums, i.e. exactly the full-batch means. ``train_stage1`` uses it with
+(on this machine: shard 0 in the calling process, the others in loky worker processes; BLAS pinned to
+one thread each) and returns the size-weighted sums, i.e. exactly the full-batch means. ``train_stage1`` uses it with
 ``RunSettings.workers > 1`` (``--workers N``).
 
 Users who outgrow one machine run the same code on a Dask cluster through joblib's dask backend

@@ -79,7 +79,8 @@ def test_shards_run_on_the_workers_with_one_blas_thread(scheduler):
     assert parts["blas_threads"] == 1.0                                 # pinned in every shard
 
 
-def test_stage1_and_stage2_shards_on_the_cluster_equal_one_process(scheduler, stage1_problem, stage2_problem):  # noqa: F811
+def test_stage1_and_stage2_shards_on_the_cluster_equal_one_process(scheduler, stage1_problem,  # noqa: F811
+                                                                     stage2_problem):  # noqa: F811
     for fn, batch in (stage1_problem, stage2_problem):
         full = fn(batch)
         with joblib_backend("dask", scheduler) as backend:
