@@ -19,8 +19,8 @@ import distributed
 import numpy as np
 import pytest
 
-from goirl_ref import experiments as ex, model
-from goirl_ref.__main__ import main
+from goirl_ref import commands, experiments as ex, model
+from goirl_ref.__main__ import build_parser, main
 from goirl_ref.parallel import check_backend, joblib_backend, parallel_loss_and_grads
 from stage1_scenes import tiny_preprocess_config, tiny_scenes, tiny_stage1_config
 from test_train_parallel import assert_same, stage1_problem, stage2_problem  # noqa: F401 (fixtures)
@@ -135,6 +135,10 @@ def test_backend_flags_that_do_not_fit_are_refused_before_anything_is_written(tm
         refused("--scheduler", "tcp://127.0.0.1:8786", "--workers", "2")
     assert "--backend dask needs --scheduler ADDRESS" in refused("--backend", "dask", "--workers", "2")
     assert "pass --workers 2 or more (got 1)" in refused("--backend", "dask", "--scheduler", "tcp://127.0.0.1:8786")
+    args = build_parser().parse_args(["run", "--backend", "dask", "--scheduler", "tcp://127.0.0.1:8799", "--workers", "3"])
+    settings = commands._settings(args, ex.RunSettings())                # the flags reach train_stage1's settings
+    assert (settings.backend, settings.scheduler, settings.workers) == ("dask", "tcp://127.0.0.1:8799", 3)
+    assert (ex.RunSettings().backend, ex.RunSettings().scheduler) == ("loky", None)
     monkeypatch.setitem(sys.modules, "distributed", None)             # as if dask were not installed
     assert "the dask backend needs the packages dask and distributed" in \
         refused("--backend", "dask", "--scheduler", "tcp://127.0.0.1:8786", "--workers", "2")
