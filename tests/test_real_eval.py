@@ -104,7 +104,7 @@ def test_evaluate_real_end_to_end_on_windows_named_like_sensor_logs(tmp_path, mo
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(TINY_RUN_CONFIG.to_json())
-    assert commands.run_main(argparse.Namespace(data=str(data), av2_dir=None, run=str(run), config="small",
+    assert commands.run_main(argparse.Namespace(data=str(data), av2_dir=None, run=str(run), config=None,
                                                 steps=None, batch_size=None, seed=None)) == 0
     names = ["logA_000_t1", "logA_010_t1", "logA_010_t2", "logB_000_t3", "logB_010_t3", "logB_020_t4"]
     windows = [replace(s, scenario_id=n) for s, n in zip(ex.load_split_scenarios(data, "test"), names)]
@@ -117,7 +117,7 @@ def test_evaluate_real_end_to_end_on_windows_named_like_sensor_logs(tmp_path, mo
     assert ids == [i for i in names if i in ids] and len(ids) == n > 0
     vehicles = {i.split("_")[0] + "_" + i.split("_")[2] for i in ids}
     assert result["meta"]["n_vehicles"] == len(vehicles)
-    assert result["differences"]["BC (same encoder)"]["min_fde6"]["n_clusters"] == len(vehicles)
+    assert result["differences"][ex.BC_NAMES["bc"]]["min_fde6"]["n_clusters"] == len(vehicles)
     assert json.loads((tmp_path / "out" / "results.json").read_text()) == result
     scenes, kept, _ = ex.prepare(windows, TINY_RUN_CONFIG)
     masks = history_subsets(ex.model.focal_history(scenes), np.stack([s.agent_history_valid[0] for s in scenes]), 0.1)
