@@ -4,23 +4,34 @@ Drivable area grey ``#7A7A7A`` at alpha 0.5, lane lines light grey, the focal ag
 orange-red, its ground truth magenta, predictions green with alpha rising with probability and the
 probability written at the endpoint; reward maps as heatmaps, policies as arrows, plans as polylines.
 
+Prediction panels (``plot_prediction_scene``, ``write_figures``) are meant for a projector: lane
+centerlines with travel-direction arrows, a legend (history, ground truth, every mode with its
+probability, modes ranked by probability and drawn darker and thicker the likelier they are) and a
+title naming the method, the scene (synthetic layout family or "Argoverse 2 <scenario id>") and the
+manoeuvre of the ground truth (``scene.synthetic.recording.classify_future``).
+
 Every function takes an optional matplotlib ``ax`` (a new figure is made when it is None), draws on
 it and returns it, so plots compose: ``ax = plot_scene_inputs(inputs); plot_plans(cells, lengths,
 inputs.coarse_grid, ax=ax)``. Many lines are drawn as one ``LineCollection`` (no loop over lines).
 """
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.collections import LineCollection, PolyCollection
-from matplotlib.colors import to_rgba
+from matplotlib.colors import ListedColormap, to_rgba
 from matplotlib.figure import Figure    # write_figures: no pyplot, the caller's backend (a notebook's) stays
+from matplotlib.lines import Line2D
 
 from goirl_ref.irl.grid import Grid
 from goirl_ref.irl.mdp import END, MOVES, N_ACTIONS
+from goirl_ref.metrics import SENSOR_ID, SYNTHETIC_ID
 from goirl_ref.model import focal_future
+from goirl_ref.scene.synthetic.layouts import LAYOUTS
+from goirl_ref.scene.synthetic.recording import classify_future
 
 DRIVABLE_COLOR, DRIVABLE_ALPHA = "#7A7A7A", 0.5
 LANE_COLOR = "#E0E0E0"
@@ -31,6 +42,10 @@ OTHER_AGENT_COLOR = "#3C6E9F"    # blue-grey tracks of the other agents
 BLOCKED_COLOR = "#D62728"        # red barricades
 PLAN_COLOR = "#1F77B4"
 LANE_EDGE_COLOR = "#2A9D8F"      # lane-graph edges in the agent-frame plots
+CENTERLINE_COLOR = "#8C8C8C"     # lane centerlines over the drivable lattice (LANE_COLOR is too faint there)
+AV2_UUID = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$")
+MANEUVER_TEXT = {"left": "left turn", "right": "right turn", "straight": "straight", "lane_change": "lane change",
+                 "stationary": "stationary"}
 
 
 def _axes(ax, figsize=(7, 7)):
@@ -67,6 +82,23 @@ def plot_drivable_areas(polygons, ax=None):
     return ax
 
 
+def plot_blocked_regions(polygons, ax=None, active=True, label=None):
+    """Blocked regions [(P, 2), ...]: hatched red with a "STOP" tag when ``active``, else a dashed red
+    outline (where a block will be put). ``label`` names the PolyCollection for a legend."""
+    ax = _axes(ax)
+    polygons = [np.asarray(p, dtype=np.float64) for p in polygons]
+    if active:
+        style = dict(facecolors=to_rgba(BLOCKED_COLOR, 0.15), edgecolors=BLOCKED_COLOR, hatch="///", linewidths=1.5)
+    else:
+        style = dict(facecolors="none", edgecolors=BLOCKED_COLOR, linestyles="--", linewidths=1.2)
+    ax.add_collection(PolyCollection(polygons, zorder=4, label=label, **style))
+    for polygon in polygons if active else []:
+        cx, cy = np.mean(polygon, axis=0)
+        ax.text(cx, cy, "STOP", color="white", fontsize=8, fontweight="bold", ha="center", va="center",
+                zorder=5, bbox=dict(boxstyle="round,pad=0.2", fc=BLOCKED_COLOR, ec="none"))
+    return ax
+
+
 def plot_scenario(scenario, ax=None, step=None, show_future=True, boundaries=False, title=None):
     """A raw ``Scenario`` in its world frame.
 
@@ -88,12 +120,7 @@ def plot_scenario(scenario, ax=None, step=None, show_future=True, boundaries=Fal
         _polylines(ax, [b for l in lanes for b in (l.left_boundary, l.right_boundary)],
                    colors="white", linewidths=0.6, alpha=0.8, zorder=1)
     if scenario.blocked_regions:
-        ax.add_collection(PolyCollection(scenario.blocked_regions, facecolors=to_rgba(BLOCKED_COLOR, 0.15),
-                                         edgecolors=BLOCKED_COLOR, hatch="///", linewidths=1.5, zorder=4))
-        for polygon in scenario.blocked_regions:
-            cx, cy = np.mean(polygon, axis=0)
-            ax.text(cx, cy, "STOP", color="white", fontsize=8, fontweight="bold", ha="center", va="center",
-                    zorder=5, bbox=dict(boxstyle="round,pad=0.2", fc=BLOCKED_COLOR, ec="none"))
+        plot_blocked_regions(scenario.blocked_regions, ax)
     f, present = scenario.focal_index, scenario.n_observed - 1
     seen = scenario.valid[:, :step + 1].copy()
     others = np.arange(scenario.n_agents) != f
@@ -158,6 +185,47 @@ def plot_scene_inputs(inputs, ax=None, adjacency="pre", dilation=1, show_drivabl
     x0, x1, y0, y1 = inputs.fine_grid.extent
     ax.set_xlim(x0, x1), ax.set_ylim(y0, y1)
     return _finish(ax, title if title is not None else label)
+
+
+def plot_drivable_lattice(inputs, ax=None):
+    """The DA lattice of ``SceneInputs`` as filled cells (one ``da_resolution`` square per node, grey
+    ``DRIVABLE_COLOR`` at ``DRIVABLE_ALPHA``): reads as an area where the node dots read as texture."""
+    ax = _axes(ax)
+    mask = np.zeros(inputs.da_grid.shape)
+    mask[inputs.da_cells[:, 0], inputs.da_cells[:, 1]] = 1.0
+    ax.imshow(np.ma.masked_equal(mask, 0.0), origin="lower", extent=inputs.da_grid.extent, interpolation="nearest",
+              cmap=ListedColormap([DRIVABLE_COLOR]), alpha=DRIVABLE_ALPHA, zorder=0)
+    return ax
+
+
+def lane_centerlines(inputs):
+    """The lane centerlines of ``SceneInputs`` rebuilt from the lane nodes: a list of (P, 2) polylines.
+
+    Node i covers the resampled step from ``lane_nodes[i] - lane_dv[i] / 2`` to ``lane_nodes[i] +
+    lane_dv[i] / 2``; the consecutive nodes of one lane chain into one polyline. A lane that leaves and
+    re-enters ``lane_radius`` (its nodes no longer meet) gives one polyline per piece.
+    """
+    start, end = inputs.lane_nodes - inputs.lane_dv / 2, inputs.lane_nodes + inputs.lane_dv / 2      # N_l,2
+    lane = inputs.lane_node_lane
+    chained = (lane[1:] == lane[:-1]) & (np.hypot(*(start[1:] - end[:-1]).T) < 1e-6)
+    first = np.flatnonzero(np.concatenate([[True], ~chained])) if len(lane) else np.zeros(0, int)
+    return [np.vstack([start[a], end[a:b]]) for a, b in zip(first, np.append(first[1:], len(lane)))]
+
+
+def plot_lane_centerlines(inputs, ax=None, arrows=True, color=CENTERLINE_COLOR, label=None):
+    """The lane centerlines of ``SceneInputs`` (``lane_centerlines``) as one thin LineCollection and,
+    with ``arrows``, one arrow per polyline at its middle node pointing in the direction of travel
+    (``lane_dv``), 3 m long."""
+    ax = _axes(ax)
+    lines = lane_centerlines(inputs)
+    _polylines(ax, lines, colors=color, linewidths=0.8, zorder=1, label=label)
+    if arrows and lines:
+        first = np.cumsum([0] + [len(l) - 1 for l in lines[:-1]])          # first node of each polyline
+        middle = first + np.array([(len(l) - 1) // 2 for l in lines])
+        direction = inputs.lane_dv[middle] / np.hypot(*inputs.lane_dv[middle].T)[:, None]
+        ax.quiver(*inputs.lane_nodes[middle].T, *(3.0 * direction).T, angles="xy", scale_units="xy", scale=1.0,
+                  pivot="mid", color=color, width=0.005, headwidth=5, headlength=5, headaxislength=4.5, zorder=1)
+    return ax
 
 
 def plot_grid_lines(grid: Grid, ax=None, color="k", linewidth=0.2):
@@ -243,10 +311,13 @@ def plot_plans(cells, lengths, grid: Grid, ax=None, color=PLAN_COLOR, alpha=0.3,
     return _finish(ax, title)
 
 
-def plot_predictions(pred, prob, ax=None, history=None, ground_truth=None, annotate=True, title=None):
-    """K predicted trajectories (K, T, 2) with probabilities (K,), in green with alpha rising with the
-    probability (``0.25 + 0.75 p / max p``) and ``p`` written at each endpoint; the history (T_obs, 2)
-    orange-red and the ground truth (T, 2) magenta when given.
+def plot_predictions(pred, prob, ax=None, history=None, ground_truth=None, annotate=True, title=None,
+                     legend=False):
+    """K predicted trajectories (K, T, 2) with probabilities (K,), ranked by probability (mode 1 the
+    likeliest), in green with alpha ``0.25 + 0.75 p / max p`` and line width ``1 + 2 p / max p``, ``p``
+    written at each endpoint with ``annotate``; the history (T_obs, 2) orange-red and the ground truth
+    (T, 2) magenta when given. ``legend`` adds a legend of every labelled artist on ``ax`` with the
+    history, the ground truth and "mode k (p=0.41)" for each mode first.
     """
     ax = _axes(ax)
     pred, prob = np.asarray(pred, dtype=np.float64), np.asarray(prob, dtype=np.float64)
@@ -254,51 +325,105 @@ def plot_predictions(pred, prob, ax=None, history=None, ground_truth=None, annot
         raise ValueError(f"plot_predictions: pred must be (K, T, 2) and prob (K,), got {pred.shape}, {prob.shape}")
     if not (np.all(np.isfinite(pred)) and np.all(np.isfinite(prob))):
         raise ValueError("plot_predictions: pred or prob holds NaN or inf")
-    alpha = 0.25 + 0.75 * prob / max(prob.max(initial=0.0), 1e-12)
-    colors = np.array([to_rgba(PREDICTION_COLOR, a) for a in alpha]).reshape(-1, 4)
-    _polylines(ax, pred, colors=colors, linewidths=2.0, zorder=5)
+    rank = np.argsort(-prob, kind="stable")
+    pred, prob = pred[rank], prob[rank]
+    weight = prob / max(prob.max(initial=0.0), 1e-12)
+    colors = np.array([to_rgba(PREDICTION_COLOR, 0.25 + 0.75 * w) for w in weight]).reshape(-1, 4)
+    widths = 1.0 + 2.0 * weight
+    _polylines(ax, pred, colors=colors, linewidths=widths, zorder=5)
     ax.scatter(*pred[:, -1].T, s=25, c=colors, zorder=6)
     if annotate:
         for end, p in zip(pred[:, -1], prob):        # one label per mode (K of them)
             ax.annotate(f"{p:.2f}", end, xytext=(3, 3), textcoords="offset points", fontsize=8,
                         color=PREDICTION_COLOR, zorder=7)
     if history is not None:
-        ax.plot(*np.asarray(history).T, color=HISTORY_COLOR, lw=2.0, zorder=6)
+        ax.plot(*np.asarray(history).T, color=HISTORY_COLOR, lw=2.0, zorder=6, label="history")
         ax.scatter(*np.asarray(history)[-1], s=40, color=HISTORY_COLOR, edgecolors="k", zorder=8)
     if ground_truth is not None:
-        ax.plot(*np.asarray(ground_truth).T, color=GROUND_TRUTH_COLOR, lw=2.0, zorder=6)
+        ax.plot(*np.asarray(ground_truth).T, color=GROUND_TRUTH_COLOR, lw=2.0, zorder=6, label="ground truth")
+    if legend:
+        modes = [Line2D([], [], color=c, lw=w, marker="o", ms=3, label=f"mode {k + 1} (p={p:.2f})")
+                 for k, (c, w, p) in enumerate(zip(colors, widths, prob))]
+        handles = dict(zip(*ax.get_legend_handles_labels()[::-1]))          # label -> artist
+        first = [handles.pop(name) for name in ("history", "ground truth") if name in handles]
+        ax.legend(handles=first + modes + list(handles.values()), loc="lower left", fontsize=7, framealpha=0.85,
+                  handlelength=1.8, borderpad=0.3, labelspacing=0.25)
     ax.autoscale_view()
     return _finish(ax, title)
 
 
 # ------------------------------------------------------------------------ figures of an evaluation
 
-def _prediction_panel(ax, scene, pred, prob, gt, title, region=None):
-    """One scene in the agent frame: drivable lattice, an optional hatched barricade, predictions."""
-    plot_scene_inputs(scene, ax=ax, show_agents=False, show_lanes=False, title="")
+def scene_source(scenario_id: str) -> str:
+    """Where a scene comes from, read from its id: the layout family of a synthetic scene
+    (``"syn-<layout>-<run>-<track>"``, e.g. ``"t_junction"``), ``"Argoverse 2 <id>"`` for a motion-
+    forecasting scenario (a UUID) or a sensor-log window (``"<log>_<start>_<track>"``), the id otherwise."""
+    synthetic = SYNTHETIC_ID.match(scenario_id)
+    if synthetic and synthetic["prefix"].removeprefix("syn-") in LAYOUTS:
+        return synthetic["prefix"].removeprefix("syn-")
+    if AV2_UUID.match(scenario_id) or (SENSOR_ID.match(scenario_id) and not synthetic):
+        return f"Argoverse 2 {scenario_id}"
+    return scenario_id
+
+
+def ground_truth_maneuver(scene):
+    """The manoeuvre of the focal's recorded future (``classify_future`` in the agent frame, a key of
+    ``MANEUVER_TEXT``), or None when the steps it reads are not all observed: the last 6 history steps
+    and the whole future (at least 5 steps)."""
+    history, future = scene.agent_history[0], scene.focal_future
+    if len(history) < 6 or len(future) < 5 or not (scene.agent_history_valid[0, -6:].all()
+                                                    and scene.focal_future_valid.all()):
+        return None
+    return classify_future(np.concatenate([history, future]), len(history))
+
+
+def scene_title(scene, method=None) -> str:
+    """``"<method>\n<scene_source>: ground truth <manoeuvre>"`` for one ``SceneInputs``."""
+    maneuver = ground_truth_maneuver(scene)
+    where = scene_source(scene.scenario_id)
+    where += f": ground truth {MANEUVER_TEXT[maneuver]}" if maneuver else ": ground truth not fully observed"
+    return where if method is None else f"{method}\n{where}"
+
+
+def plot_prediction_scene(scene, pred, prob, ax=None, ground_truth=None, method=None, region=None,
+                          region_active=True, view=(-30.0, 50.0, -40.0, 40.0), title=None):
+    """One scene in the agent frame as a projector panel: the drivable lattice (filled), the lane centerlines
+    with travel arrows, an optional blocked ``region`` (P, 2) (``plot_blocked_regions``, ``region_active``
+    False for the outline of a block still to come), the focal history, ``ground_truth`` (T, 2) and the
+    K predictions (K, T, 2) with probabilities (K,), a legend and ``scene_title(scene, method)``.
+    ``view`` = (x0, x1, y0, y1) metres."""
+    ax = _axes(ax)
+    plot_drivable_lattice(scene, ax)
+    plot_lane_centerlines(scene, ax, label="lane centerline")
     if region is not None:
-        ax.fill(*region.T, facecolor="none", edgecolor="red", hatch="//", lw=1.5, zorder=4)
-    plot_predictions(pred, prob, ax=ax, history=scene.agent_history[0], ground_truth=gt, annotate=False,
-                     title=title)
-    ax.set_xlim(-30, 50)
-    ax.set_ylim(-40, 40)
+        plot_blocked_regions([region], ax, active=region_active,
+                             label="blocked region" if region_active else "region blocked later")
+    plot_predictions(pred, prob, ax=ax, history=scene.agent_history[0], ground_truth=ground_truth, annotate=False,
+                     legend=True)
+    ax.set_xlim(*view[:2])
+    ax.set_ylim(*view[2:])
+    ax.set_title(scene_title(scene, method) if title is None else title, fontsize=9)
+    return ax
 
 
 def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4):
     """PNG figures of an evaluation (``experiments.evaluate_all`` / ``barricade_experiment`` outputs):
-    ``<out_dir>/figures/predictions.png`` (examples per method) and ``barricade.png`` (before / after
-    for GoIRL and each BC). Returns the list of written paths."""
+    ``<out_dir>/figures/predictions.png`` (the first ``n_examples`` test scenes, a row per K=6 method,
+    at most 4) and ``barricade.png`` (for GoIRL and each BC a row of before / blocked pairs of up to 3
+    scenes; the ground truth in the before panel, the block as a dashed outline there and hatched in
+    the blocked one). Every panel is a ``plot_prediction_scene``. Returns the list of written paths."""
     fig_dir = Path(out_dir) / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     written = []
     gt, _ = focal_future(test_scenes, preds[next(iter(preds))][0].shape[2])
     methods = [m for m in preds if "K=1" not in m][:4]
-    fig = Figure(figsize=(3.2 * n_examples, 3.2 * len(methods)))
-    axes = fig.subplots(len(methods), n_examples, squeeze=False)
+    n = min(n_examples, len(test_scenes))
+    fig = Figure(figsize=(4.2 * n, 4.5 * len(methods)))
+    axes = fig.subplots(len(methods), n, squeeze=False)
     for r, name in enumerate(methods):
         pred, prob = preds[name]
-        for c in range(min(n_examples, len(test_scenes))):
-            _prediction_panel(axes[r, c], test_scenes[c], pred[c], prob[c], gt[c], name if c == 0 else None)
+        for c in range(n):
+            plot_prediction_scene(test_scenes[c], pred[c], prob[c], axes[r, c], ground_truth=gt[c], method=name)
     fig.tight_layout()
     path = fig_dir / "predictions.png"
     fig.savefig(path, dpi=80)
@@ -306,15 +431,18 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4)
     if barricade_examples and "GoIRL" in barricade_examples:
         names = ["GoIRL"] + [n for n in barricade_examples if n.startswith("BC (")]      # both BCs
         k = min(3, len(barricade_examples["regions"]))
-        fig = Figure(figsize=(3.0 * 2 * k, 3.2 * len(names)))
+        fig = Figure(figsize=(4.2 * 2 * k, 4.5 * len(names)))
         axes = fig.subplots(len(names), 2 * k, squeeze=False)
         for r, name in enumerate(names):
             pb, qb, pa, qa = barricade_examples[name]
             for j in range(k):
-                for col, (scene, p, q, tag) in enumerate(((barricade_examples["before"][j], pb[j], qb[j], "before"),
-                                                          (barricade_examples["after"][j], pa[j], qa[j], "blocked"))):
-                    _prediction_panel(axes[r, 2 * j + col], scene, p, q, None, f"{name}: {tag}",
-                                      region=barricade_examples["regions"][j])
+                before, after = barricade_examples["before"][j], barricade_examples["after"][j]
+                region = barricade_examples["regions"][j]
+                t_f = pb[j].shape[1]
+                plot_prediction_scene(before, pb[j], qb[j], axes[r, 2 * j], ground_truth=before.focal_future[:t_f],
+                                      region=region, region_active=False, method=f"{name}: before")
+                plot_prediction_scene(after, pa[j], qa[j], axes[r, 2 * j + 1], region=region,
+                                      method=f"{name}: blocked")
         fig.tight_layout()
         path = fig_dir / "barricade.png"
         fig.savefig(path, dpi=80)

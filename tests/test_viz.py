@@ -1,4 +1,7 @@
 """Every plot draws on an Agg canvas, adds the expected artists and saves a PNG."""
+from dataclasses import replace
+import re
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -8,6 +11,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 from matplotlib.colors import to_rgba  # noqa: E402
+from matplotlib.quiver import Quiver  # noqa: E402
 
 from goirl_ref import viz  # noqa: E402
 from goirl_ref.irl.grid import Grid  # noqa: E402
@@ -148,3 +152,135 @@ def test_composes_on_one_axis(tmp_path):
     out = viz.plot_plans(inputs.demo_cells[None], np.array([inputs.demo_length]), inputs.coarse_grid, ax=out)
     assert out is ax and len(fig.axes) == 1
     _save(ax, tmp_path, "composed")
+
+
+# ------------------------------------------------------------------------ projector panels
+
+def _six_modes(rng):
+    """(6, 30, 2) predictions fanning out from the agent and unsorted probabilities summing to 1."""
+    t = np.linspace(0.1, 1, 30)[:, None]
+    pred = np.stack([np.hstack([30 * t, (k - 2.5) * 4 * t ** 2]) for k in range(6)])
+    prob = rng.dirichlet(np.ones(6))
+    return pred, prob
+
+
+def _legend_texts(ax):
+    return [t.get_text() for t in ax.get_legend().get_texts()]
+
+
+def test_lane_centerlines_rebuild_the_lanes():
+    inputs = preprocess(road_scene())
+    lines = viz.lane_centerlines(inputs)
+    assert len(lines) == len(np.unique(inputs.lane_node_lane)) == 7
+    assert [len(l) for l in lines] == list(np.bincount(inputs.lane_node_lane) + 1)     # nodes + 1 points
+    np.testing.assert_allclose(lines[0][[0, -1]], [[-40, 0], [0, 0]], atol=1e-9)       # lane 1 of road_scene
+    np.testing.assert_allclose(lines[6][[0, -1]], [[10, 10], [10, 40]], atol=1e-9)     # lane 7
+    # the nodes 5..9 of lane 1 dropped (as lane_radius drops nodes): two pieces of 5 and 10 nodes
+    keep = np.ones(len(inputs.lane_nodes), bool)
+    keep[5:10] = False
+    cut = replace(inputs, lane_nodes=inputs.lane_nodes[keep], lane_dv=inputs.lane_dv[keep],
+                  lane_node_lane=inputs.lane_node_lane[keep])
+    pieces = viz.lane_centerlines(cut)
+    assert len(pieces) == 8 and [len(l) for l in pieces[:2]] == [6, 11]
+    np.testing.assert_allclose(pieces[0][-1], lines[0][5], atol=1e-9)
+    np.testing.assert_allclose(pieces[1][0], lines[0][10], atol=1e-9)
+
+
+def test_scene_source_and_maneuver():
+    uuid = "0a1b2c3d-0000-4e5f-8a9b-0123456789ab"
+    assert viz.scene_source("syn-t_junction-0123456789-004") == "t_junction"
+    assert viz.scene_source("syn-y_split-abcdef0123-117") == "y_split"
+    assert viz.scene_source(uuid) == f"Argoverse 2 {uuid}"
+    assert viz.scene_source(f"{uuid}_040_9f1") == f"Argoverse 2 {uuid}_040_9f1"      # a sensor-log window
+    assert viz.scene_source("traffic-0123456789-004") == "traffic-0123456789-004"
+    straight = preprocess(road_scene())
+    assert viz.ground_truth_maneuver(straight) == "straight"
+    a = np.arange(1, 31) / 15.0                     # 1 m per step on a 15-m circle to the left: 115 degrees
+    left = preprocess(road_scene(future=np.stack([15 * np.sin(a), 15 - 15 * np.cos(a)], axis=1)))
+    assert viz.ground_truth_maneuver(left) == "left"
+    assert viz.scene_title(left, "GoIRL") == "GoIRL\nroad: ground truth left turn"
+    hidden = replace(straight, focal_future_valid=np.r_[straight.focal_future_valid[:-1], False])
+    assert viz.ground_truth_maneuver(hidden) is None
+    assert viz.scene_title(hidden) == "road: ground truth not fully observed"
+
+
+def test_plot_prediction_scene(tmp_path, rng):
+    inputs = preprocess(road_scene())
+    pred, prob = _six_modes(rng)
+    ax = viz.plot_prediction_scene(inputs, pred, prob, ground_truth=inputs.focal_future, method="GoIRL")
+    assert ax.get_title() == "GoIRL\nroad: ground truth straight"
+    texts = _legend_texts(ax)
+    assert texts[:2] == ["history", "ground truth"] and texts[-1] == "lane centerline" and len(texts) == 9
+    shown = [float(re.fullmatch(r"mode (\d) \(p=(0\.\d\d)\)", t)[2]) for t in texts[2:8]]
+    assert [t[:6] for t in texts[2:8]] == [f"mode {k}" for k in range(1, 7)]
+    np.testing.assert_allclose(shown, np.sort(prob)[::-1], atol=0.005)               # ranked, 2 decimals
+    assert abs(sum(shown) - 1.0) <= 6 * 0.005
+    lanes, modes = _line_collections(ax)
+    assert len(lanes.get_segments()) == len(np.unique(inputs.lane_node_lane)) == 7
+    np.testing.assert_allclose(lanes.get_color()[0], to_rgba(viz.CENTERLINE_COLOR))
+    arrows = [c for c in ax.collections if isinstance(c, Quiver)][0]
+    assert arrows.N == 7
+    np.testing.assert_allclose(np.hypot(arrows.U, arrows.V), 3.0)
+    np.testing.assert_allclose([arrows.U[0], arrows.V[0]], [3.0, 0.0], atol=1e-9)      # lane 1 runs along +x
+    np.testing.assert_allclose([arrows.U[6], arrows.V[6]], [0.0, 3.0], atol=1e-9)      # lane 7 along +y
+    order = np.argsort(-prob)
+    np.testing.assert_allclose(modes.get_segments()[0], pred[order[0]])                # likeliest first
+    assert np.all(np.diff(modes.get_linewidths()) < 0) and np.all(np.diff(modes.get_colors()[:, 3]) < 0)
+    handles = ax.get_legend().legend_handles
+    np.testing.assert_allclose([h.get_linewidth() for h in handles[2:8]], modes.get_linewidths())
+    np.testing.assert_allclose([h.get_color() for h in handles[2:8]], modes.get_colors())
+    image = ax.images[0].get_array()
+    assert (~image.mask).sum() == len(inputs.da_nodes)                                 # one filled cell per DA node
+    assert ax.get_xlim() == (-30.0, 50.0) and ax.get_ylim() == (-40.0, 40.0)
+    _save(ax, tmp_path, "prediction_scene")
+
+
+def _blocked_pair():
+    region = box(5, 9, -2, 2)
+    return preprocess(road_scene()), preprocess(block(road_scene(), region)), region
+
+
+def test_plot_prediction_scene_with_a_block(rng):
+    before, after, region = _blocked_pair()
+    pred, prob = _six_modes(rng)
+    ax = viz.plot_prediction_scene(after, pred, prob, region=region, method="GoIRL: blocked")
+    polys = [c for c in ax.collections if type(c) is PolyCollection]
+    assert len(polys) == 1 and polys[0].get_hatch() == "///" and polys[0].get_label() == "blocked region"
+    np.testing.assert_allclose(polys[0].get_paths()[0].vertices[:4], region)
+    assert [t.get_text() for t in ax.texts] == ["STOP"]
+    texts = _legend_texts(ax)
+    assert texts[0] == "history" and texts[-2:] == ["lane centerline", "blocked region"] and len(texts) == 9
+    assert (~ax.images[0].get_array().mask).sum() == len(after.da_nodes) < len(before.da_nodes)
+    ax = viz.plot_prediction_scene(before, pred, prob, region=region, region_active=False)
+    polys = [c for c in ax.collections if type(c) is PolyCollection]
+    assert polys[0].get_hatch() is None and polys[0].get_linestyle()[0][1] is not None   # dashed outline
+    assert len(ax.texts) == 0 and _legend_texts(ax)[-1] == "region blocked later"
+
+
+def test_write_figures(tmp_path, rng, monkeypatch):
+    made = []
+
+    class Recorded(viz.Figure):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+    monkeypatch.setattr(viz, "Figure", Recorded)
+    before, after, region = _blocked_pair()
+    pred, prob = _six_modes(rng)
+    preds = {"GoIRL": (np.stack([pred] * 2), np.stack([prob] * 2)),
+             "CV (K=1)": (pred[None, :1].repeat(2, 0), np.ones((2, 1))),
+             "CV-6": (np.stack([pred[::-1]] * 2), np.stack([prob[::-1]] * 2))}
+    examples = {"regions": [region], "before": [before], "after": [after],
+                "GoIRL": (pred[None], prob[None], pred[None], prob[None]),
+                "BC (agent)": (pred[None], prob[None], pred[None], prob[None]), "CV-6": (pred[None], prob[None])}
+    paths = viz.write_figures(tmp_path, [before, before], preds, examples, n_examples=3)
+    assert [p.name for p in paths] == ["predictions.png", "barricade.png"] and all(p.stat().st_size > 1000 for p in paths)
+    grid, barricade = made
+    assert [ax.get_title() for ax in grid.axes] == ["GoIRL\nroad: ground truth straight"] * 2 + [
+        "CV-6\nroad: ground truth straight"] * 2                                       # K=1 rows left out
+    assert all(len(_legend_texts(ax)) == 9 for ax in grid.axes)
+    assert [ax.get_title().split("\n")[0] for ax in barricade.axes] == [
+        "GoIRL: before", "GoIRL: blocked", "BC (agent): before", "BC (agent): blocked"]
+    hatches = [[c.get_hatch() for c in ax.collections if type(c) is PolyCollection] for ax in barricade.axes]
+    assert hatches == [[None], ["///"], [None], ["///"]]
+    assert [_legend_texts(ax)[1] for ax in barricade.axes] == ["ground truth", "mode 1 (p=%.2f)" % prob.max()] * 2
