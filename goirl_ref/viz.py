@@ -212,16 +212,19 @@ def lane_centerlines(inputs):
     return [np.vstack([start[a], end[a:b]]) for a, b in zip(first, np.append(first[1:], len(lane)))]
 
 
-def plot_lane_centerlines(inputs, ax=None, arrows=True, color=CENTERLINE_COLOR, label=None):
+def plot_lane_centerlines(inputs, ax=None, arrows=True, min_arrow_length=8.0, color=CENTERLINE_COLOR, label=None):
     """The lane centerlines of ``SceneInputs`` (``lane_centerlines``) as one thin LineCollection and,
-    with ``arrows``, one arrow per polyline at its middle node pointing in the direction of travel
-    (``lane_dv``), 3 m long."""
+    with ``arrows``, a 3-m arrow in the direction of travel (``lane_dv``) at the middle node of each
+    polyline at least ``min_arrow_length`` metres long whose middle node is outside intersections (the
+    connectors inside a junction get none, so it stays legible)."""
     ax = _axes(ax)
     lines = lane_centerlines(inputs)
     _polylines(ax, lines, colors=color, linewidths=0.8, zorder=1, label=label)
-    if arrows and lines:
-        first = np.cumsum([0] + [len(l) - 1 for l in lines[:-1]])          # first node of each polyline
-        middle = first + np.array([(len(l) - 1) // 2 for l in lines])
+    first = np.cumsum([0] + [len(l) - 1 for l in lines[:-1]]).astype(int)   # first node of each polyline
+    middle = first + np.array([(len(l) - 1) // 2 for l in lines], dtype=int)
+    length = np.array([np.hypot(*np.diff(l, axis=0).T).sum() for l in lines])
+    middle = middle[(length >= min_arrow_length) & ~inputs.lane_is_intersection[middle]]
+    if arrows and middle.size:
         direction = inputs.lane_dv[middle] / np.hypot(*inputs.lane_dv[middle].T)[:, None]
         ax.quiver(*inputs.lane_nodes[middle].T, *(3.0 * direction).T, angles="xy", scale_units="xy", scale=1.0,
                   pivot="mid", color=color, width=0.005, headwidth=5, headlength=5, headaxislength=4.5, zorder=1)
@@ -378,11 +381,11 @@ def ground_truth_maneuver(scene):
 
 
 def scene_title(scene, method=None) -> str:
-    """``"<method>\n<scene_source>: ground truth <manoeuvre>"`` for one ``SceneInputs``."""
+    """``"<method>\n<scene_source>\nground truth: <manoeuvre>"`` for one ``SceneInputs`` (one line each:
+    an Argoverse 2 id alone fills a panel's width)."""
     maneuver = ground_truth_maneuver(scene)
-    where = scene_source(scene.scenario_id)
-    where += f": ground truth {MANEUVER_TEXT[maneuver]}" if maneuver else ": ground truth not fully observed"
-    return where if method is None else f"{method}\n{where}"
+    lines = [scene_source(scene.scenario_id), f"ground truth: {MANEUVER_TEXT[maneuver] if maneuver else 'not fully observed'}"]
+    return "\n".join(lines if method is None else [method] + lines)
 
 
 def plot_prediction_scene(scene, pred, prob, ax=None, ground_truth=None, method=None, region=None,

@@ -198,17 +198,17 @@ def test_scene_source_and_maneuver():
     a = np.arange(1, 31) / 15.0                     # 1 m per step on a 15-m circle to the left: 115 degrees
     left = preprocess(road_scene(future=np.stack([15 * np.sin(a), 15 - 15 * np.cos(a)], axis=1)))
     assert viz.ground_truth_maneuver(left) == "left"
-    assert viz.scene_title(left, "GoIRL") == "GoIRL\nroad: ground truth left turn"
+    assert viz.scene_title(left, "GoIRL") == "GoIRL\nroad\nground truth: left turn"
     hidden = replace(straight, focal_future_valid=np.r_[straight.focal_future_valid[:-1], False])
     assert viz.ground_truth_maneuver(hidden) is None
-    assert viz.scene_title(hidden) == "road: ground truth not fully observed"
+    assert viz.scene_title(hidden) == "road\nground truth: not fully observed"
 
 
 def test_plot_prediction_scene(tmp_path, rng):
     inputs = preprocess(road_scene())
     pred, prob = _six_modes(rng)
     ax = viz.plot_prediction_scene(inputs, pred, prob, ground_truth=inputs.focal_future, method="GoIRL")
-    assert ax.get_title() == "GoIRL\nroad: ground truth straight"
+    assert ax.get_title() == "GoIRL\nroad\nground truth: straight"
     texts = _legend_texts(ax)
     assert texts[:2] == ["history", "ground truth"] and texts[-1] == "lane centerline" and len(texts) == 9
     shown = [float(re.fullmatch(r"mode (\d) \(p=(0\.\d\d)\)", t)[2]) for t in texts[2:8]]
@@ -219,10 +219,13 @@ def test_plot_prediction_scene(tmp_path, rng):
     assert len(lanes.get_segments()) == len(np.unique(inputs.lane_node_lane)) == 7
     np.testing.assert_allclose(lanes.get_color()[0], to_rgba(viz.CENTERLINE_COLOR))
     arrows = [c for c in ax.collections if isinstance(c, Quiver)][0]
-    assert arrows.N == 7
+    assert arrows.N == 6                                                               # lane 6: an intersection
     np.testing.assert_allclose(np.hypot(arrows.U, arrows.V), 3.0)
     np.testing.assert_allclose([arrows.U[0], arrows.V[0]], [3.0, 0.0], atol=1e-9)      # lane 1 runs along +x
-    np.testing.assert_allclose([arrows.U[6], arrows.V[6]], [0.0, 3.0], atol=1e-9)      # lane 7 along +y
+    np.testing.assert_allclose([arrows.U[5], arrows.V[5]], [0.0, 3.0], atol=1e-9)      # lane 7 along +y
+    np.testing.assert_allclose(arrows.get_offsets()[5], [10.0, 25.0], atol=1.0)        # at its middle
+    fewer = viz.plot_lane_centerlines(inputs, min_arrow_length=35.0)                 # lanes 1-4: 40 m, 5: 34 m, 7: 30 m
+    assert [c for c in fewer.collections if isinstance(c, Quiver)][0].N == 4
     order = np.argsort(-prob)
     np.testing.assert_allclose(modes.get_segments()[0], pred[order[0]])                # likeliest first
     assert np.all(np.diff(modes.get_linewidths()) < 0) and np.all(np.diff(modes.get_colors()[:, 3]) < 0)
@@ -276,8 +279,8 @@ def test_write_figures(tmp_path, rng, monkeypatch):
     paths = viz.write_figures(tmp_path, [before, before], preds, examples, n_examples=3)
     assert [p.name for p in paths] == ["predictions.png", "barricade.png"] and all(p.stat().st_size > 1000 for p in paths)
     grid, barricade = made
-    assert [ax.get_title() for ax in grid.axes] == ["GoIRL\nroad: ground truth straight"] * 2 + [
-        "CV-6\nroad: ground truth straight"] * 2                                       # K=1 rows left out
+    assert [ax.get_title() for ax in grid.axes] == ["GoIRL\nroad\nground truth: straight"] * 2 + [
+        "CV-6\nroad\nground truth: straight"] * 2                                       # K=1 rows left out
     assert all(len(_legend_texts(ax)) == 9 for ax in grid.axes)
     assert [ax.get_title().split("\n")[0] for ax in barricade.axes] == [
         "GoIRL: before", "GoIRL: blocked", "BC (agent): before", "BC (agent): blocked"]
