@@ -87,6 +87,10 @@ def plot_blocked_regions(polygons, ax=None, active=True, label=None):
     outline (where a block will be put). ``label`` names the PolyCollection for a legend."""
     ax = _axes(ax)
     polygons = [np.asarray(p, dtype=np.float64) for p in polygons]
+    for p in polygons:
+        if p.ndim != 2 or p.shape[0] < 3 or p.shape[1] != 2 or not np.all(np.isfinite(p)):
+            raise ValueError(f"plot_blocked_regions: a region must be a finite (P >= 3, 2) polygon, "
+                             f"got shape {p.shape}")
     if active:
         style = dict(facecolors=to_rgba(BLOCKED_COLOR, 0.15), edgecolors=BLOCKED_COLOR, hatch="///", linewidths=1.5)
     else:
@@ -216,10 +220,11 @@ def plot_lane_centerlines(inputs, ax=None, arrows=True, min_arrow_length=8.0, co
     """The lane centerlines of ``SceneInputs`` (``lane_centerlines``) as one thin LineCollection and,
     with ``arrows``, a 3-m arrow in the direction of travel (``lane_dv``) at the middle node of each
     polyline at least ``min_arrow_length`` metres long whose middle node is outside intersections (the
-    connectors inside a junction get none, so it stays legible)."""
+    connectors inside a junction get none, so it stays legible). ``label`` names the lines for a legend
+    when there is at least one."""
     ax = _axes(ax)
     lines = lane_centerlines(inputs)
-    _polylines(ax, lines, colors=color, linewidths=0.8, zorder=1, label=label)
+    _polylines(ax, lines, colors=color, linewidths=0.8, zorder=1, label=label if lines else None)  # no empty entry
     first = np.cumsum([0] + [len(l) - 1 for l in lines[:-1]]).astype(int)   # first node of each polyline
     middle = first + np.array([(len(l) - 1) // 2 for l in lines], dtype=int)
     length = np.array([np.hypot(*np.diff(l, axis=0).T).sum() for l in lines])
@@ -381,10 +386,11 @@ def ground_truth_maneuver(scene):
 
 
 def scene_title(scene, method=None) -> str:
-    """``"<method>\n<scene_source>\nground truth: <manoeuvre>"`` for one ``SceneInputs`` (one line each:
-    an Argoverse 2 id alone fills a panel's width)."""
+    """The title of one ``SceneInputs`` panel, a line each (an Argoverse 2 id alone fills a panel's
+    width): ``method`` when given, ``scene_source`` and "ground truth: <manoeuvre>"."""
     maneuver = ground_truth_maneuver(scene)
-    lines = [scene_source(scene.scenario_id), f"ground truth: {MANEUVER_TEXT[maneuver] if maneuver else 'not fully observed'}"]
+    lines = [scene_source(scene.scenario_id),
+             f"ground truth: {MANEUVER_TEXT[maneuver] if maneuver else 'not fully observed'}"]
     return "\n".join(lines if method is None else [method] + lines)
 
 
@@ -395,6 +401,9 @@ def plot_prediction_scene(scene, pred, prob, ax=None, ground_truth=None, method=
     False for the outline of a block still to come), the focal history, ``ground_truth`` (T, 2) and the
     K predictions (K, T, 2) with probabilities (K,), a legend and ``scene_title(scene, method)``.
     ``view`` = (x0, x1, y0, y1) metres."""
+    view = np.asarray(view, dtype=np.float64)
+    if view.shape != (4,) or not (view[0] < view[1] and view[2] < view[3]):
+        raise ValueError(f"plot_prediction_scene: view must be (x0, x1, y0, y1) with x0 < x1, y0 < y1, got {view}")
     ax = _axes(ax)
     plot_drivable_lattice(scene, ax)
     plot_lane_centerlines(scene, ax, label="lane centerline")

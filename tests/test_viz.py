@@ -236,6 +236,19 @@ def test_plot_prediction_scene(tmp_path, rng):
     assert (~image.mask).sum() == len(inputs.da_nodes)                                 # one filled cell per DA node
     assert ax.get_xlim() == (-30.0, 50.0) and ax.get_ylim() == (-40.0, 40.0)
     _save(ax, tmp_path, "prediction_scene")
+    bare = preprocess(road_scene(lanes=False))                                         # no lanes: no lines, no arrows
+    ax = viz.plot_prediction_scene(bare, pred, prob, view=(-10, 10, -5, 5))
+    assert len(_line_collections(ax)[0].get_segments()) == 0 and ax.get_xlim() == (-10.0, 10.0)
+    assert not [c for c in ax.collections if isinstance(c, Quiver)]
+    assert _legend_texts(ax)[-1] == "mode 6 (p=%.2f)" % prob.min()                     # no lane-centerline entry
+    with pytest.raises(ValueError, match="view"):
+        viz.plot_prediction_scene(inputs, pred, prob, view=(0, 10, 5))
+    with pytest.raises(ValueError, match="view"):
+        viz.plot_prediction_scene(inputs, pred, prob, view=(10, 0, -5, 5))
+    with pytest.raises(ValueError, match="region"):
+        viz.plot_prediction_scene(inputs, pred, prob, region=np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        viz.plot_prediction_scene(inputs, pred, prob * np.nan)
 
 
 def _blocked_pair():
@@ -277,7 +290,8 @@ def test_write_figures(tmp_path, rng, monkeypatch):
                 "GoIRL": (pred[None], prob[None], pred[None], prob[None]),
                 "BC (agent)": (pred[None], prob[None], pred[None], prob[None]), "CV-6": (pred[None], prob[None])}
     paths = viz.write_figures(tmp_path, [before, before], preds, examples, n_examples=3)
-    assert [p.name for p in paths] == ["predictions.png", "barricade.png"] and all(p.stat().st_size > 1000 for p in paths)
+    assert [p.name for p in paths] == ["predictions.png", "barricade.png"]
+    assert all(p.stat().st_size > 1000 for p in paths)
     grid, barricade = made
     assert [ax.get_title() for ax in grid.axes] == ["GoIRL\nroad\nground truth: straight"] * 2 + [
         "CV-6\nroad\nground truth: straight"] * 2                                       # K=1 rows left out
