@@ -307,3 +307,68 @@ def lane_route_multimodal(scenarios, scenes, t_f: int, k: int = 6, speed_factors
             pred[i], prob[i] = scene.to_agent_frame(modes[0]), modes[1]
     return pred, prob
 
+
+
+# ------------------------------------------------------------------------ GoIRL's modes on the lanes
+
+SNAP_MAX_OFFSET = 3.0      # metres: a mode farther than this (mean distance) from every route is left as it is
+
+
+def _project_many(points, arclength, xy):
+    """Arc lengths (M,) and foot points (M, 2) of the points ``xy`` (M, 2) on a polyline (P, 2)."""
+    a, ab = points[:-1], np.diff(points, axis=0)                                       # S,2
+    rel = xy[:, None, :] - a[None]                                                      # M,S,2
+    t = np.clip(np.einsum("msj,sj->ms", rel, ab) / np.maximum(np.einsum("sj,sj->s", ab, ab), 1e-12), 0.0, 1.0)
+    foot = a[None] + t[..., None] * ab[None]                                            # M,S,2
+    i = np.argmin(np.linalg.norm(foot - xy[:, None], axis=-1), axis=1)                  # M
+    m = np.arange(len(xy))
+    s = arclength[i] + t[m, i] * (arclength[i + 1] - arclength[i])
+    return s, foot[m, i]
+
+
+def snap_to_lane_routes(pred, scenarios, scenes, max_offset: float = SNAP_MAX_OFFSET):
+    """Move each predicted mode onto the centerline of its nearest lane route, keeping its speed profile.
+
+    For every mode (agent frame, (T, 2)) and every route of ``lane_route_multimodal``'s enumeration
+    (``start_lanes`` + ``lane_routes``), the mode's points are projected on the route's centerline; the
+    route with the smallest mean point-to-centerline distance is the mode's route. Each point is then
+    replaced by the centerline point at its own arc length (so the mode keeps how far it travels at every
+    step: only its lateral position changes), with the agent's present offset from that centerline fading
+    out over the first ``MERGE_LENGTH`` m as in the lane-route rule. A mode whose nearest route is farther
+    than ``max_offset`` m on average, and every mode of an agent with no lane near it, stays as it is.
+    Probabilities are not touched.
+
+    A diagnostic of where a predictor's error lies (along the road or across it), and the map prior the
+    lane-route rule has built in. Inputs: ``pred`` (N, K, T, 2) in each scene's agent frame, the raw
+    ``Scenario``s and their ``SceneInputs`` (same order). Returns a new (N, K, T, 2) array."""
+    pred = np.asarray(pred, dtype=np.float64)
+    scenarios, scenes = list(scenarios), list(scenes)
+    if pred.ndim != 4 or pred.shape[-1] != 2 or len(pred) != len(scenes) or len(scenarios) != len(scenes):
+        raise ValueError(f"snap_to_lane_routes: pred must be (N, K, T, 2) with one scenario and scene per row, got "
+                         f"{pred.shape}, {len(scenarios)} scenarios, {len(scenes)} scenes")
+    if not np.all(np.isfinite(pred)):
+        raise ValueError("snap_to_lane_routes: pred holds NaN or inf")
+    out = pred.copy()
+    for i, (scenario, scene) in enumerate(zip(scenarios, scenes)):
+        starts = start_lanes(scenario)
+        if not starts:
+            continue
+        world = scene.to_world_frame(pred[i])                                           # K,T,2
+        reach = float(np.max(np.linalg.norm(world - scene.origin, axis=-1)))
+        xy0 = scenario.positions[scenario.focal_index, scenario.n_observed - 1]
+        candidates = []
+        for route in lane_routes(scenario, reach + 30.0, starts=starts):
+            s0, foot0 = _project(route.points, route.arclength, xy0)
+            s, foot = _project_many(route.points, route.arclength, world.reshape(-1, 2))
+            dist = np.linalg.norm(world.reshape(-1, 2) - foot, axis=1).reshape(world.shape[:2]).mean(axis=1)
+            candidates.append((dist, route, s.reshape(world.shape[:2]), s0, xy0 - foot0))
+        if not candidates:
+            continue
+        dists = np.stack([c[0] for c in candidates])                                    # R,K
+        for k, r in enumerate(np.argmin(dists, axis=0)):
+            if dists[r, k] > max_offset:
+                continue
+            _, route, s, s0, offset = candidates[r]
+            fade = np.maximum(0.0, 1.0 - np.maximum(s[k] - s0, 0.0) / MERGE_LENGTH)[:, None]
+            out[i, k] = scene.to_agent_frame(_along(route.points, route.arclength, s[k]) + fade * offset)
+    return out

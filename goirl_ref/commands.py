@@ -168,7 +168,7 @@ def _train_all(train, val, train_scenarios, config, run_dir, settings):
         bc()
 
 
-def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True):
+def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True, split="test"):
     (train, _), (test, test_scenarios) = data["train"], data["test"]
     t0 = time.time()
 
@@ -185,7 +185,7 @@ def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True):
     else:
         rows, preds = test_metrics()
         barricade, examples = barricade_run()
-    meta = {"command": command, "n_train": len(train), "n_test": len(test), "seed": settings.seed,
+    meta = {"command": command, "split": split, "n_train": len(train), "n_test": len(test), "seed": settings.seed,
             "seconds": round(time.time() - t0, 1), "n_plans_eval": config.stage2.n_plans_eval}
     result = ex.write_results(out_dir, rows, barricade, meta)
     figures = viz.write_figures(out_dir, test, preds, examples)
@@ -202,7 +202,8 @@ def evaluate_main(args) -> int:
     data = _splits(args, config, ("train", args.split))
     data["test"] = data[args.split]
     with threadpool_limits(1):
-        _evaluate(run_dir, config, settings, data, args.out or run_dir / "results", _command_line(args))
+        _evaluate(run_dir, config, settings, data, args.out or run_dir / "results", _command_line(args),
+                  split=args.split)
     return 0
 
 

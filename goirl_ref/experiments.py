@@ -26,6 +26,7 @@ import numpy as np
 from goirl_ref import bc, model, nn
 from goirl_ref.baselines import (
     FittedConstantVelocity, NearestNeighbour, constant_velocity, constant_velocity_multimodal, lane_route_multimodal,
+    snap_to_lane_routes,
 )
 from goirl_ref.metrics import (cluster_of, difference_table, forecasting_metrics, metric_table, mode_spread,
                                paired_differences, per_scene_metrics, save_per_scene, summarize)
@@ -428,6 +429,7 @@ def _both_k(pred, prob, gt) -> dict:
 
 LANE_ROUTES = "lane routes (K=6: routes x speeds)"              # baselines.lane_route_multimodal
 CV_FIT = "constant velocity (K=6, grid fit on train)"           # baselines.FittedConstantVelocity
+SNAPPED = "GoIRL, modes snapped to lane routes"                 # baselines.snap_to_lane_routes, no training
 
 
 def fit_cv_grid(train_scenes, t_f: int) -> FittedConstantVelocity:
@@ -439,8 +441,9 @@ def fit_cv_grid(train_scenes, t_f: int) -> FittedConstantVelocity:
 
 def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettings, progress=True, *,
                  test_scenarios):
-    """Metrics of every trained GoIRL variant, both BCs (``BC_NAMES``), nearest neighbour, lane routes
-    and constant velocity (fixed and fitted grid, K = 1) on the test scenes; ``test_scenarios`` are the
+    """Metrics of every trained GoIRL variant, GoIRL with its modes snapped to the lane routes
+    (``SNAPPED``), both BCs (``BC_NAMES``), nearest neighbour, lane routes and constant velocity (fixed
+    and fitted grid, K = 1) on the test scenes; ``test_scenarios`` are the
     raw Scenarios behind ``test_scenes`` (``prepare``'s kept list), which the lane routes read.
     Returns (rows {method: {"k6": ..., "k1": ..., "per_scene": ...}}, predictions {method: (pred, prob)});
     ``per_scene`` holds the test scenes' ``scenario_id`` list and ``metrics.per_scene_metrics``; the rows
@@ -463,6 +466,9 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
         rows[name], preds[name] = _both_k(pred, prob, gt), (pred, prob)
         rows[name]["demo"] = model.demonstration_fde(params2, cache.all(), gt, _grids(test_scenes), cfg)
         rows[name]["training"] = training_record(folder)
+        if ablation == "full":                        # the same modes on the lane centerlines: error across the road
+            snapped = snap_to_lane_routes(pred, test_scenarios, test_scenes)
+            rows[SNAPPED], preds[SNAPPED] = _both_k(snapped, prob, gt), (snapped, prob)
     for folder, name in BC_NAMES.items():
         if (run_dir / folder / "best.npz").exists():
             params = load_best(run_dir / folder)
@@ -560,7 +566,7 @@ def write_results(out_dir, rows, barricade, meta) -> dict:
     result = {"meta": meta, "metrics": rows, "barricade": barricade, "differences": differences}
     (out_dir / "results.json").write_text(json.dumps(result, indent=1))
     md = ["# goirl-ref results", "", f"Command: `{meta.get('command', '')}`", "",
-          f"Test scenes: {meta.get('n_test')}; train scenes: {meta.get('n_train')}; seed {meta.get('seed')}.", "",
+          f"Scenes of the {meta.get('split', 'test')} split: {meta.get('n_test')}; train scenes: {meta.get('n_train')}; seed {meta.get('seed')}.", "",
           metric_table(rows), *lines, "## Training (models kept by validation brier-minFDE6)", "",
           training_table(rows), "## Barricade (drivable-area change)", "", barricade_table(barricade)]
     (out_dir / "results.md").write_text("\n".join(md))

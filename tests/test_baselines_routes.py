@@ -6,6 +6,7 @@ import pytest
 
 from goirl_ref.baselines import (
     DT, FittedConstantVelocity, ROUTE_SPEED_FACTORS, constant_velocity_multimodal, lane_route_multimodal,
+    snap_to_lane_routes,
 )
 from goirl_ref.scene.barricade import block, lane_routes, project_on_polyline, start_lanes
 from goirl_ref.scene.preprocess import preprocess
@@ -209,3 +210,34 @@ def test_fitted_grid_bad_input_raises():
         FittedConstantVelocity().predict(history, T_F)
     with pytest.raises(ValueError, match="k must be"):
         FittedConstantVelocity(k=0)
+
+
+def test_snapping_puts_a_mode_on_its_route_and_keeps_how_far_it_travels():
+    """On the straight road (centerline y = -1.75, agent on it at x = -10): a mode 1 m to the left of the
+    road, travelling 2 m per step, lands on the centerline at the same x; a mode 5 m off stays as it was."""
+    scenario = _scenario(_straight_map())
+    scene = preprocess(scenario)
+    steps = np.arange(1, T_F + 1)
+    near = np.stack([-10.0 + 2.0 * steps, np.full(T_F, -0.75)], 1)            # world: 1 m left, lateral only
+    far = np.stack([-10.0 + 2.0 * steps, np.full(T_F, 3.25)], 1)              # 5 m off the centerline
+    pred = scene.to_agent_frame(np.stack([near, far]))[None]                  # 1,2,T,2
+    out = scene.to_world_frame(snap_to_lane_routes(pred, [scenario], [scene])[0])
+    np.testing.assert_allclose(out[0, :, 0], near[:, 0], atol=1e-9)          # same arc length at every step
+    np.testing.assert_allclose(out[0, :, 1], -1.75, atol=1e-9)               # on the centerline
+    np.testing.assert_allclose(out[1], far, atol=1e-9)                       # too far from every route
+    with pytest.raises(ValueError, match="snap_to_lane_routes: pred must be"):
+        snap_to_lane_routes(pred[0], [scenario], [scene])
+    with pytest.raises(ValueError, match="NaN"):
+        snap_to_lane_routes(np.full_like(pred, np.nan), [scenario], [scene])
+
+
+def test_snapping_moves_a_turning_mode_onto_the_left_arm():
+    """At the T-junction a mode that turns left but cuts 1.5 m inside the bend ends on the northbound arm."""
+    scenario = _scenario(_t_map())
+    scene = preprocess(scenario)
+    routes, pred, _ = _predict([scenario])
+    world = scene.to_world_frame(pred[0])
+    north = int(np.argmax(world[:, -1, 1]))                                   # a left-turn mode of the rule
+    cut = world[north] + np.array([-1.5, 0.0]) * (world[north, :, 1:2] > 2.0)  # shifted inside on the arm
+    out = scene.to_world_frame(snap_to_lane_routes(scene.to_agent_frame(cut)[None, None], [scenario], [scene])[0, 0])
+    np.testing.assert_allclose(out[-1, 0], 11.75, atol=1e-6)                 # back on the arm's centerline

@@ -47,7 +47,7 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
     rows = result["metrics"]
     bc_agent, bc_grid = "BC (agent feature, from scratch)", "BC (stage-1 grid features, frozen encoder)"
     assert ex.BC_NAMES == {"bc": bc_agent, "bc_grid": bc_grid}
-    expected = {"GoIRL", "GoIRL (no refine)", bc_agent, bc_grid, "nearest neighbour", ex.LANE_ROUTES, ex.CV_FIT,
+    expected = {"GoIRL", "GoIRL (no refine)", bc_agent, bc_grid, "nearest neighbour", ex.LANE_ROUTES, ex.CV_FIT, ex.SNAPPED,
                 "constant velocity (K=6: speed x yaw rate)", "constant velocity (K=1)"}
     assert set(rows) == expected
     for name, row in rows.items():
