@@ -12,7 +12,8 @@ measures the first links on the coarse MDP grid of each scene (agent frame), by 
 
 Classes are taken from the scene as recorded; the reward ``after`` is that of the blocked scene.
 The hoped-for ordering: demonstrated > road ahead > off-road, and blocked cells falling to the
-off-road level after blocking.
+off-road level after blocking. ``barricade_experiment`` reports it for a trained run; the study
+``benchmarks/reward_probe.py`` follows it through a brief stage-1 training.
 """
 from __future__ import annotations
 
@@ -98,57 +99,3 @@ def ordering_table(result: dict) -> str:
         lines.append(f"| {name.replace('_', ' ')} | {result['before'][name]:.3f} | {after:.3f} | "
                      f"{result['cells_per_scene'][name]:.1f} |")
     return "\n".join(lines) + "\n"
-
-
-def main(argv=None) -> int:
-    """``python -m goirl_ref.reward_probe [STEPS]``: train stage 1 briefly (STEPS, default 70) on 96
-    synthetic junction scenes, three times (the paper's configuration, ``occupancy_channel``,
-    ``barricade_augment = 0.5``), and print the reward ordering on 40 scenes of
-    ``junction_barricade_set(seed=7)`` at initialisation and after training."""
-    import sys
-    import tempfile
-    from dataclasses import replace
-
-    from threadpoolctl import threadpool_limits
-
-    from goirl_ref import experiments as ex, model
-    from goirl_ref.scene import synthetic
-    from goirl_ref.scene.barricade import block
-    from goirl_ref.scene.barricade_data import augment_barricades, junction_barricade_set
-    from goirl_ref.scene.preprocess import preprocess
-
-    argv = sys.argv[1:] if argv is None else argv
-    steps = int(argv[0]) if argv else 70
-    with threadpool_limits(1):
-        rng = np.random.default_rng(0)
-        pool = (synthetic.make_scenarios(rng, 48, layout="t_junction")
-                + synthetic.make_scenarios(rng, 48, layout="crossing")
-                + synthetic.make_scenarios(rng, 16, layout="y_split"))
-        pool = [pool[i] for i in np.random.default_rng(1).permutation(len(pool))]
-        train_s, val_s = pool[:96], pool[96:]
-        test, cases, counts = junction_barricade_set(40, seed=7)
-        print("junction set:", counts)
-        base = model.GoIRLConfig.named("small")
-        settings = ex.RunSettings(stage1_steps=steps, batch_size=4, lr=3e-3, validate_every=steps, n_val=16, seed=0)
-        test_scenes, kept, _ = ex.prepare(test, base)
-        by_id = {id(s): c for s, c in zip(test, cases)}
-        blocked = [preprocess(block(s, by_id[id(s)].polygon), base.preprocess) for s in kept]
-        regions = [sc.to_agent_frame(by_id[id(s)].polygon) for s, sc in zip(kept, test_scenes)]
-        for name, s1 in (("paper", {}), ("occupancy_channel", {"occupancy_channel": True}),
-                         ("barricade_augment=0.5", {"barricade_augment": 0.5})):
-            config = replace(base, stage1=replace(base.stage1, **s1))
-            train = augment_barricades(train_s, config.stage1.barricade_augment, seed=0)
-            train_scenes, _, _ = ex.prepare(train, config)
-            val_scenes, _, _ = ex.prepare(val_s, config)
-            run = tempfile.mkdtemp(prefix="probe_")
-            params1 = ex.train_stage1(train_scenes, val_scenes, config, run, settings, progress=False)
-            init = model.init_goirl(np.random.default_rng([0, 1]), config)[0]
-            for tag, p in (("init", init), (f"{steps} steps (best val)", params1)):
-                r = reward_ordering(p, test_scenes, config, blocked, regions)
-                print(f"\n{name}, {tag}: blocked change {r['blocked_change']:+.3f}, {r['n_scenes']} scenes")
-                print(ordering_table(r))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
