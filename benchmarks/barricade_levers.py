@@ -213,7 +213,7 @@ def main(argv=None) -> int:
         return 0
     if not args.data:
         ap.error("--data is required unless --combine is given")
-    provenance.check_data(argparse.Namespace(data=args.data, av2_dir=None, allow_stale=args.allow_stale))
+    provenance.check_data(args.data, allow_stale=args.allow_stale)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     settings = replace(LEVER_SETTINGS, seed=args.seed)

@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=1, help="(run, split) pairs scored in parallel processes")
     ap.add_argument("--allow-stale", action="store_true")
     args = ap.parse_args(argv)
-    provenance.check_data(argparse.Namespace(data=args.data, av2_dir=None, allow_stale=args.allow_stale))
+    provenance.check_data(args.data, allow_stale=args.allow_stale)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()

@@ -1,14 +1,13 @@
 """Command line of goirl-ref: ``python -m goirl_ref {demo,generate,train,evaluate,run,convert-sensor-logs,evaluate-real,benchmark} --help``.
 
-A ``ValueError`` (bad input: a missing folder, a malformed file, a config that does not fit) prints one
-line, ``goirl_ref <command>: error: <message>``, to stderr and exits with status 2; ``--debug`` (before
-or after the command) shows the traceback instead."""
+This module parses; ``commands.<command>_main`` runs each command. A ``ValueError`` (bad input: a
+missing folder, a malformed file, a config that does not fit) prints one line, ``goirl_ref <command>:
+error: <message>``, to stderr and exits with status 2; ``--debug`` (before or after the command) shows
+the traceback instead."""
 from __future__ import annotations
 
 import argparse
 import sys
-
-from goirl_ref.scene import provenance
 
 
 def _add_data_args(p, default_data="data/synthetic"):
@@ -20,6 +19,12 @@ def _add_data_args(p, default_data="data/synthetic"):
 
 
 DEBUG_HELP = "on an error, show the full traceback instead of one line"
+ALLOW_STALE_HELP = ("go on with a data folder whose manifest says it was made with other settings or "
+                    "other generator code (mixed or stale data; the results then do not match the code)")
+
+
+def _add_allow_stale(p):
+    p.add_argument("--allow-stale", action="store_true", help=ALLOW_STALE_HELP)
 
 
 def _add_window_args(p):
@@ -53,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-val", type=int, default=300)
     p.add_argument("--n-test", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
-    provenance.add_allow_stale(p)
+    _add_allow_stale(p)
 
     p = add_command("train", help="train stage 1 (encoders + reward, MaxEnt) or stage 2 (decoder)")
     _add_data_args(p)
@@ -74,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the one it was trained in)")
     p.add_argument("--ablation", default="full", choices=tuple(ABLATIONS),
                    help="stage 2 only: the switches of the paper's Table 4")
-    provenance.add_allow_stale(p)
+    _add_allow_stale(p)
 
     p = add_command("run", help="the scaled-down dataset run: stage 1, stage 2 for the chosen variants, BC, "
                                 "evaluation on test, the barricade experiment")
@@ -97,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--side-by-side", action="store_true",
                    help="train BC beside the GoIRL stages and run the barricade experiment beside the test "
                         "metrics, in a second process (same numbers; for one run on an idle 2-core machine)")
-    provenance.add_allow_stale(p)
+    _add_allow_stale(p)
 
     p = add_command("evaluate", help="metrics of GoIRL and the baselines: JSON + markdown + figures")
     _add_data_args(p)
@@ -105,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="test", choices=("val", "test"))
     p.add_argument("--out", default=None, help="results folder (default: <run>/results)")
     p.add_argument("--seed", type=int, default=0)
-    provenance.add_allow_stale(p)
+    _add_allow_stale(p)
 
     p = add_command("convert-sensor-logs", help="Argoverse 2 sensor logs -> AV2 motion-forecasting scenario "
                                                 "folders OUT_DIR/test/<id>/ (read them with --av2-dir OUT_DIR)")
@@ -141,30 +146,10 @@ def main(argv=None) -> int:
 
 
 def run_command(args) -> int:
-    """Run the parsed command (errors propagate; ``main`` turns a ValueError into one line)."""
-    if args.command == "generate":
-        from goirl_ref.scene.synthetic.dataset import generate_main
-        return generate_main(args) or 0
-    if args.command in ("train", "evaluate", "demo", "run"):
-        from goirl_ref import commands
-        return getattr(commands, f"{args.command}_main")(args) or 0
-    if args.command == "convert-sensor-logs":
-        from goirl_ref.scene.av2_sensor import convert_main
-        return convert_main(args)
-    if args.command == "evaluate-real":
-        from goirl_ref.real_eval import evaluate_real_main
-        return evaluate_real_main(args)
-    if args.command == "benchmark":
-        import runpy
-        from pathlib import Path
-        bench = Path(__file__).resolve().parents[1] / "benchmarks"
-        for name in args.names or ["irl", "stage1", "stage2"]:
-            path = bench / f"bench_{name}.py"
-            if not path.exists():
-                raise SystemExit(f"no benchmark {path} (benchmarks live in the source checkout)")
-            runpy.run_path(str(path), run_name="__main__")
-        return 0
-    return 1
+    """Run the parsed command, ``commands.<command>_main(args)`` with dashes as underscores (errors
+    propagate; ``main`` turns a ValueError into one line)."""
+    from goirl_ref import commands
+    return getattr(commands, args.command.replace("-", "_") + "_main")(args) or 0
 
 
 if __name__ == "__main__":

@@ -1,9 +1,15 @@
-"""What the command line runs: ``demo``, ``train``, ``evaluate`` and ``run`` (the dataset run).
+"""What the command line runs: one ``<command>_main(args)`` per command of ``python -m goirl_ref``.
 
-Each reads / writes a run folder (see ``experiments``) and prints where its files went. Training
-and evaluation pin BLAS to one thread: on this project's 2-core machines the small matrices of a
-NumPy reference run slower with more threads (measured: a GRU cell 0.46 ms single-threaded vs 6 ms
-with threads contending).
+``__main__`` parses and calls ``<command>_main`` (dashes as underscores). The ``*_main`` functions are
+the one place that reads argparse's Namespace: each turns it into ``experiments.RunSettings``
+(``_settings``) and the explicit arguments of a function that scripts and tests call directly:
+``train_stage``, ``evaluate_run``, ``dataset_run`` (the ``run`` command), ``demo_run``, or the library's
+``generate_dataset``, ``convert_sensor_logs``, ``evaluate_real``.
+
+``train_stage`` / ``evaluate_run`` / ``dataset_run`` / ``demo_run`` read / write a run folder (see
+``experiments``) and print where its files went. Training and evaluation pin BLAS to one thread: on
+this project's 2-core machines the small matrices of a NumPy reference run slower with more threads
+(measured: a GRU cell 0.46 ms single-threaded vs 6 ms with threads contending).
 """
 from __future__ import annotations
 
@@ -61,11 +67,11 @@ def _refuse_other_config(run_dir: Path, config: GoIRLConfig, command: str):
                          f"pass --out NEW_DIR")
 
 
-def _splits(args, config, names=("train", "val", "test"), limits=None):
+def _splits(data_dir, av2_dir, config, names=("train", "val", "test"), limits=None):
     out = {}
     for split in names:
         limit = None if limits is None else limits.get(split)
-        scenarios = ex.load_split_scenarios(getattr(args, "data", None), split, getattr(args, "av2_dir", None), limit=limit)
+        scenarios = ex.load_split_scenarios(data_dir, split, av2_dir, limit=limit)
         scenes, kept, skipped = ex.prepare(scenarios, config)
         if not scenes:
             raise ValueError(f"split {split}: no usable scene (skipped: {skipped})")
@@ -75,47 +81,66 @@ def _splits(args, config, names=("train", "val", "test"), limits=None):
     return out
 
 
-def _command_line(args) -> str:
-    """The command that made these results: from ``__main__.main``'s argv (right also when another script
-    calls ``main`` in its own process), else this process's ``sys.argv``."""
-    return getattr(args, "command_line", None) or " ".join(sys.argv)
-
-
-def _settings(args, base: ex.RunSettings) -> ex.RunSettings:
+def run_settings(base: ex.RunSettings, steps=None, batch_size=None, validate_every=None, seed=None, workers=None,
+                 side_by_side=False, ablations=None) -> ex.RunSettings:
+    """``base`` with the sizes a command line gave. ``steps`` sets the steps of all three trainings;
+    ``ablations``: names of ``model.ABLATIONS`` (repeats dropped, order kept) or "all" (every variant).
+    An option left at None / False (``steps``, ``batch_size``, ``validate_every``, ``ablations`` also
+    at 0 / empty) keeps ``base``'s value."""
     changes = {}
-    if getattr(args, "steps", None):
-        changes.update(stage1_steps=args.steps, stage2_steps=args.steps, bc_steps=args.steps)
-    if getattr(args, "batch_size", None):
-        changes["batch_size"] = args.batch_size
-    if getattr(args, "validate_every", None):
-        changes["validate_every"] = args.validate_every
-    if getattr(args, "seed", None) is not None:
-        changes["seed"] = args.seed
-    if getattr(args, "workers", None) is not None:
-        changes["workers"] = args.workers
-    if getattr(args, "side_by_side", False):
+    if steps:
+        changes.update(stage1_steps=steps, stage2_steps=steps, bc_steps=steps)
+    if batch_size:
+        changes["batch_size"] = batch_size
+    if validate_every:
+        changes["validate_every"] = validate_every
+    if seed is not None:
+        changes["seed"] = seed
+    if workers is not None:
+        changes["workers"] = workers
+    if side_by_side:
         changes["side_by_side"] = True
-    if getattr(args, "ablations", None):
-        changes["ablations"] = tuple(ABLATIONS) if "all" in args.ablations else tuple(dict.fromkeys(args.ablations))
+    if ablations:
+        changes["ablations"] = tuple(ABLATIONS) if "all" in ablations else tuple(dict.fromkeys(ablations))
     return replace(base, **changes)
 
 
-def train_main(args) -> int:
-    provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
-    run_dir = Path(args.run)
-    config = _config_for(run_dir, args.config, getattr(args, "dtype", None))
-    settings = _settings(args, ex.RunSettings())
-    data = _splits(args, config, ("train", "val"))
+SETTINGS_OPTIONS = ("steps", "batch_size", "validate_every", "seed", "workers", "side_by_side", "ablations")
+
+
+def _settings(args) -> ex.RunSettings:
+    """The RunSettings of a parsed ``train`` / ``run`` / ``evaluate`` command line: ``RunSettings()``
+    with the options of ``SETTINGS_OPTIONS`` that command has (``evaluate`` has only ``--seed``)."""
+    options = vars(args)
+    return run_settings(ex.RunSettings(), **{name: options[name] for name in SETTINGS_OPTIONS if name in options})
+
+
+def train_stage(run_dir, stage: str, settings: ex.RunSettings, data_dir=None, av2_dir=None,
+                config_name: str = RUN_CONFIG, dtype: str | None = None, ablation: str = "full",
+                allow_stale: bool = False) -> None:
+    """``train``: ``stage`` "1" (encoders + reward head, MaxEnt), "2" (the decoder variant ``ablation``
+    on the folder's best stage 1) or "bc" into ``run_dir`` (resumed if present), on the train / val
+    splits of ``data_dir`` (generated) or ``av2_dir`` (real Argoverse 2). ``config_name`` / ``dtype``:
+    the model of a new folder (``_config_for``); ``allow_stale``: see ``provenance.check_data``."""
+    provenance.check_data(data_dir, av2_dir, allow_stale)  # stale / mixed data: refused unless allow_stale
+    run_dir = Path(run_dir)
+    config = _config_for(run_dir, config_name, dtype)
+    data = _splits(data_dir, av2_dir, config, ("train", "val"))
     (train, train_scenarios), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
-        if args.stage == "1":
+        if stage == "1":
             ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
-        elif args.stage == "2":
+        elif stage == "2":
             params1 = ex.load_best(run_dir / "stage1")
-            ex.train_stage2(params1, train, val, config, run_dir, settings, ablation=args.ablation)
+            ex.train_stage2(params1, train, val, config, run_dir, settings, ablation=ablation)
         else:
             ex.train_bc(train, val, config, run_dir, settings)
-    print(f"trained stage {args.stage}: {run_dir}")
+    print(f"trained stage {stage}: {run_dir}")
+
+
+def train_main(args) -> int:
+    train_stage(args.run, args.stage, _settings(args), data_dir=args.data, av2_dir=args.av2_dir,
+                config_name=args.config, dtype=args.dtype, ablation=args.ablation, allow_stale=args.allow_stale)
     return 0
 
 
@@ -163,50 +188,117 @@ def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True):
     return result
 
 
-def evaluate_main(args) -> int:
-    provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
-    run_dir = Path(args.run)
+def evaluate_run(run_dir, settings: ex.RunSettings, data_dir=None, av2_dir=None, split: str = "test",
+                 out_dir=None, allow_stale: bool = False, command: str | None = None) -> None:
+    """``evaluate``: every trained variant of ``run_dir`` and the baselines on ``split`` (metrics, the
+    barricade experiment, figures) into ``out_dir`` (default ``<run>/results``). ``command``: recorded
+    in the results (None: this process's ``sys.argv``)."""
+    provenance.check_data(data_dir, av2_dir, allow_stale)  # stale / mixed data: refused unless allow_stale
+    run_dir = Path(run_dir)
     config = _config_for(run_dir)
-    settings = replace(_settings(args, ex.RunSettings()), ablations=tuple(ABLATIONS))   # every variant trained
-    data = _splits(args, config, ("train", args.split))
-    data["test"] = data[args.split]
+    settings = replace(settings, ablations=tuple(ABLATIONS))                          # every variant trained
+    data = _splits(data_dir, av2_dir, config, ("train", split))
+    data["test"] = data[split]
+    command = " ".join(sys.argv) if command is None else command
     with threadpool_limits(1):
-        _evaluate(run_dir, config, settings, data, args.out or run_dir / "results", _command_line(args))
+        _evaluate(run_dir, config, settings, data, out_dir or run_dir / "results", command)
+
+
+def evaluate_main(args) -> int:
+    evaluate_run(args.run, _settings(args), data_dir=args.data, av2_dir=args.av2_dir, split=args.split,
+                 out_dir=args.out, allow_stale=args.allow_stale, command=args.command_line)
     return 0
+
+
+def dataset_run(run_dir, settings: ex.RunSettings, data_dir=None, av2_dir=None, config_name: str = RUN_CONFIG,
+                dtype: str | None = None, allow_stale: bool = False, command: str | None = None) -> None:
+    """``run``, the scaled-down dataset run: stage 1, stage 2 for every ablation of ``settings``, BC,
+    evaluation on test, the barricade experiment, into ``run_dir`` (resumed if present). Arguments as
+    in ``train_stage`` and ``evaluate_run``."""
+    provenance.check_data(data_dir, av2_dir, allow_stale)  # stale / mixed data: refused unless allow_stale
+    run_dir = Path(run_dir)
+    config = _config_for(run_dir, config_name, dtype)
+    t0 = time.time()
+    data = _splits(data_dir, av2_dir, config)
+    (train, train_scenarios), (val, _) = data["train"], data["val"]
+    print(f"preprocessed {sum(len(v[0]) for v in data.values())} scenes in {time.time() - t0:.0f} s")
+    command = " ".join(sys.argv) if command is None else command
+    with threadpool_limits(1):
+        _train_all(train, val, train_scenarios, config, run_dir, settings)
+        _evaluate(run_dir, config, settings, data, run_dir / "results", command)
+    print(f"dataset run finished in {(time.time() - t0) / 60:.1f} min: {run_dir}")
 
 
 def run_main(args) -> int:
-    """The scaled-down dataset run: stage 1, stage 2 for every ablation, BC, evaluation, barricade."""
-    provenance.check_data(args)                  # stale / mixed data: refused unless --allow-stale
-    run_dir = Path(args.run)
-    config = _config_for(run_dir, args.config, getattr(args, "dtype", None))
-    settings = _settings(args, ex.RunSettings())
-    t0 = time.time()
-    data = _splits(args, config)
-    (train, train_scenarios), (val, _) = data["train"], data["val"]
-    print(f"preprocessed {sum(len(v[0]) for v in data.values())} scenes in {time.time() - t0:.0f} s")
-    with threadpool_limits(1):
-        _train_all(train, val, train_scenarios, config, run_dir, settings)
-        _evaluate(run_dir, config, settings, data, run_dir / "results", _command_line(args))
-    print(f"dataset run finished in {(time.time() - t0) / 60:.1f} min: {run_dir}")
+    dataset_run(args.run, _settings(args), data_dir=args.data, av2_dir=args.av2_dir, config_name=args.config,
+                dtype=args.dtype, allow_stale=args.allow_stale, command=args.command_line)
     return 0
 
 
-def demo_main(args) -> int:
-    """Generate a small synthetic set, train both stages and BC briefly, evaluate, write figures."""
+def demo_run(out_dir, seed: int = 0) -> None:
+    """``demo``: generate a small synthetic set, train both stages and BC briefly, evaluate, write figures."""
     from goirl_ref.scene.synthetic.dataset import generate_dataset
-    out = Path(args.out)
+    out = Path(out_dir)
     t0 = time.time()
     _refuse_other_config(out, GoIRLConfig.named(DEMO_CONFIG), "python -m goirl_ref demo")
     data_dir = out / "data"
-    generate_dataset(data_dir, n_train=96, n_val=16, n_test=32, seed=args.seed, progress=False)
-    args.data, args.av2_dir = str(data_dir), None
+    generate_dataset(data_dir, n_train=96, n_val=16, n_test=32, seed=seed, progress=False)
     config = _config_for(out, DEMO_CONFIG)
-    settings = replace(DEMO_SETTINGS, seed=args.seed)
-    data = _splits(args, config)
+    settings = replace(DEMO_SETTINGS, seed=seed)
+    data = _splits(str(data_dir), None, config)
     (train, train_scenarios), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
         _train_all(train, val, train_scenarios, config, out, settings)
         _evaluate(out, config, settings, data, out / "results", "python -m goirl_ref demo", progress=False)
     print(f"demo finished in {time.time() - t0:.0f} s; results in {out / 'results'}")
+
+
+def demo_main(args) -> int:
+    demo_run(args.out, args.seed)
+    return 0
+
+
+def generate_main(args) -> int:
+    """``generate``: synthetic train / val / test splits, their manifest and a realism report in ``--out``."""
+    from goirl_ref.scene.synthetic.dataset import generate_dataset
+    manifest = generate_dataset(args.out, args.n_train, args.n_val, args.n_test, args.seed, progress=True,
+                                allow_stale=args.allow_stale)
+    print(f"wrote {manifest['written']} scenes, kept {manifest['skipped']} existing ones in {args.out}")
+    print(provenance.describe(manifest))
+    report_file = Path(args.out) / "realism_report.md"
+    if report_file.exists():
+        print(report_file.read_text())
+    return 0
+
+
+def convert_sensor_logs_main(args) -> int:
+    """``convert-sensor-logs IN_DIR OUT_DIR``: every window of the sensor logs as an AV2 scenario folder."""
+    from goirl_ref.scene.av2_sensor import convert_sensor_logs
+    counts = convert_sensor_logs(args.in_dir, args.out_dir, args.n_observed, args.n_future, args.stride)
+    for log_id, n in counts.items():
+        print(f"{log_id}: {n} windows")
+    print(f"wrote {sum(counts.values())} scenario folders to {Path(args.out_dir) / 'test'} "
+          f"(read them with --av2-dir {args.out_dir})")
+    return 0
+
+
+def evaluate_real_main(args) -> int:
+    """``evaluate-real --run RUN --logs IN_DIR --out OUT``: a trained run on real sensor-log windows."""
+    from goirl_ref.real_eval import evaluate_real
+    with threadpool_limits(1):
+        evaluate_real(args.run, args.logs, args.out, args.data, args.n_observed, args.n_future, args.stride,
+                      args.seed, command=args.command_line)
+    print((Path(args.out) / "results.md").read_text())
+    return 0
+
+
+def benchmark_main(args) -> int:
+    """``benchmark [NAMES]``: run ``benchmarks/bench_<name>.py`` of the source checkout (default: all)."""
+    import runpy
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    for name in args.names or ["irl", "stage1", "stage2"]:
+        path = bench / f"bench_{name}.py"
+        if not path.exists():
+            raise SystemExit(f"no benchmark {path} (benchmarks live in the source checkout)")
+        runpy.run_path(str(path), run_name="__main__")
     return 0

@@ -12,7 +12,6 @@ length) and share agents, so they are correlated: the number of windows overstat
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -96,13 +95,3 @@ def results_markdown(result: dict) -> str:
                f"future step: {m['n_moving']} of {m['n_evaluated']} windows)", "",
                metric_table(result["metrics_moving"])]
     return "\n".join(md)
-
-
-def evaluate_real_main(args) -> int:
-    """``python -m goirl_ref evaluate-real --run RUN --logs IN_DIR --out OUT``."""
-    from threadpoolctl import threadpool_limits
-    with threadpool_limits(1):
-        evaluate_real(args.run, args.logs, args.out, args.data, args.n_observed, args.n_future, args.stride,
-                      args.seed, command=getattr(args, "command_line", None) or " ".join(["python -m goirl_ref"] + sys.argv[1:]))
-    print((Path(args.out) / "results.md").read_text())
-    return 0

@@ -1,5 +1,4 @@
 """The experiment runner end to end on a tiny generated dataset, the CLI, and resuming after a crash."""
-import argparse
 from dataclasses import replace
 import json
 import subprocess
@@ -33,20 +32,17 @@ def test_cli_help_for_every_command():
         assert "usage: python -m goirl_ref" in res.stdout
 
 
-def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
+def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path):
     settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, bc_steps=2, batch_size=2, validate_every=2,
                               n_val=2, n_barricade=4, ablations=("full", "no_refine"), lr=2e-3)
-    monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
-    args = argparse.Namespace(data=str(tiny_data), av2_dir=None, run=str(tmp_path / "run"), config="small",
-                              steps=None, batch_size=None, seed=None)
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.json").write_text(TINY.to_json())      # the run reads its config from here
-    assert commands.run_main(args) == 0
+    commands.dataset_run(tmp_path / "run", settings, data_dir=tiny_data, command="dataset_run in a test")
     result = json.loads((tmp_path / "run" / "results" / "results.json").read_text())
     rows = result["metrics"]
     expected = {"GoIRL", "GoIRL (no refine)", "BC (same encoder)", "nearest neighbour",
                 "constant velocity (K=6: speed x yaw rate)", "constant velocity (K=1)"}
-    assert set(rows) == expected
+    assert set(rows) == expected and result["meta"]["command"] == "dataset_run in a test"
     for name, row in rows.items():
         for k in ("k6", "k1"):
             values = np.array(list(row[k].values()))
@@ -67,21 +63,17 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
             assert all(np.isfinite(entry[k]) for k in keys), (stage, entry)
 
 
-def test_side_by_side_run_gives_the_same_numbers_as_one_process(tiny_data, tmp_path, monkeypatch):
+def test_side_by_side_run_gives_the_same_numbers_as_one_process(tiny_data, tmp_path):
     """BC beside the GoIRL stages and the barricade experiment beside the metrics (a forked process):
     every checkpoint and every reported number equals the one-process run."""
     base = ex.RunSettings(stage1_steps=2, stage2_steps=2, bc_steps=2, batch_size=2, validate_every=2,
                           n_val=2, n_barricade=3, ablations=("full",))
     results = {}
     for name, together in (("one", False), ("two", True)):
-        settings = replace(base, side_by_side=together)
-        monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
         run = tmp_path / name
         run.mkdir()
         (run / "config.json").write_text(TINY.to_json())
-        args = argparse.Namespace(data=str(tiny_data), av2_dir=None, run=str(run), config="small",
-                                  steps=None, batch_size=None, seed=None)
-        assert commands.run_main(args) == 0
+        commands.dataset_run(run, replace(base, side_by_side=together), data_dir=tiny_data)
         results[name] = json.loads((run / "results" / "results.json").read_text())
     assert results["one"]["metrics"] == results["two"]["metrics"]
     assert results["one"]["barricade"] == results["two"]["barricade"]

@@ -2,6 +2,7 @@
 traceback only with --debug, and the "no scenarios" hint fits the flag that was used."""
 import subprocess
 import sys
+from dataclasses import replace
 
 import pytest
 
@@ -55,8 +56,8 @@ def test_ablation_choices_are_the_models():
 
 
 def test_run_ablations_flag_sets_the_trained_variants():
-    from goirl_ref import commands, experiments as ex
-    parse = lambda *a: commands._settings(build_parser().parse_args(["run", "--data", "d", *a]), ex.RunSettings())  # noqa: E731
+    from goirl_ref import commands
+    parse = lambda *a: commands._settings(build_parser().parse_args(["run", "--data", "d", *a]))  # noqa: E731
     assert parse().ablations == ("full", "paper")
     assert parse("--ablations", "all").ablations == tuple(ABLATIONS)
     assert parse().validate_every == 150 and parse("--validate-every", "50").validate_every == 50
@@ -66,14 +67,43 @@ def test_run_ablations_flag_sets_the_trained_variants():
         parse("--ablations", "no_such_variant")
 
 
+def test_each_command_keeps_only_its_own_options_in_the_settings():
+    """``_settings``: evaluate has only --seed; train has the sizes but no --ablations; defaults elsewhere."""
+    from goirl_ref import commands, experiments as ex
+    default = ex.RunSettings()
+    evaluate = commands._settings(build_parser().parse_args(["evaluate", "--seed", "4"]))
+    assert evaluate == replace(default, seed=4)
+    train = commands._settings(build_parser().parse_args(["train", "--stage", "1", "--steps", "7", "--workers", "2",
+                                                          "--batch-size", "3"]))
+    assert train == replace(default, stage1_steps=7, stage2_steps=7, bc_steps=7, workers=2, batch_size=3, seed=0)
+    assert commands.run_settings(default) == default                       # nothing given: the base
+    assert commands.run_settings(default, steps=0, ablations=[]) == default
+
+
+def test_every_command_has_its_main_in_commands():
+    from goirl_ref import commands
+    names = build_parser()._subparsers._group_actions[0].choices
+    assert set(names) == {"demo", "generate", "train", "run", "evaluate", "convert-sensor-logs", "evaluate-real",
+                          "benchmark"}
+    for name in names:
+        assert callable(getattr(commands, name.replace("-", "_") + "_main")), name
+
+
+def test_evaluate_real_on_a_folder_without_a_run_prints_one_line(tmp_path, capsys):
+    argv = ["evaluate-real", "--run", str(tmp_path / "nothing"), "--logs", str(tmp_path), "--out", str(tmp_path / "o")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("goirl_ref evaluate-real: error: ") and "not a run folder" in err
+    assert len(err.splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
 def test_main_records_the_command_it_was_given(monkeypatch):
     """Results name the command that made them, also when a script calls ``main`` in its own process."""
     import goirl_ref.__main__ as cli
-    from goirl_ref import commands
     seen = {}
 
     def fake_run(args):
-        seen["command"] = commands._command_line(args)
+        seen["command"] = args.command_line
         return 0
     monkeypatch.setattr(cli, "run_command", fake_run)
     assert main(["run", "--data", "d", "--seed", 3]) == 0

@@ -1,6 +1,5 @@
 """benchmarks/mode_selection.py on a tiny finished run: the paper's rule reproduces the run's own test
 metrics, the endpoint rule is scored on the same plans, and the tables aggregate over runs."""
-import argparse
 import json
 
 import numpy as np
@@ -25,12 +24,7 @@ def tiny_run(tmp_path_factory):
     (run / "config.json").write_text(TINY.to_json())
     settings = ex.RunSettings(stage1_steps=2, stage2_steps=2, bc_steps=1, batch_size=2, validate_every=2, n_val=2,
                               n_barricade=2, ablations=("full",), seed=1)
-    mp = pytest.MonkeyPatch()
-    mp.setattr(ex, "RunSettings", lambda **kw: settings)
-    args = argparse.Namespace(data=str(data), av2_dir=None, run=str(run), config="small", steps=None,
-                              batch_size=None, seed=None)
-    assert commands.run_main(args) == 0
-    mp.undo()
+    commands.dataset_run(run, settings, data_dir=data)
     return data, run
 
 

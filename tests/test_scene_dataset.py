@@ -1,13 +1,13 @@
 """Dataset generator: splits on disk, manifest, resume / growth, realism report numbers, CLI entry."""
 import json
-from argparse import Namespace
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from goirl_ref.scene.synthetic.dataset import (generate_dataset, generate_main, load_generated_split, realism_report,
-                                               report_markdown, scene_path)
+from goirl_ref.__main__ import main
+from goirl_ref.scene.synthetic.dataset import (generate_dataset, load_generated_split, realism_report, report_markdown,
+                                               scene_path)
 from goirl_ref.scene.npz import load_scenario_npz
 from goirl_ref.scene.synthetic import make_scenario
 
@@ -89,8 +89,10 @@ def test_realism_report_numbers_on_a_constant_velocity_scene():
         realism_report([])
 
 
-def test_generate_main_takes_the_cli_namespace(tmp_path, capsys):
-    code = generate_main(Namespace(out=str(tmp_path / "data"), n_train=2, n_val=1, n_test=2, seed=1))
+def test_generate_command_writes_the_splits_and_prints_the_report(tmp_path, capsys):
+    code = main(["generate", "--out", str(tmp_path / "data"), "--n-train", "2", "--n-val", "1", "--n-test", "2",
+                 "--seed", "1"])
     assert code == 0
     assert len(list(load_generated_split(tmp_path / "data" / "test"))) == 2
-    assert "wrote 5 scenes" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "wrote 5 scenes" in out and "generator code fingerprint" in out and "# Realism report" in out

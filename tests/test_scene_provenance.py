@@ -3,7 +3,6 @@ import json
 import os
 import subprocess
 import sys
-from argparse import Namespace
 from dataclasses import replace
 from pathlib import Path
 from types import ModuleType
@@ -136,8 +135,7 @@ def test_generate_refuses_other_settings_other_code_and_passes_with_allow_stale(
 def test_commands_refuse_a_stale_folder_with_a_clear_message(tmp_path, capsys):
     data = tmp_path / "data"
     _tiny(data)
-    args = Namespace(data=str(data), av2_dir=None, allow_stale=False)
-    assert provenance.check_data(args) == []                              # made by this code: passes
+    assert provenance.check_data(data) == []                              # made by this code: passes
     path = data / "manifest.json"
     path.write_text(json.dumps({**json.loads(path.read_text()), "code_fingerprint": "f" * 16}))
     for command in (["train", "--stage", "1"], ["run"], ["evaluate"], ["generate", "--n-train", "4"]):
@@ -147,16 +145,16 @@ def test_commands_refuse_a_stale_folder_with_a_clear_message(tmp_path, capsys):
         assert err.startswith(f"goirl_ref {command[0]}: error: ") and "f" * 16 in err and "--allow-stale" in err, command
         assert "Traceback" not in err
     assert not (tmp_path / "r").exists()                                  # refused before anything was written
-    found = provenance.check_data(Namespace(data=str(data), av2_dir=None, allow_stale=True))
+    found = provenance.check_data(data, allow_stale=True)
     assert len(found) == 1 and "other generator code" in found[0]
     assert "warning:" in capsys.readouterr().err
     path.write_text(json.dumps({**json.loads(path.read_text()), "code_fingerprint": provenance.code_fingerprint(),
                                 "complete": False}))
     with pytest.raises(provenance.StaleDataError, match="did not finish"):
-        provenance.check_data(args)
+        provenance.check_data(data)
     path.unlink()                                                         # no manifest (hand-made / real data)
-    assert provenance.check_data(args) == []
-    assert provenance.check_data(Namespace(data=str(data), av2_dir=str(tmp_path), allow_stale=False)) == []
+    assert provenance.check_data(data) == []
     path.write_text("{not json")
     with pytest.raises(ValueError, match="manifest.json: not a readable dataset manifest"):
-        provenance.check_data(args)
+        provenance.check_data(data)
+    assert provenance.check_data(data, av2_dir=tmp_path) == []           # real data (--av2-dir): not checked

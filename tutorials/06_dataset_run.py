@@ -122,9 +122,10 @@ assert abs(sum(report["maneuvers"].values()) - 1.0) < 1e-3
 # %% [markdown]
 # ## 2. The run
 #
-# `python -m goirl_ref run` calls `commands.run_main` (its source is printed below), which does the
-# following with the `experiments` functions. The cell after it makes the same calls in the same
-# order, with the small settings above; with `GOIRL_FULL_RUN=1` it calls the command itself.
+# `python -m goirl_ref run` calls `commands.run_main`, which hands the parsed options to
+# `commands.dataset_run` (its source is printed below); that does the following with the `experiments`
+# functions. The cell after it makes the same calls in the same order, with the small settings above;
+# with `GOIRL_FULL_RUN=1` it calls the command itself.
 #
 # 1. `load_split_scenarios` + `prepare` for train / val / test: read the `.npz` scenes and preprocess them,
 #    keeping the scenes with a fully observed 3-s future;
@@ -144,7 +145,7 @@ assert abs(sum(report["maneuvers"].values()) - 1.0) < 1e-3
 # lr = 3e-3 and stage 2 with 1e-2: at these step counts they train faster than the command's default.
 
 # %%
-print(inspect.getsource(commands.run_main))
+print(inspect.getsource(commands.dataset_run))
 
 # %%
 t0 = time.process_time()

@@ -377,13 +377,3 @@ def convert_sensor_logs(in_dir, out_dir, n_observed=20, n_future=30, stride=10, 
             save_scenario(s, Path(out_dir) / split / s.scenario_id)
         counts[folder.name] = len(scenarios)
     return counts
-
-
-def convert_main(args) -> int:
-    """``python -m goirl_ref convert-sensor-logs IN_DIR OUT_DIR``."""
-    counts = convert_sensor_logs(args.in_dir, args.out_dir, args.n_observed, args.n_future, args.stride)
-    for log_id, n in counts.items():
-        print(f"{log_id}: {n} windows")
-    print(f"wrote {sum(counts.values())} scenario folders to {Path(args.out_dir) / 'test'} "
-          f"(read them with --av2-dir {args.out_dir})")
-    return 0

@@ -32,17 +32,10 @@ import numpy as np
 # where generate_dataset lives (first one that imports); everything else is found from its imports
 DATASET_MODULE = "goirl_ref.scene.synthetic.dataset"     # imported lazily: it imports this module
 ROUND_DECIMALS = 6             # content fingerprints see positions etc. to 1e-6 (1 micrometre)
-ALLOW_STALE_HELP = ("go on with a data folder whose manifest says it was made with other settings or "
-                    "other generator code (mixed or stale data; the results then do not match the code)")
 
 
 class StaleDataError(ValueError):
     """A data folder made with other settings or other generator code than the current ones."""
-
-
-def add_allow_stale(parser) -> None:
-    """Add ``--allow-stale`` to an argparse (sub)parser."""
-    parser.add_argument("--allow-stale", action="store_true", help=ALLOW_STALE_HELP)
 
 
 # ------------------------------------------------------------------------------- code fingerprint
@@ -216,24 +209,24 @@ def refuse_other_dataset(manifest_path, settings: dict, allow_stale: bool = Fals
     return found
 
 
-def check_data(args) -> list:
-    """``train`` / ``run`` / ``evaluate``: refuse a ``--data`` folder whose manifest does not match the
-    current generator code (or was resumed with --allow-stale, or never finished) unless
-    ``args.allow_stale``; then only warn. ``--av2-dir`` and folders without a manifest pass."""
-    data = getattr(args, "data", None)
-    if getattr(args, "av2_dir", None) is not None or data is None or not (Path(data) / "manifest.json").exists():
+def check_data(data_dir, av2_dir=None, allow_stale: bool = False) -> list:
+    """``train`` / ``run`` / ``evaluate``: refuse a ``data_dir`` (``--data``) whose manifest does not match
+    the current generator code (or was resumed with --allow-stale, or never finished) unless
+    ``allow_stale``; then only warn. Returns the differences found. Real data (``av2_dir`` given) and
+    folders without a manifest pass."""
+    if av2_dir is not None or data_dir is None or not (Path(data_dir) / "manifest.json").exists():
         return []
-    path = Path(data) / "manifest.json"
+    path = Path(data_dir) / "manifest.json"
     manifest = read_manifest(path)
     found = differences(manifest)
     if not manifest.get("complete", False):
         found.append("generation did not finish (complete: false); rerun the same generate command")
-    if found and not getattr(args, "allow_stale", False):
+    if found and not allow_stale:
         raise StaleDataError(f"{path}: this data was made differently from what the code makes now: "
                              f"{'; '.join(found)}. Regenerate it (python -m goirl_ref generate --out <empty "
                              "folder>), or pass --allow-stale to use it knowingly")
     for line in found:
-        print(f"warning: {data}: {line} (--allow-stale)", file=sys.stderr)
+        print(f"warning: {data_dir}: {line} (--allow-stale)", file=sys.stderr)
     return found
 
 

@@ -195,15 +195,3 @@ def write_report(report: dict, out_dir) -> None:
     out_dir = Path(out_dir)
     (out_dir / "realism_report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out_dir / "realism_report.md").write_text("# Realism report\n\n" + report_markdown(report))
-
-
-def generate_main(args) -> int:
-    """``python -m goirl_ref generate``: ``args`` has ``out``, ``n_train``, ``n_val``, ``n_test``, ``seed``."""
-    manifest = generate_dataset(args.out, args.n_train, args.n_val, args.n_test, args.seed, progress=True,
-                                allow_stale=getattr(args, "allow_stale", False))
-    print(f"wrote {manifest['written']} scenes, kept {manifest['skipped']} existing ones in {args.out}")
-    print(provenance.describe(manifest))
-    report_file = Path(args.out) / "realism_report.md"
-    if report_file.exists():
-        print(report_file.read_text())
-    return 0
