@@ -1,0 +1,82 @@
+"""The package's import graph (every import, also inside functions): no circle, no lower layer importing
+a top-level module, and no argparse outside the command line."""
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "goirl_ref"
+LOWER = ("scene", "nn", "irl", "encoder", "decoder")          # subpackages: the layers under the models
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict:
+    """{module: set of goirl_ref modules it imports}, from the source text (``ast``)."""
+    files = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
+    graph = {}
+    for name, path in files.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    prefix = package.split(".")[:len(package.split(".")) - node.level + 1]
+                    base = ".".join(prefix + ([node.module] if node.module else []))
+                targets = [base] + [f"{base}.{a.name}" for a in node.names]
+            else:
+                continue
+            for target in targets:
+                while target not in files and "." in target:
+                    target = target.rpartition(".")[0]
+                if target in files and target != name and not name.startswith(target + "."):
+                    found.add(target)
+        graph[name] = found
+    return graph
+
+
+def cycles(graph: dict) -> list:
+    """Every import path from a module back to itself, as the list of modules on it (depth-first)."""
+    found, done = [], set()
+
+    def visit(name, path):
+        if name in path:
+            found.append(path[path.index(name):])
+            return
+        if name in done:
+            return
+        for dep in sorted(graph[name]):
+            visit(dep, path + [name])
+        done.add(name)
+
+    for name in sorted(graph):
+        visit(name, [])
+    return found
+
+
+def test_the_package_imports_without_a_circle():
+    graph = import_graph()
+    assert len(graph) > 40 and "goirl_ref.reward_probe" in graph["goirl_ref.experiments"]
+    assert cycles(graph) == []
+    assert cycles({"a": {"b"}, "b": {"a"}}) == [["a", "b"]]               # the check finds one
+
+
+def test_no_lower_layer_imports_a_top_level_module():
+    graph = import_graph()
+    top = {name for name in graph if name.count(".") == 1 and name.split(".")[1] not in LOWER}
+    upward = [(name, dep) for name, deps in graph.items() for dep in deps
+              if name.split(".")[1] in LOWER and dep in top]
+    assert upward == []
+
+
+def test_only_the_command_line_imports_argparse():
+    users = sorted(_module_name(p) for p in PACKAGE.rglob("*.py")
+                   if any(isinstance(node, ast.Import) and "argparse" in [a.name for a in node.names]
+                          or isinstance(node, ast.ImportFrom) and node.module == "argparse"
+                          for node in ast.walk(ast.parse(p.read_text()))))
+    # toy_data: the module's own ``python -m goirl_ref.scene.synthetic.toy_data --out DIR``
+    assert users == ["goirl_ref.__main__", "goirl_ref.scene.synthetic.toy_data"]
