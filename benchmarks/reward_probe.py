@@ -22,7 +22,7 @@ from goirl_ref import experiments as ex, model
 from goirl_ref.reward_probe import ordering_table, reward_ordering
 from goirl_ref.scene import synthetic
 from goirl_ref.scene.barricade import block
-from goirl_ref.scene.barricade_data import augment_barricades, junction_barricade_set
+from goirl_ref.scene.barricade_data import junction_barricade_set
 from goirl_ref.scene.preprocess import preprocess
 
 
@@ -48,11 +48,12 @@ def main(argv=None) -> int:
         for name, s1 in (("paper", {}), ("occupancy_channel", {"occupancy_channel": True}),
                          ("barricade_augment=0.5", {"barricade_augment": 0.5})):
             config = replace(base, stage1=replace(base.stage1, **s1))
-            train = augment_barricades(train_s, config.stage1.barricade_augment, seed=0)
-            train_scenes, _, _ = ex.prepare(train, config)
+            train_scenes, _, _ = ex.prepare(train_s, config)
             val_scenes, _, _ = ex.prepare(val_s, config)
             run = tempfile.mkdtemp(prefix="probe_")
-            params1 = ex.train_stage1(train_scenes, val_scenes, config, run, settings, progress=False)
+            # barricade_augment > 0: train_stage1 blocks the training scenarios itself (augment_barricades, seed 0)
+            params1 = ex.train_stage1(train_scenes, val_scenes, config, run, settings, progress=False,
+                                      scenarios=train_s)
             init = model.init_goirl(np.random.default_rng([0, 1]), config)[0]
             for tag, p in (("init", init), (f"{steps} steps (best val)", params1)):
                 r = reward_ordering(p, test_scenes, config, blocked, regions)
