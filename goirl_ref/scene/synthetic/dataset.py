@@ -149,19 +149,3 @@ def load_generated_split(split_dir):
         yield load_scenario_npz(path)
 
 
-def generate_main(args) -> int:
-    """``python -m goirl_ref generate``: ``args`` has ``out``, ``n_train``, ``n_val``, ``n_test``, ``seed``
-    (optional: ``allow_stale``, ``focal_mix``);
-    the report compares the test split with the real logs in ``REAL_LOGS_DIR`` when they are there."""
-    mix = getattr(args, "focal_mix", "synthetic")
-    manifest = generate_dataset(args.out, args.n_train, args.n_val, args.n_test, args.seed, progress=True,
-                                allow_stale=getattr(args, "allow_stale", False), real_logs=REAL_LOGS_DIR,
-                                **({} if mix == "synthetic" else dict(focal_mix=mix)))
-    print(f"wrote {manifest['written']} scenes, kept {manifest['skipped']} existing ones in {args.out}")
-    print(provenance.describe(manifest))
-    report_file = Path(args.out) / "realism_report.md"
-    if report_file.exists():
-        print(report_file.read_text())
-    if "comparison" in manifest.get("report", {}):
-        print(f"synthetic beside the real logs of {REAL_LOGS_DIR}: {Path(args.out) / 'realism_comparison.md'}")
-    return 0

@@ -20,12 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
+from goirl_ref.scene.av2_toy_data import SENSOR_LOGS_DIR
 from goirl_ref.scene.scenario import Scenario
 from goirl_ref.scene.synthetic.kinematics import FOCAL_KINDS, focal_kinds
 from goirl_ref.scene.synthetic.recording import MANEUVERS, classify_futures
 
-# the real logs read by ``real_windows`` (one log folder per subfolder)
-REAL_LOGS_DIR = Path("/work/shared/av2_sensor_logs")
+# the real logs read by ``real_windows`` (one log folder per subfolder): the two vendored Argoverse 2 logs
+REAL_LOGS_DIR = SENSOR_LOGS_DIR
 # (sample, axis label, range) of each histogram of ``plot_comparison``; values outside go to the end bins
 HISTOGRAMS = (("speed", "speed (m/s)", (0.0, 16.0)),
               ("acceleration", "acceleration (m/s^2)", (-5.0, 5.0)),
