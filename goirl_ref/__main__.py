@@ -61,6 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--focal-mix", choices=("synthetic", "real"), default="synthetic",
                    help="focal kinematics: moving cars only (synthetic), or the shares of moving / slow / starting "
                         "/ stopping / parked focals measured on real Argoverse 2 logs (real)")
+    p.add_argument("--real-maps", default=None, metavar="PATH",
+                   help="an Argoverse 2 log_map_archive_*.json or a folder of them: traffic runs on crops of "
+                        "these real maps join the layout mix (with --real-map-share)")
+    p.add_argument("--real-map-share", type=float, default=0.0, metavar="F",
+                   help="share of the traffic runs on real-map crops, in [0, 1] (default 0: synthetic layouts only)")
     provenance.add_allow_stale(p)
 
     p = add_command("train", help="train stage 1 (encoders + reward, MaxEnt) or stage 2 (decoder)")

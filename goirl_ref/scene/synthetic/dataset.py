@@ -31,6 +31,7 @@ from goirl_ref import __version__
 from goirl_ref.scene import provenance
 from goirl_ref.scene.npz import load_scenario_npz, save_scenario_npz
 from goirl_ref.scene.synthetic.layouts import LAYOUT_WEIGHTS, LAYOUTS, make_scenarios
+from goirl_ref.scene.synthetic.real_maps import CROP_HALF, load_real_maps, map_files_record
 # realism_report / report_markdown / write_report stay importable from here (the dataset's report)
 from goirl_ref.scene.synthetic.realism import (REAL_LOGS_DIR, real_windows, realism_comparison, realism_report,
                                                report_markdown, write_report)  # noqa: F401
@@ -51,12 +52,18 @@ def _runs_per_batch(chunk_size: int) -> int:
     return min(16, -(-int(chunk_size) // 3))
 
 
-def _settings(seed, chunk_size, n_observed, n_future, options) -> dict:
+def _settings(seed, chunk_size, n_observed, n_future, options, real_maps=None, real_map_share: float = 0.0) -> dict:
+    """The manifest's ``settings``; with ``real_map_share`` > 0 also ``real_maps``: the share, the crop size
+    and the name and content hash of every map file (a folder made without real maps has no such key)."""
     traffic, recording = split_options(**options)
-    return dict(format=GENERATOR_VERSION, seed=int(seed), chunk_size=int(chunk_size),
-                runs_per_batch=_runs_per_batch(chunk_size), n_observed=int(n_observed),
-                n_future=int(n_future), layouts=list(LAYOUTS), layout_weights=LAYOUT_WEIGHTS,
-                traffic=json.loads(json.dumps(settings_dict(traffic, recording))))
+    settings = dict(format=GENERATOR_VERSION, seed=int(seed), chunk_size=int(chunk_size),
+                    runs_per_batch=_runs_per_batch(chunk_size), n_observed=int(n_observed),
+                    n_future=int(n_future), layouts=list(LAYOUTS), layout_weights=LAYOUT_WEIGHTS,
+                    traffic=json.loads(json.dumps(settings_dict(traffic, recording))))
+    if real_map_share > 0:
+        settings["real_maps"] = dict(share=float(real_map_share), crop_half=CROP_HALF,
+                                     files=map_files_record(real_maps))
+    return settings
 
 
 def _write_manifest(path: Path, manifest: dict) -> None:
@@ -77,7 +84,7 @@ def _loads(path: Path) -> bool:
 def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int = DEFAULT_SIZES["val"],
                      n_test: int = DEFAULT_SIZES["test"], seed: int = 0, progress: bool = True, chunk_size: int = 48,
                      n_observed: int = 20, n_future: int = 30, report: bool = True, allow_stale: bool = False,
-                     real_logs=None, **options) -> dict:
+                     real_logs=None, real_maps=None, real_map_share: float = 0.0, **options) -> dict:
     """Write the three splits into ``out_dir`` (resumable) and return the manifest.
 
     ``options``: ``TrafficConfig`` / ``RecordingConfig`` fields. A folder holding a manifest with other settings (seed, chunk
@@ -86,12 +93,23 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
     ``report`` the realism report of the test split (or of the largest non-empty split) is written to
     ``realism_report.json`` / ``.md``, and, if ``real_logs`` (a folder of sensor logs; None: none) is
     a folder, ``realism_comparison.json`` / ``.md`` / ``.png`` of that split beside the real windows.
+
+    ``real_maps``: an Argoverse 2 map archive JSON or a folder of them (``real_maps.load_real_maps``);
+    with ``real_map_share`` > 0 that share of the traffic runs is on crops of those maps (the
+    ``real_map`` layout, ``make_scenarios``). With the default share 0 the scenes and the settings are
+    those made without real maps.
     """
     out_dir = Path(out_dir)
     counts = dict(train=int(n_train), val=int(n_val), test=int(n_test))
     if any(n < 0 for n in counts.values()) or int(chunk_size) < 1:
         raise ValueError(f"generate_dataset: counts must be >= 0 and chunk_size >= 1, got {counts}, {chunk_size}")
-    settings = _settings(seed, chunk_size, n_observed, n_future, options)
+    share = float(real_map_share)
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"generate_dataset: real_map_share must be in [0, 1], got {real_map_share}")
+    if share > 0 and real_maps is None:
+        raise ValueError("generate_dataset: real_map_share > 0 needs real_maps (a map archive JSON or a folder)")
+    maps = None if real_maps is None else load_real_maps(real_maps, split_options(**options)[0])
+    settings = _settings(seed, chunk_size, n_observed, n_future, options, real_maps, share)
     manifest_path = out_dir / "manifest.json"
     stale = provenance.refuse_other_dataset(manifest_path, settings, allow_stale)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -113,7 +131,8 @@ def generate_dataset(out_dir, n_train: int = DEFAULT_SIZES["train"], n_val: int 
                     continue
                 rng = np.random.default_rng([int(seed), SPLIT_CODES[split], chunk])
                 scenes = make_scenarios(rng, chunk_size, n_observed=n_observed, n_future=n_future,
-                                        runs_per_batch=_runs_per_batch(chunk_size), **options)
+                                        runs_per_batch=_runs_per_batch(chunk_size), real_maps=maps,
+                                        real_map_share=share, **options)
                 if not marked:                       # a file must be written: complete: false until the end
                     _write_manifest(manifest_path, manifest)
                     marked = True
@@ -151,11 +170,15 @@ def load_generated_split(split_dir):
 
 def generate_main(args) -> int:
     """``python -m goirl_ref generate``: ``args`` has ``out``, ``n_train``, ``n_val``, ``n_test``, ``seed``
-    (optional: ``allow_stale``, ``focal_mix``);
+    (optional: ``allow_stale``, ``focal_mix``, ``real_maps``, ``real_map_share``);
     the report compares the test split with the real logs in ``REAL_LOGS_DIR`` when they are there."""
     mix = getattr(args, "focal_mix", "synthetic")
+    real_maps, share = getattr(args, "real_maps", None), getattr(args, "real_map_share", 0.0)
+    if real_maps is not None and share == 0:
+        print(f"--real-map-share is 0: the maps of {real_maps} are checked but no scene is made on them")
     manifest = generate_dataset(args.out, args.n_train, args.n_val, args.n_test, args.seed, progress=True,
                                 allow_stale=getattr(args, "allow_stale", False), real_logs=REAL_LOGS_DIR,
+                                real_maps=real_maps, real_map_share=share,
                                 **({} if mix == "synthetic" else dict(focal_mix=mix)))
     print(f"wrote {manifest['written']} scenes, kept {manifest['skipped']} existing ones in {args.out}")
     print(provenance.describe(manifest))

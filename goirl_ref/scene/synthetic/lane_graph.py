@@ -37,6 +37,7 @@ class LaneGraph(NamedTuple):
     right: np.ndarray
     is_intersection: np.ndarray  # (L,) bool
     sources: np.ndarray        # lanes without a predecessor (vehicles enter here)
+    dead_end: np.ndarray       # (L,) bool, the road ends with the lane: vehicles stop there instead of leaving
 
 
 def _padded(rows: list, fill, dtype) -> np.ndarray:
@@ -47,7 +48,8 @@ def _padded(rows: list, fill, dtype) -> np.ndarray:
     return out
 
 
-def build_lane_graph(map_data, config: TrafficConfig = TrafficConfig(), b_comf: float = B_CURVE) -> LaneGraph:
+def build_lane_graph(map_data, config: TrafficConfig = TrafficConfig(), b_comf: float = B_CURVE,
+                     stop_at_dead_ends: bool = False) -> LaneGraph:
     """Arrays of the drivable lanes (``lane_type`` in ``config.lane_types``, length > 0.1 m).
 
     Centerlines are resampled every <= ``GRAPH_SPACING`` m and smoothed by a centred moving average of
@@ -57,6 +59,12 @@ def build_lane_graph(map_data, config: TrafficConfig = TrafficConfig(), b_comf: 
     V_CAP)``; ``v_allow_i = sqrt(min_{j >= i} (v_lim_j^2 + 2 b s_j) - 2 b s_i)`` within the lane (a reverse
     cumulative minimum). Unknown neighbour / successor ids and neighbours driving the other way are
     dropped.
+
+    Where a lane has no successor in the graph, vehicles leave the map at its end. With
+    ``stop_at_dead_ends`` a lane whose ``successors`` list is empty in ``map_data`` is a ``dead_end``
+    instead (the road ends there; vehicles stop before its end), while a lane naming successors that are
+    not in the map still leads off it. On the synthetic layouts an empty list is a road leaving the
+    map, hence the default False (no dead end).
     """
     lanes = [l for l in map_data.lanes.values() if l.lane_type in config.lane_types]
     raw = [np.asarray(l.centerline, dtype=np.float64).reshape(-1, 2) for l in lanes]
@@ -117,7 +125,8 @@ def build_lane_graph(map_data, config: TrafficConfig = TrafficConfig(), b_comf: 
                      n_points=n_seg + 1, step=step, length=length, v_allow=v_allow, successors=successors,
                      successor_weight=weight, left=neighbour("left_neighbor"), right=neighbour("right_neighbor"),
                      is_intersection=np.array([bool(l.is_intersection) for l in lanes]),
-                     sources=np.flatnonzero(~has_pred))
+                     sources=np.flatnonzero(~has_pred),
+                     dead_end=np.array([stop_at_dead_ends and not l.successors for l in lanes], dtype=bool))
 
 
 def merge_graphs(graphs: list) -> tuple:
@@ -138,7 +147,8 @@ def merge_graphs(graphs: list) -> tuple:
         successor_weight=np.concatenate([pad(g.successor_weight, 0.0) for g in graphs]),
         left=np.concatenate([shift(g.left, o) for g, o in zip(graphs, lane_off)]),
         right=np.concatenate([shift(g.right, o) for g, o in zip(graphs, lane_off)]),
-        is_intersection=cat("is_intersection"), sources=np.concatenate([g.sources + o for g, o in zip(graphs, lane_off)]))
+        is_intersection=cat("is_intersection"), sources=np.concatenate([g.sources + o for g, o in zip(graphs, lane_off)]),
+        dead_end=cat("dead_end"))
     return merged, lane_off
 
 

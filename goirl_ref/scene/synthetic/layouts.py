@@ -10,6 +10,9 @@ runs on a laptop. Each layout family returns a ``MapData`` with the Argoverse 2 
 * ``merge``      a main road with an on-ramp: approach, acceleration lane, taper into the right lane;
 * ``y_split``    a road forking into two branches (and merging back in the other direction).
 
+A seventh family, ``real_map`` (``real_maps.py``), crops real Argoverse 2 maps; ``make_scenarios`` mixes
+it in with ``real_map_share``.
+
 Conventions (right-hand traffic): every lane runs in its direction of travel; lanes of one road
 direction are indexed 0 (leftmost, next to the median) to n-1 (rightmost); centerlines and boundaries
 are sampled every <= 1 m (``SPACING``); boundaries are the centerline offset by half the lane width.
@@ -33,6 +36,8 @@ from scipy.spatial import ConvexHull
 from goirl_ref.scene.geometry import (bernstein_basis, left_normals, offset_polyline, resample_polyline_by_spacing,
                                      wrap_angle)
 from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
+from goirl_ref.scene.synthetic.lane_graph import build_lane_graph
+from goirl_ref.scene.synthetic.real_maps import REAL_LAYOUT, make_real_map, real_lane_graph
 from goirl_ref.scene.synthetic.recording import scenarios_on_maps, split_options
 
 LAYOUTS = ("straight", "t_junction", "crossing", "curved", "merge", "y_split")
@@ -291,11 +296,17 @@ def make_map(rng: np.random.Generator, layout: str | None = None) -> MapData:
 
 def make_scenarios(rng: np.random.Generator, n: int, layout: str | None = None, n_observed: int = 20,
                    n_future: int = 30, scenes_per_run: int = 4, runs_per_batch: int = 16, with_info: bool = False,
-                   **options) -> list:
+                   real_maps: list | None = None, real_map_share: float = 0.0, **options) -> list:
     """``n`` synthetic scenes: batches of ``runs_per_batch`` random maps of ``layout`` (None = a family
     drawn with ``LAYOUT_WEIGHTS`` per map), traffic simulated on all of them at once, and up to
     ``scenes_per_run`` scenes per run, each around a different focal vehicle
     (``recording.scenarios_on_maps``). ``options`` are ``TrafficConfig`` and ``RecordingConfig`` fields.
+
+    Real maps (``real_maps.py``): with ``real_maps`` (a list of ``MapData``, ``real_maps.load_real_maps``)
+    and ``real_map_share`` in (0, 1], each run of a batch is, with that chance, on a crop of a real map
+    (``real_maps.make_real_map``) instead of a synthetic family; ``layout="real_map"`` makes every run
+    one. With ``real_map_share = 0`` no random number is drawn for it, so the scenes are those made
+    without real maps.
 
     Returns a list of ``Scenario`` (``(Scenario, FocalInfo)`` pairs with ``with_info``) in generation
     order; ids read ``syn-<layout>-<run>-<track>``, ``city`` is ``synthetic:<layout>``. The result is a
@@ -305,15 +316,27 @@ def make_scenarios(rng: np.random.Generator, n: int, layout: str | None = None, 
     if int(n) < 0 or int(scenes_per_run) < 1 or int(runs_per_batch) < 1:
         raise ValueError(f"make_scenarios: need n >= 0, scenes_per_run >= 1 and runs_per_batch >= 1, got {n}, "
                          f"{scenes_per_run}, {runs_per_batch}")
-    if layout is not None and layout not in LAYOUTS:
-        raise ValueError(f"make_scenarios: unknown layout {layout!r}, expected one of {LAYOUTS}")
+    if layout is not None and layout not in LAYOUTS + (REAL_LAYOUT,):
+        raise ValueError(f"make_scenarios: unknown layout {layout!r}, expected one of {LAYOUTS + (REAL_LAYOUT,)}")
+    share = float(real_map_share)
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"make_scenarios: real_map_share must be in [0, 1], got {real_map_share}")
+    if (share > 0 or layout == REAL_LAYOUT) and not real_maps:
+        raise ValueError("make_scenarios: real_map_share > 0 or layout='real_map' needs real_maps (a list of MapData)")
     weights = np.array([LAYOUT_WEIGHTS[name] for name in LAYOUTS])
     out, empty_batches, balance = [], 0, dict(turn=0, straight=0, other=0)
     while len(out) < n:
         names = ([layout] * runs_per_batch if layout is not None else
                  [LAYOUTS[i] for i in rng.choice(len(LAYOUTS), size=runs_per_batch, p=weights / weights.sum())])
-        maps = [make_map(rng, name) for name in names]
-        runs = scenarios_on_maps(maps, rng, n_observed, n_future, scenes_per_run, recording,
+        if share > 0 and layout is None:
+            names = [REAL_LAYOUT if real else name for name, real in zip(names, rng.random(runs_per_batch) < share)]
+        maps = [make_real_map(rng, real_maps, traffic) if name == REAL_LAYOUT else make_map(rng, name)
+                for name in names]
+        graphs = None   # built by the traffic model, unless a real map needs its dead ends
+        if REAL_LAYOUT in names:
+            graphs = [real_lane_graph(m, traffic) if name == REAL_LAYOUT else build_lane_graph(m, traffic)
+                      for m, name in zip(maps, names)]
+        runs = scenarios_on_maps(maps, rng, n_observed, n_future, scenes_per_run, recording, graphs=graphs,
                                  id_prefixes=[f"syn-{name}" for name in names],
                                  cities=[f"synthetic:{name}" for name in names], with_info=with_info,
                                  balance=balance, traffic=traffic)

@@ -20,7 +20,8 @@ its arclength ``s`` along it. One Python loop over time steps; every step is vec
   ``a_new - a_old + p (a_f_new - a_f_old) > lc_threshold``, or at random (``lc_discretionary``) when
   safe. The lateral move is a smoothstep over the distance driven in ``lc_duration`` at the current
   or desired speed (at least 20 m), so a car that stops mid-change stops moving sideways too;
-* vehicles enter at lanes without predecessors (``spawn_rate``) and leave where their route ends.
+* vehicles enter at lanes without predecessors (``spawn_rate``) and leave where their route ends,
+  except at a dead end (``LaneGraph.dead_end``, real maps), where they stop before the lane's end.
 
 ``simulate_traffic_batch`` runs several maps at once (their lane graphs side by side), which is how the
 dataset generator gets its throughput; ``synthetic/recording.py`` turns runs into recorded ``Scenario``s.
@@ -37,6 +38,7 @@ from goirl_ref.scene.synthetic.lane_graph import (B_CURVE, LaneGraph, build_lane
 
 K_AHEAD = 4        # route lanes searched for a leader (current + 3)
 SPAWN_EVERY = 5    # steps between checks for entering vehicles
+DEAD_END_MARGIN = 1.0   # m, vehicles stop this far (front bumper) before the end of a dead-end lane
 
 
 # ------------------------------------------------------------------------------------------ simulation
@@ -220,8 +222,9 @@ def simulate_traffic_batch(maps: list, rng: np.random.Generator, n_steps: int,
     the only randomness, ``n_steps`` >= 1. Returns one ``TrafficResult`` per map with the true state of
     every vehicle ever on it (rows in spawn order); step 0 is the initial state.
 
-    A step: ``_positions``, ``_leaders``, ``_record_step``, ``_stop_and_go``, ``_desired_speed`` (IDM),
-    ``_lane_changes`` every ``lc_every`` steps, ``_integrate``, ``_spawn_entering`` every ``SPAWN_EVERY``.
+    A step: ``_positions``, ``_leaders``, ``_record_step``, ``_dead_end_stops`` (if any), ``_stop_and_go``,
+    ``_desired_speed`` (IDM), ``_lane_changes`` every ``lc_every`` steps, ``_integrate``,
+    ``_spawn_entering`` every ``SPAWN_EVERY``.
     """
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"simulate_traffic: rng must be a numpy.random.Generator, got {type(rng).__name__}")
@@ -248,6 +251,8 @@ def simulate_traffic_batch(maps: list, rng: np.random.Generator, n_steps: int,
         _record_step(rec, t, f, lane, s_lane)
         if t == n_steps - 1:
             break
+        if g.dead_end.any():
+            gap, v_lead, hard_gap = _dead_end_stops(f, g, ahead, u, gap, v_lead, hard_gap)
         gap, v_lead, stopping = _stop_and_go(f, t, gap, v_lead, stopping)
         v_allow, v_des, acc = _desired_speed(f, g, ahead, u, lane, s_lane, gap, v_lead)
         if t % cfg.lc_every == 0:
@@ -303,6 +308,17 @@ def _leaders(f: _Fleet, ahead, u, span: float) -> tuple:
     hard_lead = np.where(d_real <= d_yield, own_real, own_virtual)[ar, k_hard]
     hard_gap = hard[ar, k_hard] - 0.5 * (f.length + f.length[hard_lead])
     return key, gap, v_lead, hard_gap
+
+
+def _dead_end_stops(f: _Fleet, g: LaneGraph, ahead, u, gap, v_lead, hard_gap) -> tuple:
+    """A standing obstacle ``DEAD_END_MARGIN`` before the end of a dead-end lane (``g.dead_end``) among
+    a's next K route lanes: the nearer of it and the leader is followed, and it bounds the hard gap, so
+    vehicles queue and stop there instead of leaving the map. Returns ``(gap, v_lead, hard_gap)``."""
+    lanes = np.maximum(ahead, 0)
+    dead = (ahead >= 0) & g.dead_end[lanes]
+    to_end = np.where(dead, g.length[lanes] - u, np.inf).min(axis=1) - 0.5 * f.length - DEAD_END_MARGIN
+    closer = to_end < gap
+    return np.where(closer, to_end, gap), np.where(closer, 0.0, v_lead), np.minimum(hard_gap, to_end)
 
 
 def _record_step(rec: dict, t: int, f: _Fleet, lane, s_lane) -> None:
