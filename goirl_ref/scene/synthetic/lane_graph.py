@@ -147,8 +147,8 @@ def merge_graphs(graphs: list) -> tuple:
         successor_weight=np.concatenate([pad(g.successor_weight, 0.0) for g in graphs]),
         left=np.concatenate([shift(g.left, o) for g, o in zip(graphs, lane_off)]),
         right=np.concatenate([shift(g.right, o) for g, o in zip(graphs, lane_off)]),
-        is_intersection=cat("is_intersection"), sources=np.concatenate([g.sources + o for g, o in zip(graphs, lane_off)]),
-        dead_end=cat("dead_end"))
+        is_intersection=cat("is_intersection"), dead_end=cat("dead_end"),
+        sources=np.concatenate([g.sources + o for g, o in zip(graphs, lane_off)]))
     return merged, lane_off
 
 
