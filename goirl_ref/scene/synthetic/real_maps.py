@@ -74,7 +74,8 @@ def _drivable_ids(map_data: MapData, config: TrafficConfig) -> list:
 
 def crop_map(map_data: MapData, centre, half_size: float = CROP_HALF) -> MapData:
     """The lanes of ``map_data`` with a centerline point in the square ``|p - centre|_inf <= half_size``
-    (whole, links unchanged: links to dropped lanes dangle and are ignored by ``build_lane_graph``) and
+    (whole: the same ``LaneSegment`` objects, so links to dropped lanes dangle and ``build_lane_graph``
+    ignores them) and
     the drivable-area polygons whose bounding box overlaps the kept lanes'. ValueError if no lane is
     in the square."""
     centre = np.asarray(centre, dtype=np.float64).reshape(2)
@@ -90,8 +91,8 @@ def crop_map(map_data: MapData, centre, half_size: float = CROP_HALF) -> MapData
 
 def make_real_map(rng: np.random.Generator, maps: list, config: TrafficConfig = TrafficConfig()) -> MapData:
     """A crop (``crop_map``) of a map drawn uniformly from ``maps`` around a centerline point of one of
-    its drivable lanes, drawn in proportion to lane length (so busy, long roads are centred on more often
-    than short connectors)."""
+    its drivable lanes, the lane drawn in proportion to its length (so the many short junction connectors
+    do not dominate the crop centres)."""
     if not maps:
         raise ValueError("make_real_map: no real map given")
     map_data = maps[int(rng.integers(len(maps)))]
