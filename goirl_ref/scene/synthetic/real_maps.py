@@ -75,9 +75,8 @@ def _drivable_ids(map_data: MapData, config: TrafficConfig) -> list:
 def crop_map(map_data: MapData, centre, half_size: float = CROP_HALF) -> MapData:
     """The lanes of ``map_data`` with a centerline point in the square ``|p - centre|_inf <= half_size``
     (whole: the same ``LaneSegment`` objects, so links to dropped lanes dangle and ``build_lane_graph``
-    ignores them) and
-    the drivable-area polygons whose bounding box overlaps the kept lanes'. ValueError if no lane is
-    in the square."""
+    ignores them) and the drivable-area polygons whose bounding box overlaps the kept lanes'. ValueError
+    if no lane is in the square."""
     centre = np.asarray(centre, dtype=np.float64).reshape(2)
     lanes = {k: l for k, l in map_data.lanes.items()
              if np.any(np.abs(np.asarray(l.centerline) - centre).max(axis=1) <= half_size)}
