@@ -297,11 +297,15 @@ def demo_main(args) -> int:
 
 def generate_main(args) -> int:
     """``generate``: synthetic train / val / test splits, their manifest and a realism report in ``--out``
-    (the test split beside the real logs of ``REAL_LOGS_DIR`` when they are there); ``--focal-mix``."""
+    (the test split beside the real logs of ``REAL_LOGS_DIR`` when they are there); ``--focal-mix``,
+    ``--real-maps`` / ``--real-map-share`` (traffic on crops of Argoverse 2 maps in the layout mix)."""
     from goirl_ref.scene.synthetic.dataset import REAL_LOGS_DIR, generate_dataset
     mix = {} if args.focal_mix == "synthetic" else dict(focal_mix=args.focal_mix)
+    if args.real_maps is not None and args.real_map_share == 0:
+        print(f"--real-map-share is 0: the maps of {args.real_maps} are checked but no scene is made on them")
     manifest = generate_dataset(args.out, args.n_train, args.n_val, args.n_test, args.seed, progress=True,
-                                allow_stale=args.allow_stale, real_logs=REAL_LOGS_DIR, **mix)
+                                allow_stale=args.allow_stale, real_logs=REAL_LOGS_DIR, real_maps=args.real_maps,
+                                real_map_share=args.real_map_share, **mix)
     print(f"wrote {manifest['written']} scenes, kept {manifest['skipped']} existing ones in {args.out}")
     print(provenance.describe(manifest))
     report_file = Path(args.out) / "realism_report.md"

@@ -78,5 +78,6 @@ def test_only_the_command_line_imports_argparse():
                    if any(isinstance(node, ast.Import) and "argparse" in [a.name for a in node.names]
                           or isinstance(node, ast.ImportFrom) and node.module == "argparse"
                           for node in ast.walk(ast.parse(p.read_text()))))
-    # toy_data: the module's own ``python -m goirl_ref.scene.synthetic.toy_data --out DIR``
-    assert users == ["goirl_ref.__main__", "goirl_ref.scene.synthetic.toy_data"]
+    # the two toy-data writers are scripts of their own (``python -m goirl_ref.scene.synthetic.toy_data``,
+    # ``python -m goirl_ref.scene.av2_toy_data``): each parses its own command line in its ``main``
+    assert users == ["goirl_ref.__main__", "goirl_ref.scene.av2_toy_data", "goirl_ref.scene.synthetic.toy_data"]

@@ -56,7 +56,7 @@ def test_ablation_choices_are_the_models():
 
 
 def test_run_ablations_flag_sets_the_trained_variants():
-    from goirl_ref import commands
+    from goirl_ref import commands, experiments as ex
     parse = lambda *a: commands._settings(build_parser().parse_args(["run", "--data", "d", *a]))  # noqa: E731
     assert parse().ablations == ("full", "paper")
     assert parse("--ablations", "all").ablations == tuple(ABLATIONS)
@@ -77,7 +77,7 @@ def test_each_command_keeps_only_its_own_options_in_the_settings():
     assert evaluate == replace(default, seed=4)
     train = commands._settings(build_parser().parse_args(["train", "--stage", "1", "--steps", "7", "--workers", "2",
                                                           "--batch-size", "3"]))
-    assert train == replace(default, stage1_steps=7, stage2_steps=7, bc_steps=7, workers=2, batch_size=3, seed=0)
+    assert train == replace(default, stage1_steps=7, stage2_steps=7, workers=2, batch_size=3, seed=0)
     assert commands.run_settings(default) == default                       # nothing given: the base
     assert commands.run_settings(default, steps=0, ablations=[]) == default
 

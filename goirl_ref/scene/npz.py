@@ -162,3 +162,14 @@ def load_scenario_npz(path) -> Scenario:
         return validate_scenario(scenario)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
+
+
+def load_generated_split(split_dir):
+    """Iterate the ``Scenario``s stored in one split folder (``<out>/<split>/scene_*.npz``) in file-name order,
+    each file validated on load. (``experiments.load_split`` instead picks the split's source: a dataset
+    folder or Argoverse 2 scenario folders, and returns a list.)"""
+    split_dir = Path(split_dir)
+    if not split_dir.is_dir():
+        raise ValueError(f"load_generated_split: {split_dir} is not a folder of scene_*.npz files")
+    for path in sorted(split_dir.glob("scene_*.npz")):
+        yield load_scenario_npz(path)
