@@ -14,6 +14,14 @@ Ablations (``Stage2Config``, Table 4): ``refine=False`` drops the whole fine-sca
 no classification head): ``Y = \\bar Y``, ``P = P_mcmc``, ``L_cls = 0`` and the loss keeps its form
 (``L_reg^T``, ``L_reg^G`` on ``Y = \\bar Y``); ``use_p_mcmc=False`` reports ``P = P_cls``; at least one
 probability source must stay on. ``bezier`` / ``recurrent``: see ``decoder.proposal``.
+
+``stage2_forward`` and ``stage2_backward`` read as the paper's path, top to bottom (backward: bottom
+to top), one commented step per equation. The miniature's levers (``Stage2Config``, docs/choices.md
+"The decoder levers") enter through the helpers at the end of the module, each call marked
+``# lever ...``: ``_append_demonstration_plan``, ``_demonstration_terms`` and
+``_demonstration_backward`` (teacher forcing), ``_anchor_plans`` (``plan_anchor``); with
+``model.ABLATIONS["paper"]`` each of them hands its input back unchanged. ``_kmeans_assignments``
+reads ``predict_cluster_on`` (what K-means sees at prediction).
 """
 from __future__ import annotations
 
@@ -231,7 +239,10 @@ def check_inputs(params, inputs: Stage2Inputs, config: Stage2Config):
 
 def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None, assignments=None,
                    training: bool = False):
-    """Plans -> K trajectories with probabilities.
+    """Sec. 3.5, plans -> K trajectories with probabilities: Eq. (5) plan features ``E(tau)``, Eq. (6)-(9)
+    GRU + attention control points and Bezier proposals, K-means modes ``\\bar Y`` with ``P_mcmc``,
+    Eq. (10) refinement ``Y = \\bar Y + Delta Y`` with ``P_cls``, Eq. (11) fused ``P``.
+    Backward: ``stage2_backward``.
 
     ``rng`` (np.random.Generator or None): draws each scene's K-means ``random_state``; None uses
     ``config.kmeans_seed`` for every scene (deterministic, what ``predict`` does). ``assignments``
@@ -245,65 +256,77 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     """
     check_inputs(params, inputs, config)
     c = config
-    dt = np.dtype(c.dtype)
-    params = nn.cast_params(params, dt)                      # no copy when they already are
-    inputs = inputs._replace(**{k: np.asarray(getattr(inputs, k), dtype=dt) for k in FLOAT_INPUTS})
-    cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
-    n_demo = int(inputs.demo_cells is not None and c.decodes_demo)
-    if n_demo:
-        demo_cells, demo_lengths = np.asarray(inputs.demo_cells), np.asarray(inputs.demo_lengths)
-        if demo_cells.shape != (cells.shape[0],) + cells.shape[2:] or demo_lengths.shape != cells.shape[:1]:
-            raise ValueError(f"stage2: demo_cells must be (B, H, 2) = {(cells.shape[0],) + cells.shape[2:]} "
-                             f"and demo_lengths (B,), got {demo_cells.shape}, {demo_lengths.shape}")
-        cells = np.concatenate([cells, demo_cells[:, None]], axis=1)
-        lengths = np.concatenate([lengths, demo_lengths[:, None]], axis=1)
+    params, inputs = _cast(params, inputs, np.dtype(c.dtype))
     n_points = n_points_of(c.n_bezier, c.t_f, c.bezier)
-    anchors = None
-    if c.plan_anchor:
-        anchors = plan_anchors(cells, lengths, inputs.coarse_grid, n_points, c.bezier).reshape(-1, n_points, 2)
-        anchors = anchors.astype(dt, copy=False)
+    # lever demo_plan_weight / demo_refine_weight (docs/choices.md, "The decoder levers"): plan L + 1
+    cells, lengths, n_demo = _append_demonstration_plan(inputs, c)
+    # Eq. (5): e(s_i) = [f_1(C_coarse(s_i)), f_2(R(s_i)), f_3(I(s_i))] along each plan, BiGRU -> E(tau)
     (plan_features, _, mask), c_pe = plan_encoder_forward(
         cells, lengths, inputs.coarse_features, inputs.reward, inputs.coarse_grid,
         nn.subparams(params, "plan_encoder"), c.position_scale)
+    anchors = _anchor_plans(cells, lengths, inputs.coarse_grid, n_points, c)   # lever plan_anchor (docs/choices.md)
+    # Eq. (6)-(9): h_0 from the agent feature, GRU + soft attention -> p_0..p_n, proposal = B(t_s / t_f)
     (proposals, points), c_prop = proposal_forward(
         plan_features, mask, inputs.agent_feature, nn.subparams(params, "proposal"),
         n_points=n_points, t_f=c.t_f, bezier=c.bezier, recurrent=c.recurrent,
         position_scale=c.position_scale, anchors=anchors)
     nn.check_finite("stage2 proposals", proposals)
-    demo_proposal = proposals[:, -1] if n_demo else None
-    if n_demo:
-        proposals, points = proposals[:, :-1], points[:, :-1]
-    b_ = proposals.shape[0]
+    # lever demo_plan_weight / demo_refine_weight: plan L + 1 taken off, refined on its own (docs/choices.md)
+    proposals, points, demo_proposal, demo_trajectory, c_demo = _demonstration_terms(
+        proposals, points, n_demo, inputs, params, c)
+    # K-means of the L proposals -> K modes \bar Y (cluster means), P_mcmc (each cluster's share of L);
+    # at prediction the lever predict_cluster_on picks what K-means sees (docs/choices.md, "Decoder")
     if assignments is None:
-        seeds = c.kmeans_seed if rng is None else rng.integers(0, 2**31 - 1, size=b_)
-        assignments = kmeans_assign(proposals, c.n_modes, seeds,
-                                    on="trajectory" if training else c.predict_cluster_on)
+        assignments = _kmeans_assignments(proposals, c, rng, training)
     (modes, p_mcmc), c_cl = cluster_mean_forward(proposals, assignments, c.n_modes)
-    c_ref, c_fuse = (), ()
-    if c.refine:
-        (trajectories, offsets, p_cls), c_ref = refine_forward(
-            modes, inputs.history, inputs.fine_features, inputs.fine_grid, inputs.agent_feature,
-            nn.subparams(params, "refine"), n_blocks=c.n_res_blocks, position_scale=c.position_scale)
-        if c.use_p_mcmc:
-            p, c_fuse = fuse_probabilities_forward(p_cls, p_mcmc)
-        else:
-            p = p_cls.copy()
-    else:
-        trajectories, offsets, p_cls, p = modes.copy(), np.zeros_like(modes), None, p_mcmc.copy()
+    # Eq. (10)-(11): offsets Delta Y and P_cls from C_fine along [X, \bar Y_k]; P ~ P_cls P_mcmc
+    (trajectories, offsets, p_cls, p), c_ref, c_fuse = _refine_and_fuse(modes, p_mcmc, inputs, params, c)
     nn.check_finite("stage2 trajectories", trajectories)
-    demo_trajectory, c_demo = None, ()
-    if n_demo and c.refines_demo:                 # one mode per scene: offsets only (its P_cls is 1)
-        (demo_trajectory, _, _), c_demo = refine_forward(
-            demo_proposal[:, None], inputs.history, inputs.fine_features, inputs.fine_grid, inputs.agent_feature,
-            nn.subparams(params, "refine"), n_blocks=c.n_res_blocks, position_scale=c.position_scale)
-        demo_trajectory = demo_trajectory[:, 0]
     outputs = Stage2Outputs(proposals, points, np.asarray(assignments), modes, p_mcmc, offsets, trajectories,
                             p_cls, p, demo_proposal, demo_trajectory)
     return outputs, Stage2Cache(c_pe, c_prop, c_cl, c_ref, c_fuse, c, n_demo, c_demo)
 
 
+def _cast(params, inputs: Stage2Inputs, dt):
+    """``Stage2Config.dtype``: the parameters and the float inputs in the compute type (no copy when
+    they already are)."""
+    params = nn.cast_params(params, dt)
+    return params, inputs._replace(**{k: np.asarray(getattr(inputs, k), dtype=dt) for k in FLOAT_INPUTS})
+
+
+def _kmeans_assignments(proposals, config: Stage2Config, rng, training: bool):
+    """(B, L) cluster of each proposal (``decoder.cluster.kmeans_assign``), one seed per scene drawn
+    from ``rng`` (or ``config.kmeans_seed``). Training clusters the flattened trajectories; prediction
+    clusters what the lever ``predict_cluster_on`` says (docs/choices.md, "Decoder")."""
+    c = config
+    seeds = c.kmeans_seed if rng is None else rng.integers(0, 2**31 - 1, size=proposals.shape[0])
+    return kmeans_assign(proposals, c.n_modes, seeds, on="trajectory" if training else c.predict_cluster_on)
+
+
+def _refine_and_fuse(modes, p_mcmc, inputs: Stage2Inputs, params, config: Stage2Config):
+    """Eq. (10) ``Y = \\bar Y + Delta Y`` and ``P_cls`` (``refine_forward``), Eq. (11) ``P``
+    (``fuse_probabilities_forward``), with Table 4's ablations: ``refine=False`` gives ``Y = \\bar Y``,
+    zero offsets, no ``P_cls`` and ``P = P_mcmc``; ``use_p_mcmc=False`` gives ``P = P_cls``.
+
+    Returns ((trajectories, offsets, p_cls, p), refine cache, fusion cache); the caches are () where
+    the step did not run.
+    """
+    c = config
+    if not c.refine:
+        return (modes.copy(), np.zeros_like(modes), None, p_mcmc.copy()), (), ()
+    (trajectories, offsets, p_cls), c_ref = refine_forward(
+        modes, inputs.history, inputs.fine_features, inputs.fine_grid, inputs.agent_feature,
+        nn.subparams(params, "refine"), n_blocks=c.n_res_blocks, position_scale=c.position_scale)
+    if not c.use_p_mcmc:
+        return (trajectories, offsets, p_cls, p_cls.copy()), c_ref, ()
+    p, c_fuse = fuse_probabilities_forward(p_cls, p_mcmc)
+    return (trajectories, offsets, p_cls, p), c_ref, c_fuse
+
+
 def stage2_backward(d_outputs, cache: Stage2Cache):
-    """Backward from upstream gradients of the differentiable outputs.
+    """Backward of ``stage2_forward``, the paper's path in reverse: Eq. (11) -> Eq. (10) refinement ->
+    cluster means -> member proposals -> Eq. (9)-(6) Bezier, GRU + attention, ``h_0`` -> Eq. (5)
+    BiGRU and state MLPs. The K-means assignment is a discrete forward choice (no gradient).
 
     ``d_outputs``: dict with any of ``proposals``, ``modes``, ``trajectories``, ``p_cls``, ``p``,
     ``demo_proposal``, ``demo_trajectory`` (shapes as in Stage2Outputs; ``p_cls`` / ``p`` gradients need
@@ -312,62 +335,141 @@ def stage2_backward(d_outputs, cache: Stage2Cache):
     Returns (grads with the keys of params, d_inputs dict: ``agent_feature``, ``coarse_features``,
     ``reward``, ``history`` and ``fine_features`` (the last two only with refine=True)).
     """
-    unknown = set(d_outputs) - {"proposals", "modes", "trajectories", "p_cls", "p", "demo_proposal",
-                                "demo_trajectory"}
-    if unknown:
-        raise ValueError(f"stage2_backward: no gradient flows through {sorted(unknown)}")
+    _check_output_gradients(d_outputs, cache)
     c = cache.config
-    grads, d_inputs = {}, {}
-    dt = np.dtype(c.dtype)
-    dmodes = np.array(d_outputs.get("modes", 0.0), dtype=dt)
-    dtraj = d_outputs.get("trajectories")
-    if c.refine:
-        dp_cls = np.array(d_outputs.get("p_cls", 0.0), dtype=dt)
-        if "p" in d_outputs:
-            if cache.fusion:
-                dp_cls = dp_cls + fuse_probabilities_backward(d_outputs["p"], cache.fusion)[0]
-            else:
-                dp_cls = dp_cls + d_outputs["p"]
-        b_, k_ = cache.cluster.weights.shape[:2]
-        shape = (b_, k_, c.t_f, 2)
-        dm, g_ref, dhistory, dfine, dagent_ref = refine_backward(
-            np.broadcast_to(0.0 if dtraj is None else dtraj, shape), np.broadcast_to(dp_cls, (b_, k_)), cache.refine)
-        dmodes = dmodes + dm
-        nn.accumulate(grads, g_ref, "refine")
-        d_inputs.update(history=dhistory, fine_features=dfine)
-    else:
-        if {"p_cls", "p"} & set(d_outputs):
-            raise ValueError("stage2_backward: with refine=False the probabilities are P_mcmc (no gradient)")
-        dagent_ref = 0.0
-        if dtraj is not None:
-            dmodes = dmodes + dtraj                                   # Y = \bar Y
+    grads = {}
+    # Eq. (11) -> P_cls, Eq. (10) -> the refinement network -> \bar Y (modes)
+    dmodes, d_fine_inputs = _refine_and_fuse_backward(d_outputs, cache, grads)
+    # cluster means -> their member proposals
     dproposals = cluster_mean_backward(np.broadcast_to(dmodes, cache.cluster.weights.shape[:2] + (c.t_f, 2)),
                                        cache.cluster)
     if "proposals" in d_outputs:
         dproposals = dproposals + d_outputs["proposals"]
-    if cache.n_demo:                                            # the demonstration plan is plan L + 1
-        d_demo = np.zeros_like(dproposals[:, :1]) if "demo_proposal" not in d_outputs \
-            else np.asarray(d_outputs["demo_proposal"], dtype=dt)[:, None]
-        if "demo_trajectory" in d_outputs:
-            if not cache.demo_refine:
-                raise ValueError("stage2_backward: the forward refined no demonstration plan")
-            d_dt = np.asarray(d_outputs["demo_trajectory"], dtype=dt)[:, None]
-            dm, g_ref, dhistory, dfine, dagent_demo = refine_backward(d_dt, np.zeros(d_dt.shape[:2], dtype=dt),
-                                                                      cache.demo_refine)
-            d_demo = d_demo + dm
-            nn.accumulate(grads, g_ref, "refine")
-            d_inputs.update(history=d_inputs["history"] + dhistory, fine_features=d_inputs["fine_features"] + dfine)
-            dagent_ref = dagent_ref + dagent_demo
-        dproposals = np.concatenate([dproposals, d_demo], axis=1)
-    elif {"demo_proposal", "demo_trajectory"} & set(d_outputs):
-        raise ValueError("stage2_backward: the forward decoded no demonstration plan")
+    # lever demo_plan_weight / demo_refine_weight (docs/choices.md, "The decoder levers"): plan L + 1
+    dproposals, d_fine_inputs = _demonstration_backward(d_outputs, cache, dproposals, d_fine_inputs, grads)
+    # Eq. (9)-(6): Bezier -> control points -> GRU + soft attention -> E(tau) and h_0
     dplan, dagent, g_prop = proposal_backward(dproposals, cache.proposal)
     nn.accumulate(grads, g_prop, "proposal")
+    # Eq. (5): BiGRU -> f_1, f_2, f_3 -> C_coarse and R along the plans
     g_pe, dcoarse, dreward = plan_encoder_backward(dplan, np.zeros((dplan.shape[0], dplan.shape[2])),
                                                    cache.plan_encoder)
     nn.accumulate(grads, g_pe, "plan_encoder")
-    d_inputs.update(agent_feature=dagent + dagent_ref, coarse_features=dcoarse, reward=dreward)
+    d_inputs = {k: v for k, v in d_fine_inputs.items() if k != "agent_feature"}
+    d_inputs.update(agent_feature=dagent + d_fine_inputs["agent_feature"], coarse_features=dcoarse, reward=dreward)
     return grads, d_inputs
+
+
+def _check_output_gradients(d_outputs, cache: Stage2Cache):
+    """ValueError for an upstream gradient the forward's outputs cannot take."""
+    unknown = set(d_outputs) - {"proposals", "modes", "trajectories", "p_cls", "p", "demo_proposal",
+                                "demo_trajectory"}
+    if unknown:
+        raise ValueError(f"stage2_backward: no gradient flows through {sorted(unknown)}")
+    if not cache.config.refine and {"p_cls", "p"} & set(d_outputs):
+        raise ValueError("stage2_backward: with refine=False the probabilities are P_mcmc (no gradient)")
+    if not cache.n_demo and {"demo_proposal", "demo_trajectory"} & set(d_outputs):
+        raise ValueError("stage2_backward: the forward decoded no demonstration plan")
+    if "demo_trajectory" in d_outputs and not cache.demo_refine:
+        raise ValueError("stage2_backward: the forward refined no demonstration plan")
+
+
+def _refine_and_fuse_backward(d_outputs, cache: Stage2Cache, grads):
+    """Backward of ``_refine_and_fuse``: ``P`` -> ``P_cls`` (Eq. 11), then ``refine_backward`` (Eq. 10);
+    adds the ``refine.*`` gradients to ``grads``.
+
+    Returns (dmodes (B, K, t_f, 2), d_fine_inputs: ``history``, ``fine_features`` (refine=True) and
+    ``agent_feature`` (0.0 with refine=False)).
+    """
+    c = cache.config
+    dt = np.dtype(c.dtype)
+    dmodes = np.array(d_outputs.get("modes", 0.0), dtype=dt)
+    dtraj = d_outputs.get("trajectories")
+    if not c.refine:                                              # Y = \bar Y
+        return (dmodes if dtraj is None else dmodes + dtraj), {"agent_feature": 0.0}
+    dp_cls = np.array(d_outputs.get("p_cls", 0.0), dtype=dt)
+    if "p" in d_outputs:
+        dp_cls = dp_cls + (fuse_probabilities_backward(d_outputs["p"], cache.fusion)[0] if cache.fusion
+                           else d_outputs["p"])
+    b_, k_ = cache.cluster.weights.shape[:2]
+    dm, g_ref, dhistory, dfine, dagent = refine_backward(
+        np.broadcast_to(0.0 if dtraj is None else dtraj, (b_, k_, c.t_f, 2)), np.broadcast_to(dp_cls, (b_, k_)),
+        cache.refine)
+    nn.accumulate(grads, g_ref, "refine")
+    return dmodes + dm, {"history": dhistory, "fine_features": dfine, "agent_feature": dagent}
+
+
+# --------------------------------------------------------------- lever: teacher forcing, plan anchors
+# The miniature's levers (Stage2Config, docs/choices.md "The decoder levers"); with
+# model.ABLATIONS["paper"] every helper below returns its input unchanged (or None).
+
+def _append_demonstration_plan(inputs: Stage2Inputs, config: Stage2Config):
+    """``demo_plan_weight`` / ``demo_refine_weight``: the demonstration plan joins the L sampled plans as
+    plan L + 1 (decoded by the same networks in the same batch).
+
+    Returns (cells (B, L + n_demo, H, 2), lengths (B, L + n_demo), n_demo): n_demo = 1 when
+    ``inputs.demo_cells`` is given and ``config.decodes_demo``, else 0 (the sampled plans as they are).
+    """
+    cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
+    if inputs.demo_cells is None or not config.decodes_demo:
+        return cells, lengths, 0
+    demo_cells, demo_lengths = np.asarray(inputs.demo_cells), np.asarray(inputs.demo_lengths)
+    if demo_cells.shape != (cells.shape[0],) + cells.shape[2:] or demo_lengths.shape != cells.shape[:1]:
+        raise ValueError(f"stage2: demo_cells must be (B, H, 2) = {(cells.shape[0],) + cells.shape[2:]} "
+                         f"and demo_lengths (B,), got {demo_cells.shape}, {demo_lengths.shape}")
+    return (np.concatenate([cells, demo_cells[:, None]], axis=1),
+            np.concatenate([lengths, demo_lengths[:, None]], axis=1), 1)
+
+
+def _anchor_plans(cells, lengths, coarse_grid, n_points: int, config: Stage2Config):
+    """``plan_anchor``: (B * L, n_points, 2) anchors of every plan in the compute dtype
+    (``decoder.anchor.plan_anchors``), or None when the lever is off."""
+    if not config.plan_anchor:
+        return None
+    anchors = plan_anchors(cells, lengths, coarse_grid, n_points, config.bezier).reshape(-1, n_points, 2)
+    return anchors.astype(np.dtype(config.dtype), copy=False)
+
+
+def _demonstration_terms(proposals, points, n_demo: int, inputs: Stage2Inputs, params, config: Stage2Config):
+    """Takes the decoded demonstration (plan L + 1) off the L sampled plans, so K-means never sees it,
+    and with ``demo_refine_weight`` (``config.refines_demo``) refines its proposal on its own: a one-mode
+    ``refine_forward`` (offsets only, its ``P_cls`` is 1).
+
+    Returns (proposals (B, L, t_f, 2), points, demo_proposal (B, t_f, 2) or None, demo_trajectory
+    (B, t_f, 2) or None, refinement cache of the demonstration or ()).
+    """
+    if not n_demo:
+        return proposals, points, None, None, ()
+    demo_proposal, proposals, points = proposals[:, -1], proposals[:, :-1], points[:, :-1]
+    if not config.refines_demo:
+        return proposals, points, demo_proposal, None, ()
+    (demo_trajectory, _, _), c_demo = refine_forward(
+        demo_proposal[:, None], inputs.history, inputs.fine_features, inputs.fine_grid, inputs.agent_feature,
+        nn.subparams(params, "refine"), n_blocks=config.n_res_blocks, position_scale=config.position_scale)
+    return proposals, points, demo_proposal, demo_trajectory[:, 0], c_demo
+
+
+def _demonstration_backward(d_outputs, cache: Stage2Cache, dproposals, d_fine_inputs, grads):
+    """Backward of ``_demonstration_terms``: the gradient of plan L + 1 (``demo_proposal``, plus what
+    ``demo_trajectory`` sends back through its refinement, whose ``refine.*`` gradients are added to
+    ``grads`` and whose input gradients to ``d_fine_inputs``) joins the L sampled plans' gradients.
+
+    Returns (dproposals (B, L + n_demo, t_f, 2), d_fine_inputs).
+    """
+    if not cache.n_demo:
+        return dproposals, d_fine_inputs
+    dt = np.dtype(cache.config.dtype)
+    d_demo = np.zeros_like(dproposals[:, :1]) if "demo_proposal" not in d_outputs \
+        else np.asarray(d_outputs["demo_proposal"], dtype=dt)[:, None]
+    if "demo_trajectory" in d_outputs:
+        d_dt = np.asarray(d_outputs["demo_trajectory"], dtype=dt)[:, None]
+        dm, g_ref, dhistory, dfine, dagent = refine_backward(d_dt, np.zeros(d_dt.shape[:2], dtype=dt),
+                                                             cache.demo_refine)
+        d_demo = d_demo + dm
+        nn.accumulate(grads, g_ref, "refine")
+        d_fine_inputs = {"history": d_fine_inputs["history"] + dhistory,
+                         "fine_features": d_fine_inputs["fine_features"] + dfine,
+                         "agent_feature": d_fine_inputs["agent_feature"] + dagent}
+    return np.concatenate([dproposals, d_demo], axis=1), d_fine_inputs
 
 
 def stage2_loss(params, inputs: Stage2Inputs, gt, config: Stage2Config, rng=None, assignments=None):
