@@ -261,7 +261,9 @@ class Stage1Cache(NamedTuple):
 
 
 def stage1_forward(params, batch: Stage1Batch, config: Stage1Config = SMALL):
-    """The whole encoder + reward head. Backward: ``stage1_backward``.
+    """The whole encoder + reward head (Sec. 3.3, App. A.1): AgentNet, LaneConv and PointDA encoders ->
+    fusion (Fig. 6) -> feature adaptor ``C_fine`` -> reward head ``(C_coarse, R, R_goal)``.
+    Backward: ``stage1_backward``.
 
     Returns (Stage1Outputs, cache): ``C_A`` (N_a, F), ``C_L`` (N_l, F), ``C_D`` (N_d, F_d) (fused),
     ``target_feature`` (B, F) (row of each scene's target agent in C_A), ``C_fine`` (B, F_d, H, W),
@@ -275,12 +277,16 @@ def stage1_forward(params, batch: Stage1Batch, config: Stage1Config = SMALL):
     relations = lane_relations(batch.lane_pre, batch.lane_suc, batch.lane_left, batch.lane_right,
                                len(batch.lane_nodes), dt)
     da_src, da_dst = check_edges(batch.da_edges, len(batch.da_nodes))
+    # encoders (App. A.1): C_A = AgentNet(A), C_L = LaneConv(u), C_D = PointDA(V_d)
     A, agent = agent_encoder_forward(batch.agent_features, subparams(params, "agent"))
     L, lane = lane_encoder_forward(batch.lane_nodes, batch.lane_dv, relations, subparams(params, "lane"))
     D, drivable = da_encoder_forward(batch.da_nodes, batch.da_edges, subparams(params, "drivable"))
+    # fusion (Fig. 6): A2L, L2L, D2L, L2D, D2D, L2A, A2A
     graph = build_fusion_graph(batch.agent_positions, batch.agent_batch, batch.lane_nodes, batch.lane_batch,
                                batch.da_nodes, batch.da_batch, relations, da_src, da_dst, config.radii)
     (A, L, D), fusion = fusion_forward(A, L, D, graph, subparams(params, "fusion"))
+    # feature adaptor -> C_fine, reward head -> (C_coarse, R, R_goal) (Sec. 3.3); lever occupancy_channel
+    # (docs/choices.md, "Barricade experiment"): C_in = C_fine + one occupancy channel, seen by the head only
     C_in, adaptor = adaptor_forward(D, batch.adaptor_index, config.occupancy_channel)
     (C_coarse, reward, goal), head = reward_head_forward(C_in, subparams(params, "reward"), config.reward_groups)
     C_fine = C_in[:, :D.shape[1]]                 # stage 2 reads the DA features, not the occupancy channel
@@ -307,7 +313,7 @@ def stage1_backward(d_outputs, cache: Stage1Cache) -> dict:
     grads = {}
     dC_fine, g = reward_head_backward(get("C_coarse"), get("reward"), get("goal_reward"), cache.reward)
     accumulate(grads, g, "reward")
-    if get("C_fine") is not None:                             # (no C_fine output for the occupancy channel)
+    if get("C_fine") is not None:            # lever occupancy_channel: that channel is no C_fine output
         extra = dC_fine.shape[1] - np.shape(get("C_fine"))[1]
         dC_fine = dC_fine + np.pad(get("C_fine"), ((0, 0), (0, extra), (0, 0), (0, 0)))
     dD = adaptor_backward(dC_fine, cache.adaptor)
