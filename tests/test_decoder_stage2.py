@@ -307,3 +307,40 @@ def test_config_and_input_validation(rng):
     with pytest.raises(ValueError, match="Stage2Inputs"):
         stage2_forward(params, tuple(inputs), config)
     assert isinstance(inputs, Stage2Inputs)
+
+
+def test_decoded_demonstration_leaves_the_sampled_plans_alone(rng):
+    """The teacher-forcing helpers (plan L + 1): with the paper's switches the demonstration is never
+    decoded, whether given or not (the same outputs, bit for bit, and gradients); with the defaults it
+    changes none of the L sampled plans' outputs and adds its own gradient to the shared parameters."""
+    from dataclasses import replace
+    config = twin.tiny_config()
+    inputs, params, gt = setup(rng, config)
+    no_demo = inputs._replace(demo_cells=None, demo_lengths=None)
+    paper = twin.tiny_config(**PAPER)
+    paper_params = init_stage2(rng, paper, inputs.agent_feature.shape[1], inputs.coarse_features.shape[1],
+                               inputs.fine_features.shape[1])
+    with_demo, cache = stage2_forward(paper_params, inputs, paper, training=True)
+    without = stage2_forward(paper_params, no_demo, paper, training=True)[0]
+    assert cache.n_demo == 0 and cache.demo_refine == () and with_demo.demo_proposal is None
+    for name, value in with_demo._asdict().items():
+        if value is not None:
+            np.testing.assert_array_equal(value, getattr(without, name), err_msg=name)
+    g_with = stage2_loss(paper_params, inputs, gt, paper, assignments=with_demo.assignments)[2]
+    g_without = stage2_loss(paper_params, no_demo, gt, paper, assignments=with_demo.assignments)[2]
+    for k in g_with:
+        np.testing.assert_array_equal(g_with[k], g_without[k], err_msg=k)
+
+    on, cache = stage2_forward(params, inputs, config, training=True)
+    off = stage2_forward(params, no_demo, config, assignments=on.assignments)[0]
+    assert cache.n_demo == 1 and on.demo_proposal.shape == (2, config.t_f, 2)
+    assert off.demo_proposal is None and off.demo_trajectory is None
+    for name in ("proposals", "points", "modes", "p_mcmc", "trajectories", "p_cls", "p"):
+        np.testing.assert_allclose(getattr(on, name), getattr(off, name), rtol=1e-12, atol=1e-14, err_msg=name)
+    g_on = stage2_loss(params, inputs, gt, config, assignments=on.assignments)[2]
+    g_off = stage2_loss(params, no_demo, gt, config, assignments=on.assignments)[2]
+    assert np.max(np.abs(g_on["proposal.h0.weight"] - g_off["proposal.h0.weight"])) > 1e-6
+    weights_off = replace(config, demo_plan_weight=0.0, demo_refine_weight=0.0)
+    g_zero = stage2_loss(params, inputs, gt, weights_off, assignments=on.assignments)[2]
+    for k in g_zero:
+        np.testing.assert_allclose(g_zero[k], g_off[k], rtol=1e-10, atol=1e-14, err_msg=k)
