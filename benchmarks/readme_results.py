@@ -4,11 +4,12 @@ The data is generated once, `run` trains and evaluates once per training seed, a
 every method is aggregated over the seeds.
 
     python benchmarks/readme_results.py --out DIR [--seeds 0 1 2] [--data-seed 0] [--jobs 3] [--fast]
+        [--focal-mix real] [--real-maps PATH --real-map-share F] [--real-logs DIR]
 
 Steps (each is the documented command, run in this process or, with ``--jobs``, in a child process; the
 run folders are DIR/runs/seed_<k>):
 
-    python -m goirl_ref generate --out DIR/data --seed <data seed>
+    python -m goirl_ref generate --out DIR/data --seed <data seed> [--focal-mix ...] [--real-maps ...]
     python -m goirl_ref run --data DIR/data --run DIR/runs/seed_<k> --seed <k>      for every seed k
 
 The data seed is one setting: every training seed trains on the same generated data, so the spread is
@@ -392,6 +393,11 @@ def main(argv=None) -> int:
     parser.add_argument("--real-logs", default=None, help="also score every seed's run on these Argoverse 2 "
                         "sensor logs (evaluate-real) and add the real-track tables")
     parser.add_argument("--real-stride", type=int, default=50, help="evaluate-real --stride (default 50)")
+    parser.add_argument("--focal-mix", choices=("synthetic", "real"), default="synthetic",
+                        help="generate --focal-mix: moving focal cars only, or the kinematic shares of real logs")
+    parser.add_argument("--real-maps", default=None, help="generate --real-maps: Argoverse 2 map archives whose "
+                        "crops join the layout mix")
+    parser.add_argument("--real-map-share", type=float, default=0.0, help="generate --real-map-share (default 0)")
     parser.add_argument("--fast", action="store_true", help=f"small sizes {FAST}: a check, not README numbers")
     for name in ("n-train", "n-val", "n-test", "steps"):
         parser.add_argument(f"--{name}", type=int, default=None, help="override (default: the README's)")
@@ -411,6 +417,9 @@ def main(argv=None) -> int:
     generate = ["generate", "--out", str(data), "--seed", str(args.data_seed)]
     generate += [a for k in ("n_train", "n_val", "n_test") if sizes[k] is not None
                  for a in (f"--{k.replace('_', '-')}", str(sizes[k]))]
+    generate += ["--focal-mix", args.focal_mix] if args.focal_mix != "synthetic" else []
+    generate += ["--real-maps", str(args.real_maps), "--real-map-share", str(args.real_map_share)] \
+        if args.real_maps else []
     run_step("generate", generate, steps, steps_file, extra=lambda: dict(written=manifest()["written"]))
     fingerprints = manifest()["content_fingerprints"]
     per_seed, todo = {}, []
