@@ -20,22 +20,19 @@ from pathlib import Path
 
 import numpy as np
 
+from goirl_ref.scene.av2_toy_data import SENSOR_LOGS_DIR
+from goirl_ref.scene.npz import load_generated_split
 from goirl_ref.scene.scenario import Scenario
 from goirl_ref.scene.synthetic.kinematics import FOCAL_KINDS, focal_kinds
 from goirl_ref.scene.synthetic.recording import MANEUVERS, classify_futures
 
-# the real logs read by ``real_windows`` (one log folder per subfolder)
-REAL_LOGS_DIR = Path("/work/shared/av2_sensor_logs")
+# the real logs read by ``real_windows`` (one log folder per subfolder): the two vendored Argoverse 2 logs
+REAL_LOGS_DIR = SENSOR_LOGS_DIR
 # (sample, axis label, range) of each histogram of ``plot_comparison``; values outside go to the end bins
 HISTOGRAMS = (("speed", "speed (m/s)", (0.0, 16.0)),
               ("acceleration", "acceleration (m/s^2)", (-5.0, 5.0)),
               ("yaw_rate", "yaw rate (rad/s)", (-1.0, 1.0)),
               ("distance", "distance over the window (m)", (0.0, 70.0)))
-
-
-def _load_split(split_dir):
-    from goirl_ref.scene.synthetic.dataset import load_generated_split    # dataset imports this module
-    return load_generated_split(split_dir)
 
 
 def real_windows(log_dir=REAL_LOGS_DIR, n_observed: int = 20, n_future: int = 30, stride: int = 10) -> list:
@@ -118,7 +115,7 @@ def realism_report(split_dir_or_scenarios) -> dict:
     ``constant_velocity`` minADE / minFDE @1 and miss rate (FDE > 2 m) of extrapolating the focal's
     recorded velocity at the present step.
     """
-    scenes = (_load_split(split_dir_or_scenarios) if isinstance(split_dir_or_scenarios, (str, Path))
+    scenes = (load_generated_split(split_dir_or_scenarios) if isinstance(split_dir_or_scenarios, (str, Path))
               else split_dir_or_scenarios)
     return summarize(focal_samples(scenes))
 
@@ -182,7 +179,7 @@ def realism_comparison(synthetic_scenes, real_scenes, out_dir) -> dict:
     writes ``realism_comparison.json`` / ``.md`` / ``.png`` into ``out_dir`` and returns
     ``dict(synthetic=report, real=report)``."""
     if isinstance(synthetic_scenes, (str, Path)):
-        synthetic_scenes = _load_split(synthetic_scenes)
+        synthetic_scenes = load_generated_split(synthetic_scenes)
     synthetic, real = focal_samples(synthetic_scenes), focal_samples(real_scenes)
     reports = dict(synthetic=summarize(synthetic), real=summarize(real))
     out_dir = Path(out_dir)
