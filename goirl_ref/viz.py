@@ -31,6 +31,7 @@ from goirl_ref.irl.mdp import END, MOVES, N_ACTIONS
 from goirl_ref.metrics import SENSOR_ID, SYNTHETIC_ID
 from goirl_ref.model import focal_future
 from goirl_ref.scene.synthetic.layouts import LAYOUTS
+from goirl_ref.scene.synthetic.real_maps import REAL_LAYOUT
 from goirl_ref.scene.synthetic.recording import classify_future
 
 DRIVABLE_COLOR, DRIVABLE_ALPHA = "#7A7A7A", 0.5
@@ -364,13 +365,21 @@ def plot_predictions(pred, prob, ax=None, history=None, ground_truth=None, annot
 
 def scene_source(scenario_id: str) -> str:
     """Where a scene comes from, read from its id: the layout family of a synthetic scene
-    (``"syn-<layout>-<run>-<track>"``, e.g. ``"t_junction"``), ``"Argoverse 2 <id>"`` for a motion-
-    forecasting scenario (a UUID) or a sensor-log window (``"<log>_<start>_<track>"``), the id otherwise."""
+    (``"syn-<layout>-<run>-<track>"``, e.g. ``"t_junction"``; ``"real_map (Argoverse 2 map crop)"`` for
+    traffic on a real map), ``"Argoverse 2 <id>"`` for a motion-forecasting scenario (a UUID), ``"Argoverse
+    2 log <log>\nsweep <start>, track <track>"`` for a sensor-log window (``"<log>_<start>_<track>"``: two
+    UUIDs, too wide for one line of a panel title), the id otherwise."""
     synthetic = SYNTHETIC_ID.match(scenario_id)
-    if synthetic and synthetic["prefix"].removeprefix("syn-") in LAYOUTS:
-        return synthetic["prefix"].removeprefix("syn-")
-    if AV2_UUID.match(scenario_id) or (SENSOR_ID.match(scenario_id) and not synthetic):
+    layout = synthetic["prefix"].removeprefix("syn-") if synthetic else None
+    if layout in LAYOUTS:
+        return layout
+    if layout == REAL_LAYOUT:
+        return f"{REAL_LAYOUT} (Argoverse 2 map crop)"
+    if AV2_UUID.match(scenario_id):
         return f"Argoverse 2 {scenario_id}"
+    sensor = SENSOR_ID.match(scenario_id)
+    if sensor and not synthetic:
+        return f"Argoverse 2 log {sensor['log']}\nsweep {sensor['start']}, track {sensor['track']}"
     return scenario_id
 
 
@@ -387,7 +396,8 @@ def ground_truth_maneuver(scene):
 
 def scene_title(scene, method=None) -> str:
     """The title of one ``SceneInputs`` panel, a line each (an Argoverse 2 id alone fills a panel's
-    width): ``method`` when given, ``scene_source`` and "ground truth: <manoeuvre>"."""
+    width): ``method`` when given, ``scene_source`` (two lines for a sensor-log window) and
+    "ground truth: <manoeuvre>"."""
     maneuver = ground_truth_maneuver(scene)
     lines = [scene_source(scene.scenario_id),
              f"ground truth: {MANEUVER_TEXT[maneuver] if maneuver else 'not fully observed'}"]
@@ -418,24 +428,52 @@ def plot_prediction_scene(scene, pred, prob, ax=None, ground_truth=None, method=
     return ax
 
 
-def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4):
+def example_scenes(scenes, n=4) -> list:
+    """Indices (ascending) of up to ``n`` of ``scenes`` to show, a spread rather than the first few: the
+    first scene of each ground-truth manoeuvre (``ground_truth_maneuver``), then the first of each new
+    (source, manoeuvre) pair (source: ``scene_source``'s first line, a layout or an Argoverse 2 log), then
+    the rest in order. A test split that opens with four straight drives still shows its turns, and a
+    folder of sensor-log windows its moving cars beside a parked one."""
+    keys = [(ground_truth_maneuver(s), scene_source(s.scenario_id).split("\n")[0]) for s in scenes]
+    chosen = []
+    for key_of in (lambda k: k[0], lambda k: k):
+        seen = {key_of(keys[i]) for i in chosen}
+        for i, key in enumerate(keys):
+            if len(chosen) < n and key_of(key) not in seen:
+                chosen.append(i)
+                seen.add(key_of(key))
+    chosen += [i for i in range(len(scenes)) if i not in chosen][:max(n - len(chosen), 0)]
+    return sorted(chosen)
+
+
+def _prediction_rows(preds, methods):
+    """The K=6 methods of ``preds`` drawn as rows: those of ``methods`` that ``preds`` holds, in that order
+    (all K=6 methods in ``preds`` order when None), at most 4."""
+    names = [m for m in (preds if methods is None else methods) if m in preds and "K=1" not in m]
+    if not names:
+        raise ValueError(f"write_figures: none of the methods {list(methods)} is among the K=6 predictions")
+    return names[:4]
+
+
+def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4, methods=None):
     """PNG figures of an evaluation (``experiments.evaluate_all`` / ``barricade_experiment`` outputs):
-    ``<out_dir>/figures/predictions.png`` (the first ``n_examples`` test scenes, a row per K=6 method,
-    at most 4) and ``barricade.png`` (for GoIRL and each BC a row of before / blocked pairs of up to 3
-    scenes; the ground truth in the before panel, the block as a dashed outline there and hatched in
-    the blocked one). Every panel is a ``plot_prediction_scene``. Returns the list of written paths."""
+    ``<out_dir>/figures/predictions.png`` (``n_examples`` test scenes chosen by ``example_scenes``, a row
+    per K=6 method of ``methods``, at most 4; None: the first 4 of ``preds``) and ``barricade.png`` (for
+    GoIRL and each BC a row of before / blocked pairs of up to 3 scenes; the ground truth in the before
+    panel, the block as a dashed outline there and hatched in the blocked one; only with GoIRL among
+    ``barricade_examples``). Every panel is a ``plot_prediction_scene``. Returns the list of written paths."""
     fig_dir = Path(out_dir) / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    gt, _ = focal_future(test_scenes, preds[next(iter(preds))][0].shape[2])
-    methods = [m for m in preds if "K=1" not in m][:4]
-    n = min(n_examples, len(test_scenes))
-    fig = Figure(figsize=(4.2 * n, 4.5 * len(methods)))
-    axes = fig.subplots(len(methods), n, squeeze=False)
-    for r, name in enumerate(methods):
+    rows = _prediction_rows(preds, methods)
+    gt, _ = focal_future(test_scenes, preds[rows[0]][0].shape[2])
+    shown = example_scenes(test_scenes, n_examples)
+    fig = Figure(figsize=(4.2 * len(shown), 4.7 * len(rows)))
+    axes = fig.subplots(len(rows), len(shown), squeeze=False)
+    for r, name in enumerate(rows):
         pred, prob = preds[name]
-        for c in range(n):
-            plot_prediction_scene(test_scenes[c], pred[c], prob[c], axes[r, c], ground_truth=gt[c], method=name)
+        for c, i in enumerate(shown):
+            plot_prediction_scene(test_scenes[i], pred[i], prob[i], axes[r, c], ground_truth=gt[i], method=name)
     fig.tight_layout()
     path = fig_dir / "predictions.png"
     fig.savefig(path, dpi=80)

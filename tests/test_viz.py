@@ -191,8 +191,10 @@ def test_scene_source_and_maneuver():
     assert viz.scene_source("syn-t_junction-0123456789-004") == "t_junction"
     assert viz.scene_source("syn-y_split-abcdef0123-117") == "y_split"
     assert viz.scene_source(uuid) == f"Argoverse 2 {uuid}"
-    assert viz.scene_source(f"{uuid}_040_9f1") == f"Argoverse 2 {uuid}_040_9f1"      # a sensor-log window
+    assert viz.scene_source(f"{uuid}_040_{uuid}") == f"Argoverse 2 log {uuid}\nsweep 040, track {uuid}"  # a window
+    assert viz.scene_source("syn-real_map-0123456789-004") == "real_map (Argoverse 2 map crop)"
     assert viz.scene_source("traffic-0123456789-004") == "traffic-0123456789-004"
+    assert viz.scene_source("syn-road_040_9f1-0123456789-004") == "syn-road_040_9f1-0123456789-004"   # not a window
     straight = preprocess(road_scene())
     assert viz.ground_truth_maneuver(straight) == "straight"
     a = np.arange(1, 31) / 15.0                     # 1 m per step on a 15-m circle to the left: 115 degrees
@@ -202,6 +204,23 @@ def test_scene_source_and_maneuver():
     hidden = replace(straight, focal_future_valid=np.r_[straight.focal_future_valid[:-1], False])
     assert viz.ground_truth_maneuver(hidden) is None
     assert viz.scene_title(hidden) == "road\nground truth: not fully observed"
+    window = replace(straight, scenario_id=f"{uuid}_040_{uuid}")
+    assert viz.scene_title(window, "CV-6").split("\n") == ["CV-6", f"Argoverse 2 log {uuid}",
+                                                           f"sweep 040, track {uuid}", "ground truth: straight"]
+
+
+def test_example_scenes_show_each_manoeuvre_first():
+    straight = preprocess(road_scene())
+    a = np.arange(1, 31) / 15.0
+    left = preprocess(road_scene(future=np.stack([15 * np.sin(a), 15 - 15 * np.cos(a)], axis=1)))
+    junction = replace(straight, scenario_id="syn-t_junction-0123456789-004")
+    hidden = replace(straight, focal_future_valid=np.r_[straight.focal_future_valid[:-1], False])
+    scenes = [straight, straight, left, junction, left, hidden]
+    assert viz.example_scenes(scenes, 2) == [0, 2]                     # straight, left
+    assert viz.example_scenes(scenes, 3) == [0, 2, 5]                  # + not fully observed
+    assert viz.example_scenes(scenes, 4) == [0, 2, 3, 5]               # + straight on a new layout
+    assert viz.example_scenes(scenes, 5) == [0, 1, 2, 3, 5]            # + the rest in order
+    assert viz.example_scenes(scenes, 10) == list(range(6)) and viz.example_scenes([], 4) == []
 
 
 def test_plot_prediction_scene(tmp_path, rng):
@@ -301,3 +320,9 @@ def test_write_figures(tmp_path, rng, monkeypatch):
     hatches = [[c.get_hatch() for c in ax.collections if type(c) is PolyCollection] for ax in barricade.axes]
     assert hatches == [[None], ["///"], [None], ["///"]]
     assert [_legend_texts(ax)[1] for ax in barricade.axes] == ["ground truth", "mode 1 (p=%.2f)" % prob.max()] * 2
+    made.clear()
+    paths = viz.write_figures(tmp_path, [before, before], preds, None, methods=("CV-6", "BC (agent)", "GoIRL"))
+    assert [p.name for p in paths] == ["predictions.png"] and len(made) == 1
+    assert [ax.get_title().split("\n")[0] for ax in made[0].axes] == ["CV-6"] * 2 + ["GoIRL"] * 2   # in that order
+    with pytest.raises(ValueError, match="none of the methods"):
+        viz.write_figures(tmp_path, [before], preds, None, methods=("CV (K=1)", "BC (agent)"))
