@@ -219,7 +219,7 @@ def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True, 
     meta = {"command": command, "split": split, "n_train": len(train), "n_test": len(test), "seed": settings.seed,
             "seconds": round(time.time() - t0, 1), "n_plans_eval": config.stage2.n_plans_eval}
     result = ex.write_results(out_dir, rows, barricade, meta)
-    figures = viz.write_figures(out_dir, test, preds, examples)
+    figures = viz.write_figures(out_dir, test, preds, examples, methods=ex.FIGURE_METHODS)
     print((Path(out_dir) / "results.md").read_text())
     print("figures:", ", ".join(str(f) for f in figures))
     return result
@@ -334,6 +334,7 @@ def evaluate_real_main(args) -> int:
         evaluate_real(args.run, args.logs, args.out, args.data, args.n_observed, args.n_future, args.stride,
                       args.seed, command=args.command_line)
     print((Path(args.out) / "results.md").read_text())
+    print("figures:", Path(args.out) / "figures" / "predictions.png")
     return 0
 
 

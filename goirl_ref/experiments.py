@@ -430,6 +430,9 @@ def _both_k(pred, prob, gt) -> dict:
 LANE_ROUTES = "lane routes (K=6: routes x speeds)"              # baselines.lane_route_multimodal
 CV_FIT = "constant velocity (K=6, grid fit on train)"           # baselines.FittedConstantVelocity
 SNAPPED = "GoIRL, modes snapped to lane routes"                 # baselines.snap_to_lane_routes, no training
+# the rows of figures/predictions.png (viz.write_figures): the learnt policy, the two imitation baselines
+# and the map-aware rule-based one, so a reader compares GoIRL with what it is measured against
+FIGURE_METHODS = ("GoIRL", *BC_NAMES.values(), LANE_ROUTES)
 
 
 def fit_cv_grid(train_scenes, t_f: int) -> FittedConstantVelocity:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from goirl_ref import experiments as ex
+from goirl_ref import experiments as ex, viz
 from goirl_ref.metrics import (cluster_of, difference_table, forecasting_metrics, metric_table, save_per_scene,
                                summarize)
 from goirl_ref.model import GoIRLConfig
@@ -88,7 +88,9 @@ def _subset_report(preds: dict, gt: np.ndarray, ids: list, per_scene: dict, inde
 
 def evaluate_real(run_dir, logs_dir, out_dir, data_dir=None, n_observed=20, n_future=30, stride=10, seed=0,
                   progress=True, command="") -> dict:
-    """Score a trained run on real sensor-log windows; write ``results.json`` and ``results.md`` to ``out_dir``.
+    """Score a trained run on real sensor-log windows; write ``results.json``, ``results.md`` and
+    ``figures/predictions.png`` (``viz.write_figures``: windows of each manoeuvre, titled by log, sweep and
+    track) to ``out_dir``.
 
     Inputs: ``run_dir`` a run folder (``config.json``, ``stage1/``, ``stage2_*/``, ``bc/``, ``bc_grid/``);
     ``logs_dir`` one sensor log or a folder of them; ``data_dir`` the run's generated data (its
@@ -140,6 +142,7 @@ def evaluate_real(run_dir, logs_dir, out_dir, data_dir=None, n_observed=20, n_fu
     save_per_scene(out_dir / "per_scene.npz", ids, per_scene)
     (out_dir / "results.json").write_text(json.dumps(result, indent=1))
     (out_dir / "results.md").write_text(results_markdown(result))
+    viz.write_figures(out_dir, scenes, preds, None, methods=ex.FIGURE_METHODS)
     return result
 
 

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from goirl_ref import commands, experiments as ex, model, nn
+from goirl_ref import commands, experiments as ex, model, nn, viz
 from goirl_ref.metrics import load_per_scene
 from goirl_ref.model import GoIRLConfig
 from goirl_ref.scene.synthetic.dataset import generate_dataset
@@ -33,7 +33,21 @@ def test_cli_help_for_every_command():
         assert "usage: python -m goirl_ref" in res.stdout
 
 
-def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path):
+def _record_panels(monkeypatch):
+    """Every ``viz.plot_prediction_scene`` call of the figure writers, as its title (they still draw)."""
+    titles = []
+
+    def recorded(*args, **kwargs):
+        ax = plot(*args, **kwargs)
+        titles.append(ax.get_title())
+        return ax
+    plot = viz.plot_prediction_scene
+    monkeypatch.setattr(viz, "plot_prediction_scene", recorded)
+    return titles
+
+
+def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
+    panels = _record_panels(monkeypatch)
     settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, batch_size=2, validate_every=2,
                               n_val=2, n_barricade=4, ablations=("full", "no_refine"), lr=2e-3)
     (tmp_path / "run").mkdir()
@@ -84,6 +98,12 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path):
     assert set(result["differences"]) == expected - {"GoIRL"}
     assert all(f"| {name} | " in table.split("| GoIRL - method |")[1] for name in expected - {"GoIRL"})
     assert (tmp_path / "run" / "results" / "figures" / "predictions.png").stat().st_size > 1000
+    # predictions.png: a row per method of FIGURE_METHODS (at most 4), each of 4 test scenes in a panel
+    assert ex.FIGURE_METHODS == ("GoIRL", bc_agent, bc_grid, ex.LANE_ROUTES)
+    rows = [panels[4 * r].split("\n")[0] for r in range(4)]
+    assert rows == list(ex.FIGURE_METHODS) and all(len(t.split("\n")) == 3 for t in panels[:16])
+    assert all(t.split("\n")[2].startswith("ground truth: ") for t in panels[:16])
+    assert [t.split("\n")[0] for t in panels[16:]][:2] == ["GoIRL: before", "GoIRL: blocked"]   # barricade.png
     # every stage kept its best parameters and a log with a validation entry
     for stage in ("stage1", "stage2_full", "stage2_no_refine", "bc", "bc_grid"):
         log = json.loads((tmp_path / "run" / stage / "log.json").read_text())

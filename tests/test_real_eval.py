@@ -3,11 +3,12 @@ history; bad run folders are named."""
 from dataclasses import replace
 import json
 from pathlib import Path
+import re
 
 import numpy as np
 import pytest
 
-from goirl_ref import commands, experiments as ex, real_eval
+from goirl_ref import commands, experiments as ex, real_eval, viz
 from goirl_ref.metrics import load_per_scene
 from goirl_ref.scene.synthetic.dataset import generate_dataset
 from helpers import TINY_RUN_CONFIG
@@ -108,6 +109,9 @@ def test_evaluate_real_end_to_end_on_windows_named_like_sensor_logs(tmp_path, mo
     fake = {"logA": windows[:3], "logB": windows[3:]}
     monkeypatch.setattr(real_eval, "log_folders", lambda logs: [Path("logA"), Path("logB")])
     monkeypatch.setattr(real_eval, "load_sensor_log", lambda folder, *args: fake[folder.name])
+    titles = []
+    plot = viz.plot_prediction_scene
+    monkeypatch.setattr(viz, "plot_prediction_scene", lambda *a, **kw: titles.append(plot(*a, **kw).get_title()))
     result = evaluate_real(run, tmp_path, tmp_path / "out", data_dir=data, progress=False)
     ids, per_scene = load_per_scene(tmp_path / "out" / "per_scene.npz")
     n = result["meta"]["n_evaluated"]
@@ -130,3 +134,9 @@ def test_evaluate_real_end_to_end_on_windows_named_like_sensor_logs(tmp_path, mo
     md = (tmp_path / "out" / "results.md").read_text()
     assert "## All windows" in md and "## Per log" in md and "### log logA" in md
     assert f"paired bootstrap over the {len(vehicles)} vehicles" in md
+    assert (tmp_path / "out" / "figures" / "predictions.png").stat().st_size > 1000
+    methods = [m for m in ex.FIGURE_METHODS if m in per_scene]
+    assert len(titles) == len(methods) * min(4, n) and methods[0] == "GoIRL"
+    assert [t.split("\n")[0] for t in titles[::min(4, n)]] == methods
+    assert all(t.split("\n")[1] in ("Argoverse 2 log logA", "Argoverse 2 log logB") for t in titles)
+    assert all(re.fullmatch(r"sweep 0[012]0, track t[1-4]", t.split("\n")[2]) for t in titles)
