@@ -217,19 +217,37 @@ def lane_centerlines(inputs):
     return [np.vstack([start[a], end[a:b]]) for a, b in zip(first, np.append(first[1:], len(lane)))]
 
 
-def plot_lane_centerlines(inputs, ax=None, arrows=True, min_arrow_length=8.0, color=CENTERLINE_COLOR, label=None):
+def _arrow_nodes(inputs, lines, min_arrow_length, view):
+    """For each polyline of ``lane_centerlines`` (in its order), the lane node in the middle of its nodes
+    inside ``view`` (x0, x1, y0, y1; None: all), kept when those nodes cover at least ``min_arrow_length``
+    metres and it is outside intersections. (A,) int."""
+    x, y = inputs.lane_nodes.T
+    inside = np.ones(len(x), bool)
+    if view is not None:
+        inside = (x >= view[0]) & (x <= view[1]) & (y >= view[2]) & (y <= view[3])
+    step = np.hypot(*inputs.lane_dv.T)
+    first = np.cumsum([0] + [len(l) - 1 for l in lines]).astype(int)               # first node of each polyline
+    nodes = []
+    for a, b in zip(first[:-1], first[1:]):       # one polyline per lane (piece) in the scene: tens of them
+        shown = np.arange(a, b)[inside[a:b]]
+        if len(shown) and step[shown].sum() >= min_arrow_length and not inputs.lane_is_intersection[
+                shown[len(shown) // 2]]:
+            nodes.append(shown[len(shown) // 2])
+    return np.array(nodes, dtype=int)
+
+
+def plot_lane_centerlines(inputs, ax=None, arrows=True, min_arrow_length=8.0, color=CENTERLINE_COLOR, label=None,
+                          view=None):
     """The lane centerlines of ``SceneInputs`` (``lane_centerlines``) as one thin LineCollection and,
-    with ``arrows``, a 3-m arrow in the direction of travel (``lane_dv``) at the middle node of each
-    polyline at least ``min_arrow_length`` metres long whose middle node is outside intersections (the
-    connectors inside a junction get none, so it stays legible). ``label`` names the lines for a legend
-    when there is at least one."""
+    with ``arrows``, a 3-m arrow in the direction of travel (``lane_dv``) on each polyline: at the middle
+    of its nodes inside ``view`` (x0, x1, y0, y1 metres, the part a panel shows; None: the whole
+    polyline), when they cover at least ``min_arrow_length`` metres and that node is outside
+    intersections (the connectors inside a junction get none, so it stays legible). ``label`` names the
+    lines for a legend when there is at least one."""
     ax = _axes(ax)
     lines = lane_centerlines(inputs)
     _polylines(ax, lines, colors=color, linewidths=0.8, zorder=1, label=label if lines else None)  # no empty entry
-    first = np.cumsum([0] + [len(l) - 1 for l in lines[:-1]]).astype(int)   # first node of each polyline
-    middle = first + np.array([(len(l) - 1) // 2 for l in lines], dtype=int)
-    length = np.array([np.hypot(*np.diff(l, axis=0).T).sum() for l in lines])
-    middle = middle[(length >= min_arrow_length) & ~inputs.lane_is_intersection[middle]]
+    middle = _arrow_nodes(inputs, lines, min_arrow_length, view)
     if arrows and middle.size:
         direction = inputs.lane_dv[middle] / np.hypot(*inputs.lane_dv[middle].T)[:, None]
         ax.quiver(*inputs.lane_nodes[middle].T, *(3.0 * direction).T, angles="xy", scale_units="xy", scale=1.0,
@@ -326,7 +344,8 @@ def plot_predictions(pred, prob, ax=None, history=None, ground_truth=None, annot
     likeliest), in green with alpha ``0.25 + 0.75 p / max p`` and line width ``1 + 2 p / max p``, ``p``
     written at each endpoint with ``annotate``; the history (T_obs, 2) orange-red and the ground truth
     (T, 2) magenta when given. ``legend`` adds a legend of every labelled artist on ``ax`` with the
-    history, the ground truth and "mode k (p=0.41)" for each mode first.
+    history, the ground truth and "mode k (p=0.41)" for each mode first, in the corner where it covers
+    the least (``loc="best"``).
     """
     ax = _axes(ax)
     pred, prob = np.asarray(pred, dtype=np.float64), np.asarray(prob, dtype=np.float64)
@@ -355,7 +374,7 @@ def plot_predictions(pred, prob, ax=None, history=None, ground_truth=None, annot
                  for k, (c, w, p) in enumerate(zip(colors, widths, prob))]
         handles = dict(zip(*ax.get_legend_handles_labels()[::-1]))          # label -> artist
         first = [handles.pop(name) for name in ("history", "ground truth") if name in handles]
-        ax.legend(handles=first + modes + list(handles.values()), loc="lower left", fontsize=7, framealpha=0.85,
+        ax.legend(handles=first + modes + list(handles.values()), loc="best", fontsize=7, framealpha=0.85,
                   handlelength=1.8, borderpad=0.3, labelspacing=0.25)
     ax.autoscale_view()
     return _finish(ax, title)
@@ -404,6 +423,19 @@ def scene_title(scene, method=None) -> str:
     return "\n".join(lines if method is None else [method] + lines)
 
 
+def fit_view(*points, min_size=40.0, margin=6.0):
+    """The square (x0, x1, y0, y1) in metres around every point of ``points`` (arrays of shape (..., 2):
+    histories, truths, predictions, regions) with ``margin`` metres to spare, at least ``min_size`` wide.
+    Three seconds of driving span 5-50 m, a quarter to half of the 80-m fine grid: a panel fitted to them
+    shows the modes apart where the whole grid shows a tangle at its centre."""
+    xy = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in points] + [np.zeros((0, 2))])
+    if not len(xy) or not np.all(np.isfinite(xy)):
+        raise ValueError(f"fit_view: need finite points, got {len(xy)} points")
+    low, high = xy.min(axis=0), xy.max(axis=0)
+    centre, half = (low + high) / 2, max(np.max(high - low) / 2 + margin, min_size / 2)
+    return tuple(float(v) for v in (centre[0] - half, centre[0] + half, centre[1] - half, centre[1] + half))
+
+
 def plot_prediction_scene(scene, pred, prob, ax=None, ground_truth=None, method=None, region=None,
                           region_active=True, view=(-30.0, 50.0, -40.0, 40.0), title=None):
     """One scene in the agent frame as a projector panel: the drivable lattice (filled), the lane centerlines
@@ -416,7 +448,7 @@ def plot_prediction_scene(scene, pred, prob, ax=None, ground_truth=None, method=
         raise ValueError(f"plot_prediction_scene: view must be (x0, x1, y0, y1) with x0 < x1, y0 < y1, got {view}")
     ax = _axes(ax)
     plot_drivable_lattice(scene, ax)
-    plot_lane_centerlines(scene, ax, label="lane centerline")
+    plot_lane_centerlines(scene, ax, label="lane centerline", view=view)
     if region is not None:
         plot_blocked_regions([region], ax, active=region_active,
                              label="blocked region" if region_active else "region blocked later")
@@ -446,6 +478,11 @@ def example_scenes(scenes, n=4) -> list:
     return sorted(chosen)
 
 
+def _observed_history(scene):
+    """(T_obs', 2) the focal history's observed steps (the unobserved ones hold zeros)."""
+    return scene.agent_history[0][scene.agent_history_valid[0]]
+
+
 def _prediction_rows(preds, methods):
     """The K=6 methods of ``preds`` drawn as rows: those of ``methods`` that ``preds`` holds, in that order
     (all K=6 methods in ``preds`` order when None), at most 4."""
@@ -461,7 +498,8 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4,
     per K=6 method of ``methods``, at most 4; None: the first 4 of ``preds``) and ``barricade.png`` (for
     GoIRL and each BC a row of before / blocked pairs of up to 3 scenes; the ground truth in the before
     panel, the block as a dashed outline there and hatched in the blocked one; only with GoIRL among
-    ``barricade_examples``). Every panel is a ``plot_prediction_scene``. Returns the list of written paths."""
+    ``barricade_examples``). Every panel is a ``plot_prediction_scene``, zoomed by ``fit_view`` to what the
+    panels of its scene (a column; a before / blocked pair) draw. Returns the list of written paths."""
     fig_dir = Path(out_dir) / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     written = []
@@ -470,10 +508,13 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4,
     shown = example_scenes(test_scenes, n_examples)
     fig = Figure(figsize=(4.2 * len(shown), 4.7 * len(rows)))
     axes = fig.subplots(len(rows), len(shown), squeeze=False)
+    views = [fit_view(_observed_history(test_scenes[i]), gt[i], *[preds[name][0][i] for name in rows])
+             for i in shown]                                                                 # one per column
     for r, name in enumerate(rows):
         pred, prob = preds[name]
         for c, i in enumerate(shown):
-            plot_prediction_scene(test_scenes[i], pred[i], prob[i], axes[r, c], ground_truth=gt[i], method=name)
+            plot_prediction_scene(test_scenes[i], pred[i], prob[i], axes[r, c], ground_truth=gt[i], method=name,
+                                  view=views[c])
     fig.tight_layout()
     path = fig_dir / "predictions.png"
     fig.savefig(path, dpi=80)
@@ -483,16 +524,18 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4,
         k = min(3, len(barricade_examples["regions"]))
         fig = Figure(figsize=(4.2 * 2 * k, 4.5 * len(names)))
         axes = fig.subplots(len(names), 2 * k, squeeze=False)
+        views = [fit_view(_observed_history(barricade_examples["before"][j]), barricade_examples["regions"][j],
+                          *[barricade_examples[name][m][j] for name in names for m in (0, 2)])      # one per pair
+                 for j in range(k)]
         for r, name in enumerate(names):
             pb, qb, pa, qa = barricade_examples[name]
             for j in range(k):
                 before, after = barricade_examples["before"][j], barricade_examples["after"][j]
-                region = barricade_examples["regions"][j]
-                t_f = pb[j].shape[1]
-                plot_prediction_scene(before, pb[j], qb[j], axes[r, 2 * j], ground_truth=before.focal_future[:t_f],
-                                      region=region, region_active=False, method=f"{name}: before")
+                region, truth = barricade_examples["regions"][j], before.focal_future[:pb[j].shape[1]]
+                plot_prediction_scene(before, pb[j], qb[j], axes[r, 2 * j], ground_truth=truth, region=region,
+                                      region_active=False, method=f"{name}: before", view=views[j])
                 plot_prediction_scene(after, pa[j], qa[j], axes[r, 2 * j + 1], region=region,
-                                      method=f"{name}: blocked")
+                                      method=f"{name}: blocked", view=views[j])
         fig.tight_layout()
         path = fig_dir / "barricade.png"
         fig.savefig(path, dpi=80)

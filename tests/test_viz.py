@@ -243,6 +243,10 @@ def test_plot_prediction_scene(tmp_path, rng):
     np.testing.assert_allclose([arrows.U[0], arrows.V[0]], [3.0, 0.0], atol=1e-9)      # lane 1 runs along +x
     np.testing.assert_allclose([arrows.U[5], arrows.V[5]], [0.0, 3.0], atol=1e-9)      # lane 7 along +y
     np.testing.assert_allclose(arrows.get_offsets()[5], [10.0, 25.0], atol=1.0)        # at its middle
+    np.testing.assert_allclose(arrows.get_offsets()[0], [-15.0, 0.0], atol=1.0)       # the middle of x in [-30, 0]
+    near = viz.plot_lane_centerlines(inputs, view=(-10, 10, -5, 5))                    # a 20-m panel at the agent
+    shown = [c for c in near.collections if isinstance(c, Quiver)][0]
+    np.testing.assert_allclose(shown.get_offsets(), [[-5, 0], [5, 0], [-5, 3.5], [5, 3.5]], atol=1.0)  # 10 m each
     fewer = viz.plot_lane_centerlines(inputs, min_arrow_length=35.0)                 # lanes 1-4: 40 m, 5: 34 m, 7: 30 m
     assert [c for c in fewer.collections if isinstance(c, Quiver)][0].N == 4
     order = np.argsort(-prob)
@@ -268,6 +272,18 @@ def test_plot_prediction_scene(tmp_path, rng):
         viz.plot_prediction_scene(inputs, pred, prob, region=np.zeros((2, 2)))
     with pytest.raises(ValueError, match="NaN"):
         viz.plot_prediction_scene(inputs, pred, prob * np.nan)
+
+
+def test_fit_view_is_a_square_around_the_points():
+    track = np.array([[-20.0, 0.0], [0.0, 0.0]])
+    fan = np.array([[[0.0, 0.0], [30.0, 8.0]], [[0.0, 0.0], [20.0, -12.0]]])          # (K, T, 2)
+    assert viz.fit_view(track, fan) == (-26.0, 36.0, -33.0, 29.0)                  # 50-m span + 6 m a side
+    assert viz.fit_view(track, min_size=40.0) == (-30.0, 10.0, -20.0, 20.0)        # 20 m: widened to 40
+    assert viz.fit_view(np.ones((3, 2)), margin=1.0, min_size=0.0) == (0.0, 2.0, 0.0, 2.0)
+    with pytest.raises(ValueError, match="finite"):
+        viz.fit_view(np.array([[0.0, np.nan]]))
+    with pytest.raises(ValueError, match="finite"):
+        viz.fit_view()
 
 
 def _blocked_pair():
@@ -315,8 +331,12 @@ def test_write_figures(tmp_path, rng, monkeypatch):
     assert [ax.get_title() for ax in grid.axes] == ["GoIRL\nroad\nground truth: straight"] * 2 + [
         "CV-6\nroad\nground truth: straight"] * 2                                       # K=1 rows left out
     assert all(len(_legend_texts(ax)) == 9 for ax in grid.axes)
+    view = viz.fit_view(before.agent_history[0], before.focal_future, pred)          # both rows' modes: pred
+    assert all(ax.get_xlim() == view[:2] and ax.get_ylim() == view[2:] for ax in grid.axes)
     assert [ax.get_title().split("\n")[0] for ax in barricade.axes] == [
         "GoIRL: before", "GoIRL: blocked", "BC (agent): before", "BC (agent): blocked"]
+    pair = viz.fit_view(before.agent_history[0], region, pred)
+    assert all(ax.get_xlim() == pair[:2] and ax.get_ylim() == pair[2:] for ax in barricade.axes)
     hatches = [[c.get_hatch() for c in ax.collections if type(c) is PolyCollection] for ax in barricade.axes]
     assert hatches == [[None], ["///"], [None], ["///"]]
     assert [_legend_texts(ax)[1] for ax in barricade.axes] == ["ground truth", "mode 1 (p=%.2f)" % prob.max()] * 2
