@@ -4,11 +4,13 @@ Drivable area grey ``#7A7A7A`` at alpha 0.5, lane lines light grey, the focal ag
 orange-red, its ground truth magenta, predictions green with alpha rising with probability and the
 probability written at the endpoint; reward maps as heatmaps, policies as arrows, plans as polylines.
 
-Prediction panels (``plot_prediction_scene``, ``write_figures``) are meant for a projector: lane
-centerlines with travel-direction arrows, a legend (history, ground truth, every mode with its
-probability, modes ranked by probability and drawn darker and thicker the likelier they are) and a
-title naming the method, the scene (synthetic layout family or "Argoverse 2 <scenario id>") and the
-manoeuvre of the ground truth (``scene.synthetic.recording.classify_future``).
+Prediction panels (``plot_prediction_scene``, ``write_figures``) are meant for a projector: the
+drivable lattice filled, lane centerlines with travel-direction arrows, a legend (history, ground
+truth, every mode with its probability, modes ranked by probability and drawn darker and thicker the
+likelier they are) and a title naming the method, the scene (synthetic layout family, "Argoverse 2
+<scenario id>" or the log, sweep and track of a sensor-log window) and the manoeuvre of the ground
+truth (``scene.synthetic.recording.classify_future``). ``write_figures`` zooms each scene to what its
+panels draw (``fit_view``) and shows one scene per manoeuvre first (``example_scenes``).
 
 Every function takes an optional matplotlib ``ax`` (a new figure is made when it is None), draws on
 it and returns it, so plots compose: ``ax = plot_scene_inputs(inputs); plot_plans(cells, lengths,
