@@ -298,8 +298,10 @@ print(f"{len(log['sweep_times'])} sweeps; types:",
 assert log["track_ids"][0] == "AV" and log["valid"][0].all()
 
 # %% [markdown]
-# One window of that log, with the focal vehicle that moves farthest, and the constant-velocity
-# baseline's six modes (CV-6: speed x yaw rate) in green. The same preprocessing as for synthetic
+# One window of that log, with the focal vehicle that moves farthest (left, world frame), and the
+# constant-velocity baseline's six modes (CV-6: speed x yaw rate) in green in the agent frame, on the
+# drivable lattice and lane centerlines the model reads (right; its title names the log, the window's
+# first sweep, the focal track and the manoeuvre of the ground truth). The same preprocessing as for synthetic
 # scenes runs on it; GoIRL's prediction needs a trained model (tutorials 05 and 06).
 
 # %%
@@ -314,10 +316,8 @@ pred, prob = constant_velocity_multimodal(scene.agent_history[:1], 30, valid=sce
 fig, axes = plt.subplots(1, 2, figsize=(15, 7))
 viz.plot_scenario(window, ax=axes[0], title=f"window {window.scenario_id[37:40]}: "
                                             f"{window.n_agents} agents, focal {window.track_ids[window.focal_index][:8]}")
-viz.plot_scenario(window, ax=axes[1], title="CV-6 (green) against the ground truth (magenta)")
-viz.plot_predictions(scene.to_world_frame(pred[0]), prob[0], ax=axes[1])
-centre = window.positions[window.focal_index, window.n_observed - 1]
-axes[1].set_xlim(centre[0] - 40, centre[0] + 40), axes[1].set_ylim(centre[1] - 40, centre[1] + 40)
+viz.plot_prediction_scene(scene, pred[0], prob[0], ax=axes[1], ground_truth=scene.focal_future[:30],
+                          method="CV-6 (agent frame)")
 fde = forecasting_metrics(pred, prob, scene.focal_future[None, :30], k=6)["min_fde"][0]
 print(f"{len(windows)} windows at stride 50; focal travels {max(travel):.1f} m; CV-6 minFDE6 {fde:.2f} m")
 assert window.valid[window.focal_index].all() and np.isfinite(fde)

@@ -518,8 +518,8 @@ axes[0].bar(x, p_mcmc, width, label="$P_{mcmc}$", color=viz.PLAN_COLOR)
 axes[0].bar(x + width, out.p[0], width, label="fused $P$ (Eq. 11)", color=viz.PREDICTION_COLOR)
 axes[0].set(xticks=x, xlabel="mode k", ylabel="probability", title="probabilities of the K modes")
 axes[0].legend()
-scene_axes(axes[1], title="prediction: K trajectories, fused P")
-viz.plot_predictions(refined, out.p[0], ax=axes[1], history=history, ground_truth=future)
+viz.plot_prediction_scene(scene, refined, out.p[0], ax=axes[1], ground_truth=future,
+                          method="prediction: K trajectories, fused P")
 zoom(axes[1])
 plt.tight_layout()
 

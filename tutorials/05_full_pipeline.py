@@ -360,27 +360,25 @@ np.testing.assert_allclose(p.sum(axis=1), 1.0, atol=1e-12)
 assert np.all(p >= 0) and np.all(np.isfinite(pred))
 print("P_mcmc:", out2.p_mcmc[0].round(3), "\nP_cls: ", out2.p_cls[0].round(3), "\nP:     ", p[0].round(3))
 
-fig, ax = plt.subplots(figsize=(9, 4.5))
-viz.plot_scene_inputs(show[0], ax=ax, show_agents=False, show_lanes=False, title="")
+fig, ax = plt.subplots(figsize=(9, 5.5))
+viz.plot_prediction_scene(show[0], pred[0], p[0], ax=ax, ground_truth=show[0].focal_future,
+                          method="every 5th proposal (grey), K = 6 refined modes (green)")
 ax.add_collection(LineCollection(out2.proposals[0, ::5], colors="#4D4D4D", linewidths=0.5, alpha=0.3, zorder=4))
-viz.plot_predictions(pred[0], p[0], ax=ax, history=show[0].agent_history[0], ground_truth=show[0].focal_future,
-                     title=f"{show[0].scenario_id[4:]}: every 5th proposal (grey), K = 6 refined modes (green)")
 corners = np.concatenate([pred[0, :, -1], show[0].focal_future[-1:], np.zeros((1, 2))])
 ax.set_xlim(corners[:, 0].min() - 8, corners[:, 0].max() + 8)
 ax.set_ylim(corners[:, 1].min() - 8, corners[:, 1].max() + 8)
 
-fig, axes = plt.subplots(1, 3, figsize=(12, 4))
+fig, axes = plt.subplots(1, 3, figsize=(13.5, 5.2))
 for b, ax in enumerate(axes):
-    viz.plot_scene_inputs(show[b], ax=ax, show_agents=False, show_lanes=False, title="")
-    viz.plot_predictions(pred[b], p[b], ax=ax, history=show[b].agent_history[0], ground_truth=show[b].focal_future,
-                         annotate=False, title=show[b].scenario_id[4:])
-    ax.set_xlim(-30, 50), ax.set_ylim(-40, 40)
+    viz.plot_prediction_scene(show[b], pred[b], p[b], ax=ax, ground_truth=show[b].focal_future, method="GoIRL",
+                              view=viz.fit_view(show[b].agent_history[0], show[b].focal_future, pred[b]))
 plt.tight_layout()
 
 # %% [markdown]
-# The Argoverse look: drivable area grey, focal history orange-red, ground truth magenta, the $K = 6$
-# predictions green with opacity rising with their fused probability $\mathcal{P}$ (written at the
-# endpoints in the zoomed view). The thin grey lines are every fifth of the 600 Bézier
+# The Argoverse look: drivable area grey, lane centerlines with arrows in the direction of travel,
+# focal history orange-red, ground truth magenta, the $K = 6$ predictions green, darker and thicker the
+# higher their fused probability $\mathcal{P}$ (the legend lists the modes by $\mathcal{P}$; the title
+# names the layout and the manoeuvre of the ground truth). The thin grey lines are every fifth of the 600 Bézier
 # proposals the plans produced before clustering and refinement. At this training size the modes
 # mostly differ in speed along the current lane; turns (like the left turn in the middle panel) are
 # rarely among them.
@@ -548,11 +546,10 @@ for k in range(K):
     print(f"  mode {k}: P = {p_j[0, k]:.2f}, ends at {np.round(pred_j[0, k, -1], 1)} ({exits[k]}), "
           f"FDE {np.linalg.norm(pred_j[0, k, -1] - gt[j, -1]):.1f} m")
 fig, ax = plt.subplots(figsize=(8, 6))
-viz.plot_scene_inputs(test[j], ax=ax, show_agents=False, show_lanes=True, title="")
+viz.plot_prediction_scene(test[j], pred_j[0], p_j[0], ax=ax, ground_truth=gt[j],
+                          method="sampled plans (blue) and the K = 6 modes")
 viz.plot_plans(extras_j["plan_cells"][0, ::4], extras_j["plan_lengths"][0, ::4], test[j].coarse_grid, ax=ax,
                alpha=0.08, jitter=0.4, rng=np.random.default_rng(0))
-viz.plot_predictions(pred_j[0], p_j[0], ax=ax, history=test[j].agent_history[0], ground_truth=gt[j],
-                     title=f"{test[j].scenario_id[4:]}: sampled plans (blue) and the K = 6 modes")
 corners = np.concatenate([pred_j[0, :, -1], gt[j, -1:], np.zeros((1, 2))])
 ax.set_xlim(corners[:, 0].min() - 15, corners[:, 0].max() + 15)
 ax.set_ylim(corners[:, 1].min() - 15, corners[:, 1].max() + 15)

@@ -180,7 +180,7 @@ else:
                 "n_test": len(test), "seed": settings.seed, "seconds": round(time.process_time() - t_eval, 1),
                 "n_plans_eval": config.stage2.n_plans_eval}
         ex.write_results(RUN_DIR / "results", rows, barricade, meta)
-        figures = viz.write_figures(RUN_DIR / "results", test, preds, examples)
+        figures = viz.write_figures(RUN_DIR / "results", test, preds, examples, methods=ex.FIGURE_METHODS)
 print(f"run finished in {time.process_time() - t0:.0f} s CPU")
 print("\n".join(sorted(str(p.relative_to(RUN_DIR)) for p in RUN_DIR.rglob("*") if p.is_file())))
 
@@ -224,9 +224,9 @@ result = json.loads((results_dir / "results.json").read_text())
 table = (results_dir / "results.md").read_text()
 display(Markdown(table))
 
-expected = ["GoIRL"] + [f"GoIRL ({a.replace('_', ' ')})" for a in settings.ablations if a != "full"] + \
-           [ex.BC_NAMES["bc"], "nearest neighbour", "constant velocity (K=6: speed x yaw rate)",
-            "constant velocity (K=1)"]
+expected = ["GoIRL", ex.SNAPPED] + [f"GoIRL ({a.replace('_', ' ')})" for a in settings.ablations if a != "full"] + \
+           [ex.BC_NAMES["bc"], "nearest neighbour", ex.LANE_ROUTES, "constant velocity (K=6: speed x yaw rate)",
+            ex.CV_FIT, "constant velocity (K=1)"]
 assert list(result["metrics"]) == expected, list(result["metrics"])
 for name in expected:
     assert f"| {name} |" in table, name
@@ -242,11 +242,14 @@ print("barricade:", json.dumps(result["barricade"], indent=1))
 # %% [markdown]
 # ### 3.3 Figures
 #
-# `figures/predictions.png`: the first test scenes (columns) for up to four methods (rows), in the
-# Argoverse look (DA lattice grey, history orange-red, ground truth magenta, predictions green with
-# opacity rising with probability). `figures/barricade.png`: for GoIRL (top) and BC (bottom), test
-# scenes before and after a barricade (red hatching) closes the junction arm the ground truth
-# takes. Preprocessing drops the DA nodes inside the barricade, so the feature adaptor leaves zeros
+# `figures/predictions.png`: test scenes (columns; one of each ground-truth manoeuvre first) for the
+# methods of `experiments.FIGURE_METHODS` this run trained (rows: GoIRL, BC, lane routes), in the
+# Argoverse look (DA lattice grey, lane centerlines with arrows in the direction of travel, history
+# orange-red, ground truth magenta, predictions green, darker and thicker the more probable; the
+# legend gives each mode's probability, the title the layout and the manoeuvre), each scene zoomed to
+# what its panels draw. `figures/barricade.png`: for GoIRL (top) and BC (bottom), test scenes before
+# (the block a dashed outline) and after a barricade (red hatching) closes the junction arm the ground
+# truth takes. Preprocessing drops the DA nodes inside the barricade, so the feature adaptor leaves zeros
 # there: GoIRL sees the change in $\mathcal{C}_{fine}$, hence in its reward map and its plans; BC sees
 # it only through its encoder's fused features. The table's last section measures the probability
 # mass of predictions that still enter the blocked arm. In this small run both models have learnt
@@ -291,7 +294,8 @@ print(f"notebook CPU time so far: {time.process_time() - t_start:.0f} s")
 # sensor log (tutorial 02, section 6; `goirl_ref.scene.av2_sensor.load_sensor_log`) goes through the
 # same `experiments.prepare` and the same predictors. Below: the window of the first committed log
 # whose focal vehicle travels farthest, with GoIRL's six modes (this small run's model, trained on
-# synthetic traffic only) beside constant velocity (K = 6), and each one's minFDE6 on this window.
+# synthetic traffic only) beside constant velocity (K = 6), and each one's minFDE6 on this window, in
+# the agent frame.
 # One window is an anecdote: `python -m goirl_ref evaluate-real` scores a run on every window of
 # both logs (the real-track tables of [docs/results.md](../docs/results.md#the-scaled-down-dataset-run)). The logs are
 # in `toy_data/argoverse2/sensor_logs/` (Argoverse 2 data by Argo AI, CC BY-NC-SA 4.0).
@@ -307,7 +311,7 @@ windows = load_sensor_log(real_logs[0], n_observed=20, n_future=30, stride=50)
 real_scenes, real_kept, real_skipped = ex.prepare(windows, config)
 travel = [np.linalg.norm(s.focal_future[29]) for s in real_scenes]
 pick = int(np.argmax(travel))
-scene, window = real_scenes[pick], real_kept[pick]
+scene = real_scenes[pick]
 cfg = config.with_ablation("full")
 with threadpool_limits(1):
     pred_g, prob_g = ex.goirl_predict_all(ex.load_best(RUN_DIR / "stage2_full"),
@@ -315,13 +319,10 @@ with threadpool_limits(1):
 pred_c, prob_c = constant_velocity_multimodal(scene.agent_history[None, 0], 30,
                                               valid=scene.agent_history_valid[None, 0])
 gt = scene.focal_future[None, :30]
-fig, axes = plt.subplots(1, 2, figsize=(15, 7))
-centre = window.positions[window.focal_index, window.n_observed - 1]
+fig, axes = plt.subplots(1, 2, figsize=(13, 7.5))
 for ax, (name, pred, prob) in zip(axes, [("GoIRL (this small run)", pred_g, prob_g), ("CV-6", pred_c, prob_c)]):
     fde = forecasting_metrics(pred, prob, gt, k=6)["min_fde"][0]
-    viz.plot_scenario(window, ax=ax, title=f"{name}: minFDE6 {fde:.2f} m")
-    viz.plot_predictions(scene.to_world_frame(pred[0]), prob[0], ax=ax)
-    ax.set_xlim(centre[0] - 40, centre[0] + 40), ax.set_ylim(centre[1] - 40, centre[1] + 40)
+    viz.plot_prediction_scene(scene, pred[0], prob[0], ax=ax, ground_truth=gt[0], method=f"{name}: minFDE6 {fde:.2f} m")
     print(f"{name:24s} minFDE6 on this window {fde:.2f} m")
     assert np.isfinite(fde) and np.allclose(prob.sum(axis=1), 1.0)
 plt.show()

@@ -279,24 +279,24 @@ cv = summary["CV-6"]
 assert cv["mass_before"] == cv["mass_after"] and cv["mass_remaining_before"] == cv["mass_remaining_after"]
 
 # %% [markdown]
-# The first two test scenes: predictions in green (alpha rising with probability, $p$ at the
-# endpoint), history orange-red, ground truth magenta, barricade hatched red.
+# The first two test scenes: predictions in green (darker and thicker the more probable, the legend
+# lists each mode's probability), history orange-red, ground truth magenta (as recorded; after
+# blocking it would run through the block), the block a dashed red outline where it will be put and
+# hatched red once it is there.
 
 # %%
-fig, axes = plt.subplots(2, 4, figsize=(12, 5))
+fig, axes = plt.subplots(2, 4, figsize=(16, 9.5))
 for r, name in enumerate(("GoIRL", ex.BC_NAMES["bc"])):
     pred_b, prob_b, pred_a, prob_a = examples[name]
     for col, j in enumerate(range(min(2, N_TEST))):
         for c, (scene, pred, prob, tag) in enumerate(((examples["before"][j], pred_b[j], prob_b[j], "recorded"),
                                                       (examples["after"][j], pred_a[j], prob_a[j], "blocked"))):
-            ax = axes[r, 2 * col + c]
-            viz.plot_scene_inputs(scene, ax=ax, show_agents=False, show_lanes=False)
-            draw_barricade(ax, examples["regions"][j])
             mass = mass_entering(pred, prob, examples["regions"][j])
-            viz.plot_predictions(pred, prob, ax=ax, history=scene.agent_history[0],
-                                 ground_truth=scene.focal_future[:config.stage2.t_f],
-                                 title=f"{name.split()[0]}, {tag}: mass {mass:.2f}")
-            ax.set_xlim(-20, 45), ax.set_ylim(-32, 32)
+            truth = scene.focal_future[:config.stage2.t_f] if tag == "recorded" else None   # it enters the block
+            ax = viz.plot_prediction_scene(scene, pred, prob, ax=axes[r, 2 * col + c], ground_truth=truth,
+                                           region=examples["regions"][j], region_active=tag == "blocked",
+                                           method=f"{name.split()[0]}, {tag}: mass {mass:.2f}",
+                                           view=(-20.0, 45.0, -32.0, 32.0))
             ax.set_xticks([]), ax.set_yticks([])
 plt.tight_layout()
 
