@@ -382,6 +382,72 @@ def markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
+HEADLINE_KEYS = (("minFDE6", "min_fde"), ("MR6", "miss"), ("brier-minFDE6", "brier_min_fde"))
+REAL_CV = "constant velocity (K=6: speed x yaw rate)"   # the real-track comparison the README reads out
+README_BLOCK = "headline"                    # README.md: <!-- results:headline --> ... <!-- /results:headline -->
+RESULTS_BLOCK = "dataset-run"                # docs/results.md: the same markers around the whole output
+
+
+def _short(s: dict) -> str:
+    return f"{s['mean']:.3f}" + ("" if s["std"] is None else f" ± {s['std']:.3f}")
+
+
+def _reading(name: str, d: dict) -> str:
+    """One sentence on GoIRL - ``name`` in minFDE6 (``d``: a ``paired_bootstrap`` dict), from the interval."""
+    where = ("ahead of" if d["high"] < 0 else "behind" if d["low"] > 0 else "level with (the interval holds 0)")
+    return f"GoIRL is {where} {name}: {interval_cell(d)} m"
+
+
+def headline_markdown(report: dict) -> str:
+    """The README's results block: the synthetic test table (mean ± sd over the seeds) with the paired
+    cluster-bootstrap interval of GoIRL - method on minFDE6, the real-track all-windows and moving
+    rows, the barricade's mass, and one generated sentence per comparison: no figure in it is typed by hand."""
+    meta, agg, boot = report["meta"], report["tables"], report.get("bootstrap", {})
+    n_seeds, counts = len(meta["seeds"]), meta["data"]["counts"]
+    lines = [f"Test split of data seed {meta['data_seed']} ({counts.get('test')} synthetic scenes; no choice was made "
+             f"on this seed), {n_seeds} training seeds: mean ± sample standard deviation over the seeds, and the "
+             "95 % interval of GoIRL - method on minFDE6 by a paired bootstrap over traffic runs (negative: GoIRL "
+             "is closer). Written by `benchmarks/readme_results.py --docs`.", "",
+             "| method | " + " | ".join(c for c, _ in HEADLINE_KEYS) + " | GoIRL - method, minFDE6 |",
+             "|---" * (len(HEADLINE_KEYS) + 2) + "|"]
+    for method, row in agg["main"].items():
+        d = boot.get(method, {}).get("min_fde6")
+        lines.append(f"| {method} | " + " | ".join(_short(row[c]) for c, _ in HEADLINE_KEYS) + " | "
+                     + (interval_cell(d) if d else "-") + " |")
+    lines += [""] + [f"- {_reading(m, boot[m]['min_fde6'])}." for m in boot if "min_fde6" in boot[m]]
+    real = agg.get("real")
+    if real and "GoIRL" in real:
+        real_boot = report.get("real_bootstrap", {})
+        lines += ["", f"Real Argoverse 2 tracks ({meta['real']['n_evaluated']} windows of "
+                  f"{meta['real'].get('n_vehicles')} vehicles in the two vendored sensor logs; interval over vehicles), "
+                  "minFDE6:", "", "| subset | " + " | ".join(m for m in real) + " |", "|---" * (len(real) + 1) + "|"]
+        for title, key in [("all windows", None)] + [(k, k) for k in agg.get("real_subsets", {})]:
+            table = real if key is None else agg["real_subsets"][key]
+            lines.append(f"| {title} | " + " | ".join(_short(table[m]["minFDE6"]) if m in table else "-"
+                                                     for m in real) + " |")
+        readings = [f"- {label}: {_reading(method, d)}." for key, label in (("all", "all windows"),
+                                                                            ("moving", "moving windows"))
+                    for method in (REAL_CV, ) if (d := real_boot.get(key, {}).get(method, {}).get("min_fde6"))]
+        lines += [""] + readings if readings else []
+    bar = agg.get("barricade", {})
+    if "GoIRL" in bar:
+        lines += ["", "Barricade (a junction arm the ground truth enters becomes undrivable), probability mass "
+                  "entering it, before -> after: " + "; ".join(
+                      f"{m} {_short(r['mass entering, before'])} -> {_short(r['mass entering, after'])}"
+                      for m, r in bar.items()) + "."]
+    return "\n".join(lines)
+
+
+def write_block(path: Path, name: str, text: str) -> None:
+    """Replace what stands between ``<!-- results:NAME -->`` and ``<!-- /results:NAME -->`` in ``path``."""
+    begin, end = f"<!-- results:{name} -->", f"<!-- /results:{name} -->"
+    doc = path.read_text()
+    if doc.count(begin) != 1 or doc.count(end) != 1 or doc.index(begin) > doc.index(end):
+        raise ValueError(f"readme_results: {path} needs one '{begin}' line before one '{end}' line")
+    head, rest = doc.split(begin)
+    path.write_text(head + begin + "\n" + text.strip("\n") + "\n" + end + rest.split(end, 1)[1])
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, help="output folder (data/, runs/seed_<k>/, readme_results.*)")
@@ -399,10 +465,14 @@ def main(argv=None) -> int:
                         "crops join the layout mix")
     parser.add_argument("--real-map-share", type=float, default=0.0, help="generate --real-map-share (default 0)")
     parser.add_argument("--fast", action="store_true", help=f"small sizes {FAST}: a check, not README numbers")
+    parser.add_argument("--docs", action="store_true", help="also write the results into README.md's headline "
+                        "block and docs/results.md's dataset-run block (refused with --fast)")
     for name in ("n-train", "n-val", "n-test", "steps"):
         parser.add_argument(f"--{name}", type=int, default=None, help="override (default: the README's)")
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     args = parser.parse_args(argv)
+    if args.docs and args.fast:
+        parser.error("--docs writes README.md and docs/results.md: not from --fast sizes")
     sizes = {k: getattr(args, k) if getattr(args, k) is not None else (FAST[k] if args.fast else None) for k in FAST}
     out = Path(args.out)
     data = out / "data"
@@ -489,6 +559,11 @@ def main(argv=None) -> int:
     (out / "readme_results.json").write_text(json.dumps(report, indent=1) + "\n")
     (out / "readme_results.md").write_text(markdown(report))
     print((out / "readme_results.md").read_text())
+    if args.docs:
+        write_block(REPO / "README.md", README_BLOCK, headline_markdown(report))
+        body = markdown(report).split("\n", 1)[1]                   # without its "# README results" title
+        write_block(REPO / "docs" / "results.md", RESULTS_BLOCK, body)
+        print(f"wrote the results into {REPO / 'README.md'} and {REPO / 'docs' / 'results.md'}")
     return 0
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from goirl_ref import commands, experiments as ex, viz
-from goirl_ref.metrics import load_per_scene, paired_bootstrap, cluster_of, save_per_scene
+from goirl_ref.metrics import cluster_of, interval_cell, load_per_scene, paired_bootstrap, save_per_scene
 from goirl_ref.scene.synthetic import dataset
 from helpers import TINY_RUN_CONFIG, benchmark_script
 
@@ -131,6 +131,17 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
     assert again["tables"] == report["tables"]
     assert again["meta"]["steps"]["run seed 0"]["seconds"] == meta["steps"]["run seed 0"]["seconds"]
     assert again["meta"]["steps"]["generate"]["seconds"] == meta["steps"]["generate"]["seconds"]
+    # the README's headline block: every figure from the report, one sentence per comparison by its interval
+    headline = rr.headline_markdown(report)
+    goirl = main_table["GoIRL"]
+    assert f"| GoIRL | {rr._short(goirl['minFDE6'])} | {rr._short(goirl['MR6'])} | " in headline
+    for method, row in report["bootstrap"].items():
+        d = row["min_fde6"]
+        assert f"| {method} | {rr._short(main_table[method]['minFDE6'])} |" in headline
+        assert headline.count(interval_cell(d)) >= 2                      # the table cell and the sentence
+        word = "ahead of" if d["high"] < 0 else "behind" if d["low"] > 0 else "level with"
+        assert f"- GoIRL is {word} {method}" in headline
+    assert f"GoIRL {rr._short(barricade['GoIRL']['mass entering, before'])} -> " in headline
 
 
 def test_run_subprocess_records_the_step_and_keeps_the_output(tmp_path):
@@ -201,3 +212,15 @@ def test_seed_bootstrap_averages_each_scene_over_the_seeds(tmp_path):
                    {"GoIRL": {k: base for k in ("min_fde6", "mr6", "brier_min_fde6")}})
     with pytest.raises(ValueError, match="other scenes"):
         rr.seed_bootstrap([paths[0], tmp_path / "other.npz"])
+
+
+def test_write_block_replaces_only_the_marked_text_and_refuses_a_file_without_markers(tmp_path):
+    rr = _script()
+    doc = tmp_path / "doc.md"
+    doc.write_text("intro\n<!-- results:x -->\nold\n<!-- /results:x -->\noutro\n")
+    rr.write_block(doc, "x", "new table\n")
+    assert doc.read_text() == "intro\n<!-- results:x -->\nnew table\n<!-- /results:x -->\noutro\n"
+    rr.write_block(doc, "x", "again")
+    assert doc.read_text() == "intro\n<!-- results:x -->\nagain\n<!-- /results:x -->\noutro\n"
+    with pytest.raises(ValueError, match="needs one '<!-- results:y -->' line"):
+        rr.write_block(doc, "y", "text")
