@@ -359,7 +359,10 @@ def markdown(report: dict) -> str:
     for method, row in agg["barricade"].items():
         lines.append(f"| {method} | " + " | ".join(cell(row[c[0]], percent=c[1] == "relative_drop")
                                                    for c in BARRICADE_COLUMNS) + " |")
-    lines += ["", f"{agg['barricade_scenes']['mean']:.0f} test scenes whose ground truth enters a junction arm; "
+    counts = next(iter(report.get("per_seed", {}).values()), {}).get("barricade", {}).get("counts", {})
+    made = (f" ({counts.get('own', 0)} qualifying test scenes + {counts.get('generated', 0)} generated junction "
+            "scenes)") if counts else ""
+    lines += ["", f"{agg['barricade_scenes']['mean']:.0f} scenes whose ground truth enters a junction arm{made}; "
               f"the barricade removes {agg['barricade_removed_nodes']['mean']:.0f} drivable-area nodes on average.", ""]
     if report.get("diagnostics"):
         lines += diagnostics_markdown(report["diagnostics"])

@@ -71,7 +71,7 @@ ABLATIONS = {
 # 4 x faster; the adaptor reaches 1.5 m so every 1-m fine cell on the road still finds a node (a cell
 # centre lies up to 1.41 m from the nearest 2-m node). ``GoIRLConfig.named("small_da2")``; measured in
 # docs/results.md ("Stage-1 levers", ``coarse_da``). The default of ``train`` / ``run`` and the demo's model:
-# spent on 3 x the stage-1 steps it is what puts GoIRL ahead of the baselines (docs/choices.md, "Drivable-area
+# spent on 3 x the stage-1 steps it is better on validation in every seed (docs/choices.md, "Drivable-area
 # lattice").
 COARSE_DA = {"da_resolution": 2.0, "adaptor_max_distance": 1.5}
 CONFIG_NAMES = ("small", "paper", "small_da2")
