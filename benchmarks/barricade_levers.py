@@ -1,17 +1,13 @@
-"""Drivability levers of stage 1 against the barricade experiment: one row per variant, on the same data.
+"""Grid levers of stage 1 against the barricade experiment: one row per variant, on the same data.
 
-The drivability levers are `Stage1Config` switches, off by default (the paper's configuration):
-``occupancy_channel`` (one more `C_fine` channel, 1 where a drivable-area node feeds the cell) and
-``barricade_augment`` (the probability that a stage-1 training scene gets a random barricade off its
-demonstrated path). Two more variants change the grids themselves (``GRID_VARIANTS``): ``fine_mdp``
-(2-m MDP cells) and ``coarse_da`` (a 2-m drivable-area lattice, a cheaper
-preprocessing; it makes a stage-1 step about 4 x faster). For every variant this script trains stage 1 with the switches, stage 2 (``full``)
-on top, and measures on the same scenes what ``run`` measures: the test metrics and the barricade
-experiment (mass entering the blocked arm before / after, the mass on the free routes, the share of
-plans entering, the stage-1 reward by cell class). No BC (the levers do not touch it: BC keeps the
-plain scenes), so a variant costs a `run` minus BC.
+The variants change the grids (``GRID_VARIANTS``) against ``default`` (the ``small`` config):
+``fine_mdp`` (2-m MDP cells) and ``coarse_da`` (a 2-m drivable-area lattice, a cheaper preprocessing;
+it makes a stage-1 step about 4 x faster). For every variant this script trains stage 1, stage 2
+(``full``) on top, and measures on the same scenes what ``run`` measures: the test metrics and the
+barricade experiment (mass entering the blocked arm before / after, the mass on the free routes, the
+share of plans entering, the stage-1 reward by cell class). No BC, so a variant costs a `run` minus BC.
 
-    python benchmarks/barricade_levers.py --data DATA --out DIR [--variants occupancy_augment ...]
+    python benchmarks/barricade_levers.py --data DATA --out DIR [--variants coarse_da ...]
         [--seed 0] [--reuse default=RUN_DIR] [--steps N [--validate-every N]] [--n-barricade N]
 
 ``--reuse NAME=RUN_DIR`` reads an already finished ``run`` folder as the row NAME instead of training
@@ -41,12 +37,6 @@ from goirl_ref.barricade_experiment import barricade_experiment
 from goirl_ref.model import COARSE_DA, GoIRLConfig
 from goirl_ref.scene import provenance
 
-VARIANTS = {
-    "default": {},
-    "occupancy": {"occupancy_channel": True},
-    "augment": {"barricade_augment": 0.5},
-    "occupancy_augment": {"occupancy_channel": True, "barricade_augment": 0.5},
-}  # stage-1 switches per variant (fine_mdp: GRID_VARIANTS below)
 METRICS = (("minFDE6", "min_fde"), ("MR6", "miss"), ("brier-minFDE6", "brier_min_fde"))
 MEASURES = (("mass entering, before", "mass_before"), ("mass entering, after", "mass_after"),
             ("mass on free routes, before", "mass_remaining_before"),
@@ -64,7 +54,7 @@ GRID_VARIANTS = {
     # road still finds a node (a 1-m cell centre lies up to 1.41 m from the nearest 2-m lattice node)
     "coarse_da": (COARSE_DA, {}),
 }
-VARIANTS.update(fine_mdp={}, coarse_da={})
+VARIANTS = ("default", *GRID_VARIANTS)     # "default": the small config, the row every variant is read against
 
 # the run sizes every lever row was measured at (the lever tables of docs/results.md), pinned so the
 # study keeps its meaning whatever `run`'s defaults are
@@ -86,14 +76,13 @@ def reused_steps(folder) -> dict:
 def variant_config(name: str) -> GoIRLConfig:
     base = GoIRLConfig.named("small")
     pre, grid = GRID_VARIANTS.get(name, ({}, {}))
-    return replace(base, preprocess=replace(base.preprocess, **pre),
-                   stage1=replace(base.stage1, **VARIANTS[name], **grid))
+    return replace(base, preprocess=replace(base.preprocess, **pre), stage1=replace(base.stage1, **grid))
 
 
 def describe(name: str) -> str:
     """The variant's changes from the small config, for the table."""
     pre, grid = GRID_VARIANTS.get(name, ({}, {}))
-    items = {**VARIANTS.get(name, {}), **pre, **{f"stage1.{k}": v for k, v in grid.items()}}
+    items = {**pre, **{f"stage1.{k}": v for k, v in grid.items()}}
     return ", ".join(f"{k}={v}" for k, v in items.items()) or "none (the paper)"
 
 
@@ -105,10 +94,10 @@ def run_variant(name, data_dir, run_dir, settings, data) -> dict:
     if path.exists() and GoIRLConfig.from_json(path.read_text()) != config:
         raise ValueError(f"{path}: another config than variant {name!r}; use another --out")
     path.write_text(config.to_json())
-    (train, train_scenarios), (val, _), (test, test_scenarios) = data["train"], data["val"], data["test"]
+    (train, _), (val, _), (test, test_scenarios) = data["train"], data["val"], data["test"]
     t0 = time.time()
     with threadpool_limits(1):
-        params1 = ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
+        params1 = ex.train_stage1(train, val, config, run_dir, settings)
         ex.train_stage2(params1, train, val, config, run_dir, settings, "full")
         rows, _ = ex.evaluate_all(run_dir, config, train, test, replace(settings, ablations=("full",)),
                                   test_scenarios=test_scenarios)
@@ -134,7 +123,7 @@ def validation_of(run_dir) -> dict:
 
 
 def markdown(rows: dict, meta: dict) -> str:
-    lines = ["# Drivability levers (stage 1) and the barricade experiment", "",
+    lines = ["# Grid levers (stage 1) and the barricade experiment", "",
              f"`{meta['command']}`; data `{meta['data']}`, seed {meta['seed']}, one training seed (an anecdote, "
              "not a spread); GoIRL = stage 2 `full` on each variant's stage 1. Validation columns: the kept "
              "models' scores on the validation split (choose on these); the others: test split.", "",
@@ -149,8 +138,7 @@ def markdown(rows: dict, meta: dict) -> str:
         rb, ra = ro.get("before", {}), ro.get("after", {})
         blocked = f"{rb['blocked']:.2f} -> {ra['blocked']:.2f}" if "blocked" in rb and "blocked" in ra else "-"
         offroad = f"{rb['off_road']:.2f}" if "off_road" in rb else "-"
-        switches = describe(name)
-        lines.append(f"| {name} | {switches} | " + " | ".join(cells) + f" | {blocked} | {offroad} |")
+        lines.append(f"| {name} | {describe(name)} | " + " | ".join(cells) + f" | {blocked} | {offroad} |")
     n = {name: r["barricade"].get("n_scenes", 0) for name, r in rows.items()}
     lines += ["", f"Barricade scenes per row: {n}. CV-6 (cannot react) and the per-variant details: "
               "each variant's `results/results.md`.", ""]
@@ -180,7 +168,7 @@ def combine(dirs, out) -> str:
                                  for row in rows]
         table[name] = cols
     columns = list(next(iter(table.values()))) if table else []
-    lines = ["# Drivability levers over training seeds", "",
+    lines = ["# Grid levers over training seeds", "",
              f"Seeds {seeds}, same data; mean ± sd over the seeds. Choose on the `val` columns (validation split); "
              "the others are the test split and the barricade experiment.", "",
              "| variant | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
@@ -199,8 +187,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data")
     ap.add_argument("--out", required=True)
     ap.add_argument("--combine", nargs="+", metavar="DIR", help="per-seed output folders to summarise")
-    ap.add_argument("--variants", nargs="+", default=None, choices=tuple(VARIANTS),
-                    help="variants to train (default: occupancy_augment, or none when --reuse is given)")
+    ap.add_argument("--variants", nargs="+", default=None, choices=VARIANTS,
+                    help="variants to train (default: coarse_da, or none when --reuse is given)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reuse", nargs="*", default=[], help="NAME=RUN_DIR: a finished run read as row NAME")
     ap.add_argument("--steps", type=int, default=None,
@@ -229,7 +217,7 @@ def main(argv=None) -> int:
     for item in args.reuse:
         name, _, folder = item.partition("=")
         if name not in VARIANTS or not folder:
-            raise SystemExit(f"--reuse expects NAME=RUN_DIR with NAME in {tuple(VARIANTS)}, got {item!r}")
+            raise SystemExit(f"--reuse expects NAME=RUN_DIR with NAME in {VARIANTS}, got {item!r}")
         config = GoIRLConfig.from_json((Path(folder) / "config.json").read_text())
         if config != variant_config(name):
             raise SystemExit(f"--reuse {item}: that run's config is not variant {name!r}")
@@ -240,7 +228,7 @@ def main(argv=None) -> int:
                              "(--steps / --validate-every)")
         rows[name] = json.loads((Path(folder) / "results" / "results.json").read_text())
         rows[name]["validation"] = validation_of(folder)
-    variants = args.variants if args.variants is not None else ([] if args.reuse else ["occupancy_augment"])
+    variants = args.variants if args.variants is not None else ([] if args.reuse else ["coarse_da"])
     todo = [v for v in variants if v not in rows]
     raw, prepared = {}, {}
     for name in todo:

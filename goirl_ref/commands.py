@@ -155,10 +155,10 @@ def train_stage(run_dir, stage: str, settings: ex.RunSettings, data_dir=None, av
     config = _config_for(run_dir, config_name, dtype)
     params1 = ex.load_best(run_dir / "stage1") if stage in ("2", "bc_grid") else None   # before the data
     data = _splits(data_dir, av2_dir, config, ("train", "val"))
-    (train, train_scenarios), (val, _) = data["train"], data["val"]
+    (train, _), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
         if stage == "1":
-            ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
+            ex.train_stage1(train, val, config, run_dir, settings)
         elif stage == "2":
             ex.train_stage2(params1, train, val, config, run_dir, settings, ablation=ablation)
         elif stage == "bc_grid":
@@ -177,12 +177,12 @@ def train_main(args) -> int:
     return 0
 
 
-def _train_all(train, val, train_scenarios, config, run_dir, settings):
+def _train_all(train, val, config, run_dir, settings):
     """Stage 1, then stage 2 for every ablation in ``settings.ablations`` and the grid BC, all on the same
     frozen stage-1 memos; and the agent-feature BC (beside the GoIRL stages, in a second process, with
     ``settings.side_by_side``)."""
     def goirl():
-        params1 = ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
+        params1 = ex.train_stage1(train, val, config, run_dir, settings)
         cache = ex.Stage1Memo(params1, train, config, settings.batch_size)     # shared by every ablation
         val_cache = ex.Stage1Memo(params1, val[:settings.n_val], config)
         for ablation in settings.ablations:
@@ -257,11 +257,11 @@ def dataset_run(run_dir, settings: ex.RunSettings, data_dir=None, av2_dir=None, 
     config = _config_for(run_dir, config_name, dtype)
     t0 = time.time()
     data = _splits(data_dir, av2_dir, config)
-    (train, train_scenarios), (val, _) = data["train"], data["val"]
+    (train, _), (val, _) = data["train"], data["val"]
     print(f"preprocessed {sum(len(v[0]) for v in data.values())} scenes in {time.time() - t0:.0f} s")
     command = " ".join(sys.argv) if command is None else command
     with threadpool_limits(1):
-        _train_all(train, val, train_scenarios, config, run_dir, settings)
+        _train_all(train, val, config, run_dir, settings)
         _evaluate(run_dir, config, settings, data, run_dir / "results", command)
     print(f"dataset run finished in {(time.time() - t0) / 60:.1f} min: {run_dir}")
 
@@ -283,9 +283,9 @@ def demo_run(out_dir, seed: int = 0) -> None:
     config = _config_for(out, DEMO_CONFIG)
     settings = replace(DEMO_SETTINGS, seed=seed)
     data = _splits(str(data_dir), None, config)
-    (train, train_scenarios), (val, _) = data["train"], data["val"]
+    (train, _), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
-        _train_all(train, val, train_scenarios, config, out, settings)
+        _train_all(train, val, config, out, settings)
         _evaluate(out, config, settings, data, out / "results", "python -m goirl_ref demo", progress=False)
     print(f"demo finished in {time.time() - t0:.0f} s; results in {out / 'results'}")
 

@@ -31,7 +31,6 @@ from goirl_ref.baselines import (
 from goirl_ref.metrics import (cluster_of, difference_table, forecasting_metrics, metric_table, mode_spread,
                                paired_differences, per_scene_metrics, save_per_scene, summarize)
 from goirl_ref.reward_probe import ordering_table
-from goirl_ref.scene.barricade_data import augment_barricades
 from goirl_ref.scene.preprocess import preprocess
 from goirl_ref.scene.npz import load_scenario_npz
 from goirl_ref.parallel import check_backend, joblib_backend, parallel_loss_and_grads
@@ -246,15 +245,8 @@ def _optimizer(params, settings):
     return nn.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
 
 
-def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, progress=True, scenarios=None) -> dict:
-    """MaxEnt stage 1. With ``Stage1Config.barricade_augment > 0`` the training ``scenarios`` (the
-    Scenarios behind ``scenes``) get random barricades off the demonstrated path before preprocessing
-    (``scene.barricade_data.augment_barricades``; stage 2 and BC keep the plain scenes)."""
-    if config.stage1.barricade_augment > 0:
-        if scenarios is None:
-            raise ValueError("train_stage1: barricade_augment needs the training scenarios (scenarios=...)")
-        scenes = prepare(augment_barricades(scenarios, config.stage1.barricade_augment, seed=settings.seed),
-                         config)[0]
+def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, progress=True) -> dict:
+    """MaxEnt stage 1 on ``scenes`` (SceneInputs); the parameters of the best validation NLL (``best.npz``)."""
     if isinstance(settings.workers, bool) or not isinstance(settings.workers, int) or settings.workers < 1:
         raise ValueError(f"train_stage1: RunSettings.workers must be an int >= 1, got {settings.workers!r}")
     check_backend(settings.backend, settings.scheduler, settings.workers)

@@ -64,3 +64,16 @@ def test_reused_steps_reads_what_the_stages_were_trained_with(tmp_path):
             {"config": {"stage1_steps": 750, "stage2_steps": steps, "validate_every": 150}, "validation": []}))
     assert bl.reused_steps(tmp_path) == {"stage1_steps": 750, "stage2_steps": 600, "validate_every": 150}
     assert bl.reused_steps(tmp_path / "missing") == {}
+
+
+def test_variants_change_only_the_grids():
+    """``default`` is the small config; ``coarse_da`` the 2-m lattice; ``fine_mdp`` 2-m MDP cells, 50 x 50."""
+    from goirl_ref.model import GoIRLConfig
+    bl = _script()
+    small = GoIRLConfig.named("small")
+    assert bl.VARIANTS == ("default", "fine_mdp", "coarse_da")
+    assert bl.variant_config("default") == small and bl.describe("default") == "none (the paper)"
+    assert bl.variant_config("coarse_da") == GoIRLConfig.named("small_da2")
+    fine = bl.variant_config("fine_mdp")
+    assert (fine.preprocess.coarse_factor, fine.stage1.coarse_size, fine.stage1.horizon) == (2, 50, 30)
+    assert bl.describe("coarse_da") == "da_resolution=2.0, adaptor_max_distance=1.5"

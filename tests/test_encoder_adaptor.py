@@ -44,33 +44,10 @@ def test_adaptor_all_undrivable_and_bad_input(rng):
     C_fine, cache = adaptor_forward(np.zeros((0, 3)), np.full((1, 2, 2), -1))
     assert C_fine.shape == (1, 3, 2, 2) and np.all(C_fine == 0)
     assert adaptor_backward(np.ones((1, 3, 2, 2)), cache).shape == (0, 3)
+    with pytest.raises(ValueError, match=r"dC_fine must be \(1, 3, 2, 2\)"):
+        adaptor_backward(np.ones((1, 4, 2, 2)), cache)
     with pytest.raises(ValueError, match=r"nearest values must lie in \[-1, 2\)"):
         adaptor_forward(np.zeros((2, 3)), np.full((1, 2, 2), 2))
     with pytest.raises(ValueError, match="int \\(B, H, W\\)"):
         adaptor_forward(np.zeros((2, 3)), np.zeros((2, 2)))
 
-
-def test_adaptor_occupancy_channel_vs_torch(torch, rng):
-    """The extra channel is 1 exactly where a DA node feeds the cell; its gradient never reaches C_D."""
-    C_D, nearest = case(rng)
-    C_fine, cache = adaptor_forward(C_D, nearest, occupancy=True)
-    assert C_fine.shape == (2, 4, 4, 5)
-    assert np.array_equal(C_fine[:, 3], (nearest >= 0).astype(float))
-    assert np.array_equal(C_fine[:, :3], adaptor_forward(C_D, nearest)[0])
-    d = rng.standard_normal(C_fine.shape)
-    dC_D = adaptor_backward(d, cache)
-
-    def torch_fn(C_D, nearest):
-        valid = (nearest >= 0)[..., None]
-        rows = torch.cat([C_D[nearest.clamp(min=0)] * valid, valid.to(C_D.dtype)], dim=-1)   # B, H, W, F + 1
-        return rows.permute(0, 3, 1, 2)
-
-    t_out, t_grads = torch_grads(torch_fn, {"C_D": C_D, "nearest": nearest}, d, torch=torch)
-    assert_close(C_fine, t_out, name="C_fine")
-    assert_close(dC_D, t_grads["C_D"], name="dC_D")
-    assert rel_error(dC_D, numerical_grad(lambda v: adaptor_forward(v, nearest, occupancy=True)[0], C_D, d)) < 1e-7
-    d_occ_only = np.zeros_like(d)
-    d_occ_only[:, 3] = d[:, 3]
-    assert np.all(adaptor_backward(d_occ_only, cache) == 0)            # a constant input: zero backward
-    with pytest.raises(ValueError, match="dC_fine must be"):
-        adaptor_backward(d[:, :3], cache)

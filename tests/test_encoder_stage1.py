@@ -89,27 +89,6 @@ def test_stage1_forward_and_gradients_equal_torch_twin(torch, rng, config, batch
     assert np.count_nonzero(grads["fusion.a2l.layers.0.query.weight"]) > 0     # A2L edges exist
 
 
-def test_stage1_with_occupancy_channel_equals_torch_twin(torch, rng, batch):
-    """``occupancy_channel``: the reward head reads F_d + 1 channels; C_fine (stage 2's input) stays F_d."""
-    config = tiny_stage1_config(occupancy_channel=True)
-    params = init_stage1(rng, config)
-    assert params["reward.down.0.weight"].shape[1] == config.da_feature + 1
-    outputs, cache = stage1_forward(params, batch, config)
-    assert outputs.C_fine.shape[1] == config.da_feature
-    d = {k: rng.standard_normal(v.shape) for k, v in outputs._asdict().items()}
-    grads = stage1_backward(d, cache)
-    P = twin.to_torch(params, torch)
-    t_out = twin.stage1_forward(P, batch, config, torch)
-    for k, v in t_out.items():
-        assert_close(getattr(outputs, k), v.detach().numpy(), rtol=RTOL, name=k)
-    sum(torch.sum(t_out[k] * torch.tensor(d[k])) for k in d).backward()
-    for k in params:
-        assert_close(grads[k], tgrad(P, k), rtol=RTOL, name=k)
-    assert np.abs(grads["reward.down.0.weight"][:, -1]).sum() > 0     # the head learns from the channel
-    off = stage1_forward(init_stage1(np.random.default_rng(0), tiny_stage1_config()), batch, tiny_stage1_config())[0]
-    assert off.C_fine.shape == outputs.C_fine.shape
-
-
 def test_stage1_backward_of_every_output_equals_twin(torch, rng, config, batch):
     """Random upstream gradients on all eight outputs (what stage 2 or a user would send back)."""
     params = init_stage1(rng, config)

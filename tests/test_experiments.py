@@ -210,14 +210,6 @@ def test_stage1_memo_of_given_outputs_encodes_nothing(tiny_data):
             np.testing.assert_array_equal(got[k], edited[k][idx], err_msg=k)
 
 
-def test_barricade_augment_needs_the_training_scenarios(tiny_data, tmp_path):
-    from dataclasses import replace as dc_replace
-    config = dc_replace(TINY, stage1=dc_replace(TINY.stage1, barricade_augment=0.5))
-    scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)
-    with pytest.raises(ValueError, match="barricade_augment needs the training scenarios"):
-        ex.train_stage1(scenes, scenes, config, tmp_path, ex.RunSettings(stage1_steps=1), progress=False)
-
-
 def test_stage1_with_two_workers_takes_the_single_process_steps(tiny_data, tmp_path):
     """``RunSettings.workers = 2``: each minibatch is split over 2 loky processes; in float64 the
     trained parameters equal the one-process run's (the per-step gradients agree to ~1e-16)."""
@@ -244,3 +236,4 @@ def test_named_configs():
     assert GoIRLConfig.from_json(da2.to_json()) == da2
     with pytest.raises(ValueError, match="unknown config"):
         GoIRLConfig.named("tiny")
+

@@ -1,5 +1,5 @@
 """Barricades: lane routes, the exit-arm block and its qualification on a hand-built T junction, the
-measures, random training barricades and the junction test set."""
+measures and the junction test set."""
 import numpy as np
 import pytest
 from matplotlib.path import Path
@@ -8,13 +8,27 @@ from goirl_ref.irl.grid import Grid
 from goirl_ref.scene.barricade import (
     arm_barricade, barricade_case, barricade_measures, block, divergence, follows, lane_routes, mass_entering,
 )
-from goirl_ref.scene.barricade_data import (
-    augment_barricades, distance_to_polygon, focal_path, junction_barricade_set, random_barricade,
-)
+from goirl_ref.scene.barricade_data import junction_barricade_set
 from goirl_ref.scene.preprocess import preprocess
 from goirl_ref.scene.scenario import LaneSegment, MapData, Scenario
 
 SQUARE = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
+
+
+def distance_to_polygon(points, polygon) -> np.ndarray:
+    """(M,) distance of each point to the polygon's boundary, 0 inside: an oracle independent of the
+    vertex distance ``barricade_case`` keeps its clearance with."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    a, b = polygon, np.roll(polygon, -1, axis=0)                               # edges a -> b
+    ab = b - a
+    t = np.clip(((points[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab ** 2).sum(-1), 1e-12), 0, 1)
+    d = np.hypot(*(points[:, None] - a[None] - t[..., None] * ab[None]).transpose(2, 0, 1)).min(axis=1)
+    return np.where(Path(polygon).contains_points(points), 0.0, d)
+
+
+def test_distance_to_polygon_by_hand():
+    d = distance_to_polygon([[1.0, 1.0], [3.0, 1.0], [5.0, 6.0]], SQUARE)
+    np.testing.assert_allclose(d, [0.0, 1.0, 5.0])                    # inside, beside an edge, off a corner
 
 
 def test_mass_entering_counts_modes_with_any_point_inside():
@@ -172,35 +186,6 @@ def test_barricade_measures_by_hand():
     assert short["plan_share"] == pytest.approx(0.0)                  # cells past a plan's length do not count
     with pytest.raises(ValueError, match="pred"):
         barricade_measures(pred[0], prob, polygon, [free])
-
-
-# ------------------------------------------------------------------------------ augmentation
-
-def test_random_barricades_never_touch_the_demonstrated_path():
-    scenes = [_t_scene(turn=True), _t_scene(turn=False), _t_scene(speed=3.0)]
-    made = 0
-    for k in range(150):
-        scene = scenes[k % 3]
-        polygon = random_barricade(scene, np.random.default_rng(k))
-        if polygon is None:
-            continue
-        made += 1
-        assert distance_to_polygon(focal_path(scene), polygon).min() > 3.0
-        assert not Path(polygon).contains_points(scene.positions[0]).any()
-    assert made >= 100
-
-
-def test_augment_barricades_is_pure_and_follows_the_probability():
-    scenes = [_t_scene(turn=bool(k % 2)) for k in range(20)]
-    assert all(a is b for a, b in zip(augment_barricades(scenes, 0.0), scenes))
-    out = augment_barricades(scenes, 1.0, seed=4)
-    assert all(len(s.blocked_regions) == 0 for s in scenes)           # inputs unchanged
-    assert sum(len(s.blocked_regions) == 1 for s in out) >= 18
-    again = augment_barricades(scenes, 1.0, seed=4)
-    assert all(np.array_equal(a.blocked_regions[0], b.blocked_regions[0])
-               for a, b in zip(out, again) if a.blocked_regions)
-    with pytest.raises(ValueError, match="probability"):
-        augment_barricades(scenes, 1.5)
 
 
 # ------------------------------------------------- the older corridor (tutorial 03)

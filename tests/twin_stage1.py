@@ -213,8 +213,6 @@ def stage1_forward(P, batch, config, torch, edges=None):
     # reward head
     rp = sub(P, "reward")
     x = C_fine
-    if config.occupancy_channel:          # one more input channel, 1 where a DA node feeds the cell
-        x = torch.cat([C_fine, (flat >= 0).to(torch.float64).reshape(B, 1, H, W)], dim=1)
     for s in range(n_indexed(rp, "down")):
         x = F.conv2d(x, rp[f"down.{s}.weight"], rp[f"down.{s}.bias"], stride=2, padding=1)
         if config.reward_groups:

@@ -11,11 +11,6 @@ with ``n`` the nearest-node index precomputed by the preprocessing (``SceneInput
 Backward: the adjoint of that gather is a scatter-add over the cells,
 ``dC_D[n] = sum_{(b, r, c): n(b, r, c) = n} dC_fine[b, :, r, c]`` (a DA node nearest to several cells
 collects all their gradients; padded cells pass none).
-
-Occupancy channel (``Stage1Config.occupancy_channel``, off in the paper's configuration): one more
-channel ``C_fine[b, F_d, r, c] = 1[n(b, r, c) >= 0]``, so a cell without drivable area differs from a
-drivable cell whose fused feature happens to be small. It is a constant of the scene: its backward is
-zero (``adaptor_backward`` drops that channel's gradient).
 """
 from typing import NamedTuple
 
@@ -27,18 +22,16 @@ from goirl_ref.nn import as_float, gather_forward, gather_backward
 class AdaptorCache(NamedTuple):
     cells: np.ndarray     # (M,) flat ids (b*H*W + r*W + c) of the cells with a DA node
     gather: tuple         # gather cache of C_D[n]
-    out_shape: tuple      # (B, F_d, H, W), F_d without the occupancy channel
-    occupancy: bool       # C_fine has the extra occupancy channel
+    out_shape: tuple      # (B, F_d, H, W)
 
 
-def adaptor_forward(C_D, nearest, occupancy: bool = False):
-    """``C_fine[b, :, r, c] = C_D[nearest[b, r, c]]`` or 0 where ``nearest == -1``; with ``occupancy``
-    one more channel ``C_fine[b, F_d, r, c] = 1[nearest[b, r, c] >= 0]``.
+def adaptor_forward(C_D, nearest):
+    """``C_fine[b, :, r, c] = C_D[nearest[b, r, c]]`` or 0 where ``nearest == -1``.
 
     Backward: ``adaptor_backward`` (scatter-add of the cell gradients onto their DA nodes).
 
     Inputs: C_D (N_d, F_d) DA node features; nearest (B, H, W) int in [-1, N_d).
-    Returns: C_fine (B, F_d (+ 1), H, W), AdaptorCache.
+    Returns: C_fine (B, F_d, H, W), AdaptorCache.
     """
     C_D = as_float(C_D)
     nearest = np.asarray(nearest)
@@ -57,17 +50,14 @@ def adaptor_forward(C_D, nearest, occupancy: bool = False):
     out = np.zeros((B * H * W, C_D.shape[1]), dtype=C_D.dtype)
     out[cells] = rows
     C_fine = out.reshape(B, H, W, -1).transpose(0, 3, 1, 2)                 # B, F_d, H, W
-    cache = AdaptorCache(cells, gather, C_fine.shape, bool(occupancy))
-    if occupancy:
-        C_fine = np.concatenate([C_fine, (nearest >= 0).astype(C_fine.dtype)[:, None]], axis=1)
-    return np.ascontiguousarray(C_fine), cache
+    return np.ascontiguousarray(C_fine), AdaptorCache(cells, gather, C_fine.shape)
 
 
 def adaptor_backward(dC_fine, cache):
-    """dC_fine (B, F_d (+ 1), H, W) -> dC_D (N_d, F_d); the occupancy channel's gradient is dropped."""
+    """dC_fine (B, F_d, H, W) -> dC_D (N_d, F_d)."""
     B, F, H, W = cache.out_shape
     dC_fine = as_float(dC_fine)
-    if dC_fine.shape != (B, F + cache.occupancy, H, W):
-        raise ValueError(f"adaptor_backward: dC_fine must be {(B, F + cache.occupancy, H, W)}, got {dC_fine.shape}")
-    d = dC_fine[:, :F].transpose(0, 2, 3, 1).reshape(B * H * W, F)
+    if dC_fine.shape != (B, F, H, W):
+        raise ValueError(f"adaptor_backward: dC_fine must be {(B, F, H, W)}, got {dC_fine.shape}")
+    d = dC_fine.transpose(0, 2, 3, 1).reshape(B * H * W, F)
     return gather_backward(d[cache.cells], cache.gather)

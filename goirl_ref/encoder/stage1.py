@@ -68,10 +68,6 @@ class Stage1Config:
     time_dependent: bool = True        # exact finite-horizon policy -> exact NLL gradient
     dtype: str = "float64"             # compute dtype of the network ("float32": about 2 x less memory
                                        # traffic; the MaxEnt planner always runs in float64)
-    # drivability levers (docs/choices.md "Barricade experiment"), off = the paper's configuration:
-    occupancy_channel: bool = False    # C_fine gets one more channel, 1 where a DA node feeds the cell (adaptor.py)
-    barricade_augment: float = 0.0     # P(random barricade off the demonstrated path) per stage-1 training scene
-                                       #   (applied to the scenarios: scene.barricade_data.augment_barricades)
 
     def __post_init__(self):
         for name in ("feature", "da_feature", "agent_in", "agent_blocks", "reward_channels", "fine_size",
@@ -90,8 +86,6 @@ class Stage1Config:
                              f"{self.reward_channels}")
         n_downsamples(self.fine_size, self.coarse_size)       # raises if 3x3 / stride 2 cannot get there
         object.__setattr__(self, "dtype", check_dtype("Stage1Config.dtype", self.dtype).name)
-        if not 0.0 <= self.barricade_augment <= 1.0:
-            raise ValueError(f"Stage1Config.barricade_augment must lie in [0, 1], got {self.barricade_augment}")
         if self.time_dependent and self.n_iters != self.horizon:
             raise ValueError(f"Stage1Config: time_dependent needs n_iters == horizon, got {self.n_iters} "
                              f"and {self.horizon}")
@@ -120,7 +114,7 @@ def init_stage1(rng, config: Stage1Config = SMALL) -> dict:
     accumulate(params, init_da_encoder(rng, F_d, config.da_blocks, config.da_edge_norm), "drivable")
     accumulate(params, init_fusion(rng, F, F_d, F, len(config.lane_dilations), config.att_layers,
                                    config.l2l_layers, config.d2d_blocks, config.da_edge_norm), "fusion")
-    accumulate(params, init_reward_head(rng, F_d + int(config.occupancy_channel), config.reward_channels,
+    accumulate(params, init_reward_head(rng, F_d, config.reward_channels,
                                         n_downsamples(config.fine_size, config.coarse_size),
                                         config.reward_groups), "reward")
     return params
@@ -285,11 +279,9 @@ def stage1_forward(params, batch: Stage1Batch, config: Stage1Config = SMALL):
     graph = build_fusion_graph(batch.agent_positions, batch.agent_batch, batch.lane_nodes, batch.lane_batch,
                                batch.da_nodes, batch.da_batch, relations, da_src, da_dst, config.radii)
     (A, L, D), fusion = fusion_forward(A, L, D, graph, subparams(params, "fusion"))
-    # feature adaptor -> C_fine, reward head -> (C_coarse, R, R_goal) (Sec. 3.3); lever occupancy_channel
-    # (docs/choices.md, "Barricade experiment"): C_in = C_fine + one occupancy channel, seen by the head only
-    C_in, adaptor = adaptor_forward(D, batch.adaptor_index, config.occupancy_channel)
-    (C_coarse, reward, goal), head = reward_head_forward(C_in, subparams(params, "reward"), config.reward_groups)
-    C_fine = C_in[:, :D.shape[1]]                 # stage 2 reads the DA features, not the occupancy channel
+    # feature adaptor -> C_fine, reward head -> (C_coarse, R, R_goal) (Sec. 3.3)
+    C_fine, adaptor = adaptor_forward(D, batch.adaptor_index)
+    (C_coarse, reward, goal), head = reward_head_forward(C_fine, subparams(params, "reward"), config.reward_groups)
     check_finite("stage 1 reward", reward)
     check_finite("stage 1 goal_reward", goal)
     outputs = Stage1Outputs(C_A=A, C_L=L, C_D=D, target_feature=A[batch.target_rows], C_fine=C_fine,
@@ -313,9 +305,8 @@ def stage1_backward(d_outputs, cache: Stage1Cache) -> dict:
     grads = {}
     dC_fine, g = reward_head_backward(get("C_coarse"), get("reward"), get("goal_reward"), cache.reward)
     accumulate(grads, g, "reward")
-    if get("C_fine") is not None:            # lever occupancy_channel: that channel is no C_fine output
-        extra = dC_fine.shape[1] - np.shape(get("C_fine"))[1]
-        dC_fine = dC_fine + np.pad(get("C_fine"), ((0, 0), (0, extra), (0, 0), (0, 0)))
+    if get("C_fine") is not None:            # stage 2 (or a caller) reads C_fine too
+        dC_fine = dC_fine + get("C_fine")
     dD = adaptor_backward(dC_fine, cache.adaptor)
     if get("C_D") is not None:
         dD = dD + get("C_D")

@@ -17,7 +17,7 @@ whether the predictor adapts. Here the region follows from the lane graph:
 ``block(scenario, polygon)`` marks the polygon undrivable; preprocessing then drops the
 drivable-area nodes inside it. ``barricade_measures`` scores predictions (see its docstring);
 ``barricade_polygon`` is the toy scene's fixed barricade, ``arm_barricade`` the older corridor over the
-later ground truth (tutorial 03). Augmentation and the junction test set: ``scene/barricade_data.py``.
+later ground truth (tutorial 03). The junction test set: ``scene/barricade_data.py``.
 """
 from __future__ import annotations
 
