@@ -11,12 +11,11 @@ from gradcheck import assert_close, readonly, rel_error
 from helpers import lattice
 
 
-@pytest.mark.parametrize("edge_norm", [False, True])
-def test_pointda_vs_torch(torch, rng, edge_norm):
+def test_pointda_vs_torch(torch, rng):
     pos, edges = lattice(rng)
     f = rng.standard_normal((len(pos), 5))
-    params = init_pointda(rng, 5, edge_norm)
-    assert ("neighbor.norm.weight" in params) == edge_norm
+    params = init_pointda(rng, 5)
+    assert "neighbor.norm.weight" not in params and "fuse.norm.weight" in params    # LayerNorm in rho only
     out, cache = pointda_forward(readonly(f), pos, edges[0], edges[1], params)
     d = rng.standard_normal(out.shape)
     df, grads = pointda_backward(readonly(d), cache)
@@ -30,11 +29,10 @@ def test_pointda_vs_torch(torch, rng, edge_norm):
         assert_close(grads[k], t_grads[k], name=k)
 
 
-@pytest.mark.parametrize("edge_norm", [False, True])
-def test_pointda_finite_differences(rng, edge_norm):
+def test_pointda_finite_differences(rng):
     pos, edges = lattice(rng, n_side=3, drop=1)
     f = rng.standard_normal((len(pos), 3))
-    params = init_pointda(rng, 3, edge_norm)
+    params = init_pointda(rng, 3)
     out, cache = pointda_forward(f, pos, edges[0], edges[1], params)
     d = rng.standard_normal(out.shape)
     df, grads = pointda_backward(d, cache)

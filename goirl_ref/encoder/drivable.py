@@ -10,9 +10,9 @@ incoming edges j -> i:
     f_i' = relu(f_i + rho([f_i, g_i]))           concat with the node's own feature, MLP, residual
 
 ``rho`` is an ``nn.mlp`` block (Linear, LayerNorm, ReLU, Linear); ``phi`` is the same without the
-LayerNorm by default (``edge_norm=False``): it runs on every edge (E ~ 25 N_d rows on the dilated
-lattice), where a norm would be the most expensive op of stage 1 (NumPy time doubles) while ``rho`` keeps
-one per node. ``m_ij`` is the linear output without a final ReLU (ties in the max have probability zero). A node with no
+LayerNorm (the paper names no norm): it runs on every edge (E ~ 25 N_d rows on the dilated lattice),
+where a norm would be the most expensive op of stage 1 (NumPy time doubles) while ``rho`` keeps one
+per node. ``m_ij`` is the linear output without a final ReLU (ties in the max have probability zero). A node with no
 incoming edge gets ``g_i = 0`` (``segment_max`` of an empty segment). The encoder first lifts the
 node positions, ``f_i = psi(x_i)`` (2 -> F_d -> F_d MLP; the paper names no other DA attribute), then
 applies ``blocks.0 .. blocks.{B-1}``. The same block is the D2D step of the fusion (Fig. 6).
@@ -22,7 +22,7 @@ through the gather ``f_j -> m_ij``, the gradient of every edge j -> i that won a
 ``x_j - x_i`` is data (no gradient).
 
 Parameter keys: ``input.*`` (psi), ``blocks.{b}.neighbor.*`` (phi), ``blocks.{b}.fuse.*`` (rho), each
-with the ``nn.mlp`` keys ``0.weight 0.bias norm.weight norm.bias 1.weight 1.bias``.
+with the ``nn.mlp`` keys ``0.weight 0.bias norm.weight norm.bias 1.weight 1.bias`` (phi without ``norm.*``).
 """
 from typing import NamedTuple
 
@@ -30,7 +30,7 @@ import numpy as np
 
 from goirl_ref.nn import (
     as_float, gather_forward, gather_backward, segment_max_forward, segment_max_backward, mlp_forward,
-    mlp_backward, linear_forward, linear_backward, layer_norm_forward, layer_norm_backward, relu_forward,
+    mlp_backward, linear_forward, linear_backward, relu_forward,
     relu_backward, init_mlp, subparams, accumulate,
 )
 
@@ -54,7 +54,6 @@ class PointDACache(NamedTuple):
     w: np.ndarray         # (F, 2 + F) phi's first weight [W_r | W_f]
     gather_src: tuple     # a[src]
     gather_dst: tuple     # c[dst]
-    neighbor_norm: tuple
     neighbor_relu: tuple
     neighbor_out: tuple   # phi's second Linear
     pool: tuple
@@ -63,10 +62,10 @@ class PointDACache(NamedTuple):
     n_feat: int
 
 
-def init_pointda(rng, f, edge_norm=False):
-    """One PointDA block on F-dim node features (``edge_norm``: LayerNorm inside phi)."""
+def init_pointda(rng, f):
+    """One PointDA block on F-dim node features: ``neighbor.*`` (phi, no LayerNorm), ``fuse.*`` (rho)."""
     params = {}
-    accumulate(params, init_mlp(rng, 2 + f, f, f, norm="layer" if edge_norm else None), "neighbor")
+    accumulate(params, init_mlp(rng, 2 + f, f, f, norm=None), "neighbor")
     accumulate(params, init_mlp(rng, 2 * f, f, f), "fuse")
     return params
 
@@ -96,16 +95,13 @@ def pointda_forward(f, positions, src, dst, params):
     x_part = positions @ w[:, :2].T                                            # N, F
     a_e, gather_src = gather_forward(f @ w[:, 2:].T + x_part, src)             # E, F
     c_e, gather_dst = gather_forward(x_part - phi["0.bias"].astype(f.dtype), dst)
-    h, neighbor_norm = a_e - c_e, None
-    if "norm.weight" in phi:
-        h, neighbor_norm = layer_norm_forward(h, subparams(phi, "norm"))
-    h, neighbor_relu = relu_forward(h)
+    h, neighbor_relu = relu_forward(a_e - c_e)
     m, neighbor_out = linear_forward(h, subparams(phi, "1"))                   # E, F
     pooled, pool = segment_max_forward(m, dst, n_nodes)                        # N, F
     o, fuse = mlp_forward(np.concatenate([f, pooled], axis=1), subparams(params, "fuse"))
     out, relu_out = relu_forward(f + o)
-    return out, PointDACache(f, positions, w, gather_src, gather_dst, neighbor_norm, neighbor_relu,
-                             neighbor_out, pool, fuse, relu_out, n_feat)
+    return out, PointDACache(f, positions, w, gather_src, gather_dst, neighbor_relu, neighbor_out, pool, fuse,
+                             relu_out, n_feat)
 
 
 def pointda_backward(dout, cache):
@@ -119,12 +115,8 @@ def pointda_backward(dout, cache):
     dh, g = linear_backward(dm, c.neighbor_out)
     accumulate(grads, g, "neighbor.1")
     dh = relu_backward(dh, c.neighbor_relu)
-    dpre = dh
-    if c.neighbor_norm is not None:
-        dpre, g = layer_norm_backward(dh, c.neighbor_norm)
-        accumulate(grads, g, "neighbor.norm")
-    da = gather_backward(dpre, c.gather_src)                                   # N, F
-    dc = -gather_backward(dpre, c.gather_dst)                                  # N, F
+    da = gather_backward(dh, c.gather_src)                                     # N, F
+    dc = -gather_backward(dh, c.gather_dst)                                    # N, F
     grads["neighbor.0.weight"] = np.concatenate([(da + dc).T @ c.positions, da.T @ c.f], axis=1)
     grads["neighbor.0.bias"] = -dc.sum(axis=0)
     return d + dy[:, :f] + da @ c.w[:, 2:], grads
@@ -154,10 +146,11 @@ def pointda_stack_backward(dout, caches):
     return df, grads
 
 
-def init_pointda_stack(rng, f, n_blocks, edge_norm=False):
+def init_pointda_stack(rng, f, n_blocks):
+    """``blocks.{b}.*``: ``n_blocks`` PointDA blocks (``init_pointda``) on F-dim features."""
     params = {}
     for b in range(n_blocks):
-        accumulate(params, init_pointda(rng, f, edge_norm), f"blocks.{b}")
+        accumulate(params, init_pointda(rng, f), f"blocks.{b}")
     return params
 
 
@@ -168,11 +161,11 @@ class DAEncoderCache(NamedTuple):
     blocks: list
 
 
-def init_da_encoder(rng, f, n_blocks, edge_norm=False):
+def init_da_encoder(rng, f, n_blocks):
     """``input`` (2 -> F_d -> F_d MLP on the node position) and ``blocks.{b}`` PointDA blocks."""
     params = {}
     accumulate(params, init_mlp(rng, 2, f, f), "input")
-    params.update(init_pointda_stack(rng, f, n_blocks, edge_norm))
+    params.update(init_pointda_stack(rng, f, n_blocks))
     return params
 
 

@@ -229,7 +229,7 @@ class FusionCache(NamedTuple):
     dtype: np.dtype       # of the features (float64, or float32 in float32 training)
 
 
-def init_fusion(rng, f, f_d, d, n_dilations, att_layers, l2l_layers, d2d_blocks, da_edge_norm=False):
+def init_fusion(rng, f, f_d, d, n_dilations, att_layers, l2l_layers, d2d_blocks):
     """Parameters of the seven fusion steps, keyed ``{step}.layers.{i}.*`` / ``d2d.blocks.{b}.*``."""
     from goirl_ref.encoder.lane import init_laneconv_stack
     from goirl_ref.encoder.drivable import init_pointda_stack
@@ -238,7 +238,7 @@ def init_fusion(rng, f, f_d, d, n_dilations, att_layers, l2l_layers, d2d_blocks,
     for step in ("a2l", "d2l", "l2d", "l2a", "a2a"):
         accumulate(params, init_attention_stack(rng, dims[step[2]], dims[step[0]], d, att_layers), step)
     accumulate(params, init_laneconv_stack(rng, f, n_dilations, l2l_layers), "l2l")
-    accumulate(params, init_pointda_stack(rng, f_d, d2d_blocks, da_edge_norm), "d2d")
+    accumulate(params, init_pointda_stack(rng, f_d, d2d_blocks), "d2d")
     return params
 
 

@@ -53,7 +53,6 @@ class Stage1Config:
     att_layers: int = 1                # attention layers per fusion step (LaneGCN: 2)
     l2l_layers: int = 1                # LaneConv layers of L2L (LaneGCN M2M: 4)
     d2d_blocks: int = 1                # PointDA blocks of D2D
-    da_edge_norm: bool = False         # LayerNorm in PointDA's per-edge MLP (drivable.py docstring)
     radius_a2l: float = 7.0            # distance thresholds (m) of the attention edges
     radius_d2l: float = 2.0            #   (LaneGCN: A2M 7, M2A 6, A2A 100; D2L / L2D chosen here so
     radius_l2d: float = 3.0            #    every DA node on a road reaches a lane node)
@@ -111,9 +110,9 @@ def init_stage1(rng, config: Stage1Config = SMALL) -> dict:
     accumulate(params, init_agent_encoder(rng, config.agent_in, config.agent_channels, F, config.agent_blocks),
                "agent")
     accumulate(params, init_lane_encoder(rng, F, len(config.lane_dilations), config.lane_layers), "lane")
-    accumulate(params, init_da_encoder(rng, F_d, config.da_blocks, config.da_edge_norm), "drivable")
+    accumulate(params, init_da_encoder(rng, F_d, config.da_blocks), "drivable")
     accumulate(params, init_fusion(rng, F, F_d, F, len(config.lane_dilations), config.att_layers,
-                                   config.l2l_layers, config.d2d_blocks, config.da_edge_norm), "fusion")
+                                   config.l2l_layers, config.d2d_blocks), "fusion")
     accumulate(params, init_reward_head(rng, F_d, config.reward_channels,
                                         n_downsamples(config.fine_size, config.coarse_size),
                                         config.reward_groups), "reward")
