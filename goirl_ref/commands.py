@@ -23,7 +23,7 @@ from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex, viz
 from goirl_ref.barricade_experiment import barricade_experiment
-from goirl_ref.model import ABLATIONS, CONFIG_NAMES, RUN_CONFIG, GoIRLConfig
+from goirl_ref.model import ABLATIONS, CONFIG_NAMES, RUN_CONFIG, GoIRLConfig, drop_retired_fields
 from goirl_ref.scene import provenance
 from goirl_ref.parallel import check_backend, side_by_side
 
@@ -77,9 +77,10 @@ def _config_for(run_dir: Path, name: str | None = None, dtype: str | None = None
 def _refuse_other_config(run_dir: Path, config: GoIRLConfig, command: str):
     """A folder whose ``config.json`` is not ``config`` field for field (e.g. a demo folder of an older
     version, whose file lacks a newer field) would be resumed with its old checkpoints and report their
-    numbers as this version's: raise ValueError instead."""
+    numbers as this version's: raise ValueError instead. ``model.RETIRED_FIELDS`` at the value the code
+    always uses are the same model and do not count (``model.drop_retired_fields``)."""
     path = run_dir / "config.json"
-    if path.exists() and json.loads(path.read_text()) != json.loads(config.to_json()):
+    if path.exists() and drop_retired_fields(json.loads(path.read_text())) != json.loads(config.to_json()):
         raise ValueError(f"{run_dir} holds a run of another model config (its config.json differs from what "
                          f"`{command}` trains now, e.g. made by an older version): remove the folder or "
                          f"pass --out NEW_DIR")

@@ -77,6 +77,24 @@ COARSE_DA = {"da_resolution": 2.0, "adaptor_max_distance": 1.5}
 CONFIG_NAMES = ("small", "paper", "small_da2")
 RUN_CONFIG = "small_da2"     # `train` / `run` / `evaluate` of a folder without config.json
 
+# Fields that run folders' config.json may hold but the configs do not have, with the value the code
+# always computes with: a file holding that value is the same model and loads; any other value names a
+# model this code cannot rebuild, and ``GoIRLConfig.from_json`` refuses it.
+RETIRED_FIELDS = {"stage1": {"occupancy_channel": False, "barricade_augment": 0.0, "da_edge_norm": False}}
+
+
+def drop_retired_fields(raw: dict) -> dict:
+    """A parsed config.json without the ``RETIRED_FIELDS`` (a copy; the input is not changed).
+    Raises a one-line ValueError naming the first retired field that holds another value."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in raw.items()}
+    for section, retired in RETIRED_FIELDS.items():
+        values = out.get(section, {})
+        for name, used in retired.items():
+            if name in values and values.pop(name) != used:
+                raise ValueError(f"GoIRLConfig.from_json: {section}.{name} = {raw[section][name]!r}: a model "
+                                 f"trained with a switch this code does not have (it loads only at {used!r})")
+    return out
+
 
 @dataclass(frozen=True)
 class GoIRLConfig:
@@ -105,7 +123,7 @@ class GoIRLConfig:
 
     @classmethod
     def from_json(cls, text: str) -> "GoIRLConfig":
-        raw = json.loads(text)
+        raw = drop_retired_fields(json.loads(text))
 
         def build(kind, values):
             names = {f.name for f in fields(kind)}

@@ -126,6 +126,23 @@ def test_demo_refuses_a_folder_of_another_config(tmp_path, capsys):
     assert not (tmp_path / "data").exists()                     # refused before generating anything
 
 
+def test_demo_folder_with_retired_fields_off_is_the_same_config(tmp_path):
+    """``model.RETIRED_FIELDS`` at the value the code always uses do not make a folder another config;
+    at another value the folder is refused (``model.drop_retired_fields``)."""
+    import json
+    from goirl_ref.commands import DEMO_CONFIG, _refuse_other_config
+    from goirl_ref.model import GoIRLConfig
+    config = GoIRLConfig.named(DEMO_CONFIG)
+    old = json.loads(config.to_json())
+    old["stage1"].update(occupancy_channel=False, barricade_augment=0.0, da_edge_norm=False)
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    _refuse_other_config(tmp_path, config, "python -m goirl_ref demo")           # no error: the same model
+    old["stage1"]["barricade_augment"] = 0.5
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match=r"stage1\.barricade_augment = 0\.5"):
+        _refuse_other_config(tmp_path, config, "python -m goirl_ref demo")
+
+
 def test_dtype_flag_makes_a_float32_run_folder_and_refuses_a_mix(tmp_path):
     """``train`` / ``run --dtype float32``: both stages' dtype in the run's config.json; resuming keeps it;
     asking another dtype of an existing folder is a ValueError, not a run in two float types."""
