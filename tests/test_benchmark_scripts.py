@@ -3,7 +3,10 @@ break this test, not the next person who runs the benchmark."""
 import subprocess
 import sys
 
-from helpers import REPO
+import numpy as np
+import pytest
+
+from helpers import REPO, benchmark_script
 
 SCRIPTS = sorted(p.stem for p in (REPO / "benchmarks").glob("*.py"))
 
@@ -22,3 +25,26 @@ def test_every_benchmark_script_imports():
             "sys.exit(1 if failed else 0)\n")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_lateral_error_splits_the_best_mode_along_and_across_the_true_direction():
+    le = benchmark_script("lateral_error")
+    t = np.arange(1, 31, dtype=np.float64)
+    gt = np.stack([np.stack([t, np.zeros(30)], -1),                            # straight along +x
+                   np.stack([np.zeros(30), t], -1),                            # straight along +y
+                   np.zeros((30, 2))])                                         # parked: the agent's heading
+    pred = np.zeros((3, 2, 30, 2))
+    pred[0, 0] = gt[0] + [2.0, 0.5]            # best: 2 m ahead, 0.5 m to the left of +x
+    pred[0, 1] = gt[0] + [9.0, 0.0]
+    pred[1, 0] = gt[1] + [0.0, -1.0]            # best: 1 m short along +y; across (+90 degrees of +y is -x) 0
+    pred[1, 1] = gt[1] + [3.0, 3.0]
+    pred[2, 1] = [0.3, -0.4]                    # best of the parked scene: along +x 0.3, across -0.4
+    pred[2, 0] = [5.0, 5.0]
+    parts = le.decompose(pred, gt)
+    np.testing.assert_allclose(parts["along"], [2.0, -1.0, 0.3], atol=1e-12)
+    np.testing.assert_allclose(parts["across"], [0.5, 0.0, -0.4], atol=1e-12)
+    np.testing.assert_allclose(parts["fde"], [np.hypot(2.0, 0.5), 1.0, 0.5], atol=1e-12)
+    row = le.summary(parts)
+    assert row["mean |across|"] == pytest.approx(0.3, abs=1e-12) and row["mean along"] == pytest.approx(1.3 / 3)
+    with pytest.raises(ValueError, match="pred must be"):
+        le.decompose(pred[0], gt)
