@@ -66,9 +66,8 @@ GRID_VARIANTS = {
 }
 VARIANTS.update(fine_mdp={}, coarse_da={})
 
-# the run sizes every lever row was measured at (the lever tables of docs/results.md), pinned so the
-# study keeps its meaning whatever `run`'s defaults are
-LEVER_SETTINGS = ex.PREVIOUS_RUN_SETTINGS
+# the study's run sizes (docs/studies.md), pinned so the study keeps its meaning whatever `run`'s defaults are
+LEVER_SETTINGS = ex.STUDY_SETTINGS
 STEP_KEYS = {"stage1": "stage1_steps", "stage2_full": "stage2_steps"}
 
 

@@ -41,9 +41,9 @@ def _row(pred, prob, gt):
             "min_ade6": s["min_ade"], "spread6": float(mode_spread(pred, prob).mean())}
 
 
-# the sizes the decoder-lever table of docs/results.md was measured at (300 stage-2 steps, validation
-# every 50), pinned so the study keeps its meaning whatever `run`'s defaults are
-STUDY_SETTINGS = ex.PREVIOUS_RUN_SETTINGS
+# the study's run sizes (300 stage-2 steps, validation every 50; docs/studies.md), pinned so the study
+# keeps its meaning whatever `run`'s defaults are
+STUDY_SETTINGS = ex.STUDY_SETTINGS
 
 
 def main(argv=None) -> int:

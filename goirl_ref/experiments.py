@@ -47,8 +47,8 @@ except ImportError:  # pragma: no cover
 @dataclass(frozen=True)
 class RunSettings:
     """Sizes of a training run (the numbers the CLI's flags set)."""
-    stage1_steps: int = 1200    # 1200 / 1200 on the 2-m lattice (docs/results.md, "How the defaults were
-    stage2_steps: int = 1200    # chosen": on validation 1200 steps beat 750); the grid BC trains stage2_steps
+    stage1_steps: int = 1200    # 1200 / 1200 on the 2-m lattice (docs/studies.md, "The 2-m lattice trained
+    stage2_steps: int = 1200    # longer": on validation 1200 steps beat 750); the grid BC trains stage2_steps
     bc_steps: int | None = None  # agent-feature BC (from scratch); None: GoIRL's total, stage1 + stage2 steps
     batch_size: int = 4
     lr: float = 2e-3
@@ -74,10 +74,10 @@ class RunSettings:
         return self.stage1_steps + self.stage2_steps if self.bc_steps is None else self.bc_steps
 
 
-# The sizes the stage-1 lever and decoder-lever tables of docs/results.md were measured at (the `small`
-# config on the 1-m lattice); those studies pin them. The 750-step rows of docs/results.md are
-# ``RunSettings(stage1_steps=750, stage2_steps=750, bc_steps=750)``.
-PREVIOUS_RUN_SETTINGS = RunSettings(stage1_steps=250, stage2_steps=300, bc_steps=250, validate_every=50)
+# The sizes the studies of docs/studies.md train at (with the `small` config, on the 1-m lattice): short
+# enough for several variants and seeds on 2 cores. `benchmarks/barricade_levers.py` and
+# `benchmarks/plan_following.py` pin them, so a study keeps its meaning whatever `run`'s defaults are.
+STUDY_SETTINGS = RunSettings(stage1_steps=250, stage2_steps=300, bc_steps=250, validate_every=50)
 
 
 # the two behaviour-cloning baselines (``goirl_ref.bc``) by run folder, as every table names them

@@ -57,7 +57,7 @@ def test_reused_steps_reads_what_the_stages_were_trained_with(tmp_path):
     """--reuse refuses a run trained at other sizes than the study's (e.g. the dataset run's 1200 steps)."""
     bl = _script()
     assert (bl.LEVER_SETTINGS.stage1_steps, bl.LEVER_SETTINGS.stage2_steps, bl.LEVER_SETTINGS.validate_every) == \
-        (250, 300, 50)                                # the sizes docs/results.md's lever tables were measured at
+        (250, 300, 50)                                # experiments.STUDY_SETTINGS (docs/studies.md)
     for stage, steps in (("stage1", 750), ("stage2_full", 600)):
         (tmp_path / stage).mkdir()
         (tmp_path / stage / "log.json").write_text(json.dumps(
