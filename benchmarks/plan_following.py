@@ -10,7 +10,7 @@ velocity (K = 6) and nearest neighbour on the same scenes. The test split is nev
 
 ``--stage1`` is a run folder holding ``stage1/best.npz`` (e.g. from ``python -m goirl_ref train --stage 1``).
 Resumable (each variant's stage-2 folder resumes or is reused). Writes ``<out>/plan_following.json`` and
-``.md`` (docs/results.md and ``benchmarks/results/plan_following.md`` quote them).
+``.md`` (docs/studies.md, "The decoder levers").
 """
 from __future__ import annotations
 

@@ -63,16 +63,15 @@ ABLATIONS = {
     "no_proposal_wta": {"proposal_wta": False},
     "random_init_refine": {"zero_init_refine": False},
     "frozen_agent_fusion": {"train_agent_fusion": False},
-    "no_wta_no_zero_init": {"proposal_wta": False, "zero_init_refine": False},  # both hurt alone (docs/results.md)
+    "no_wta_no_zero_init": {"proposal_wta": False, "zero_init_refine": False},  # both off (docs/studies.md)
 }
 
 
 # The 2-m drivable-area lattice (App. A.1 uses 1 m): a quarter of the DA nodes, a stage-1 step about
 # 4 x faster; the adaptor reaches 1.5 m so every 1-m fine cell on the road still finds a node (a cell
-# centre lies up to 1.41 m from the nearest 2-m node). ``GoIRLConfig.named("small_da2")``; measured in
-# docs/results.md ("Stage-1 levers", ``coarse_da``). The default of ``train`` / ``run`` and the demo's model:
-# spent on 3 x the stage-1 steps it is better on validation in every seed (docs/choices.md, "Drivable-area
-# lattice").
+# centre lies up to 1.41 m from the nearest 2-m node). ``GoIRLConfig.named("small_da2")``; the ``coarse_da``
+# variant of docs/studies.md. The default of ``train`` / ``run`` and the demo's model: spent on 3 x the
+# stage-1 steps it is better on validation in every seed (docs/choices.md, "Drivable-area lattice").
 COARSE_DA = {"da_resolution": 2.0, "adaptor_max_distance": 1.5}
 CONFIG_NAMES = ("small", "paper", "small_da2")
 RUN_CONFIG = "small_da2"     # `train` / `run` / `evaluate` of a folder without config.json

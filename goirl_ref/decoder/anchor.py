@@ -2,9 +2,9 @@
 
 The paper's decoder (Sec. 3.5, Eq. 6-7) regresses the ``n + 1`` Bezier control points from the GRU
 state alone; the plan reaches them only through the attention over ``E(tau)``. With little training
-that decoder regresses from the agent feature and ignores its plan (docs/results.md, "Choosing the
-decoder levers": handed the *demonstration* plan it ends 10.8 m from the truth although the plan's
-last cell lies 1.3 m from it).
+that decoder regresses from the agent feature and ignores its plan (docs/studies.md, "The decoder
+levers": on validation, handed the *demonstration* plan, it ends several times farther from the truth
+than that plan's last cell).
 ``Stage2Config.plan_anchor`` therefore adds a fixed anchor to every emitted point,
 
     p_i = a_i + phi(h_{i+1}),        a_i = tau(u_i)      (u_i = i / n for control points)
