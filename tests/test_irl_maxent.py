@@ -9,8 +9,8 @@ from irl_oracles import (enumerate_plans, plan_scores, policy_product, torch_pla
                          torch_value_iteration, visitation_of_plans)
 
 # Relative difference ||paper gradient - autograd|| / ||autograd|| of the stationary variant on the
-# setting of test_stationary_gradient_is_an_approximation: 0.426 when written (0.36-0.51 over seeds 0-4
-# on 5x6 / 8x8 grids); the asserted range:
+# setting of test_stationary_gradient_is_an_approximation: 0.426 at the rng fixture's seed (0.36-0.51
+# over seeds 0-4 on 5x6 / 8x8 grids); the asserted range:
 STATIONARY_GAP_RANGE = (0.25, 0.65)
 
 
