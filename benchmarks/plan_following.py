@@ -10,7 +10,7 @@ velocity (K = 6) and nearest neighbour on the same scenes. The test split is nev
 
 ``--stage1`` is a run folder holding ``stage1/best.npz`` (e.g. from ``python -m goirl_ref train --stage 1``).
 Resumable (each variant's stage-2 folder resumes or is reused). Writes ``<out>/plan_following.json`` and
-``.md`` (docs/results.md and ``benchmarks/results/plan_following.md`` quote them).
+``.md`` (docs/studies.md, "The decoder levers").
 """
 from __future__ import annotations
 
@@ -41,9 +41,9 @@ def _row(pred, prob, gt):
             "min_ade6": s["min_ade"], "spread6": float(mode_spread(pred, prob).mean())}
 
 
-# the sizes the decoder-lever table of docs/results.md was measured at (300 stage-2 steps, validation
-# every 50), pinned so the study keeps its meaning whatever `run`'s defaults are
-STUDY_SETTINGS = ex.PREVIOUS_RUN_SETTINGS
+# the study's run sizes (300 stage-2 steps, validation every 50; docs/studies.md), pinned so the study
+# keeps its meaning whatever `run`'s defaults are
+STUDY_SETTINGS = ex.STUDY_SETTINGS
 
 
 def main(argv=None) -> int:
