@@ -169,6 +169,33 @@ def plot_grid_lines(grid: Grid, ax=None, color="k", linewidth=0.2):
     return _finish(ax, None)
 
 
+def plot_region(region, ax=None, hatch=True, color=BLOCKED_COLOR, title=None):
+    """A polygon ``region`` (P, 2), e.g. a barricade in the agent frame, outlined in ``color``; with
+    ``hatch`` filled with a light hatched tint, the look ``plot_scenario`` gives blocked regions, so a
+    barricade reads the same in the world-frame and the agent-frame plots."""
+    ax = _axes(ax)
+    region = np.asarray(region, dtype=np.float64)
+    if region.ndim != 2 or region.shape[1] != 2 or len(region) < 3:
+        raise ValueError(f"plot_region: region must be a (P >= 3, 2) polygon, got shape {region.shape}")
+    ax.add_collection(PolyCollection([region], facecolors=to_rgba(color, 0.15) if hatch else "none",
+                                     edgecolors=color, hatch="///" if hatch else None, linewidths=1.5, zorder=8))
+    return _finish(ax, title)
+
+
+def zoom_to(ax, points, margin=3.0):
+    """Limit ``ax`` to the square around the bounding box of ``points`` (..., 2), ``margin`` metres
+    wider on every side: equal-aspect panels of one figure keep their size whatever they show."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if not len(points):
+        raise ValueError("zoom_to: points holds no finite (x, y) point")
+    low, high = points.min(axis=0), points.max(axis=0)
+    centre, half = (low + high) / 2, (high - low).max() / 2 + margin
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    return ax
+
+
 def plot_grid_feature(feature, grid: Grid, ax=None, cmap="viridis", colorbar=True, title=None, **kwargs):
     """A (H, W) map on ``grid`` as a heatmap (row 0 at the bottom, ``extent = grid.extent``)."""
     ax = _axes(ax)

@@ -148,3 +148,22 @@ def test_composes_on_one_axis(tmp_path):
     out = viz.plot_plans(inputs.demo_cells[None], np.array([inputs.demo_length]), inputs.coarse_grid, ax=out)
     assert out is ax and len(fig.axes) == 1
     _save(ax, tmp_path, "composed")
+
+
+def test_plot_region_and_zoom_to(tmp_path):
+    square = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 2.0], [0.0, 2.0]])
+    ax = viz.plot_region(square)
+    polygons = [c for c in ax.collections if isinstance(c, PolyCollection)]
+    assert len(polygons) == 1 and polygons[0].get_hatch() == "///"
+    np.testing.assert_allclose(polygons[0].get_paths()[0].vertices[:4], square)
+    np.testing.assert_allclose(polygons[0].get_edgecolor()[0], to_rgba(viz.BLOCKED_COLOR))
+    assert viz.plot_region(square, ax=ax, hatch=False).collections[-1].get_hatch() is None
+    out = viz.zoom_to(ax, np.vstack([square, [[np.nan, 0.0]]]), margin=1.0)      # NaN rows are left out
+    assert out is ax
+    np.testing.assert_allclose(ax.get_xlim(), (-1.0, 5.0))                           # half width 2 + 1
+    np.testing.assert_allclose(ax.get_ylim(), (-2.0, 4.0))                           # square around y = 1
+    _save(ax, tmp_path, "region")
+    with pytest.raises(ValueError, match="polygon"):
+        viz.plot_region(square[:2])
+    with pytest.raises(ValueError, match="finite"):
+        viz.zoom_to(ax, np.full((3, 2), np.nan))
