@@ -16,52 +16,27 @@
 #
 # The paper motivates GoIRL with one picture (Fig. 1): at a T-junction the recorded driver went
 # straight, but at test time a temporary barricade blocks the straight arm, so a predictor should now
-# forecast the left turn. Sec. 4.3 ("IRL-based v.s. BC-based predictor") runs this experiment on
-# Argoverse scenes, turning a free region into an undrivable one, and shows qualitatively (Fig. 5,
-# more in App. C.1, Fig. 8) that GoIRL's predictions move out of the blocked region while those of
-# the supervised DSP do not.
+# forecast the left turn. Sec. 4.3 ("IRL-based v.s. BC-based predictor") turns a free region of
+# Argoverse scenes into an undrivable one and shows (Fig. 5, App. C.1, Fig. 8) that GoIRL's predictions
+# move out of the blocked region while those of the supervised DSP do not.
 #
-# **The argument (App. D, "Handling Distribution Shift").** A behaviour-cloning (BC) predictor fits
-# the map *scene -> trajectories* on the training distribution. A barricaded scene lies outside that
-# distribution (covariate shift): nothing made the output change the right way. IRL instead learns
-# a *reward*, a local function of the scene features, and gets the behaviour from it by planning
-# (soft value iteration, Alg. 1; the policy of Eq. 4). The paper's mechanism: the barricade removes
-# drivable-area (DA) nodes, the feature adaptor writes zeros into the cells without a DA node
-# (Sec. 3.3), so the blocked cells look like off-road cells, and if the reward head ranks off-road
-# low, value iteration routes around them.
+# **The argument (App. D, "Handling Distribution Shift").** A behaviour-cloning (BC) predictor fits the
+# map *scene -> trajectories* on the training distribution; a barricaded scene lies outside it
+# (covariate shift), and nothing made the output change the right way. IRL learns a *reward*, a local
+# function of the scene features, and gets the behaviour by planning (soft value iteration, Alg. 1; the
+# policy of Eq. 4). The mechanism: the barricade removes drivable-area (DA) nodes, the feature adaptor
+# writes zeros into the cells without a DA node (Sec. 3.3), so blocked cells look like off-road cells,
+# and if the reward head ranks off-road low, value iteration routes around them.
 #
-# Both models use the **same stage-1 encoder architecture** (each trains its own copy). GoIRL adds
-# the feature adaptor, reward head, value iteration, plan sampling and the hierarchical decoder; BC a
-# LaneGCN-style regression head on the target agent's feature. BC sees the drivable area only within
-# about 8 m of the agent (D2L within 2 m of a lane node, then L2A within 6 m; no L2L after D2L):
-# that is part of the paper's point about BC. CV-6 (constant velocity with six speed / yaw-rate
-# modes) is the control that cannot react at all.
-#
-# For the experiment to be able to show adaptation, the barricade has to leave the agent somewhere
-# else to go. This notebook
-#
-# 1. builds the test scenes: junctions where the focal decides between exits within 2 s, and the
-#    barricade across the exit arm its ground truth takes, placed after the lane routes split
-#    (`scene.barricade`, `scene.barricade_data`),
-# 2. trains GoIRL (stage 1, stage 2) and BC into a temporary run folder (`goirl_ref.experiments`),
-# 3. checks the first link of the mechanism: does the stage-1 reward rank demonstrated > road ahead >
-#    off-road, and do blocked cells fall? (`reward_probe.reward_ordering`),
-# 4. measures GoIRL, BC and CV-6 before and after blocking (`barricade_experiment.barricade_experiment`):
-#    the mass entering the block, the share of plans entering it, the mass on the remaining routes,
-# 5. recomputes one scene's measures by hand,
-# 6. separates planning from decoding with a counterfactual reward map,
-# 7. sums up.
-#
-# Settings: `GOIRL_FAST=1` (CI) trains for a few steps only, so its numbers show the mechanics and
-# nothing more. The committed notebook is the full setting: 96 training scenes, 80 steps of stage 1
-# and of BC, 200 of stage 2. The paper trains on 200k Argoverse scenes.
+# The model is the **pre-trained checkpoint** (`checkpoint.load_pretrained`: config `small_da2`, trained
+# by `python -m goirl_ref run`); CV-6 (constant velocity with six speed / yaw-rate modes) is the control
+# that cannot react, lane routes (one mode per lane route, dropping routes that enter the block) the
+# map-only reference. The checkpoint does not ship the run's BC, so the BC numbers come from the
+# documented dataset run (section 7). `GOIRL_FAST=1` (CI) uses 4 test scenes instead of 16.
 
 # %%
 # %matplotlib inline
 import os
-import tempfile
-import time
-from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -69,30 +44,25 @@ from matplotlib.path import Path as PolygonPath
 from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex
-from goirl_ref.barricade_experiment import barricade_experiment
 from goirl_ref import model, viz
+from goirl_ref.barricade_experiment import barricade_experiment
+from goirl_ref.checkpoint import CHECKPOINT_DIR, load_pretrained
 from goirl_ref.irl import expected_svf, soft_value_iteration
 from goirl_ref.reward_probe import cell_classes, ordering_table, reward_ordering
-from goirl_ref.scene import synthetic
 from goirl_ref.scene.barricade import barricade_measures, block, follows, mass_entering
 from goirl_ref.scene.barricade_data import junction_barricade_set
 from goirl_ref.scene.preprocess import preprocess
 
 FAST = os.environ.get("GOIRL_FAST") == "1"
 plt.rcParams["figure.dpi"] = 72          # keeps the committed notebook small
-T_START = time.process_time()
-config = model.GoIRLConfig.named(model.RUN_CONFIG)   # what `run` trains: small widths, 2-m DA lattice
-N_TRAIN, N_VAL, N_TEST = (12, 4, 4) if FAST else (96, 16, 16)
-settings = ex.RunSettings(stage1_steps=6 if FAST else 80, stage2_steps=24 if FAST else 200,
-                          bc_steps=6 if FAST else 80, batch_size=4, lr=3e-3, validate_every=50,
-                          n_val=N_VAL, seed=0, ablations=("full",))
-print(settings)
+N_TEST = 4 if FAST else 16
+config, params1, params2 = load_pretrained()
+settings = ex.RunSettings(seed=0, ablations=("full",))      # the plan-sampling seed of the predictions
 
 # %% [markdown]
 # ## 1. Junction scenes, lane routes and the exit-arm barricade
 #
-# Training and validation scenes come from the synthetic T-junction and crossing layouts. The test
-# scenes are built for the experiment (`junction_barricade_set`): T-junctions, crossings and Y-splits
+# The test scenes are built for the experiment (`junction_barricade_set`): T-junctions, crossings and Y-splits
 # whose focal agent's scene *qualifies* (`barricade_case`) and who reaches the split within 2 s:
 #
 # * `lane_routes`: every chain of successor lanes from the agent's lane, longer than its future can reach;
@@ -105,18 +75,10 @@ print(settings)
 #
 # `block(scenario, polygon)` marks the polygon undrivable; preprocessing the blocked scenario drops the
 # DA nodes inside it. The lane graph is left as it is (a barricade does not erase the lane markings):
-# the models learn about the barricade only through the DA graph, as in the paper.
+# GoIRL learns about the barricade only through the DA graph, as in the paper.
 
 # %%
 with threadpool_limits(1):
-    rng = np.random.default_rng(0)
-    half = (N_TRAIN + N_VAL) // 2
-    pool = (synthetic.make_scenarios(rng, half, layout="t_junction")
-            + synthetic.make_scenarios(rng, N_TRAIN + N_VAL - half, layout="crossing"))
-    pool = [pool[i] for i in np.random.default_rng(1).permutation(len(pool))]
-    scenes, _, skipped = ex.prepare(pool, config)
-    train_scenes, val_scenes = scenes[:N_TRAIN], scenes[N_TRAIN:]
-
     candidates, cases, counts = junction_barricade_set(N_TEST, seed=2)
     test_scenes, test_scenarios, _ = ex.prepare(candidates, config)
     case_of = {id(s): c for s, c in zip(candidates, cases)}
@@ -126,7 +88,6 @@ with threadpool_limits(1):
     regions = [scene.to_agent_frame(c.polygon) for scene, c in zip(test_scenes, cases)]   # agent frame
 
 removed = np.array([len(a.da_nodes) - len(b.da_nodes) for a, b in zip(test_scenes, blocked_scenes)])
-print(f"train {len(train_scenes)}, val {len(val_scenes)}, test {len(test_scenes)}")
 print("junction scenes generated and why they (did not) qualify:", counts)
 print("lane routes per test scene:", [len(c.routes) for c in cases],
       "| free routes:", [int((~c.blocked).sum()) for c in cases])
@@ -147,12 +108,6 @@ assert all(not PolygonPath(r).contains_point((0.0, 0.0)) for r in regions)   # t
 # lattice in the agent frame before and after.
 
 # %%
-def draw_barricade(ax, region):
-    """The blocked region in the agent frame, hatched red (as viz.plot_scenario draws it)."""
-    ax.fill(*region.T, facecolor=(0.84, 0.15, 0.16, 0.12), edgecolor=viz.BLOCKED_COLOR, hatch="///",
-            lw=1.5, zorder=4)
-
-
 fig, axes = plt.subplots(1, 4, figsize=(12, 3.4))
 case = cases[0]
 viz.plot_scenario(test_scenarios[0], ax=axes[0], title="recorded, lane routes")
@@ -161,56 +116,26 @@ for route, entered in zip(case.routes, case.blocked):
 split = case.routes[0].points[np.searchsorted(case.routes[0].arclength, case.divergence_s)]
 axes[0].plot(*split, "ko", ms=5, zorder=6)
 viz.plot_scenario(blocked_scenarios[0], ax=axes[1], title="barricade at test time")
-centre = test_scenarios[0].positions[test_scenarios[0].focal_index, test_scenarios[0].n_observed - 1]
 for ax in axes[:2]:
-    ax.set_xlim(centre[0] - 40, centre[0] + 40), ax.set_ylim(centre[1] - 40, centre[1] + 40)
+    viz.zoom_to(ax, test_scenarios[0].positions[test_scenarios[0].focal_index, test_scenarios[0].n_observed - 1], 40.0)
 for ax, scene, title in ((axes[2], test_scenes[0], f"DA nodes: {len(test_scenes[0].da_nodes)}"),
                          (axes[3], blocked_scenes[0], f"blocked: {len(blocked_scenes[0].da_nodes)}")):
     viz.plot_scene_inputs(scene, ax=ax, show_lanes=False, title=title)
-    draw_barricade(ax, regions[0])
+    viz.plot_region(regions[0], ax=ax)
     ax.set_xlim(-20, 45), ax.set_ylim(-32, 32)
 plt.tight_layout()
 
 # %% [markdown]
-# ## 2. Training GoIRL and BC
-#
-# `experiments.train_stage1` trains the encoder and reward head with the MaxEnt objective (Eq. 2-3);
-# `train_stage2` freezes them and trains the decoder on plans sampled from the policy (Sec. 3.6);
-# `train_bc` trains the same encoder architecture end to end with the regression head and the WTA
-# loss (the stage-2 loss without the proposal term). Each keeps the parameters that score best on
-# the validation scenes (`best.npz`). The run folder is a temporary directory.
-
-# %%
-run_dir = Path(tempfile.mkdtemp(prefix="goirl07_"))
-timings = {}
-with threadpool_limits(1):
-    t0 = time.process_time()
-    params1 = ex.train_stage1(train_scenes, val_scenes, config, run_dir, settings, progress=False)
-    timings["stage 1"] = time.process_time() - t0
-    t0 = time.process_time()
-    params2 = ex.train_stage2(params1, train_scenes, val_scenes, config, run_dir, settings, progress=False)
-    timings["stage 2"] = time.process_time() - t0
-    t0 = time.process_time()
-    params_bc = ex.train_bc(train_scenes, val_scenes, config, run_dir, settings, progress=False)
-    timings["BC"] = time.process_time() - t0
-for name, folder in (("stage 1 (val NLL)", "stage1"), ("stage 2 (val brier-minFDE6)", "stage2_full"),
-                     ("BC (val brier-minFDE6)", "bc")):
-    log = ex.log_steps(run_dir / folder)
-    best = (run_dir / folder / "best.json").read_text()
-    print(f"{name:28s} train loss {log[0]:7.3f} -> {log[-1]:7.3f}   best {best}")
-print({k: f"{v:.0f} s" for k, v in timings.items()})
-
-# %% [markdown]
-# ## 3. Does the stage-1 reward encode drivability?
+# ## 2. Does the stage-1 reward encode drivability?
 #
 # The mechanism needs the reward head to give cells without a DA node a low reward. `reward_ordering`
 # averages the stage-1 reward $R$ on the 25 x 25 coarse grid (4 m cells) of each test scene over four
 # classes of cells: *demonstrated* (the quantized ground truth), *road ahead* (at least half of the
 # cell's fine cells fed by a DA node, ahead of the agent), *off-road* (no DA node), *blocked* (cell
 # centre inside the barricade), before blocking and after. Hoped for: demonstrated > road ahead >
-# off-road, and blocked cells falling to the off-road level. MaxEnt (Eq. 3) lowers the reward only
-# where the policy goes more often than the demonstrations, so an untrained or briefly trained head
-# need not rank off-road lowest: we print, we do not assert.
+# off-road, and blocked cells falling towards the off-road level. MaxEnt (Eq. 3) lowers the reward only
+# where the policy goes more often than the demonstrations, so nothing forces a head to rank off-road
+# lowest: the untrained head does not; the trained one is asserted to below.
 
 # %%
 with threadpool_limits(1):
@@ -220,6 +145,8 @@ with threadpool_limits(1):
 for name, r in ordering.items():
     print(f"stage 1, {name}: a blocked cell changes by {r['blocked_change']:+.3f}")
     print(ordering_table(r))
+trained = ordering["trained"]
+assert trained["blocked_change"] < -0.5
 
 # %% [markdown]
 # Up close, the first test scene: the cell classes and the reward map before and after (the blocked
@@ -242,16 +169,17 @@ for ax, R, title in ((axes[1], R0, "reward R, recorded scene"), (axes[2], R1, "r
     viz.plot_reward(R, coarse, ax=ax, title=title)
     ax.images[0].set_clim(min(R0.min(), R1.min()), max(R0.max(), R1.max()))
 for ax in axes:
-    ax.fill(*regions[0].T, facecolor="none", edgecolor=viz.BLOCKED_COLOR, lw=1.5, zorder=8)
+    viz.plot_region(regions[0], ax=ax, hatch=False)
     ax.set_xlim(-20, 45), ax.set_ylim(-32, 32)
 plt.tight_layout()
 
 # %% [markdown]
-# ## 4. GoIRL, BC and CV-6 before and after
+# ## 3. GoIRL, lane routes and CV-6 before and after
 #
-# `barricade_experiment.barricade_experiment` reads the run folder, blocks each test scene, predicts with GoIRL
-# (L = 600 plans, K = 6 modes), BC and CV-6 on the recorded and on the blocked scene, and averages three
-# measures over the scenes (`barricade_measures`, in the agent frame):
+# `barricade_experiment.barricade_experiment` reads a run folder (the checkpoint folder is one: stage 1
+# and `stage2_full`, no BC), blocks each test scene, predicts with GoIRL (L = 600 plans, K = 6 modes),
+# lane routes and CV-6 on the recorded and on the blocked scene, and averages three measures over the
+# scenes (`barricade_measures`, in the agent frame):
 #
 # * *mass entering*: $\sum_k p_k [\exists t: Y^k_t \in \text{block}]$ (probabilities renormalised);
 # * *mass on the remaining routes*: $\sum_k p_k$ over trajectories whose endpoint *follows* a free route:
@@ -267,41 +195,38 @@ plt.tight_layout()
 
 # %%
 with threadpool_limits(1):
-    t0 = time.process_time()
-    summary, examples = barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings,
-                                                limit=N_TEST, top_up=False)
-    timings["barricade experiment"] = time.process_time() - t0
+    summary, examples = barricade_experiment(CHECKPOINT_DIR, config, test_scenarios, test_scenes, settings,
+                                             limit=N_TEST, top_up=False)
 print(ex.barricade_table(summary))
-for name in ("GoIRL", ex.BC_NAMES["bc"], "CV-6"):
-    row = summary[name]
-    assert all(0.0 <= v <= 1.0 for k, v in row.items() if k != "relative_drop")      # shares and masses
-cv = summary["CV-6"]
+for name in ("GoIRL", ex.LANE_ROUTES, "CV-6"):
+    assert all(0.0 <= v <= 1.0 for k, v in summary[name].items() if k != "relative_drop")   # shares and masses
+cv, goirl = summary["CV-6"], summary["GoIRL"]
 assert cv["mass_before"] == cv["mass_after"] and cv["mass_remaining_before"] == cv["mass_remaining_after"]
+assert goirl["mass_after"] < 0.5 * goirl["mass_before"]
+assert goirl["mass_remaining_after"] > goirl["mass_remaining_before"]
 
 # %% [markdown]
-# The first two test scenes: predictions in green (alpha rising with probability, $p$ at the
-# endpoint), history orange-red, ground truth magenta, barricade hatched red.
+# GoIRL on the first three test scenes, recorded (top) and blocked (bottom): predictions in green
+# (alpha rising with probability, $p$ at the endpoint), history orange-red, ground truth magenta,
+# barricade hatched red.
 
 # %%
-fig, axes = plt.subplots(2, 4, figsize=(12, 5))
-for r, name in enumerate(("GoIRL", ex.BC_NAMES["bc"])):
-    pred_b, prob_b, pred_a, prob_a = examples[name]
-    for col, j in enumerate(range(min(2, N_TEST))):
-        for c, (scene, pred, prob, tag) in enumerate(((examples["before"][j], pred_b[j], prob_b[j], "recorded"),
-                                                      (examples["after"][j], pred_a[j], prob_a[j], "blocked"))):
-            ax = axes[r, 2 * col + c]
-            viz.plot_scene_inputs(scene, ax=ax, show_agents=False, show_lanes=False)
-            draw_barricade(ax, examples["regions"][j])
-            mass = mass_entering(pred, prob, examples["regions"][j])
-            viz.plot_predictions(pred, prob, ax=ax, history=scene.agent_history[0],
-                                 ground_truth=scene.focal_future[:config.stage2.t_f],
-                                 title=f"{name.split()[0]}, {tag}: mass {mass:.2f}")
-            ax.set_xlim(-20, 45), ax.set_ylim(-32, 32)
-            ax.set_xticks([]), ax.set_yticks([])
+fig, axes = plt.subplots(2, 3, figsize=(12, 8))
+pred_b, prob_b, pred_a, prob_a = examples["GoIRL"]
+for j in range(min(3, N_TEST)):
+    for r, (scene, pred, prob, tag) in enumerate(((examples["before"][j], pred_b[j], prob_b[j], "recorded"),
+                                                  (examples["after"][j], pred_a[j], prob_a[j], "blocked"))):
+        ax = axes[r, j]
+        viz.plot_scene_inputs(scene, ax=ax, show_agents=False, show_lanes=False)
+        viz.plot_region(examples["regions"][j], ax=ax)
+        viz.plot_predictions(pred, prob, ax=ax, history=scene.agent_history[0],
+                             ground_truth=scene.focal_future[:config.stage2.t_f],
+                             title=f"{tag}: mass entering {mass_entering(pred, prob, examples['regions'][j]):.2f}")
+        ax.set_xlim(-20, 45), ax.set_ylim(-32, 32)
 plt.tight_layout()
 
 # %% [markdown]
-# ## 5. The measures by hand
+# ## 4. The measures by hand
 #
 # For the first test scene after blocking, GoIRL's mass entering as a loop over the modes, and which
 # route each endpoint follows, checked against `barricade_measures`:
@@ -327,7 +252,7 @@ assert np.isclose(loop_remaining / prob_a.sum(), by_function["mass_remaining"])
 print(by_function)
 
 # %% [markdown]
-# ## 6. Where the effect gets lost: a counterfactual reward
+# ## 5. Where the effect gets lost: a counterfactual reward
 #
 # Two links of the chain can be tested separately. (a) *Planning*: MaxEnt planning is monotone in the
 # reward. With $P(\tau) \propto \exp(\sum_t R(s_t) + R_{goal}(s_M))$ (Eq. 2), adding $\delta$ to $R$ and
@@ -337,7 +262,7 @@ print(by_function)
 # trajectories follow the plans? We give the blocked cells of each recorded scene the lowest reward
 # (and goal reward) found anywhere in that scene's map, what a reward head that had fully learned
 # "no drivable area = off-road" would produce, and run value iteration, the plans and the decoder on it.
-# Blocked cells here are those of section 3 (centre inside the block).
+# Blocked cells here are those of section 2 (centre inside the block).
 
 # %%
 masks = np.stack([cell_classes(s, r)["blocked"] for s, r in zip(test_scenes, regions)])          # N,25,25
@@ -374,31 +299,34 @@ print(f"GoIRL trajectory mass entering: recorded {goirl['mass_before']:.3f}, "
       f"blocked {goirl['mass_after']:.3f}, counterfactual {mass_cf.mean():.3f}")
 assert np.all(visits["counterfactual"] <= visits["recorded"] + 1e-12)   # lower reward on S -> fewer visits
 assert np.all((mass_cf >= 0) & (mass_cf <= 1))
-print({k: f"{v:.0f} s" for k, v in timings.items()},
-      f"| whole notebook {time.process_time() - T_START:.0f} s CPU")
 
 # %% [markdown]
-# ## 7. What this miniature shows, and what it does not
+# ## 6. What this miniature shows, and what it does not
 #
-# **Asserted** (holds in both settings): every test scene qualifies (the ground truth's route enters
-# the block, another route stays free, the agent is not covered); the barricade removes exactly the
-# DA nodes inside it and leaves the lane graph alone; CV-6 does not change; every mass and share lies
-# in [0, 1]; lowering the reward of the blocked cells lowers their expected visits (section 6).
+# **Asserted** (in both settings): every test scene qualifies (the ground truth's route enters the block,
+# another route stays free, the agent is not covered); the barricade removes exactly the DA nodes inside
+# it and leaves the lane graph alone; the trained reward of a blocked cell falls by more than 0.5; GoIRL's
+# mass entering the block falls to less than half and its mass on the free routes rises; CV-6 does not
+# change; every mass and share lies in [0, 1]; lowering the reward of the blocked cells lowers their
+# expected visits (section 5).
 #
-# **Measured** (the outputs above; the numbers of this small run are not the result, the documented
-# dataset run is): the reward ordering of section 3 says whether the first link of the paper's
-# mechanism holds after this much training; the table of section 4 whether GoIRL's mass leaves the
-# block and moves to a free route while BC's and CV-6's do not; section 6 how much of the remaining
-# effect is lost between the plans and the trajectories. The levers for a reward that encodes
-# drivability more strongly are switches of `Stage1Config`, off in the paper's configuration:
-# `occupancy_channel` (one more `C_fine` channel, 1 where a DA node feeds the cell) and
+# **Measured** (the outputs above, on 16 scenes): the checkpoint's reward ranks demonstrated > road ahead
+# > off-road, and blocking drops the blocked cells from between the road levels towards off-road
+# (section 2); GoIRL's mass and its plans leave the block and move to the free routes (section 3), as
+# lane routes, which read the block off the map, do by rule, while CV-6 cannot react. Under the
+# counterfactual reward of section 5 no plan enters the block, yet in the rendered run about 5 % of the
+# trajectory mass still does (4 % on the blocked scene): what remains is lost in decoding, not in
+# planning. The levers for a reward
+# that encodes drivability more strongly are switches of `Stage1Config`, off in the paper's
+# configuration: `occupancy_channel` (one more `C_fine` channel, 1 where a DA node feeds the cell) and
 # `barricade_augment` (random barricades off the demonstrated path in stage-1 training scenes,
 # `scene.barricade_data.augment_barricades`).
 #
-# **The documented dataset run** ([docs/results.md](../docs/results.md#the-scaled-down-dataset-run): `python benchmarks/readme_results.py --out
-# runs/readme --seeds 0 1 2 --data-seed 0 --jobs 3`, three training seeds on the same 2000 / 300 / 300
-# scenes, the same model and experiment as here with 1200 steps per stage; 60 barricade scenes: the 46
-# qualifying test scenes and 14 generated junction scenes) gives, mean ± sd over the seeds:
+# **The documented dataset run** ([docs/results.md](../docs/results.md#the-scaled-down-dataset-run):
+# `python benchmarks/readme_results.py --out runs/readme --seeds 0 1 2 --data-seed 0 --jobs 3`, three
+# training seeds on the checkpoint's 2000 / 300 / 300 scenes and configuration, with BC trained beside
+# GoIRL on the same encoder architecture; 60 barricade scenes: the 46 qualifying test scenes and 14 generated
+# junction scenes) gives, mean ± sd over the seeds:
 #
 # | | mass entering the block, before | after | mass on the free routes, before | after |
 # |---|---|---|---|---|
@@ -411,4 +339,6 @@ print({k: f"{v:.0f} s" for k, v in timings.items()},
 # CV-6 do not change at all. Against BC's mass after blocking GoIRL's is 0.12 x / 0.15 x / 0.29 x. The
 # first link of the mechanism holds there: the stage-1 reward ranks demonstrated cells (-2.8 to -3.1)
 # above the road ahead (-6.0 to -6.3) above off-road (-6.5 to -7.4) in every seed, and the blocked
-# cells lose 0.9 to 1.7 when blocked, to -5.8 to -6.0: the level of the road ahead.
+# cells lose 0.9 to 1.7 when blocked, to -5.8 to -6.0: the level of the road ahead. BC sees the drivable
+# area only within about 8 m of the agent (D2L within 2 m of a lane node, then L2A within 6 m; no L2L
+# after D2L), so a barricade at the exit arm does not reach its prediction: part of the paper's point.
