@@ -12,18 +12,12 @@
 # (Alg. 1) turns it into a policy $\pi(a|s)$, and the reward is trained so that the ground-truth
 # futures, quantized into cell sequences, become likely plans. This notebook does the same with the
 # network replaced by a plain table (one reward per cell), on a world whose true reward we know, so we
-# can check what comes back. We
-#
-# 1. write soft value iteration as a readable loop and check it against `goirl_ref.irl`,
-# 2. build a road with an obstacle and two exits, and sample demonstrations from its MaxEnt policy,
-# 3. derive the MaxEnt gradient, Eq. (3), and check it numerically,
-# 4. recover the reward by gradient descent (Adam written out in NumPy) on `maxent_nll`,
-# 5. compare true and learned reward, policy and visitation,
-# 6. measure how far the paper's stationary approximation is from the exact gradient.
-#
-# Equation numbers are the paper's: (2) the plan distribution $P(\tau) = \exp(\mathcal{R}(\tau)) / Z$,
-# (3) the gradient $\nabla \mathcal{L}_\mathcal{D} = (\mu_\mathcal{D} - \mathbb{E}[\mu]) \nabla \mathcal{R}$,
-# (4) the policy $\pi(a|s) = \exp(Q(s,a) - V(s))$.
+# can check what comes back: soft value iteration as a loop (1), a road with an obstacle and two exits
+# and demonstrations from its MaxEnt policy (2), the MaxEnt gradient derived and checked (3), the reward
+# recovered with Adam (4) and compared with the truth (5), and the paper's stationary approximation
+# measured against the exact gradient (6). Equation numbers are the paper's: (2) the plan distribution
+# $P(\tau) = \exp(\mathcal{R}(\tau)) / Z$, (3) the gradient
+# $\nabla \mathcal{L}_\mathcal{D} = (\mu_\mathcal{D} - \mathbb{E}[\mu]) \nabla \mathcal{R}$, (4) the policy.
 
 # %%
 import os
@@ -40,21 +34,14 @@ N_DEMOS = 40 if FAST else 200                        # training demonstrations
 N_HELD_OUT = 200 if FAST else 400                    # fresh demonstrations for evaluation
 N_STEPS = 100 if FAST else 250                       # Adam steps
 rng = np.random.default_rng(0)
-t_start = time.perf_counter()
-print("FAST" if FAST else "full", "settings:", N_DEMOS, "demos,", N_STEPS, "steps")
 
 # %% [markdown]
 # ## 1. The MDP and soft value iteration
 #
 # States are grid cells $(row, col)$; rows follow $+y$, so every map below is drawn with
-# `imshow(origin="lower")`. There are nine actions: the eight moves below and `END`, which stops the
-# plan. A move that would leave the grid is not allowed (probability exactly 0).
-
-# %%
-print("MOVES (d_row, d_col):", MOVES.tolist())
-print("END =", END, " N_ACTIONS =", N_ACTIONS)
-
-# %% [markdown]
+# `imshow(origin="lower")`. There are nine actions: the eight moves `MOVES` (d_row, d_col) and `END`, which
+# stops the plan. A move that would leave the grid is not allowed (probability exactly 0).
+#
 # A plan $\tau = (s_1, \dots, s_M)$ takes moves from $s_1, \dots, s_{M-1}$ and ends at $s_M$. Its score
 # is $\mathcal{R}(\tau) = \sum_{t<M} \mathcal{R}(s_t) + \mathcal{R}_{goal}(s_M)$: the paper's Eq. (2)
 # with the goal reward (inferred by the network as well, "since the goal state set is unknown") paid
@@ -70,13 +57,11 @@ print("END =", END, " N_ACTIONS =", N_ACTIONS)
 # gives $V_1 = \mathcal{R}_{goal}$ (only END is possible) and each further sweep either ends here or
 # pays $\mathcal{R}(s)$ and continues from a neighbour with one state less to spend.
 #
-# The *exact* policy for a plan with $T - t$ states left at its $(t+1)$-th state uses $V_{T-t}$ — it
-# depends on time. The paper's Alg. 1 keeps only the last sweep, $\pi = \exp(Q_N - V_N)$, and uses it at
-# every step: the *stationary* approximation. `soft_value_iteration` returns either
-# (`time_dependent=True` gives `policy[t]` for the $t$-th decision; `policy[0]` is the stationary one).
+# The *exact* policy for a plan with $T - t$ states left at its $(t+1)$-th state uses $V_{T-t}$: it depends
+# on time. The paper's Alg. 1 keeps the last sweep, $\pi = \exp(Q_N - V_N)$, for every step: the
+# *stationary* approximation. `soft_value_iteration` returns either (`time_dependent=True`: `policy[t]`).
 #
-# Here is the algorithm written cell by cell, as slowly and plainly as possible, next to the
-# library's vectorised version:
+# Here is the algorithm cell by cell, as plainly as possible, next to the library's vectorised version:
 
 # %%
 def soft_value_iteration_loops(reward, goal_reward, n_iters):
@@ -98,6 +83,7 @@ def soft_value_iteration_loops(reward, goal_reward, n_iters):
     return q, v, np.exp(q - v), policies[::-1]                # decision t uses V_{T-t}
 
 
+print("MOVES (d_row, d_col):", MOVES.tolist(), "| END =", END, "| N_ACTIONS =", N_ACTIONS)
 small_reward, small_goal = -rng.random((4, 5)), -2 * rng.random((4, 5))
 q_loop, v_loop, pi_loop, pi_t_loop = soft_value_iteration_loops(small_reward, small_goal, 6)
 stationary = soft_value_iteration(small_reward[None], small_goal[None], 6)
@@ -110,7 +96,7 @@ assert np.allclose(pi_loop, stationary.policy[0], rtol=1e-12, atol=1e-300)
 assert np.allclose(np.stack(pi_t_loop), exact.policy[:, 0], rtol=1e-12, atol=1e-300)
 
 # %% [markdown]
-# ## 2. A world with a known reward
+# ## 2. A world with a known reward, and demonstrations
 #
 # A four-lane road runs left to right and forks into an upper and a lower branch; both branches leave
 # the grid (the two exits). A block in the middle of the road must be driven around. The true rewards
@@ -122,12 +108,10 @@ assert np.allclose(np.stack(pi_t_loop), exact.policy[:, 0], rtol=1e-12, atol=1e-
 # %%
 H, W = 12, 20
 HORIZON = 20                                  # states per plan; exits are 13 moves from the start
-road = np.zeros((H, W), dtype=bool)
+road, obstacle, exits = np.zeros((3, H, W), dtype=bool)
 road[4:8, :14] = True                         # the main road, rows 4-7
 road[:, 12:16] = True                         # the fork: a branch up and a branch down
-obstacle = np.zeros((H, W), dtype=bool)
 obstacle[5:7, 6:8] = True
-exits = np.zeros((H, W), dtype=bool)
 exits[[0, H - 1], 12:16] = True
 
 true_reward = np.where(road, -2.5, -8.0)
@@ -143,17 +127,11 @@ def show_map(ax, values, title, **kwargs):
     plt.colorbar(image, ax=ax, fraction=0.03)
 
 
-fig, axes = plt.subplots(1, 2, figsize=(11, 3.2))
-show_map(axes[0], true_reward, "true reward R(s)", cmap="viridis")
-show_map(axes[1], true_goal, "true goal reward R_goal(s)", cmap="viridis")
-plt.show()
-
 # %% [markdown]
-# ## 3. Demonstrations from the true MaxEnt policy
-#
-# Each demonstration starts at a random lane of the road's left end and is sampled from the exact
-# (time-dependent) policy of the true reward with `sample_plans` — the same sampler GoIRL uses to draw
-# its $L = 600$ plans. Every demonstration is its own scenario (batch row) with its own start cell.
+# **Demonstrations from the true MaxEnt policy.** Each starts at a random lane of the road's left end and
+# is sampled from the exact (time-dependent) policy of the true reward with `sample_plans`, the sampler
+# GoIRL uses to draw its $L = 600$ plans. Every demonstration is its own scenario (batch row) with its
+# own start cell. Below: the true reward, the true goal reward, and the demonstrations.
 
 # %%
 def broadcast(table, n):
@@ -176,18 +154,15 @@ print(f"{N_DEMOS} demos, lengths {demo_lengths.min()}..{demo_lengths.max()}; "
 assert exits[final[:, 0], final[:, 1]].mean() > 0.95
 
 
-def draw_plans(ax, cells, lengths, color="#d62728", alpha=0.25):
-    for plan, m in zip(cells, lengths):
-        ax.plot(plan[:m, 1], plan[:m, 0], color=color, alpha=alpha, lw=1)
-
-
-fig, ax = plt.subplots(figsize=(6, 3.6))
-show_map(ax, true_reward, "true reward and the demonstrations", cmap="Greys_r")
-draw_plans(ax, demo_cells, demo_lengths)
-plt.show()
+fig, axes = plt.subplots(1, 3, figsize=(16, 3.2))
+show_map(axes[0], true_reward, "true reward R(s)", cmap="viridis")
+show_map(axes[1], true_goal, "true goal reward R_goal(s)", cmap="viridis")
+show_map(axes[2], true_reward, "true reward and the demonstrations", cmap="Greys_r")
+for plan, m in zip(demo_cells, demo_lengths):                  # x = col, y = row
+    axes[2].plot(plan[:m, 1], plan[:m, 0], color="#d62728", alpha=0.25, lw=1)
 
 # %% [markdown]
-# ## 4. The MaxEnt gradient, Eq. (3)
+# ## 3. The MaxEnt gradient, Eq. (3)
 #
 # Take one demonstration $\tau_D = (s_1, \dots, s_M)$ and the exact plan distribution of Eq. (2) over
 # plans from $s_1$ with at most $T$ states:
@@ -222,12 +197,19 @@ plt.show()
 # "forward pass" *is* the reverse-mode derivative of soft value iteration, so no autograd is needed.
 # A plan that reaches $T$ states must end; `expected_svf` forces the remaining mass to END there.
 #
-# `maxent_nll` returns the NLL and exactly this gradient. Check it: against $\mathbb{E}[\mu] - \mu_\mathcal{D}$
-# assembled by hand from `expected_svf` and `demo_visitation`, then against central finite differences
-# of the NLL (asserted to 1e-6 relative). (The test suite also checks it against torch autograd through
-# the unrolled value iteration, at rtol 1e-10.)
+# `maxent_nll` returns the NLL and exactly this gradient. We check it against $\mathbb{E}[\mu] - \mu_\mathcal{D}$
+# from `expected_svf` and `demo_visitation`, then against central differences of the NLL (to 1e-6; the
+# test suite checks it against torch autograd through the unrolled value iteration, at rtol 1e-10).
 
 # %%
+def central_difference(fn, table, index, step=1e-5):
+    """One entry of the gradient of fn at table: (fn(table + step e_index) - fn(table - step e_index)) / 2 step."""
+    up, down = table.copy(), table.copy()
+    up[index] += step
+    down[index] -= step
+    return (fn(up) - fn(down)) / (2 * step)
+
+
 def nll_and_grads(reward_table, goal_table, cells, lengths, time_dependent=True):
     """Mean NLL over demos and its gradient w.r.t. the shared (H, W) tables (mean of per-demo rows)."""
     n = len(cells)
@@ -240,34 +222,23 @@ check_cells, check_lengths = demo_cells[:8], demo_lengths[:8]
 reward_0, goal_0 = np.full((H, W), -2.0), np.full((H, W), -20.0)     # the starting guess below
 _, d_reward, d_goal = nll_and_grads(reward_0, goal_0, check_cells, check_lengths)
 
-# E[mu] - mu_D assembled by hand from the pieces
 policy_0 = soft_value_iteration(broadcast(reward_0, 8), broadcast(goal_0, 8), HORIZON, time_dependent=True).policy
 svf, goal_svf = expected_svf(policy_0, check_cells[:, 0], HORIZON)
-mu_demo, mu_demo_goal = demo_visitation(check_cells, check_lengths, (H, W))
+mu_demo, mu_demo_goal = demo_visitation(check_cells, check_lengths, (H, W))     # E[mu] - mu_D by hand:
 assert np.allclose(d_reward, (svf - mu_demo).mean(axis=0), rtol=1e-12, atol=1e-15)
 assert np.allclose(d_goal, (goal_svf - mu_demo_goal).mean(axis=0), rtol=1e-12, atol=1e-15)
 
-# central differences of the mean NLL at a few cells on the demonstrations' way
-probe = [(5, 0), (4, 3), (7, 9), (8, 13), (11, 14), (0, 13)]
-step = 1e-5
-for r, c in probe:
-    bumped = [reward_0.copy(), reward_0.copy()]
-    bumped[0][r, c] += step
-    bumped[1][r, c] -= step
-    fd_reward = (nll_and_grads(bumped[0], goal_0, check_cells, check_lengths)[0]
-                 - nll_and_grads(bumped[1], goal_0, check_cells, check_lengths)[0]) / (2 * step)
-    bumped = [goal_0.copy(), goal_0.copy()]
-    bumped[0][r, c] += step
-    bumped[1][r, c] -= step
-    fd_goal = (nll_and_grads(reward_0, bumped[0], check_cells, check_lengths)[0]
-               - nll_and_grads(reward_0, bumped[1], check_cells, check_lengths)[0]) / (2 * step)
+for r, c in [(5, 0), (4, 3), (7, 9), (8, 13), (11, 14), (0, 13)]:
+    fd_reward = central_difference(                  # at a few cells on the demonstrations' way
+        lambda t: nll_and_grads(t, goal_0, check_cells, check_lengths)[0], reward_0, (r, c))
+    fd_goal = central_difference(lambda t: nll_and_grads(reward_0, t, check_cells, check_lengths)[0], goal_0, (r, c))
     print(f"cell {(r, c)}: dR  {d_reward[r, c]: .8f} vs FD {fd_reward: .8f}   "
           f"dR_goal {d_goal[r, c]: .3e} vs FD {fd_goal: .3e}")
     assert abs(d_reward[r, c] - fd_reward) <= 1e-6 * max(abs(fd_reward), 1e-3)
     assert abs(d_goal[r, c] - fd_goal) <= 1e-6 * max(abs(fd_goal), 1e-3)
 
 # %% [markdown]
-# ## 5. Recovering the reward
+# ## 4. Recovering the reward
 #
 # The unknowns are two $12 \times 20$ tables, $\mathcal{R}$ and $\mathcal{R}_{goal}$, shared by all
 # demonstrations. We start from a flat guess (every cell $-2$, every goal $-20$) and minimise the mean NLL
@@ -276,58 +247,35 @@ for r, c in probe:
 
 # %%
 def adam_fit(time_dependent, n_steps, lr=0.2, betas=(0.9, 0.999), eps=1e-8):
-    tables = [reward_0.copy(), goal_0.copy()]
-    first = [np.zeros((H, W)), np.zeros((H, W))]
-    second = [np.zeros((H, W)), np.zeros((H, W))]
-    curve = []
+    """Adam on the mean NLL of the training demos from the flat start: (R table, R_goal table, NLL curve)."""
+    tables, curve = [reward_0.copy(), goal_0.copy()], []
+    first, second = [np.zeros((H, W)) for _ in tables], [np.zeros((H, W)) for _ in tables]
     for k in range(1, n_steps + 1):
         nll, d_reward, d_goal = nll_and_grads(*tables, demo_cells, demo_lengths, time_dependent)
         curve.append(nll)
         for table, grad, m, v in zip(tables, (d_reward, d_goal), first, second):
-            m *= betas[0]
-            m += (1 - betas[0]) * grad
-            v *= betas[1]
-            v += (1 - betas[1]) * grad ** 2
-            m_hat, v_hat = m / (1 - betas[0] ** k), v / (1 - betas[1] ** k)
-            table -= lr * m_hat / (np.sqrt(v_hat) + eps)
+            m[:] = betas[0] * m + (1 - betas[0]) * grad                 # first and second moment
+            v[:] = betas[1] * v + (1 - betas[1]) * grad ** 2
+            table -= lr * (m / (1 - betas[0] ** k)) / (np.sqrt(v / (1 - betas[1] ** k)) + eps)   # bias-corrected
     return tables[0], tables[1], np.array(curve)
 
 
 t0 = time.perf_counter()
 learned_reward, learned_goal, curve = adam_fit(True, N_STEPS)
-print(f"{N_STEPS} Adam steps in {time.perf_counter() - t0:.1f} s; NLL {curve[0]:.2f} -> {curve[-1]:.2f}")
-
-true_train_nll = nll_and_grads(true_reward, true_goal, demo_cells, demo_lengths)[0]
-fig, ax = plt.subplots(figsize=(5, 3))
-ax.plot(curve, label="learned table")
-ax.axhline(true_train_nll, color="k", ls="--", label="true reward")
-ax.set_xlabel("Adam step"), ax.set_ylabel("mean NLL of the demos"), ax.legend()
-plt.show()
+print(f"{N_STEPS} Adam steps in {time.perf_counter() - t0:.1f} s; mean NLL of the demos {curve[0]:.2f} -> "
+      f"{curve[-1]:.2f} (at the true reward: {nll_and_grads(true_reward, true_goal, demo_cells, demo_lengths)[0]:.2f})")
 
 # %% [markdown]
-# ## 6. What came back
+# ## 5. What came back
 #
-# **Reward maps.** The learned reward reproduces the road, the fork and the obstacle, and the goal reward
-# singles out the exits (only differences matter: the whole goal map may shift). Cells no
-# demonstration visits only ever receive the push-down part of the gradient
-# ($\mathbb{E}[\mu] > 0 = \mu_\mathcal{D}$) and sink for as long as the policy still sends some mass
-# there; cells no plan can reach within the horizon (the far right) get no gradient at all and keep the
-# starting value. A table has no way to generalise to such cells; GoIRL's reward network does, through
-# the features it shares between cells. The colour scale is clipped so the recovered structure stays
-# visible.
-
-# %%
-fig, axes = plt.subplots(2, 2, figsize=(11, 6.2))
-show_map(axes[0, 0], true_reward, "true R", cmap="viridis", vmin=-10, vmax=0)
-show_map(axes[0, 1], learned_reward, "learned R", cmap="viridis", vmin=-10, vmax=0)
-show_map(axes[1, 0], true_goal, "true R_goal", cmap="viridis", vmin=-40, vmax=0)
-show_map(axes[1, 1], learned_goal, "learned R_goal", cmap="viridis", vmin=-40, vmax=0)
-plt.tight_layout()
-plt.show()
-
-# %% [markdown]
-# **Policies as arrows.** At every cell, the arrow is the expected move $\sum_a \pi(a|s)\,(d_{col}, d_{row})$
-# of the first decision; its colour is the probability of not stopping, $1 - \pi(\mathrm{END}|s)$.
+# **Reward maps** (colour scale clipped). The learned reward reproduces the road, the fork and the
+# obstacle, and the goal reward singles out the exits (only differences matter: the goal map may shift).
+# Cells no demonstration visits only ever receive the push-down part of the gradient
+# ($\mathbb{E}[\mu] > 0 = \mu_\mathcal{D}$) and sink while the policy still sends some mass there;
+# cells no plan can reach within the horizon (the far right) get no gradient and keep the starting
+# value. A table cannot generalise to such cells; GoIRL's reward network does, through the features it
+# shares between cells. **Policies** (bottom row): the arrow is each cell's expected first move
+# $\sum_a \pi(a|s)\,(d_{col}, d_{row})$, its colour the probability of not stopping, $1 - \pi(\mathrm{END}|s)$.
 
 # %%
 def draw_policy(ax, policy, background, title):
@@ -340,88 +288,72 @@ def draw_policy(ax, policy, background, title):
 
 
 true_policy = soft_value_iteration(true_reward[None], true_goal[None], HORIZON, time_dependent=True).policy[:, 0]
-learned_vi = soft_value_iteration(learned_reward[None], learned_goal[None], HORIZON, time_dependent=True)
-learned_policy = learned_vi.policy[:, 0]
-fig, axes = plt.subplots(1, 2, figsize=(12, 3.6))
-draw_policy(axes[0], true_policy[0], true_reward, "true policy (first decision)")
-draw_policy(axes[1], learned_policy[0], np.maximum(learned_reward, -10), "learned policy (first decision)")
-plt.show()
+learned_policy = soft_value_iteration(learned_reward[None], learned_goal[None], HORIZON,
+                                      time_dependent=True).policy[:, 0]
+fig, axes = plt.subplots(3, 2, figsize=(11, 9.3))
+for row, (true, learned, name, low) in enumerate(((true_reward, learned_reward, "R", -10),
+                                                  (true_goal, learned_goal, "R_goal", -40))):
+    show_map(axes[row, 0], true, f"true {name}", cmap="viridis", vmin=low, vmax=0)
+    show_map(axes[row, 1], learned, f"learned {name}", cmap="viridis", vmin=low, vmax=0)
+draw_policy(axes[2, 0], true_policy[0], true_reward, "true policy (first decision)")
+draw_policy(axes[2, 1], learned_policy[0], np.maximum(learned_reward, -10), "learned policy (first decision)")
+plt.tight_layout()
 
 # %% [markdown]
 # **Visitation.** Under the learned reward, the expected visitation $\mathbb{E}[\mu]$ of the training
 # starts matches the demonstrations' $\mu_\mathcal{D}$: at the optimum of Eq. (3) the two are equal.
+# **Likelihood.** The learned policy explains the training demonstrations at least as well as the true one
+# (it is their maximum-likelihood fit, so it can even do slightly better), and fresh demonstrations almost
+# as well; the gap on fresh ones shrinks with more training data.
 
 # %%
-starts = demo_cells[:, 0]
-svf_learned, goal_svf_learned = expected_svf(np.broadcast_to(learned_policy[:, None], (HORIZON, N_DEMOS, N_ACTIONS, H, W)),
-                                             starts, HORIZON)
-mu_demo, mu_demo_goal = demo_visitation(demo_cells, demo_lengths, (H, W))
+svf_learned, _ = expected_svf(np.broadcast_to(learned_policy[:, None], (HORIZON, N_DEMOS, N_ACTIONS, H, W)),
+                              demo_cells[:, 0], HORIZON)
+mu_d, e_mu = demo_visitation(demo_cells, demo_lengths, (H, W))[0].mean(axis=0), svf_learned.mean(axis=0)
 fig, axes = plt.subplots(1, 3, figsize=(15, 3.2))
-vmax = mu_demo.mean(axis=0).max()
-show_map(axes[0], mu_demo.mean(axis=0), "demo visitation mu_D", cmap="magma", vmin=0, vmax=vmax)
-show_map(axes[1], svf_learned.mean(axis=0), "expected visitation E[mu], learned", cmap="magma", vmin=0, vmax=vmax)
-show_map(axes[2], svf_learned.mean(axis=0) - mu_demo.mean(axis=0), "E[mu] - mu_D", cmap="RdBu_r",
-         vmin=-0.2 * vmax, vmax=0.2 * vmax)
-plt.show()
-gap = np.abs(svf_learned.mean(axis=0) - mu_demo.mean(axis=0)).sum() / mu_demo.mean(axis=0).sum()
+show_map(axes[0], mu_d, "demo visitation mu_D", cmap="magma", vmin=0, vmax=mu_d.max())
+show_map(axes[1], e_mu, "expected visitation E[mu], learned", cmap="magma", vmin=0, vmax=mu_d.max())
+show_map(axes[2], e_mu - mu_d, "E[mu] - mu_D", cmap="RdBu_r", vmin=-0.2 * mu_d.max(), vmax=0.2 * mu_d.max())
+gap = np.abs(e_mu - mu_d).sum() / mu_d.sum()
 print(f"visitation mismatch sum|E[mu] - mu_D| / sum mu_D = {gap:.3f}")
 assert gap < 0.1
 
-# %% [markdown]
-# **Likelihood of the demonstrations.** The learned policy explains the training demonstrations at
-# least as well as the true one (it is their maximum-likelihood fit, so it can even do slightly better),
-# and fresh demonstrations almost as well; the gap on fresh ones shrinks with more training data.
 
-# %%
 def mean_nll(reward_table, goal_table, cells, lengths):
     vi = soft_value_iteration(reward_table[None], goal_table[None], HORIZON, time_dependent=True)
     return -plan_log_prob(vi, cells[None], lengths[None], HORIZON).mean()
 
 
-train = {"true": mean_nll(true_reward, true_goal, demo_cells, demo_lengths),
-         "learned": mean_nll(learned_reward, learned_goal, demo_cells, demo_lengths)}
-fresh = {"true": mean_nll(true_reward, true_goal, held_out_cells, held_out_lengths),
-         "learned": mean_nll(learned_reward, learned_goal, held_out_cells, held_out_lengths)}
-print(f"training demos: NLL true {train['true']:.3f}, learned {train['learned']:.3f} "
-      f"({train['learned'] / train['true'] - 1:+.1%})")
-print(f"fresh demos:    NLL true {fresh['true']:.3f}, learned {fresh['learned']:.3f} "
-      f"({fresh['learned'] / fresh['true'] - 1:+.1%})")
+tables = {"true": (true_reward, true_goal), "learned": (learned_reward, learned_goal)}
+train = {name: mean_nll(*t, demo_cells, demo_lengths) for name, t in tables.items()}
+fresh = {name: mean_nll(*t, held_out_cells, held_out_lengths) for name, t in tables.items()}
+for name, nlls in (("training demos", train), ("fresh demos", fresh)):
+    print(f"{name}: NLL true {nlls['true']:.3f}, learned {nlls['learned']:.3f} "
+          f"({nlls['learned'] / nlls['true'] - 1:+.1%})")
 assert train["learned"] <= 1.03 * train["true"]
 assert fresh["learned"] <= (1.15 if FAST else 1.05) * fresh["true"]
 
 # %% [markdown]
-# ## 7. The paper's stationary policy: how far is its gradient from exact?
+# ## 6. The paper's stationary policy: how far is its gradient from exact?
 #
 # Alg. 1 returns one policy and the paper uses $\mathbb{E}[\mu] - \mu_\mathcal{D}$ with the visitation of
-# that stationary policy. But a stationary policy defines a *different* plan distribution: every decision
-# plans as if $N$ states were still ahead, so
-# $P_{stat}(\tau) = \prod_t \pi(a_t|s_t) \neq \exp(\mathcal{R}(\tau)) / Z$ and the telescoping behind
-# Eq. (3) breaks. $\mathbb{E}_{stat}[\mu] - \mu_\mathcal{D}$ is then not the derivative of
-# $-\log P_{stat}(\tau_D)$ (the stationary NLL `maxent_nll` reports). We measure the difference with
-# central differences of the stationary NLL over every cell (a few demonstrations keep this quick), and
-# also compare with the exact gradient of the exact objective.
+# that stationary policy. But it defines a *different* plan distribution (every decision plans as if $N$
+# states were still ahead): $P_{stat}(\tau) = \prod_t \pi(a_t|s_t) \neq \exp(\mathcal{R}(\tau)) / Z$, the
+# telescoping behind Eq. (3) breaks, and $\mathbb{E}_{stat}[\mu] - \mu_\mathcal{D}$ is not the derivative
+# of $-\log P_{stat}(\tau_D)$ (the stationary NLL `maxent_nll` reports). We measure the difference with
+# central differences of the stationary NLL over every cell (4 demonstrations keep it quick), and
+# against the exact objective's gradient.
 
 # %%
-def stationary_nll(reward_table, goal_table, cells, lengths):
-    return nll_and_grads(reward_table, goal_table, cells, lengths, time_dependent=False)[0]
+def central_differences(fn, table):
+    """The whole gradient of fn at table by central differences: every cell, two evaluations each."""
+    return np.array([central_difference(fn, table, index) for index in np.ndindex(table.shape)]).reshape(table.shape)
 
 
-def central_differences(fn, table, step=1e-5):
-    grad = np.zeros_like(table)
-    for index in np.ndindex(table.shape):              # every cell, two NLL evaluations each
-        up, down = table.copy(), table.copy()
-        up[index] += step
-        down[index] -= step
-        grad[index] = (fn(up) - fn(down)) / (2 * step)
-    return grad
-
-
-def relative(a, b):
-    return np.linalg.norm(a - b) / np.linalg.norm(b)
-
-
-def cosine(a, b):
-    return float(a.ravel() @ b.ravel() / (np.linalg.norm(a) * np.linalg.norm(b)))
+def compare(a, b):
+    """(relative difference |a - b| / |b|, cosine of a and b)."""
+    norm_a, norm_b = np.linalg.norm(a), np.linalg.norm(b)
+    return np.linalg.norm(a - b) / norm_b, float(a.ravel() @ b.ravel()) / (norm_a * norm_b)
 
 
 few_cells, few_lengths = demo_cells[:4], demo_lengths[:4]
@@ -430,15 +362,15 @@ points = {"flat start": (reward_0, goal_0), "true": (true_reward, true_goal),
 comparison = {}
 for name, (reward_here, goal_here) in points.items():
     _, paper_r, paper_g = nll_and_grads(reward_here, goal_here, few_cells, few_lengths, time_dependent=False)
-    fd_r = central_differences(lambda t: stationary_nll(t, goal_here, few_cells, few_lengths), reward_here)
-    fd_g = central_differences(lambda t: stationary_nll(reward_here, t, few_cells, few_lengths), goal_here)
+    fd_r = central_differences(lambda t: nll_and_grads(t, goal_here, few_cells, few_lengths, False)[0], reward_here)
+    fd_g = central_differences(lambda t: nll_and_grads(reward_here, t, few_cells, few_lengths, False)[0], goal_here)
     _, exact_r, exact_g = nll_and_grads(reward_here, goal_here, few_cells, few_lengths, time_dependent=True)
-    paper, true_stationary = np.concatenate([paper_r, paper_g]), np.concatenate([fd_r, fd_g])
-    exact = np.concatenate([exact_r, exact_g])
-    comparison[name] = (relative(paper, true_stationary), cosine(paper, true_stationary))
+    paper = np.concatenate([paper_r, paper_g])
+    comparison[name] = compare(paper, np.concatenate([fd_r, fd_g]))       # vs the stationary NLL's true gradient
+    to_exact = compare(paper, np.concatenate([exact_r, exact_g]))         # vs the exact objective's gradient
     print(f"at the {name:10s} reward: paper vs exact gradient of the stationary NLL: relative difference "
-          f"{relative(paper, true_stationary):.3f}, cosine {cosine(paper, true_stationary):+.3f} | "
-          f"paper vs the exact objective's gradient: {relative(paper, exact):.3f}, cosine {cosine(paper, exact):+.3f}")
+          f"{comparison[name][0]:.3f}, cosine {comparison[name][1]:+.3f} | paper vs the exact objective's "
+          f"gradient: {to_exact[0]:.3f}, cosine {to_exact[1]:+.3f}")
 for name in ("flat start", "true"):
     assert comparison[name][0] > 0.01          # a real approximation, not round-off ...
     assert comparison[name][1] > 0.5           # ... that still points downhill at a generic reward
@@ -446,19 +378,14 @@ for name in ("flat start", "true"):
 # %% [markdown]
 # Away from a fit (the flat start, the true reward) the paper's gradient is off by 20-30 % in norm but
 # points the same way. At the fitted table both gradients are small and made of what the two models
-# disagree on (the stationary policy plans for $N$ states at every step, so it prefers longer plans than
-# the horizon allows), and the agreement depends on the data: with the full settings it stays close;
-# with the small CI settings (40 demonstrations, an overfitted table) the cosine drops to about 0.4.
-
-# %% [markdown]
-# Does the bias matter for learning? Train the same table with the paper's gradient and compare on fresh
-# demonstrations under the exact model:
+# disagree on (the stationary policy plans for $N$ states at every step, so it prefers longer plans), and
+# the agreement depends on the data: close with the full settings, a cosine of about 0.4 with the small
+# CI settings (40 demonstrations, an overfitted table). Does the bias matter for learning? Train the
+# same table with the paper's gradient and compare on fresh demonstrations under the exact model:
 
 # %%
-t0 = time.perf_counter()
 stat_reward, stat_goal, stat_curve = adam_fit(False, N_STEPS)
 fresh["stationary-trained"] = mean_nll(stat_reward, stat_goal, held_out_cells, held_out_lengths)
-print(f"stationary-gradient training: {time.perf_counter() - t0:.1f} s")
 for name, value in fresh.items():
     print(f"  fresh-demo NLL, {name:18s} {value:.3f} ({value / fresh['true'] - 1:+.1%})")
 assert fresh["stationary-trained"] <= (1.15 if FAST else 1.05) * fresh["true"]
@@ -467,11 +394,7 @@ assert fresh["stationary-trained"] <= (1.15 if FAST else 1.05) * fresh["true"]
 # ## Take-aways
 #
 # * Soft value iteration is a log-sum-exp dynamic program over plans; `V_T(s_1)` is $\log Z$ of Eq. (2).
-# * The MaxEnt gradient $\mathbb{E}[\mu] - \mu_\mathcal{D}$ is the reverse-mode derivative of that program,
-#   computed by the forward visitation pass — exact for the time-dependent policy.
-# * The paper's stationary policy (Alg. 1) makes the same formula an approximation; it still trains.
-# * A per-cell table cannot say anything about cells the demonstrations never visit — that is what the
-#   reward network of GoIRL is for.
-
-# %%
-print(f"notebook ran in {time.perf_counter() - t_start:.1f} s")
+# * The MaxEnt gradient $\mathbb{E}[\mu] - \mu_\mathcal{D}$ is its reverse-mode derivative, computed by the
+#   forward visitation pass: exact for the time-dependent policy, an approximation (that still trains)
+#   for the paper's stationary one.
+# * A per-cell table says nothing about cells no demonstration visits: that is what GoIRL's reward network is for.
