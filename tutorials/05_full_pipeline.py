@@ -306,9 +306,10 @@ assert g6["brier_min_fde"] < cv6["brier_min_fde"]
 # * **GoIRL beats six-mode constant velocity on the endpoint metrics** (minFDE$_6$, MR$_6$,
 #   brier-minFDE$_6$): the plans know where the roads go. On these few scenes constant velocity keeps
 #   the lower minADE$_6$, and single-mode constant velocity beats GoIRL's most probable mode: the fused
-#   probabilities are flat (Brier above 0.5), so that mode is often not the closest one. On the 300 test
-#   scenes of the documented dataset run GoIRL is ahead on every column, minFDE$_1$ included (3.65 m
-#   against 4.12 m, [docs/results.md](../docs/results.md#the-scaled-down-dataset-run)).
+#   probabilities are flat (Brier above 0.5), so that mode is often not the closest one. Forty scenes
+#   are an anecdote: `meta.json` records the checkpoint's metrics on its run's 300 test scenes, and the
+#   documented dataset run ([docs/results.md](../docs/results.md#the-scaled-down-dataset-run)) compares
+#   GoIRL with every baseline over three training seeds.
 #
 # ## 8. Does the decoder follow its plans?
 #
@@ -347,9 +348,8 @@ assert paper["demo_fde_proposal"] > 5 * plan_end                                
 #   the truth, thanks to the refinement's teacher-forcing term (`Stage2Config.demo_refine_weight`,
 #   [docs/choices.md](../docs/choices.md#the-decoder-levers)).
 # * **The paper's decoder has to learn to follow the plan**: fresh, its proposals stay near the agent,
-#   some 20 m off. Trained the same way in the documented dataset run it ends 4.8-8.2 m from the truth
-#   on the test split (three seeds) against 1.4-1.6 m for the default decoder, with the plan's end
-#   1.36 m away ([docs/results.md](../docs/results.md#the-scaled-down-dataset-run)).
+#   some 20 m off. The documented dataset run trains it beside the default decoder and reports both
+#   decoders' demonstration FDE after training ([docs/results.md](../docs/results.md#the-scaled-down-dataset-run)).
 #
 # ### The modes at a junction
 #

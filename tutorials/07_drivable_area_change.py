@@ -31,8 +31,8 @@
 # The model is the **pre-trained checkpoint** (`checkpoint.load_pretrained`: config `small_da2`, trained
 # by `python -m goirl_ref run`); CV-6 (constant velocity with six speed / yaw-rate modes) is the control
 # that cannot react, lane routes (one mode per lane route, dropping routes that enter the block) the
-# map-only reference. The checkpoint does not ship the run's BC, so the BC numbers come from the
-# documented dataset run (section 7). `GOIRL_FAST=1` (CI) uses 4 test scenes instead of 16.
+# map-only reference. The checkpoint does not ship the run's BC; the documented dataset run trains and
+# compares it (section 6). `GOIRL_FAST=1` (CI) uses 4 test scenes instead of 16.
 
 # %%
 # %matplotlib inline
@@ -322,23 +322,10 @@ assert np.all((mass_cf >= 0) & (mass_cf <= 1))
 # `barricade_augment` (random barricades off the demonstrated path in stage-1 training scenes,
 # `scene.barricade_data.augment_barricades`).
 #
-# **The documented dataset run** ([docs/results.md](../docs/results.md#the-scaled-down-dataset-run):
-# `python benchmarks/readme_results.py --out runs/readme --seeds 0 1 2 --data-seed 0 --jobs 3`, three
-# training seeds on the checkpoint's 2000 / 300 / 300 scenes and configuration, with BC trained beside
-# GoIRL on the same encoder architecture; 60 barricade scenes: the 46 qualifying test scenes and 14 generated
-# junction scenes) gives, mean ± sd over the seeds:
-#
-# | | mass entering the block, before | after | mass on the free routes, before | after |
-# |---|---|---|---|---|
-# | GoIRL | 0.292 ± 0.036 | 0.038 ± 0.024 | 0.367 ± 0.020 | 0.640 ± 0.025 |
-# | BC (agent feature, from scratch) | 0.196 ± 0.052 | 0.196 ± 0.052 | 0.464 ± 0.046 | 0.464 ± 0.046 |
-# | CV-6 | 0.238 | 0.238 | 0.379 | 0.379 |
-#
-# GoIRL's mass entering the blocked arm falls to 0.06 x / 0.13 x / 0.19 x of its value before blocking
-# and moves to the free routes; its sampled plans entering the block fall from 0.244 to 0.035. BC and
-# CV-6 do not change at all. Against BC's mass after blocking GoIRL's is 0.12 x / 0.15 x / 0.29 x. The
-# first link of the mechanism holds there: the stage-1 reward ranks demonstrated cells (-2.8 to -3.1)
-# above the road ahead (-6.0 to -6.3) above off-road (-6.5 to -7.4) in every seed, and the blocked
-# cells lose 0.9 to 1.7 when blocked, to -5.8 to -6.0: the level of the road ahead. BC sees the drivable
-# area only within about 8 m of the agent (D2L within 2 m of a lane node, then L2A within 6 m; no L2L
-# after D2L), so a barricade at the exit arm does not reach its prediction: part of the paper's point.
+# **BC.** The documented dataset run ([docs/results.md](../docs/results.md#the-scaled-down-dataset-run),
+# written by `benchmarks/readme_results.py --docs`) runs this experiment for three training seeds on 60
+# scenes, with both BCs trained beside GoIRL on the same encoder architecture; its barricade table is
+# the place for the comparison the paper draws. The agent-feature BC sees the drivable area only within
+# about 8 m of the agent (D2L within 2 m of a lane node, then L2A within 6 m; no L2L after D2L), so a
+# barricade at the exit arm reaches its prediction only through that near field: part of the paper's
+# point about BC.
