@@ -336,10 +336,10 @@ plt.tight_layout()
 # scene; right: its expected visitation and sampled plans.
 #
 # Why the reward falls: the barricade lies on the demonstrated path, on road the trained head finds
-# attractive. The adaptor now writes zeros there, which is what an off-road cell looks like, and the
+# attractive. In the blocked scene the adaptor writes zeros there, what an off-road cell looks like, and the
 # trained head gives those the lower, off-road reward. The untrained head reacts a little (zeros are a
 # different input than road features); the trained one clearly more, its goal reward there falls too,
-# and the plans now stop short of the barricade.
+# and the blocked scene's plans stop short of the barricade.
 #
 # Is the showcase typical? The same numbers for the other held-out scenes whose focal agent turns and
 # has a junction arm to block (trained weights):
