@@ -14,35 +14,21 @@
 # %% [markdown]
 # # 06 · The scaled-down dataset run
 #
-# The paper's experiments (Sec. 4) train on Argoverse's 206k scenes and compare against published
-# models (Tables 1-3), ablate the decoder (Table 4) and show that GoIRL reacts to a changed drivable
-# area where a supervised model does not (Fig. 1 and 5, App. C.1). goirl-ref repeats that design in
-# miniature on synthetic intersections, with two commands:
+# The paper's experiments (Sec. 4) train on Argoverse's 206k scenes, compare against published models
+# (Tables 1-3), ablate the decoder (Table 4) and show that GoIRL reacts to a changed drivable area where
+# a supervised model does not (Fig. 1 and 5, App. C.1). goirl-ref repeats that design in miniature on
+# synthetic intersections with two commands (`generate`: 2000 / 300 / 300 scenes and a realism report;
+# `run`: stage 1, stage 2 for the decoder variants `full` and `paper`, the behaviour-cloning (BC)
+# baseline on the same encoder, every model picked by its validation score, all of them plus nearest
+# neighbour and constant velocity scored on the test split, the barricade experiment, and
+# `results/results.json`, `results.md`, `figures/*.png`). The model is `model.RUN_CONFIG` (`small_da2`:
+# the small widths on a 2-m drivable-area lattice, [docs/choices.md](../docs/choices.md#drivable-area-lattice)).
+# The pre-trained checkpoint of tutorials 03-05 and 07 (`toy_data/checkpoint`) is GoIRL from such a run.
 #
-# ```bash
-# python -m goirl_ref generate --out data/synthetic --seed 0        # 2000 / 300 / 300 scenes + realism report
-# python -m goirl_ref run --data data/synthetic --run runs/dataset  # docs/results.md gives the time
-# ```
-#
-# `run` trains stage 1 (MaxEnt IRL), stage 2 for the decoder variants `full` (the miniature's levers
-# on) and `paper` (the paper's decoder; `--ablations all` trains every row of the ablation table,
-# Table 4 and the levers), and the behaviour-cloning (BC) baseline on the same encoder; picks every
-# model by its validation score; scores all of them plus nearest neighbour and constant velocity on
-# the test split; runs the barricade experiment; and writes `runs/dataset/results/results.json`,
-# `results.md` and `figures/*.png`. Its model is `model.RUN_CONFIG` (`small_da2`: the small widths on
-# a 2-m drivable-area lattice, a stage-1 step about 4 x cheaper than on the paper's 1-m lattice;
-# [docs/choices.md](../docs/choices.md#drivable-area-lattice)); this notebook uses the same.
-#
-# **This notebook runs the same steps small** (a dataset of a few dozen scenes in a temporary folder,
-# tens of optimizer steps), so it finishes in a few minutes and shows every file the command
-# writes. The numbers of such a tiny run say little about the method; they show the machinery.
-#
-# **The full run** is behind one switch: with `GOIRL_FULL_RUN=1` in the environment the notebook
-# runs exactly the two commands above (the default `RunSettings` printed below: 1200 steps per stage,
-# the stage-2 variants `full` and `paper`; the default dataset sizes 2000 / 300 / 300), writing into
-# `data/synthetic` and `runs/dataset` of the repository (both git-ignored). Both steps resume if
-# interrupted. The last section displays a finished full run when `runs/dataset/results/results.json`
-# exists, whichever way it was made.
+# **This notebook runs the same steps small** (a few dozen scenes, tens of optimizer steps) in a
+# temporary folder: the one training run of the tutorials, showing the mechanics and every file the
+# command writes; its numbers say little about the method. With `GOIRL_FULL_RUN=1` it runs the two
+# commands themselves (section 4) into `data/synthetic` and `runs/dataset` (both git-ignored).
 
 # %%
 # %matplotlib inline
@@ -52,7 +38,6 @@ import json
 import os
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -60,37 +45,16 @@ import numpy as np
 from IPython.display import Image, Markdown, display
 from threadpoolctl import threadpool_limits
 
-warnings.filterwarnings("ignore", message="IProgress not found")   # tqdm without ipywidgets
 import goirl_ref
 from goirl_ref import __main__ as cli
-from goirl_ref import commands
+from goirl_ref import commands, model, viz
 from goirl_ref import experiments as ex
 from goirl_ref.barricade_experiment import barricade_experiment
-from goirl_ref import model
-from goirl_ref import viz
 from goirl_ref.scene.synthetic.dataset import generate_dataset
 
-FAST = os.environ.get("GOIRL_FAST") == "1"
-FULL = os.environ.get("GOIRL_FULL_RUN") == "1"
+FAST, FULL = os.environ.get("GOIRL_FAST") == "1", os.environ.get("GOIRL_FULL_RUN") == "1"
 plt.rcParams["figure.dpi"] = 72
-ROOT = Path(goirl_ref.__file__).resolve().parents[1]        # the repository checkout
-FULL_RESULTS = ROOT / "runs" / "dataset" / "results"
-
-if FULL:
-    DATA_DIR, RUN_DIR = ROOT / "data" / "synthetic", ROOT / "runs" / "dataset"
-else:
-    work = Path(tempfile.mkdtemp(prefix="goirl_06_"))
-    DATA_DIR, RUN_DIR = work / "data", work / "run"
-    SIZES = dict(n_train=16, n_val=8, n_test=8) if FAST else dict(n_train=64, n_val=16, n_test=20)
-    SETTINGS = ex.RunSettings(stage1_steps=8 if FAST else 25, stage2_steps=20 if FAST else 80,
-                              bc_steps=8 if FAST else 20, batch_size=2 if FAST else 4, lr=3e-3,
-                              validate_every=10 if FAST else 20, n_val=SIZES["n_val"],
-                              n_barricade=6 if FAST else 20, ablations=("full",) if FAST else ("full", "no_refine"))
 t_start = time.process_time()
-print(f"FAST={FAST} FULL={FULL}\ndata: {DATA_DIR}\nrun:  {RUN_DIR}")
-print("the command's settings:", ex.RunSettings())
-if not FULL:
-    print("this notebook's settings:", SIZES, SETTINGS)
 
 # %% [markdown]
 # ## 1. Generate the dataset
@@ -103,6 +67,21 @@ if not FULL:
 # function of (seed, split, index) alone, so a run can be resumed or extended.
 
 # %%
+ROOT = Path(goirl_ref.__file__).resolve().parents[1]        # the repository checkout
+FULL_RESULTS = ROOT / "runs" / "dataset" / "results"
+if FULL:
+    DATA_DIR, RUN_DIR = ROOT / "data" / "synthetic", ROOT / "runs" / "dataset"
+else:
+    work = Path(tempfile.mkdtemp(prefix="goirl_06_"))
+    DATA_DIR, RUN_DIR = work / "data", work / "run"
+    SIZES = dict(n_train=16, n_val=8, n_test=8) if FAST else dict(n_train=64, n_val=16, n_test=20)
+    SETTINGS = ex.RunSettings(stage1_steps=8 if FAST else 25, stage2_steps=20 if FAST else 80,
+                              bc_steps=8 if FAST else 20, batch_size=2 if FAST else 4, lr=3e-3,
+                              validate_every=10 if FAST else 20, n_val=SIZES["n_val"],
+                              n_barricade=6 if FAST else 20, ablations=("full",) if FAST else ("full", "no_refine"))
+print(f"FAST={FAST} FULL={FULL}\ndata: {DATA_DIR}\nrun:  {RUN_DIR}\nthe command's settings: {ex.RunSettings()}")
+if not FULL:
+    print("this notebook's settings:", SIZES, SETTINGS)
 t0 = time.process_time()
 with threadpool_limits(1):
     if FULL:
@@ -135,7 +114,8 @@ assert abs(sum(report["maneuvers"].values()) - 1.0) < 1e-3
 #    validation brier-minFDE$_6$ kept;
 # 4. `train_bc`: the same encoder with a LaneGCN-style regression head, trained end to end with the
 #    WTA + hinge loss: the supervised counterpart the paper argues against (App. D);
-# 5. `evaluate_all`: every model plus nearest neighbour and constant velocity on the test split;
+# 5. `evaluate_all`: every model, GoIRL's modes snapped to the lane routes, nearest neighbour, lane
+#    routes and constant velocity (fixed and with its grid fit on train) on the test split;
 #    `barricade_experiment`: block the junction arm each test ground truth enters and measure the
 #    probability mass of predictions still entering it;
 # 6. `write_results` (results.json, results.md) and `viz.write_figures` (figures/*.png).
@@ -224,9 +204,9 @@ result = json.loads((results_dir / "results.json").read_text())
 table = (results_dir / "results.md").read_text()
 display(Markdown(table))
 
-expected = ["GoIRL"] + [f"GoIRL ({a.replace('_', ' ')})" for a in settings.ablations if a != "full"] + \
-           [ex.BC_NAMES["bc"], "nearest neighbour", "constant velocity (K=6: speed x yaw rate)",
-            "constant velocity (K=1)"]
+expected = ["GoIRL", ex.SNAPPED] + [f"GoIRL ({a.replace('_', ' ')})" for a in settings.ablations if a != "full"] + \
+           [ex.BC_NAMES["bc"], "nearest neighbour", ex.LANE_ROUTES, "constant velocity (K=6: speed x yaw rate)",
+            ex.CV_FIT, "constant velocity (K=1)"]
 assert list(result["metrics"]) == expected, list(result["metrics"])
 for name in expected:
     assert f"| {name} |" in table, name
@@ -331,8 +311,8 @@ print(f"{len(windows)} windows of log {real_logs[0].name[:8]} at stride 50, {len
 # %% [markdown]
 # ## 4. The full run
 #
-# To run the real thing (on a 2-core AMD EPYC one `run` took about 75 min while two other seeds ran
-# beside it, [docs/results.md](../docs/results.md#the-scaled-down-dataset-run); the dataset takes about 3 minutes):
+# To run the real thing (1200 steps per stage: on the order of an hour on 2 cores, the dataset a few
+# minutes; [docs/results.md](../docs/results.md#the-scaled-down-dataset-run) records its runs' step times):
 #
 # ```bash
 # cd <repository>
@@ -342,9 +322,10 @@ print(f"{len(windows)} windows of log {real_logs[0].name[:8]} at stride 50, {len
 #
 # or `GOIRL_FULL_RUN=1 python tutorials/render.py 06_` to run them from this notebook. The results
 # land in `runs/dataset/results/` (results.json, results.md, figures/); checkpoints and logs in
-# `runs/dataset/stage1/`, `stage2_<ablation>/` and `bc/`. `--av2-dir` takes real Argoverse 2
-# scenario folders instead of `--data`. The cell below only reads: it shows a finished full run if
-# there is one.
+# `runs/dataset/stage1/`, `stage2_<ablation>/` and `bc/`; `python -m goirl_ref.checkpoint --run RUN --data
+# DATA` copies GoIRL of a finished run into a checkpoint folder like `toy_data/checkpoint`. `--av2-dir`
+# takes real Argoverse 2 scenario folders instead of `--data`. The cell below only reads: it shows a
+# finished full run if there is one.
 
 # %%
 if (FULL_RESULTS / "results.json").exists():
