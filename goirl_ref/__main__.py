@@ -1,4 +1,4 @@
-"""Command line of goirl-ref: ``python -m goirl_ref {demo,generate,train,evaluate,run,convert-sensor-logs,evaluate-real,benchmark} --help``.
+"""Command line of goirl-ref: ``python -m goirl_ref {demo,generate,train,evaluate,run,convert-sensor-logs,evaluate-real,checkpoint,benchmark} --help``.
 
 This module parses; ``commands.<command>_main`` runs each command. A ``ValueError`` (bad input: a
 missing folder, a malformed file, a config that does not fit) prints one line, ``goirl_ref <command>:
@@ -52,8 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     def add_command(name, **kwargs):
         return sub.add_parser(name, parents=[debug], **kwargs)
 
-    p = add_command("demo", help="generate a small set, train both stages briefly, evaluate, write "
-                                 "figures and a results table (a few minutes on 2 cores)")
+    p = add_command("demo", help="generate a small set, train both stages briefly, evaluate them beside the "
+                                 "pre-trained checkpoint (toy_data/checkpoint), write figures and a results "
+                                 "table (about 2 minutes on 2 cores)")
     p.add_argument("--out", default="runs/demo", help="output folder")
     p.add_argument("--seed", type=int, default=0)
 
@@ -144,6 +145,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default=None, help="the run's generated data (default: <run>/data)")
     p.add_argument("--seed", type=int, default=0)
     _add_window_args(p)
+
+    p = add_command("checkpoint", help="write toy_data/checkpoint (the pre-trained GoIRL, its meta.json and README) "
+                                       "from a finished `run` folder and the data it was trained on")
+    p.add_argument("--run", required=True, help="a finished `python -m goirl_ref run` folder (float64, one named "
+                                                "config)")
+    p.add_argument("--data", required=True, help="the generated data folder it was trained on (its manifest.json)")
+    p.add_argument("--out", default=None, help="checkpoint folder (default: toy_data/checkpoint of the source "
+                                               "checkout)")
 
     p = add_command("benchmark", help="run the NumPy-vs-torch benchmarks in benchmarks/")
     p.add_argument("names", nargs="*", default=[], help="irl, stage1, stage2 (default: all)")

@@ -51,8 +51,19 @@ def _barricade_cases(config, test_scenarios, test_scenes, limit, seed, top_up):
     return chosen, counts
 
 
+def _goirl_method(params2, memos, config, seed, n_plans):
+    """GoIRL on the "before" / "after" scenes: tag, scenes -> (pred, prob, plans, plan lengths), the stage-1
+    outputs from ``memos[tag]``."""
+    def goirl(tag, scenes):
+        memo = memos[tag]
+        pred, prob = goirl_predict_all(params2, memo, scenes, config, seed=seed)
+        _, plans, lengths = model.sample_from_policy(memo.all(), config, np.random.default_rng([seed, 9]), n_plans)
+        return pred, prob, plans, lengths
+    return goirl
+
+
 def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings: RunSettings, limit=60,
-                         top_up=True, train_scenes=None):
+                         top_up=True, train_scenes=None, pretrained=None):
     """Paper Fig. 1/5, App. C.1: block the exit arm each qualifying test ground truth takes, at test time.
 
     Scenes: the test scenes that qualify (``scene.barricade.barricade_case``: the block starts where the
@@ -65,7 +76,8 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
     CV-6 with its grid fit on them (``experiments.fit_cv_grid``, which cannot react either), before and
     after blocking (``barricade_measures``, agent frame): the mass of predicted trajectories entering
     the block, the mass on the remaining routes and, for GoIRL, the share of sampled plans
-    (L = ``n_plans_eval``) with a cell centre inside the block.
+    (L = ``n_plans_eval``) with a cell centre inside the block. ``pretrained``: {name: (params1, params2)}
+    of GoIRL models trained elsewhere with ``config``, measured first, as GoIRL is.
     Returns (summary dict, examples for figures)."""
     run_dir = Path(run_dir)
     chosen, counts = _barricade_cases(config, test_scenarios, test_scenes, limit, TOP_UP_SEED, top_up)
@@ -84,19 +96,15 @@ def barricade_experiment(run_dir, config, test_scenarios, test_scenes, settings:
     examples = {"regions": regions, "before": before, "after": after}
     t_f, L = config.stage2.t_f, config.stage2.n_plans_eval
     methods = {}
+    for name, (own1, own2) in (pretrained or {}).items():
+        own = {"before": Stage1Memo(own1, before, config), "after": Stage1Memo(own1, after, config)}
+        methods[name] = _goirl_method(own2, own, config, settings.seed, L)
     if (run_dir / "stage1" / "best.npz").exists():
         # stage 1 runs once per scene set (lazily): its outputs feed GoIRL, the grid BC and the reward probe
         params1 = load_best(run_dir / "stage1")
         memos = {"before": Stage1Memo(params1, before, config), "after": Stage1Memo(params1, after, config)}
     if (run_dir / "stage2_full" / "best.npz").exists():
-        params2 = load_best(run_dir / "stage2_full")
-
-        def goirl(tag, scenes):
-            memo = memos[tag]
-            pred, prob = goirl_predict_all(params2, memo, scenes, config, seed=settings.seed)
-            _, plans, lengths = model.sample_from_policy(memo.all(), config, np.random.default_rng([settings.seed, 9]), L)
-            return pred, prob, plans, lengths
-        methods["GoIRL"] = goirl
+        methods["GoIRL"] = _goirl_method(load_best(run_dir / "stage2_full"), memos, config, settings.seed, L)
         out["reward_ordering"] = reward_ordering(params1, before, config, after, regions,
                                                  rewards=(memos["before"].all()["reward"], memos["after"].all()["reward"]))
     if (run_dir / "bc" / "best.npz").exists():

@@ -14,8 +14,10 @@ this project's 2-core machines the small matrices of a NumPy reference run slowe
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -23,15 +25,20 @@ from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex, viz
 from goirl_ref.barricade_experiment import barricade_experiment
+from goirl_ref.checkpoint import CHECKPOINT_DIR, PRETRAINED_NAME, load_pretrained
 from goirl_ref.model import ABLATIONS, CONFIG_NAMES, RUN_CONFIG, GoIRLConfig, drop_retired_fields
 from goirl_ref.scene import provenance
 from goirl_ref.parallel import check_backend, side_by_side
 
 # the demo's model is the run's: the small config on the 2-m drivable-area lattice (model.COARSE_DA; a
-# stage-1 step about 4 x faster, docs/benchmarks.md), so the demo fits in about 3 minutes on 2 cores
+# stage-1 step about 4 x faster, docs/benchmarks.md). The budget keeps the demo near a minute of CPU on
+# its longer branch (the agent BC, GoIRL's 160 steps, beside the GoIRL stages), so it fits in 2 minutes on
+# 2 cores; the pre-trained checkpoint carries the trained model's numbers, the short training shows
+# where 80 steps per stage get. The time line the demo prints says where the seconds went.
 DEMO_CONFIG = RUN_CONFIG
-DEMO_SETTINGS = ex.RunSettings(stage1_steps=120, stage2_steps=120, batch_size=4, validate_every=20,
-                               n_val=16, n_barricade=24, ablations=("full",), side_by_side=True)
+DEMO_SETTINGS = ex.RunSettings(stage1_steps=80, stage2_steps=80, batch_size=4, validate_every=20,
+                               n_val=16, n_barricade=12, ablations=("full",), side_by_side=True)
+DEMO_SIZES = dict(n_train=96, n_val=16, n_test=32)     # scenes generated per split
 
 
 def _with_dtypes(config: GoIRLConfig, stage1_dtype: str, stage2_dtype: str) -> GoIRLConfig:
@@ -178,49 +185,89 @@ def train_main(args) -> int:
     return 0
 
 
-def _train_all(train, val, config, run_dir, settings):
+@contextmanager
+def _phase(seconds: dict, name: str):
+    """Store (wall seconds, CPU seconds of this process) of the with-block in ``seconds[name]``: on a
+    shared machine the CPU seconds are the part that does not depend on what else runs."""
+    wall, cpu = time.time(), time.process_time()
+    yield
+    seconds[name] = (time.time() - wall, time.process_time() - cpu)
+
+
+def _clocked(job):
+    """``job`` returning (its result, (wall, CPU) seconds): a time that also comes back from the child
+    process of ``side_by_side``."""
+    def clocked():
+        seconds = {}
+        with _phase(seconds, "job"):
+            value = job()
+        return value, seconds["job"]
+    return clocked
+
+
+def _train_all(train, val, config, run_dir, settings) -> dict:
     """Stage 1, then stage 2 for every ablation in ``settings.ablations`` and the grid BC, all on the same
     frozen stage-1 memos; and the agent-feature BC (beside the GoIRL stages, in a second process, with
-    ``settings.side_by_side``)."""
+    ``settings.side_by_side``). Returns the (wall, CPU) seconds of each ({name: (s, s)})."""
     def goirl():
-        params1 = ex.train_stage1(train, val, config, run_dir, settings)
+        seconds = {}
+        with _phase(seconds, "stage 1"):
+            params1 = ex.train_stage1(train, val, config, run_dir, settings)
         cache = ex.Stage1Memo(params1, train, config, settings.batch_size)     # shared by every ablation
         val_cache = ex.Stage1Memo(params1, val[:settings.n_val], config)
         for ablation in settings.ablations:
-            ex.train_stage2(params1, train, val, config, run_dir, settings, ablation, cache, val_cache)
-        ex.train_bc_grid(params1, train, val, config, run_dir, settings, cache, val_cache)
+            with _phase(seconds, f"stage 2 {ablation}"):
+                ex.train_stage2(params1, train, val, config, run_dir, settings, ablation, cache, val_cache)
+        with _phase(seconds, "grid BC"):
+            ex.train_bc_grid(params1, train, val, config, run_dir, settings, cache, val_cache)
+        return seconds
 
     def bc():
-        ex.train_bc(train, val, config, run_dir, settings, progress=not settings.side_by_side)
+        seconds = {}
+        with _phase(seconds, "agent BC"):
+            ex.train_bc(train, val, config, run_dir, settings, progress=not settings.side_by_side)
+        return seconds
 
     if settings.side_by_side:
-        side_by_side(goirl, bc)
+        seconds, bc_seconds = side_by_side(goirl, bc)
     else:
-        goirl()
-        bc()
+        seconds, bc_seconds = goirl(), bc()
+    return {**seconds, **bc_seconds}
 
 
-def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True, split="test"):
+def _relabel(named: dict, labels: dict) -> dict:
+    """``named`` with the keys of ``labels`` renamed to their values, order kept (a list passes through)."""
+    return {labels.get(k, k): v for k, v in named.items()} if isinstance(named, dict) else named
+
+
+def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True, split="test", pretrained=None,
+              labels=None, reference="GoIRL", seconds=None):
+    """Test metrics (``experiments.evaluate_all``), the barricade experiment, results and figures of
+    ``run_dir``'s models and ``pretrained`` ({row name: (params1, params2)}) into ``out_dir``. ``labels``
+    ({row: shown name}) renames rows in every output; ``reference``: the row the paired bootstrap
+    compares with the others. ``seconds`` (a dict), when given, receives the (wall, CPU) seconds of each
+    part."""
     (train, _), (test, test_scenarios) = data["train"], data["test"]
+    labels, seconds = labels or {}, {} if seconds is None else seconds
     t0 = time.time()
-
-    def test_metrics():
-        return ex.evaluate_all(run_dir, config, train, test, settings, progress=progress,
-                               test_scenarios=test_scenarios)
-
-    def barricade_run():
-        return barricade_experiment(run_dir, config, test_scenarios, test, settings, limit=settings.n_barricade,
-                                    train_scenes=train)
-
+    test_metrics = _clocked(lambda: ex.evaluate_all(run_dir, config, train, test, settings, progress=progress,
+                                                    test_scenarios=test_scenarios, pretrained=pretrained))
+    barricade_run = _clocked(lambda: barricade_experiment(run_dir, config, test_scenarios, test, settings,
+                                                          limit=settings.n_barricade, train_scenes=train,
+                                                          pretrained=pretrained))
     if settings.side_by_side:        # the metrics (the smaller job) in the second process
-        (barricade, examples), (rows, preds) = side_by_side(barricade_run, test_metrics)
+        ((barricade, examples), seconds["barricade"]), ((rows, preds), seconds["test metrics"]) = side_by_side(
+            barricade_run, test_metrics)
     else:
-        rows, preds = test_metrics()
-        barricade, examples = barricade_run()
+        (rows, preds), seconds["test metrics"] = test_metrics()
+        (barricade, examples), seconds["barricade"] = barricade_run()
+    rows, preds, barricade, examples = (_relabel(d, labels) for d in (rows, preds, barricade, examples))
     meta = {"command": command, "split": split, "n_train": len(train), "n_test": len(test), "seed": settings.seed,
             "seconds": round(time.time() - t0, 1), "n_plans_eval": config.stage2.n_plans_eval}
-    result = ex.write_results(out_dir, rows, barricade, meta)
-    figures = viz.write_figures(out_dir, test, preds, examples, methods=ex.FIGURE_METHODS)
+    methods = [*(pretrained or {}), *(labels.get(m, m) for m in ex.FIGURE_METHODS)][:4]   # the checkpoint first
+    with _phase(seconds, "results + figures"):
+        result = ex.write_results(out_dir, rows, barricade, meta, reference=reference)
+        figures = viz.write_figures(out_dir, test, preds, examples, methods=methods)
     print((Path(out_dir) / "results.md").read_text())
     print("figures:", ", ".join(str(f) for f in figures))
     return result
@@ -273,21 +320,63 @@ def run_main(args) -> int:
     return 0
 
 
+def _demo_label(settings: ex.RunSettings) -> str:
+    """The demo-trained GoIRL's row name: "GoIRL (trained in the demo, N steps)", N the steps of each stage."""
+    steps = (f"{settings.stage1_steps}" if settings.stage1_steps == settings.stage2_steps
+             else f"{settings.stage1_steps} + {settings.stage2_steps}")
+    return f"GoIRL (trained in the demo, {steps} steps)"
+
+
+def _time_line(seconds: dict, wall: float, cpu: float) -> str:
+    """One line: where the demo's seconds went, "wall/CPU" per part (parts run side by side in two
+    processes joined by " | "), the total wall and CPU seconds (both processes) and the machine's load
+    average (the wall seconds depend on what else runs)."""
+    def parts(names):
+        return ", ".join(f"{name} {seconds[name][0]:.1f}/{seconds[name][1]:.1f}" for name in names)
+    goirl = [name for name in seconds if name.startswith(("stage ", "grid "))]
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    return (f"demo seconds (wall/CPU): {parts(['checkpoint', 'generate', 'preprocess'])}, train "
+            f"{seconds['train'][0]:.1f} ({parts(goirl)} | {parts(['agent BC'])}), evaluate "
+            f"{seconds['evaluate'][0]:.1f} ({parts(['test metrics'])} | {parts(['barricade'])}, then "
+            f"{parts(['results + figures'])}); total {wall:.1f}/{cpu:.1f} (load average {load})")
+
+
 def demo_run(out_dir, seed: int = 0) -> None:
-    """``demo``: generate a small synthetic set, train both stages and BC briefly, evaluate, write figures."""
+    """``demo``: generate a small synthetic set, train both stages and BC briefly, evaluate them beside the
+    pre-trained checkpoint (``checkpoint.load_pretrained``: the first row of the tables and figures),
+    write figures, and print where the seconds went (``_time_line``)."""
     from goirl_ref.scene.synthetic.dataset import generate_dataset
     out = Path(out_dir)
-    t0 = time.time()
+    t0, cpu0 = time.time(), os.times()
+    seconds = {}
     _refuse_other_config(out, GoIRLConfig.named(DEMO_CONFIG), "python -m goirl_ref demo")
+    with _phase(seconds, "checkpoint"):
+        pretrained_config, params1, params2 = load_pretrained()
+    if pretrained_config != GoIRLConfig.named(DEMO_CONFIG):
+        raise ValueError(f"{CHECKPOINT_DIR}/config.json is not config {DEMO_CONFIG}, the demo's: the demo scores "
+                         f"both models on the same preprocessed scenes")
     data_dir = out / "data"
-    generate_dataset(data_dir, n_train=96, n_val=16, n_test=32, seed=seed, progress=False)
+    # No demo test scene is a training scene of the checkpoint: those are the train split of its data seed
+    # D (meta.json), chunk c drawn from default_rng([D, 0, c]) (scene.synthetic.dataset); the demo's test
+    # chunk c is default_rng([seed, 2, c]), whose split code 2 is not 0, another stream for every seed.
+    with _phase(seconds, "generate"):
+        generate_dataset(data_dir, **DEMO_SIZES, seed=seed, progress=False)
     config = _config_for(out, DEMO_CONFIG)
     settings = replace(DEMO_SETTINGS, seed=seed)
-    data = _splits(str(data_dir), None, config)
+    with _phase(seconds, "preprocess"):
+        data = _splits(str(data_dir), None, config)
     (train, _), (val, _) = data["train"], data["val"]
+    trained = _demo_label(settings)
+    labels = {"GoIRL": trained, ex.SNAPPED: f"{trained}, modes snapped to lane routes"}
     with threadpool_limits(1):
-        _train_all(train, val, config, out, settings)
-        _evaluate(out, config, settings, data, out / "results", "python -m goirl_ref demo", progress=False)
+        with _phase(seconds, "train"):
+            seconds.update(_train_all(train, val, config, out, settings))
+        with _phase(seconds, "evaluate"):
+            _evaluate(out, config, settings, data, out / "results", "python -m goirl_ref demo", progress=False,
+                      pretrained={PRETRAINED_NAME: (params1, params2)}, labels=labels, reference=PRETRAINED_NAME,
+                      seconds=seconds)
+    cpu = sum(os.times()[:4]) - sum(cpu0[:4])         # user + system, this process and its finished children
+    print(_time_line(seconds, time.time() - t0, cpu))
     print(f"demo finished in {time.time() - t0:.0f} s; results in {out / 'results'}")
 
 
@@ -336,6 +425,19 @@ def evaluate_real_main(args) -> int:
                       args.seed, command=args.command_line)
     print((Path(args.out) / "results.md").read_text())
     print("figures:", Path(args.out) / "figures" / "predictions.png")
+    return 0
+
+
+def checkpoint_main(args) -> int:
+    """``checkpoint --run RUN --data DATA [--out DIR]``: ``checkpoint.write_checkpoint`` (default folder
+    ``checkpoint.CHECKPOINT_DIR``); prints where it went and the toy-split metrics it recorded."""
+    from goirl_ref.checkpoint import CHECKPOINT_DIR, write_checkpoint
+    out = CHECKPOINT_DIR if args.out is None else Path(args.out)
+    with threadpool_limits(1):
+        meta = write_checkpoint(args.run, args.data, out)
+    toy = meta["toy_split"]
+    print(f"wrote {out} (meta.json, README.md); toy split: minFDE6 {toy['min_fde6']:.3f}, MR6 {toy['mr6']:.3f}, "
+          f"brier-minFDE6 {toy['brier_min_fde6']:.3f}")
     return 0
 
 

@@ -434,12 +434,22 @@ def fit_cv_grid(train_scenes, t_f: int) -> FittedConstantVelocity:
     return FittedConstantVelocity().fit(model.focal_history(train_scenes), future, valid=valid)
 
 
+def _goirl_row(params2, cache: Stage1Memo, test_scenes, gt, config, seed, progress):
+    """(row with "k6", "k1", "demo"; (pred, prob)) of one GoIRL decoder on the stage-1 memo of ``test_scenes``."""
+    pred, prob = goirl_predict_all(params2, cache, test_scenes, config, seed=seed, progress=progress)
+    row = _both_k(pred, prob, gt)
+    row["demo"] = model.demonstration_fde(params2, cache.all(), gt, _grids(test_scenes), config)
+    return row, (pred, prob)
+
+
 def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettings, progress=True, *,
-                 test_scenarios):
+                 test_scenarios, pretrained=None):
     """Metrics of every trained GoIRL variant, GoIRL with its modes snapped to the lane routes
     (``SNAPPED``), both BCs (``BC_NAMES``), nearest neighbour, lane routes and constant velocity (fixed
     and fitted grid, K = 1) on the test scenes; ``test_scenarios`` are the
     raw Scenarios behind ``test_scenes`` (``prepare``'s kept list), which the lane routes read.
+    ``pretrained``: {name: (params1, params2)} of GoIRL models trained elsewhere with ``config`` (e.g.
+    ``checkpoint.load_pretrained``), scored first, so they lead the table and the figures.
     Returns (rows {method: {"k6": ..., "k1": ..., "per_scene": ...}}, predictions {method: (pred, prob)});
     ``per_scene`` holds the test scenes' ``scenario_id`` list and ``metrics.per_scene_metrics``; the rows
     of trained methods also hold ``training`` (``training_record``)."""
@@ -449,6 +459,9 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     hist = model.focal_history(test_scenes)
     hist_valid = np.stack([s.agent_history_valid[0] for s in test_scenes])
     rows, preds = {}, {}
+    for name, (params1, params2) in (pretrained or {}).items():
+        cache = Stage1Memo(params1, test_scenes, config).fill(progress=progress)
+        rows[name], preds[name] = _goirl_row(params2, cache, test_scenes, gt, config, settings.seed, progress)
     params1 = load_best(run_dir / "stage1")
     cache = Stage1Memo(params1, test_scenes, config).fill(progress=progress)
     for ablation in settings.ablations:
@@ -456,12 +469,11 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
         if not (folder / "best.npz").exists():
             continue
         cfg, params2 = config.with_ablation(ablation), load_best(folder)
-        pred, prob = goirl_predict_all(params2, cache, test_scenes, cfg, seed=settings.seed, progress=progress)
         name = "GoIRL" if ablation == "full" else f"GoIRL ({ablation.replace('_', ' ')})"
-        rows[name], preds[name] = _both_k(pred, prob, gt), (pred, prob)
-        rows[name]["demo"] = model.demonstration_fde(params2, cache.all(), gt, _grids(test_scenes), cfg)
+        rows[name], preds[name] = _goirl_row(params2, cache, test_scenes, gt, cfg, settings.seed, progress)
         rows[name]["training"] = training_record(folder)
         if ablation == "full":                        # the same modes on the lane centerlines: error across the road
+            pred, prob = preds[name]
             snapped = snap_to_lane_routes(pred, test_scenarios, test_scenes)
             rows[SNAPPED], preds[SNAPPED] = _both_k(snapped, prob, gt), (snapped, prob)
     for folder, name in BC_NAMES.items():
@@ -497,7 +509,8 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
 def barricade_table(summary: dict) -> str:
     lines = ["| method | mass entering the block, before | after | relative drop | mass on the remaining routes, "
              "before | after | plans entering, before | after |", "|---|---|---|---|---|---|---|---|"]
-    for name in ("GoIRL", *BC_NAMES.values(), LANE_ROUTES, "CV-6", CV_FIT):
+    goirl = [name for name in summary if name.startswith("GoIRL")]       # a pre-trained model's row first
+    for name in (*goirl, *BC_NAMES.values(), LANE_ROUTES, "CV-6", CV_FIT):
         if name in summary:
             r = summary[name]
             plans = (f"{r['plan_share_before']:.3f} | {r['plan_share_after']:.3f}" if "plan_share_before" in r
@@ -537,28 +550,31 @@ def split_per_scene(rows: dict) -> tuple:
                               for name, values in scored.items()}
 
 
-def bootstrap_differences(per_scene: dict, ids: list) -> dict:
-    """``metrics.paired_differences`` of GoIRL against every other row ({} without a GoIRL row), clusters
-    ``metrics.cluster_of(id)``, ``BOOTSTRAP_RESAMPLES`` resamples, seed ``BOOTSTRAP_SEED``."""
-    return paired_differences(per_scene, [cluster_of(i) for i in ids], n_boot=BOOTSTRAP_RESAMPLES,
-                              seed=BOOTSTRAP_SEED)
+def bootstrap_differences(per_scene: dict, ids: list, reference: str = "GoIRL") -> dict:
+    """``metrics.paired_differences`` of the row ``reference`` against every other row ({} without that
+    row), clusters ``metrics.cluster_of(id)``, ``BOOTSTRAP_RESAMPLES`` resamples, seed ``BOOTSTRAP_SEED``."""
+    return paired_differences(per_scene, [cluster_of(i) for i in ids], reference=reference,
+                              n_boot=BOOTSTRAP_RESAMPLES, seed=BOOTSTRAP_SEED)
 
 
-def write_results(out_dir, rows, barricade, meta) -> dict:
+def write_results(out_dir, rows, barricade, meta, reference: str = "GoIRL") -> dict:
     """results.json (without the per-scene values), per_scene.npz (``metrics.save_per_scene``) and results.md
-    of ``evaluate_all`` rows and a barricade summary."""
+    of ``evaluate_all`` rows and a barricade summary; the paired bootstrap compares the row ``reference``
+    with every other row."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows, ids, per_scene = split_per_scene(rows)
     if per_scene:
         save_per_scene(out_dir / "per_scene.npz", ids, per_scene)
-    differences = bootstrap_differences(per_scene, ids)
-    lines = ["## GoIRL - method: paired cluster bootstrap", "", difference_table(differences),
+    differences = bootstrap_differences(per_scene, ids, reference)
+    lines = [f"## {reference} - method: paired cluster bootstrap", "", difference_table(differences, reference),
              f"Mean per-scene difference over the {len(ids)} scenes and its 95 % percentile interval: "
              f"{len({cluster_of(i) for i in ids})} clusters (metrics.cluster_of: a synthetic traffic run, a real "
              f"vehicle, else the scene) drawn with replacement, all scenes of a drawn cluster, {BOOTSTRAP_RESAMPLES} "
-             f"resamples (metrics.paired_bootstrap). Negative: GoIRL's error is lower.", ""] if differences else []
-    result = {"meta": meta, "metrics": rows, "barricade": barricade, "differences": differences}
+             f"resamples (metrics.paired_bootstrap). Negative: {reference}'s error is lower.", ""
+             ] if differences else []
+    result = {"meta": meta, "metrics": rows, "barricade": barricade, "differences": differences,
+              "reference": reference}
     (out_dir / "results.json").write_text(json.dumps(result, indent=1))
     md = ["# goirl-ref results", "", f"Command: `{meta.get('command', '')}`", "",
           f"Scenes of the {meta.get('split', 'test')} split: {meta.get('n_test')}; train scenes: {meta.get('n_train')}; seed {meta.get('seed')}.", "",

@@ -19,6 +19,7 @@ inputs.coarse_grid, ax=ax)``. Many lines are drawn as one ``LineCollection`` (no
 from __future__ import annotations
 
 import re
+import textwrap
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -449,7 +450,7 @@ def scene_title(scene, method=None) -> str:
     maneuver = ground_truth_maneuver(scene)
     lines = [scene_source(scene.scenario_id),
              f"ground truth: {MANEUVER_TEXT[maneuver] if maneuver else 'not fully observed'}"]
-    return "\n".join(lines if method is None else [method] + lines)
+    return "\n".join(lines if method is None else [textwrap.fill(method, 40)] + lines)   # long row names wrap
 
 
 def fit_view(*points, min_size=40.0, margin=6.0):
@@ -548,8 +549,9 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4,
     path = fig_dir / "predictions.png"
     fig.savefig(path, dpi=80)
     written.append(path)
-    if barricade_examples and "GoIRL" in barricade_examples:
-        names = ["GoIRL"] + [n for n in barricade_examples if n.startswith("BC (")]      # both BCs
+    goirl = [n for n in barricade_examples or () if n.startswith("GoIRL")]          # a pre-trained model first
+    if goirl:
+        names = goirl + [n for n in barricade_examples if n.startswith("BC (")]      # both BCs
         k = min(3, len(barricade_examples["regions"]))
         fig = Figure(figsize=(4.2 * 2 * k, 4.5 * len(names)))
         axes = fig.subplots(len(names), 2 * k, squeeze=False)

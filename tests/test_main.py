@@ -4,6 +4,7 @@ import subprocess
 import sys
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from goirl_ref.__main__ import build_parser, main
@@ -86,9 +87,17 @@ def test_every_command_has_its_main_in_commands():
     from goirl_ref import commands
     names = build_parser()._subparsers._group_actions[0].choices
     assert set(names) == {"demo", "generate", "train", "run", "evaluate", "convert-sensor-logs", "evaluate-real",
-                          "benchmark"}
+                          "checkpoint", "benchmark"}
     for name in names:
         assert callable(getattr(commands, name.replace("-", "_") + "_main")), name
+
+
+def test_checkpoint_of_an_unfinished_run_prints_one_line_and_writes_nothing(tmp_path, capsys):
+    argv = ["checkpoint", "--run", str(tmp_path / "run"), "--data", str(tmp_path), "--out", str(tmp_path / "o")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("goirl_ref checkpoint: error: write_checkpoint: ") and "results.json is missing" in err
+    assert len(err.splitlines()) == 1 and not (tmp_path / "o").exists()
 
 
 def test_evaluate_real_on_a_folder_without_a_run_prints_one_line(tmp_path, capsys):
@@ -206,3 +215,49 @@ def test_config_flag_of_an_existing_folder_must_be_the_one_it_was_trained_with(t
     assert len(err.splitlines()) == 1 and "was trained with config small, not --config paper" in err, err
     assert (run / "config.json").read_text() == before
     assert json.loads(before) == json.loads(small.to_json())
+
+
+def test_demo_scores_the_pretrained_checkpoint_beside_the_short_training(tmp_path, monkeypatch, capsys):
+    """A tiny demo (1 step per stage, 3 test scenes): the checkpoint's row leads the table under its label, its
+    numbers are ``checkpoint.toy_metrics`` of the same scenes, the demo-trained row is labelled with its steps,
+    the bootstrap compares the checkpoint with the rest, the barricade table and figures have both, and the
+    time line names every phase."""
+    import json
+    from goirl_ref import commands, experiments as ex
+    from goirl_ref.checkpoint import PRETRAINED_NAME, load_pretrained, toy_metrics
+    monkeypatch.setattr(commands, "DEMO_SETTINGS", ex.RunSettings(
+        stage1_steps=1, stage2_steps=1, bc_steps=1, batch_size=2, validate_every=1, n_val=2, n_barricade=1,
+        ablations=("full",)))
+    monkeypatch.setattr(commands, "DEMO_SIZES", dict(n_train=2, n_val=2, n_test=3))
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    trained = "GoIRL (trained in the demo, 1 steps)"
+    assert PRETRAINED_NAME == "GoIRL (pre-trained checkpoint)"
+    result = json.loads((tmp_path / "results" / "results.json").read_text())
+    rows = result["metrics"]
+    assert list(rows)[:3] == [PRETRAINED_NAME, trained, f"{trained}, modes snapped to lane routes"]
+    assert "GoIRL" not in rows and "training" not in rows[PRETRAINED_NAME] and "training" in rows[trained]
+    config, params1, params2 = load_pretrained()
+    test = ex.prepare(ex.load_split_scenarios(tmp_path / "data", "test"), config)[0]
+    assert len(test) == result["meta"]["n_test"] == 3
+    expected = toy_metrics(config, params1, params2, test, seed=0)
+    got = rows[PRETRAINED_NAME]["k6"]
+    np.testing.assert_allclose([got["min_fde"], got["miss"], got["brier_min_fde"]],
+                               [expected["min_fde6"], expected["mr6"], expected["brier_min_fde6"]], rtol=1e-12)
+    assert result["reference"] == PRETRAINED_NAME and trained in result["differences"]
+    assert PRETRAINED_NAME not in result["differences"] and "nearest neighbour" in result["differences"]
+    table = (tmp_path / "results" / "results.md").read_text()
+    lines = table.splitlines()
+    first = lines.index(next(line for line in lines if line.startswith("| method | minADE6"))) + 2
+    assert lines[first].startswith(f"| {PRETRAINED_NAME} | {got['min_ade']:.3f} | {got['min_fde']:.3f} |")
+    assert lines[first + 1].startswith(f"| {trained} | {rows[trained]['k6']['min_ade']:.3f} |")
+    assert f"## {PRETRAINED_NAME} - method: paired cluster bootstrap" in table
+    barricade_part = table.split("## Barricade")[1]
+    assert f"| {PRETRAINED_NAME} |" in barricade_part and f"| {trained} |" in barricade_part
+    barricade = result["barricade"][PRETRAINED_NAME]
+    assert 0 <= barricade["mass_before"] <= 1 and 0 <= barricade["plan_share_after"] <= 1
+    for name in ("predictions.png", "barricade.png"):
+        assert (tmp_path / "results" / "figures" / name).stat().st_size > 1000
+    line = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("demo seconds"))
+    for phase in ("checkpoint", "generate", "preprocess", "train", "stage 1", "stage 2 full", "grid BC", "agent BC",
+                  "evaluate", "test metrics", "barricade", "results + figures", "total", "load average"):
+        assert f"{phase} " in line, (phase, line)

@@ -365,3 +365,17 @@ def test_plot_region_and_zoom_to(tmp_path):
         viz.plot_region(square[:2])
     with pytest.raises(ValueError, match="finite"):
         viz.zoom_to(ax, np.full((3, 2), np.nan))
+
+
+def test_a_long_row_name_is_wrapped_inside_its_panel(tmp_path):
+    inputs = preprocess(road_scene())
+    t = np.linspace(0, 1, 30)[:, None]
+    pred = np.stack([np.hstack([30 * t, k * t ** 2]) for k in range(6)])
+    name = "GoIRL (trained in the demo, 80 steps), modes snapped to lane routes"
+    fig, axes = plt.subplots(1, 2)
+    for ax, method in zip(axes, (name, "GoIRL (pre-trained checkpoint)")):
+        viz.plot_prediction_scene(inputs, pred, np.full(6, 1 / 6), ax=ax, method=method)
+    assert axes[0].get_title().split("\n")[:2] == ["GoIRL (trained in the demo, 80 steps),",
+                                                   "modes snapped to lane routes"]
+    assert axes[1].get_title().split("\n")[0] == "GoIRL (pre-trained checkpoint)"
+    _save(axes[0], tmp_path, "panel")
