@@ -28,6 +28,7 @@ import numpy as np
 
 from goirl_ref.decoder.stage2 import (Stage2Config, Stage2Inputs, init_stage2, stage2_backward, stage2_forward,
                                       stage2_loss_from_outputs)
+from goirl_ref.decoder.inference import stage2_predict
 from goirl_ref.encoder.agent_context import (agent_contexts, agent_feature_backward, agent_feature_forward,
                                              agent_fusion_params)
 from goirl_ref.encoder.stage1 import (PAPER, SMALL, Stage1Batch, Stage1Config, collate, init_stage1,
@@ -271,8 +272,8 @@ def predict_from_stage1(params2: dict, s1out: dict, grids, config: GoIRLConfig, 
     n_plans = config.stage2.n_plans_eval if n_plans is None else n_plans
     vi, cells, lengths = sample_from_policy(s1out, config, rng, n_plans)
     feature, _ = agent_feature(params2, s1out, config)
-    outputs2, _ = stage2_forward(decoder_params(params2), stage2_inputs(s1out, cells, lengths, grids, feature),
-                                 config.stage2)
+    outputs2 = stage2_predict(decoder_params(params2), stage2_inputs(s1out, cells, lengths, grids, feature),
+                              config.stage2)
     extras = {"policy": vi.policy, "plan_cells": cells, "plan_lengths": lengths, "stage2": outputs2}
     return outputs2.trajectories, outputs2.p, extras
 
@@ -289,8 +290,8 @@ def decode_demonstration(params2: dict, s1out: dict, grids, config: GoIRLConfig)
     cells = np.repeat(s1out["demo_cells"][:, None], k, axis=1)
     lengths = np.repeat(s1out["demo_lengths"][:, None], k, axis=1)
     feature, _ = agent_feature(params2, s1out, config)
-    outputs2, _ = stage2_forward(decoder_params(params2), stage2_inputs(s1out, cells, lengths, grids, feature),
-                                 config.stage2)
+    outputs2 = stage2_predict(decoder_params(params2), stage2_inputs(s1out, cells, lengths, grids, feature),
+                              config.stage2)
     return outputs2.trajectories[:, 0], outputs2.proposals[:, 0]
 
 

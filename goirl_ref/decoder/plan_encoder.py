@@ -73,6 +73,28 @@ def init_plan_encoder(rng, f_coarse, d_coarse, d_reward, d_loc, hidden):
     return params
 
 
+def state_rows(plan_cells, plan_lengths, coarse_features, reward, grid):
+    """Validated plans and maps, the maps as rows, and where each plan state reads them.
+
+    Returns (plan_cells (B, L, H, 2), plan_lengths (B, L), coarse_rows (B*H_g*W_g, F_c) ``C_coarse`` one row
+    per cell, reward (B, H_g, W_g) in the features' dtype, index (B*L*H,) the flat row ``b H_g W_g + row W_g
+    + col`` of every plan state). ValueError naming the field for a bad shape."""
+    plan_cells, plan_lengths = check_plans(plan_cells, plan_lengths, grid)
+    coarse_features = as_float(coarse_features)                 # float32 stays float32 (Stage2Config.dtype)
+    reward = as_float(reward).astype(coarse_features.dtype, copy=False)
+    b_ = plan_cells.shape[0]
+    if coarse_features.ndim != 4 or coarse_features.shape[0] != b_ or coarse_features.shape[2:] != grid.shape:
+        raise ValueError(f"plan_encoder: coarse_features must be (B={b_}, F_c, {grid.height}, {grid.width}), "
+                         f"got {coarse_features.shape}")
+    if reward.shape != (b_,) + grid.shape:
+        raise ValueError(f"plan_encoder: reward must be (B={b_}, {grid.height}, {grid.width}), got {reward.shape}")
+    hw = grid.height * grid.width
+    index = (np.arange(b_)[:, None, None] * hw + plan_cells[..., 0] * grid.width
+             + plan_cells[..., 1]).reshape(-1)                                     # B*L*H
+    coarse_rows = coarse_features.transpose(0, 2, 3, 1).reshape(b_ * hw, coarse_features.shape[1])
+    return plan_cells, plan_lengths, coarse_rows, reward, index
+
+
 def plan_encoder_forward(plan_cells, plan_lengths, coarse_features, reward, grid, params, position_scale):
     """Eq. (5) state embeddings + masked BiGRU -> the plan features ``E(tau)``.
 
@@ -85,24 +107,13 @@ def plan_encoder_forward(plan_cells, plan_lengths, coarse_features, reward, grid
         ((plan_features (B*L, H, 2h), final_states (B*L, 2h), mask (B*L, H) bool), cache).
         Plans are flattened scene-major: row ``b * L + l`` is plan ``l`` of scene ``b``.
     """
-    plan_cells, plan_lengths = check_plans(plan_cells, plan_lengths, grid)
-    coarse_features = as_float(coarse_features)                 # float32 stays float32 (Stage2Config.dtype)
-    reward = as_float(reward).astype(coarse_features.dtype, copy=False)
+    plan_cells, plan_lengths, coarse_rows, reward, index = state_rows(plan_cells, plan_lengths, coarse_features,
+                                                                      reward, grid)
     b_, l_, h_, _ = plan_cells.shape
-    if coarse_features.ndim != 4 or coarse_features.shape[0] != b_ or coarse_features.shape[2:] != grid.shape:
-        raise ValueError(f"plan_encoder: coarse_features must be (B={b_}, F_c, {grid.height}, {grid.width}), "
-                         f"got {coarse_features.shape}")
-    if reward.shape != (b_,) + grid.shape:
-        raise ValueError(f"plan_encoder: reward must be (B={b_}, {grid.height}, {grid.width}), got {reward.shape}")
-    f_c = coarse_features.shape[1]
-    hw = grid.height * grid.width
-    # flat index of every plan state into the (B*H_g*W_g) rows of the maps
-    index = (np.arange(b_)[:, None, None] * hw + plan_cells[..., 0] * grid.width
-             + plan_cells[..., 1]).reshape(-1)                                     # B*L*H
-    coarse_rows = coarse_features.transpose(0, 2, 3, 1).reshape(b_ * hw, f_c)      # B*Hg*Wg, F_c
+    f_c, hw = coarse_rows.shape[1], grid.height * grid.width
     c_state, g_coarse = nn.gather_forward(coarse_rows, index)                      # B*L*H, F_c
     r_state, g_reward = nn.gather_forward(reward.reshape(b_ * hw, 1), index)       # B*L*H, 1
-    loc = (grid.center_of(plan_cells).reshape(-1, 2) / position_scale).astype(coarse_features.dtype)  # B*L*H, 2
+    loc = (grid.center_of(plan_cells).reshape(-1, 2) / position_scale).astype(coarse_rows.dtype)      # B*L*H, 2
     e1, m1 = nn.mlp_forward(c_state, nn.subparams(params, "f_coarse"))
     e2, m2 = nn.mlp_forward(r_state, nn.subparams(params, "f_reward"))
     e3, m3 = nn.mlp_forward(loc, nn.subparams(params, "f_loc"))

@@ -79,6 +79,16 @@ def _rows_matmul(a, w):
     return (a.reshape(-1, a.shape[-1]) @ w).reshape(a.shape[:-1] + (w.shape[1],))
 
 
+def masked_softmax(score, mask):
+    """(B, T) scores -> (B, T) ``alpha = softmax_t`` over the steps where ``mask`` is True, 0 elsewhere (the
+    scores there are never read); a row with every step masked gives zeros (never NaN)."""
+    shift = np.max(np.where(mask, score, -np.inf), axis=1, keepdims=True)
+    shift = np.where(np.isfinite(shift), shift, 0.0)                     # all-masked row: any shift works
+    e = np.where(mask, np.exp(np.where(mask, score, 0.0) - shift), 0.0)
+    total = e.sum(axis=1, keepdims=True)
+    return e / np.where(total > 0, total, 1.0)                           # all-masked row -> zeros
+
+
 def additive_attention_forward(query, keys, mask, params, projected=None):
     """Sec. 3.5 ``Att(E(tau), h_i)``: ``context = sum_t alpha_t k_t``,
     ``alpha = softmax_t(v . tanh(W_q q + W_k k_t + b))`` over the valid steps.
@@ -114,12 +124,7 @@ def additive_attention_forward(query, keys, mask, params, projected=None):
         u, rows = pre, pre.reshape(-1, pre.shape[-1])                   # their score is masked out)
         rows[projected.live] = tanh(np.take(rows, projected.live, axis=0))
         rows[projected.dead] = 0.0
-    score = u @ p["v"]                                                   # B, T
-    shift = np.max(np.where(mask, score, -np.inf), axis=1, keepdims=True)
-    shift = np.where(np.isfinite(shift), shift, 0.0)                     # all-masked row: any shift works
-    e = np.where(mask, np.exp(np.where(mask, score, 0.0) - shift), 0.0)
-    total = e.sum(axis=1, keepdims=True)
-    alpha = e / np.where(total > 0, total, 1.0)                          # all-masked row -> zeros
+    alpha = masked_softmax(u @ p["v"], mask)                             # B, T
     context = np.einsum("bt,bth->bh", alpha, keys)
     cache = AttentionCache(query, keys, p["w_query"], p["w_key"], p["v"], u, alpha)
     return (context, alpha), cache
