@@ -7,7 +7,8 @@
     cluster       K-means over the L proposals -> K modes (cluster means), P_mcmc
     refine        offsets + P_cls (Eq. 10), probability fusion (Eq. 11)
     loss          Eq. (12) WTA loss: Huber on the winner + hinge on P_cls (Sec. 3.6), shared with BC
-    stage2        config, parameters, forward / backward, predict
+    stage2        config, parameters, forward / backward
+    inference     predict / stage2_predict: the prediction forward (no backward caches; float32 on the live rows)
 """
 from goirl_ref.decoder.bezier import bernstein_basis, bezier_times, bezier_forward, bezier_backward  # noqa: F401
 from goirl_ref.decoder.bilinear import bilinear_sample_forward, bilinear_sample_backward  # noqa: F401
@@ -23,6 +24,7 @@ from goirl_ref.decoder.refine import (  # noqa: F401
 )
 from goirl_ref.decoder.stage2 import (  # noqa: F401
     Stage2Config, Stage2Inputs, Stage2Outputs, init_stage2, check_inputs, stage2_forward, stage2_backward,
-    stage2_loss, predict,
+    stage2_loss,
 )
 from goirl_ref.decoder.loss import wta_loss, stage2_loss_from_outputs  # noqa: F401
+from goirl_ref.decoder.inference import predict, stage2_predict  # noqa: F401

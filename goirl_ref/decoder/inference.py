@@ -69,6 +69,12 @@ def stage2_predict(params, inputs: Stage2Inputs, config: Stage2Config, assignmen
                          demo_proposal, demo_trajectory)
 
 
+def predict(params, inputs: Stage2Inputs, config: Stage2Config) -> Stage2Outputs:
+    """Inference (L = ``config.n_plans_eval`` plans in the paper): ``stage2_predict`` with the deterministic
+    K-means seed, i.e. ``stage2_forward(params, inputs, config)[0]``."""
+    return stage2_predict(params, inputs, config)
+
+
 # ------------------------------------------------------------------------------------ plan features
 
 def _plan_features(cells, lengths, inputs: Stage2Inputs, params, config: Stage2Config, live: bool):

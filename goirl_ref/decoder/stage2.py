@@ -480,10 +480,3 @@ def stage2_loss(params, inputs: Stage2Inputs, gt, config: Stage2Config, rng=None
     grads, _ = stage2_backward(d_outputs, cache)
     return loss, parts, grads
 
-
-def predict(params, inputs: Stage2Inputs, config: Stage2Config) -> Stage2Outputs:
-    """Inference (L = ``config.n_plans_eval`` plans in the paper): deterministic K-means seed.
-    ``stage2_forward(params, inputs, config)[0]``, computed by ``decoder.inference.stage2_predict`` (which
-    builds on this module: no cache for a backward; float64 the same bits, float32 on the live rows)."""
-    from goirl_ref.decoder.inference import stage2_predict
-    return stage2_predict(params, inputs, config)
