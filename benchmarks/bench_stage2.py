@@ -3,8 +3,9 @@
 Training step: forward + loss + backward for B = 2 scenes with L = 64 plans (``Stage2Config``
 defaults: n = 5, K = 6, t_f = 30, horizon 25 on the 25 x 25 coarse grid, 100 x 100 fine grid,
 F = 128, F_c = F_d = 32). Both sides run the same scikit-learn K-means on their own proposals, so
-the comparison is like for like. Inference: ``predict`` for one scene with L = 600 plans (torch:
-the twin under ``torch.no_grad``). Both sides run in the same process, alternating, with the same
+the comparison is like for like. Inference: ``predict`` for one scene with L = 600 plans
+(``decoder.inference.stage2_predict``: no backward caches, float32 on the live rows only; torch: the twin
+under ``torch.no_grad``). Both sides run in the same process, alternating, with the same
 BLAS thread count (``--threads``, default 1: on a shared 2-core machine multi-threaded OpenBLAS on
 these small matrices is up to 10x slower than one thread); the median of ``--reps`` runs is reported.
 

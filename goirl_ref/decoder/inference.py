@@ -9,7 +9,7 @@ two of them with forms that keep nothing for a backward:
 * plan features (Eq. 5, ``_plan_features``). float64 runs the readable ops' arithmetic in the same order,
   every GEMM on the same rows (a GEMM on fewer rows can round a row differently): the outputs are the
   bits of ``stage2_forward`` (tests/test_decoder_inference.py). float32, which promises no bits, computes
-  as torch's packed GRU does (``_plan_features_live``): the state MLPs ``f_1, f_2, f_3`` and both GRUs'
+  as torch's packed GRU does (``_bigru_live``): the state MLPs ``f_1, f_2, f_3`` and both GRUs'
   input projections once per visited coarse cell (they read the cell only; 600 plans of up to 25 states
   visit at most the grid's 625 cells), the plans sorted by length so the rows still running at step t are
   a prefix and ``h W_hh^T`` runs on those rows alone, the reverse direction from each plan's last state.
