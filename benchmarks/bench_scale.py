@@ -24,7 +24,8 @@ batch 256, Sec. 4.1; ``--epochs`` per stage: the paper states none, 36 is LaneGC
 
 ``--quick``: B = 1, one rep, the throughput on 2 scenes, for a check that the script works (minutes).
 Writes OUT/bench_scale.json and OUT/bench_scale.md; ``--doc FILE`` also puts the markdown between the
-markers ``<!-- bench_scale:begin -->`` and ``<!-- bench_scale:end -->`` of FILE.
+markers ``<!-- bench_scale:begin -->`` and ``<!-- bench_scale:end -->`` of FILE. ``--render JSON`` measures
+nothing and writes the markdown of a saved bench_scale.json.
 """
 import argparse
 import json
@@ -33,6 +34,7 @@ import platform
 import resource
 import subprocess
 import sys
+import textwrap
 import time
 import warnings
 from dataclasses import replace
@@ -194,14 +196,28 @@ def wall_time_model(stages: dict, tp: dict, epochs: int, machines, bandwidth: fl
     return {"steps_per_stage": steps, "epochs": epochs, "bandwidth_bytes_per_s": bandwidth, "rows": out}
 
 
+def wrap(text: str) -> str:
+    """A paragraph in lines of at most 110 characters (the tables stay one row a line)."""
+    return textwrap.fill(text, width=110, break_on_hyphens=False, break_long_words=False)
+
+
+def load_result(path) -> dict:
+    """A bench_scale.json back as ``run`` made it (JSON turned the stage numbers into strings)."""
+    result = json.loads(Path(path).read_text())
+    result["stages"] = {name: {int(st): row for st, row in rows.items()} for name, rows in result["stages"].items()}
+    result["model"]["rows"] = {name: {**row, "best_workers": {int(st): w for st, w in row["best_workers"].items()}}
+                               for name, row in result["model"]["rows"].items()}
+    return result
+
+
 def markdown(result: dict) -> str:
     """The tables docs/scale.md includes: step costs, throughput, the paper run's wall time."""
     s, tp, m = result["stages"], result["throughput"], result["model"]
     machine = result["machine"]
     quick = " (**--quick**: B = 1, one rep; a check that the script runs, not a measurement)" if result["quick"] else ""
-    lines = [f"Measured by `{result['command']}` on {machine['cpus']} CPUs ({machine['processor']}, numpy "
-             f"{machine['numpy']}), load average {result['load_average'][0]:.2f} at the start and "
-             f"{result['load_average_end'][0]:.2f} at the end{quick}.", "",
+    lines = [wrap(f"Measured by `{result['command']}` on {machine['cpus']} CPUs ({machine['processor']}, numpy "
+                  f"{machine['numpy']}), load average {result['load_average'][0]:.2f} at the start and "
+                  f"{result['load_average_end'][0]:.2f} at the end{quick}."), "",
              "| config | stage | params | B | step s (wall) | step s (CPU) | s / scene | peak RSS MB (set-up / step) |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for name in s:
@@ -210,18 +226,18 @@ def markdown(result: dict) -> str:
             lines.append(f"| {name} | {st}{' (L = ' + str(r['n_plans_train']) + ')' if st == 2 else ''} | "
                          f"{r['n_params']:,} | {r['batch']} | {r['step_s']:.2f} | {r['step_cpu_s']:.2f} | "
                          f"{r['per_scene_s']:.3f} | {r['peak_rss_setup_mb']:.0f} / {r['peak_rss_mb']:.0f} |")
-    lines += ["", f"Stage-1 training throughput, scenes/s ({result['throughput_scenes']} scenes per step, 2 shards on "
-                  "the pools; efficiency = throughput(2) / (2 throughput(1))):", "",
+    lines += ["", wrap(f"Stage-1 training throughput, scenes/s ({result['throughput_scenes']} scenes per step, 2 "
+                       "shards on the pools; efficiency = throughput(2) / (2 throughput(1))):"), "",
               "| config | 1 process | loky 2 workers | efficiency | Dask 1 worker | Dask 2 workers | efficiency |",
               "|---|---:|---:|---:|---:|---:|---:|"]
     for name, r in tp.items():
         lines.append(f"| {name} | {r['one_process']:.2f} | {r['loky_2']:.2f} | {r['efficiency_loky_2']:.2f} | "
                      f"{r['dask_1']:.2f} | {r['dask_2']:.2f} | {r['efficiency_dask_2']:.2f} |")
     machines = result["machines"]
-    lines += ["", f"The paper's run ({PAPER_RUN['train_sequences']:,} sequences, batch {PAPER_RUN['batch']}, "
-                  f"{m['epochs']} epochs per stage = {m['steps_per_stage']:,} steps per stage), hours, from the rows "
-                  f"above (link {m['bandwidth_bytes_per_s'] * 8 / 1e9:g} Gbit/s; in brackets the share of a step "
-                  "spent exchanging parameters and gradients):", "",
+    lines += ["", wrap(f"The paper's run ({PAPER_RUN['train_sequences']:,} sequences, batch {PAPER_RUN['batch']}, "
+                       f"{m['epochs']} epochs per stage = {m['steps_per_stage']:,} steps per stage), hours, from the "
+                       f"rows above (link {m['bandwidth_bytes_per_s'] * 8 / 1e9:g} Gbit/s; in brackets the share of a "
+                       "step spent exchanging parameters and gradients):"), "",
               "| config | 1 process | 1 machine, 2 loky workers | "
               + " | ".join(f"Dask, {n} x 2 workers" for n in machines) + " | best W (stage 1 / 2) |",
               "|---|---:|---:|" + "---:|" * len(machines) + "---:|"]
@@ -257,7 +273,12 @@ def main():
     parser.add_argument("--machines", type=int, nargs="+", default=[1, 4, 16, 64])
     parser.add_argument("--bandwidth-gbit", type=float, default=1.0, help="link of the client to the workers")
     parser.add_argument("--doc", type=Path, default=None, help="a markdown file with the bench_scale markers")
+    parser.add_argument("--render", type=Path, default=None, metavar="JSON",
+                        help="measure nothing: write the markdown of a saved bench_scale.json (to --out, --doc)")
     args = parser.parse_args()
+    if args.render is not None:
+        write(markdown(load_result(args.render)), None, args.out, args.doc)
+        return
     batch, reps = (1, 1) if args.quick else (args.batch, args.reps)
     tp_scenes = 2 if args.quick else 2 * args.batch
     load_start = os.getloadavg()
@@ -273,15 +294,21 @@ def main():
               "machine": {"python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count(),
                           "processor": platform.processor() or platform.machine()}}
     result["load_average_end"] = os.getloadavg()
-    text = markdown(result)
+    write(markdown(result), result, args.out, args.doc)
+
+
+def write(text: str, result, out: Path, doc) -> None:
+    """Print the markdown; write OUT/bench_scale.md (and OUT/bench_scale.json of a new ``result``) and the
+    block of ``doc``."""
     print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_scale.json").write_text(json.dumps(result, indent=2) + "\n")
-    (args.out / "bench_scale.md").write_text(text)
-    print(f"wrote {args.out / 'bench_scale.json'} and {args.out / 'bench_scale.md'}")
-    if args.doc is not None:
-        put_in_doc(args.doc, text)
-        print(f"updated {args.doc}")
+    out.mkdir(parents=True, exist_ok=True)
+    if result is not None:
+        (out / "bench_scale.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / "bench_scale.md").write_text(text)
+    print(f"wrote {out / 'bench_scale.md'}")
+    if doc is not None:
+        put_in_doc(doc, text)
+        print(f"updated {doc}")
 
 
 if __name__ == "__main__":

@@ -39,3 +39,22 @@ def test_markdown_goes_between_the_markers(tmp_path):
     (tmp_path / "plain.md").write_text("no markers\n")
     with pytest.raises(ValueError, match="has no <!-- bench_scale:begin -->"):
         bench.put_in_doc(tmp_path / "plain.md", "x")
+
+
+def test_markdown_of_a_saved_result_is_the_markdown_of_the_run(tmp_path):
+    import json
+    bench = benchmark_script("bench_scale")
+    stages = {"x": {1: stage(0.5, 1_000_000), 2: stage(0.25, 500_000)}}
+    tp = {"x": {"one_process": 2.0, "loky_2": 3.2, "efficiency_loky_2": 0.8, "dask_1": 1.5, "dask_2": 1.5,
+                "efficiency_dask_2": 0.5}}
+    result = {"command": "python benchmarks/bench_scale.py --out o", "quick": True, "load_average": (1.0, 1, 1),
+              "load_average_end": (2.0, 2, 2), "stages": stages, "throughput": tp, "throughput_scenes": 8,
+              "machines": [4], "model": bench.wall_time_model(stages, tp, 36, [4], bench.GBIT),
+              "machine": {"python": "3", "numpy": "2", "cpus": 2, "processor": "x86_64"}}
+    text = bench.markdown(result)
+    assert "| x | 1 | 1,000,000 | 4 | 2.00 | 2.00 | 0.500 | 100 / 150 |" in text
+    assert "| x | 2.00 | 3.20 | 0.80 | 1.50 | 1.50 | 0.50 |" in text
+    assert "--quick" in text and "36 epochs per stage = 28,980 steps per stage" in text
+    assert all(len(line) <= 110 for line in text.splitlines() if not line.startswith("|"))
+    (tmp_path / "r.json").write_text(json.dumps(result))
+    assert bench.markdown(bench.load_result(tmp_path / "r.json")) == text
