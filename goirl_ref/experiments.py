@@ -31,7 +31,6 @@ from goirl_ref.baselines import (
 from goirl_ref.metrics import (cluster_of, difference_table, forecasting_metrics, metric_table, mode_spread,
                                paired_differences, per_scene_metrics, save_per_scene, summarize)
 from goirl_ref.reward_probe import ordering_table
-from goirl_ref.scene.barricade_data import augment_barricades
 from goirl_ref.scene.preprocess import preprocess
 from goirl_ref.scene.npz import load_scenario_npz
 from goirl_ref.parallel import check_backend, joblib_backend, parallel_loss_and_grads
@@ -47,8 +46,8 @@ except ImportError:  # pragma: no cover
 @dataclass(frozen=True)
 class RunSettings:
     """Sizes of a training run (the numbers the CLI's flags set)."""
-    stage1_steps: int = 1200    # 1200 / 1200 on the 2-m lattice (docs/results.md, "How the defaults were
-    stage2_steps: int = 1200    # chosen": on validation 1200 steps beat 750); the grid BC trains stage2_steps
+    stage1_steps: int = 1200    # 1200 / 1200 on the 2-m lattice (docs/studies.md, "The 2-m lattice trained
+    stage2_steps: int = 1200    # longer": on validation 1200 steps beat 750); the grid BC trains stage2_steps
     bc_steps: int | None = None  # agent-feature BC (from scratch); None: GoIRL's total, stage1 + stage2 steps
     batch_size: int = 4
     lr: float = 2e-3
@@ -74,10 +73,10 @@ class RunSettings:
         return self.stage1_steps + self.stage2_steps if self.bc_steps is None else self.bc_steps
 
 
-# The sizes the stage-1 lever and decoder-lever tables of docs/results.md were measured at (the `small`
-# config on the 1-m lattice); those studies pin them. The 750-step rows of docs/results.md are
-# ``RunSettings(stage1_steps=750, stage2_steps=750, bc_steps=750)``.
-PREVIOUS_RUN_SETTINGS = RunSettings(stage1_steps=250, stage2_steps=300, bc_steps=250, validate_every=50)
+# The sizes the studies of docs/studies.md train at (with the `small` config, on the 1-m lattice): short
+# enough for several variants and seeds on 2 cores. `benchmarks/barricade_levers.py` and
+# `benchmarks/plan_following.py` pin them, so a study keeps its meaning whatever `run`'s defaults are.
+STUDY_SETTINGS = RunSettings(stage1_steps=250, stage2_steps=300, bc_steps=250, validate_every=50)
 
 
 # the two behaviour-cloning baselines (``goirl_ref.bc``) by run folder, as every table names them
@@ -246,15 +245,8 @@ def _optimizer(params, settings):
     return nn.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
 
 
-def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, progress=True, scenarios=None) -> dict:
-    """MaxEnt stage 1. With ``Stage1Config.barricade_augment > 0`` the training ``scenarios`` (the
-    Scenarios behind ``scenes``) get random barricades off the demonstrated path before preprocessing
-    (``scene.barricade_data.augment_barricades``; stage 2 and BC keep the plain scenes)."""
-    if config.stage1.barricade_augment > 0:
-        if scenarios is None:
-            raise ValueError("train_stage1: barricade_augment needs the training scenarios (scenarios=...)")
-        scenes = prepare(augment_barricades(scenarios, config.stage1.barricade_augment, seed=settings.seed),
-                         config)[0]
+def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, progress=True) -> dict:
+    """MaxEnt stage 1 on ``scenes`` (SceneInputs); the parameters of the best validation NLL (``best.npz``)."""
     if isinstance(settings.workers, bool) or not isinstance(settings.workers, int) or settings.workers < 1:
         raise ValueError(f"train_stage1: RunSettings.workers must be an int >= 1, got {settings.workers!r}")
     check_backend(settings.backend, settings.scheduler, settings.workers)
