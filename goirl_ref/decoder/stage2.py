@@ -480,7 +480,3 @@ def stage2_loss(params, inputs: Stage2Inputs, gt, config: Stage2Config, rng=None
     grads, _ = stage2_backward(d_outputs, cache)
     return loss, parts, grads
 
-
-def predict(params, inputs: Stage2Inputs, config: Stage2Config) -> Stage2Outputs:
-    """Inference (L = ``config.n_plans_eval`` plans in the paper): deterministic K-means seed."""
-    return stage2_forward(params, inputs, config)[0]
