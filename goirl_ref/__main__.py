@@ -17,6 +17,10 @@ def _add_data_args(p, default_data="data/synthetic"):
     p.add_argument("--av2-dir", default=None,
                    help="folder of real Argoverse 2 scenarios (train/ val/ test/ with one folder per "
                         "scenario) to use instead of --data")
+    p.add_argument("--scene-cache", action="store_true",
+                   help="keep the preprocessed scenes (and stage-1 outputs) on disk in <data>/scene_cache/ "
+                        "(or <av2-dir>/scene_cache/), reused by the next run, and read only each batch into "
+                        "memory (same numbers as without)")
 
 
 DEBUG_HELP = "on an error, show the full traceback instead of one line"

@@ -19,6 +19,7 @@ from goirl_ref import experiments as ex, viz
 from goirl_ref.barricade_experiment import barricade_experiment
 from goirl_ref.model import ABLATIONS, CONFIG_NAMES, RUN_CONFIG, GoIRLConfig
 from goirl_ref.scene import provenance
+from goirl_ref.scene.cache import prepare_cached, scene_cache_root
 from goirl_ref.parallel import check_backend, side_by_side
 
 # the demo's model is the run's: the small config on the 2-m drivable-area lattice (model.COARSE_DA; a
@@ -80,11 +81,12 @@ def _refuse_other_config(run_dir: Path, config: GoIRLConfig, command: str):
 
 
 def _splits(args, config, names=("train", "val", "test"), limits=None):
-    out = {}
+    out, cache_root = {}, scene_cache_root(args)       # --scene-cache: scenes on disk, read per batch
     for split in names:
         limit = None if limits is None else limits.get(split)
         scenarios = ex.load_split_scenarios(getattr(args, "data", None), split, getattr(args, "av2_dir", None), limit=limit)
-        scenes, kept, skipped = ex.prepare(scenarios, config)
+        scenes, kept, skipped = (ex.prepare(scenarios, config) if cache_root is None
+                                 else prepare_cached(scenarios, config, cache_root, ex.prepare))
         if not scenes:
             raise ValueError(f"split {split}: no usable scene (skipped: {skipped})")
         if skipped:

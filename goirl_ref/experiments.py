@@ -31,6 +31,7 @@ from goirl_ref.metrics import (cluster_of, difference_table, forecasting_metrics
                                paired_differences, per_scene_metrics, save_per_scene, summarize)
 from goirl_ref.reward_probe import ordering_table
 from goirl_ref.scene.barricade_data import augment_barricades
+from goirl_ref.scene.cache import RowStore, SceneCache, prepare_cached, summaries
 from goirl_ref.scene.preprocess import preprocess
 from goirl_ref.scene.npz import load_scenario_npz
 from goirl_ref.parallel import check_backend, joblib_backend, parallel_loss_and_grads
@@ -146,7 +147,9 @@ class Stage1Memo:
         if batch_size < 1:
             raise ValueError(f"Stage1Memo: batch_size must be >= 1, got {batch_size}")
         self.params1, self.scenes, self.config, self.batch_size = params1, scenes, config, int(batch_size)
-        self.done, self._stacked = {}, None
+        # the rows of a SceneCache go to a temporary file beside it (1.5 MB a scene at the small config)
+        self.done = RowStore(scenes.folder) if isinstance(scenes, SceneCache) else {}
+        self._stacked = None
 
     @classmethod
     def of_outputs(cls, outputs: dict) -> "Stage1Memo":
@@ -252,8 +255,9 @@ def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, pro
     if config.stage1.barricade_augment > 0:
         if scenarios is None:
             raise ValueError("train_stage1: barricade_augment needs the training scenarios (scenarios=...)")
-        scenes = prepare(augment_barricades(scenarios, config.stage1.barricade_augment, seed=settings.seed),
-                         config)[0]
+        augmented = augment_barricades(scenarios, config.stage1.barricade_augment, seed=settings.seed)
+        scenes = (prepare_cached(augmented, config, scenes.folder.parent, prepare) if isinstance(scenes, SceneCache)
+                  else prepare(augmented, config))[0]
     if isinstance(settings.workers, bool) or not isinstance(settings.workers, int) or settings.workers < 1:
         raise ValueError(f"train_stage1: RunSettings.workers must be an int >= 1, got {settings.workers!r}")
     check_backend(settings.backend, settings.scheduler, settings.workers)
@@ -312,8 +316,8 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
     cache = Stage1Memo(params1, scenes, cfg, settings.batch_size) if cache is None else cache
     val_scenes = val_scenes[:settings.n_val]
     val_rows = (Stage1Memo(params1, val_scenes, cfg) if val_cache is None else val_cache).all()
-    gt, _ = model.focal_future(scenes, cfg.stage2.t_f)
-    val_gt, _ = model.focal_future(val_scenes, cfg.stage2.t_f)
+    gt, _ = model.focal_future(summaries(scenes), cfg.stage2.t_f)
+    val_gt, _ = model.focal_future(summaries(val_scenes), cfg.stage2.t_f)
     grids = _grids(scenes)
     counter = {"step": len(log_steps(run_dir))}
 
@@ -343,7 +347,7 @@ def train_bc(scenes, val_scenes, config, run_dir, settings: RunSettings, progres
     run_dir = Path(run_dir) / "bc"
     params = bc.init_bc(np.random.default_rng([settings.seed, 3]), config)
     val_scenes = val_scenes[:settings.n_val]
-    val_gt, _ = model.focal_future(val_scenes, config.stage2.t_f)
+    val_gt, _ = model.focal_future(summaries(val_scenes), config.stage2.t_f)
     counter = {"step": len(log_steps(run_dir))}
 
     def loss_and_grads(p, idx):
@@ -378,8 +382,8 @@ def train_bc_grid(params1, scenes, val_scenes, config, run_dir, settings: RunSet
     cache = Stage1Memo(params1, scenes, config, settings.batch_size) if cache is None else cache
     val_scenes = val_scenes[:settings.n_val]
     val_cache = Stage1Memo(params1, val_scenes, config) if val_cache is None else val_cache
-    gt, _ = model.focal_future(scenes, config.stage2.t_f)
-    val_gt, _ = model.focal_future(val_scenes, config.stage2.t_f)
+    gt, _ = model.focal_future(summaries(scenes), config.stage2.t_f)
+    val_gt, _ = model.focal_future(summaries(val_scenes), config.stage2.t_f)
     counter = {"step": len(log_steps(run_dir))}
 
     def loss_and_grads(p, idx):
@@ -419,6 +423,16 @@ def goirl_predict_all(params2, cache: Stage1Memo, scenes, config, seed=0, batch_
     return np.concatenate(preds), np.concatenate(probs)
 
 
+def demonstration_fde_all(params2, cache: Stage1Memo, gt, grids, config, batch_size=64) -> dict:
+    """``model.demonstration_fde`` of every scene of the stage-1 memo ``cache``, ``batch_size`` scenes per
+    call (only one batch of stage-1 outputs in memory): the batch means weighted by batch size."""
+    n = len(cache.scenes)
+    parts = [(min(batch_size, n - i), model.demonstration_fde(params2, cache.rows(slice(i, i + batch_size)),
+                                                              gt[i:i + batch_size], grids, config))
+             for i in range(0, n, batch_size)]
+    return {k: float(sum(size * part[k] for size, part in parts) / n) for k in parts[0][1]}
+
+
 # ------------------------------------------------------------------------------------- evaluation
 
 def _both_k(pred, prob, gt) -> dict:
@@ -432,6 +446,7 @@ CV_FIT = "constant velocity (K=6, grid fit on train)"           # baselines.Fitt
 
 def fit_cv_grid(train_scenes, t_f: int) -> FittedConstantVelocity:
     """CV-6 with its speed x yaw-rate grid fitted on the training scenes' focal futures."""
+    train_scenes = summaries(train_scenes)
     valid = np.stack([s.agent_history_valid[0] for s in train_scenes])
     future, _ = model.focal_future(train_scenes, t_f)
     return FittedConstantVelocity().fit(model.focal_history(train_scenes), future, valid=valid)
@@ -447,9 +462,10 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     of trained methods also hold ``training`` (``training_record``)."""
     run_dir = Path(run_dir)
     t_f = config.stage2.t_f
-    gt, _ = model.focal_future(test_scenes, t_f)
-    hist = model.focal_history(test_scenes)
-    hist_valid = np.stack([s.agent_history_valid[0] for s in test_scenes])
+    test_heads, train_heads = summaries(test_scenes), summaries(train_scenes)    # SceneCache: nothing loaded
+    gt, _ = model.focal_future(test_heads, t_f)
+    hist = model.focal_history(test_heads)
+    hist_valid = np.stack([s.agent_history_valid[0] for s in test_heads])
     rows, preds = {}, {}
     params1 = load_best(run_dir / "stage1")
     cache = Stage1Memo(params1, test_scenes, config).fill(progress=progress)
@@ -461,7 +477,7 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
         pred, prob = goirl_predict_all(params2, cache, test_scenes, cfg, seed=settings.seed, progress=progress)
         name = "GoIRL" if ablation == "full" else f"GoIRL ({ablation.replace('_', ' ')})"
         rows[name], preds[name] = _both_k(pred, prob, gt), (pred, prob)
-        rows[name]["demo"] = model.demonstration_fde(params2, cache.all(), gt, _grids(test_scenes), cfg)
+        rows[name]["demo"] = demonstration_fde_all(params2, cache, gt, _grids(test_scenes), cfg)
         rows[name]["training"] = training_record(folder)
     for folder, name in BC_NAMES.items():
         if (run_dir / folder / "best.npz").exists():
@@ -470,13 +486,15 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
                           else bc_grid_predict_all(params, cache, config))
             rows[name], preds[name] = _both_k(pred, prob, gt), (pred, prob)
             rows[name]["training"] = training_record(run_dir / folder)
-    train_hist = model.focal_history(train_scenes)
-    train_valid = np.stack([s.agent_history_valid[0] for s in train_scenes])
-    train_fut, _ = model.focal_future(train_scenes, t_f)
+    train_hist = model.focal_history(train_heads)
+    train_valid = np.stack([s.agent_history_valid[0] for s in train_heads])
+    train_fut, _ = model.focal_future(train_heads, t_f)
     knn = NearestNeighbour().fit(train_hist, train_fut, valid=train_valid)
     pred, prob = knn.predict(hist, t_f, k=6, valid=hist_valid)
     rows["nearest neighbour"], preds["nearest neighbour"] = _both_k(pred, prob, gt), (pred, prob)
-    pred, prob = lane_route_multimodal(test_scenarios, test_scenes, t_f)
+    routes = [lane_route_multimodal(test_scenarios[i:i + 64], test_scenes[i:i + 64], t_f)   # 64 scenes loaded
+              for i in range(0, len(test_scenes), 64)]
+    pred, prob = np.concatenate([r[0] for r in routes]), np.concatenate([r[1] for r in routes])
     rows[LANE_ROUTES], preds[LANE_ROUTES] = _both_k(pred, prob, gt), (pred, prob)
     pred, prob = constant_velocity_multimodal(hist, t_f, valid=hist_valid)
     rows["constant velocity (K=6: speed x yaw rate)"] = _both_k(pred, prob, gt)
@@ -485,7 +503,7 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     rows[CV_FIT], preds[CV_FIT] = _both_k(pred, prob, gt), (pred, prob)
     pred, prob = constant_velocity(hist, t_f, valid=hist_valid)
     rows["constant velocity (K=1)"], preds["constant velocity (K=1)"] = _both_k(pred, prob, gt), (pred, prob)
-    ids = [s.scenario_id for s in test_scenes]
+    ids = [s.scenario_id for s in test_heads]
     for name, (pred, prob) in preds.items():          # per-scene values for the paired bootstrap (write_results)
         rows[name]["per_scene"] = {"scenario_id": ids, **per_scene_metrics(pred, prob, gt)}
     return rows, preds
