@@ -136,7 +136,7 @@ def test_backend_flags_that_do_not_fit_are_refused_before_anything_is_written(tm
     assert "--backend dask needs --scheduler ADDRESS" in refused("--backend", "dask", "--workers", "2")
     assert "pass --workers 2 or more (got 1)" in refused("--backend", "dask", "--scheduler", "tcp://127.0.0.1:8786")
     args = build_parser().parse_args(["run", "--backend", "dask", "--scheduler", "tcp://127.0.0.1:8799", "--workers", "3"])
-    settings = commands._settings(args, ex.RunSettings())                # the flags reach train_stage1's settings
+    settings = commands._settings(args)                # the flags reach train_stage1's settings
     assert (settings.backend, settings.scheduler, settings.workers) == ("dask", "tcp://127.0.0.1:8799", 3)
     assert (ex.RunSettings().backend, ex.RunSettings().scheduler) == ("loky", None)
     monkeypatch.setitem(sys.modules, "distributed", None)             # as if dask were not installed

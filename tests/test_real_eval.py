@@ -1,6 +1,5 @@
 """evaluate-real: the report says how many windows and that they are correlated; subsets come from the
 history; bad run folders are named."""
-import argparse
 from dataclasses import replace
 import json
 from pathlib import Path
@@ -100,12 +99,10 @@ def test_evaluate_real_end_to_end_on_windows_named_like_sensor_logs(tmp_path, mo
     generate_dataset(data, n_train=8, n_val=4, n_test=6, seed=5, progress=False, report=False)
     settings = ex.RunSettings(stage1_steps=2, stage2_steps=2, bc_steps=2, batch_size=2, validate_every=2,
                               n_val=2, n_barricade=2, ablations=("full",))
-    monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(TINY_RUN_CONFIG.to_json())
-    assert commands.run_main(argparse.Namespace(data=str(data), av2_dir=None, run=str(run), config=None,
-                                                steps=None, batch_size=None, seed=None)) == 0
+    commands.dataset_run(run, settings, data_dir=data)                   # resumes the hand-written config
     names = ["logA_000_t1", "logA_010_t1", "logA_010_t2", "logB_000_t3", "logB_010_t3", "logB_020_t4"]
     windows = [replace(s, scenario_id=n) for s, n in zip(ex.load_split_scenarios(data, "test"), names)]
     fake = {"logA": windows[:3], "logB": windows[3:]}

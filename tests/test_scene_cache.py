@@ -1,6 +1,5 @@
 """The on-disk scene cache: exact round trip, reuse and invalidation, crash safety, and a whole tiny run
 whose every checkpoint and number equals the in-memory run bit for bit."""
-import argparse
 import json
 from dataclasses import fields, replace
 
@@ -139,23 +138,21 @@ def test_row_store_returns_what_it_was_given(scenarios, tmp_path):
                 np.testing.assert_array_equal(back[k], v)
 
 
-def _run(tiny_data, run, monkeypatch, settings, scene_cache):
-    monkeypatch.setattr(ex, "RunSettings", lambda **kw: settings)
+def _run(tiny_data, run, settings, scene_cache):
     run.mkdir()
     (run / "config.json").write_text(TINY.to_json())
-    args = argparse.Namespace(data=str(tiny_data), av2_dir=None, run=str(run), steps=None, batch_size=None,
-                              seed=None, scene_cache=scene_cache)
-    assert commands.run_main(args) == 0
+    root = tiny_data / "scene_cache" if scene_cache else None
+    commands.dataset_run(run, settings, data_dir=tiny_data, scene_cache=root, command="test")
     return json.loads((run / "results" / "results.json").read_text())
 
 
-def test_a_cached_run_equals_the_in_memory_run_bit_for_bit(tiny_data, tmp_path, monkeypatch):
+def test_a_cached_run_equals_the_in_memory_run_bit_for_bit(tiny_data, tmp_path):
     """Stage 1, stage 2 (5 steps of 2 of 8 scenes: the fifth revisits an encoded scene), both BCs and the
     evaluation through the cache: every kept parameter array_equal and every reported number equal."""
     settings = ex.RunSettings(stage1_steps=3, stage2_steps=5, bc_steps=3, batch_size=2, validate_every=2,
                               n_val=3, n_barricade=3, ablations=("full",))
-    plain = _run(tiny_data, tmp_path / "plain", monkeypatch, settings, scene_cache=False)
-    cached = _run(tiny_data, tmp_path / "cached", monkeypatch, settings, scene_cache=True)
+    plain = _run(tiny_data, tmp_path / "plain", settings, scene_cache=False)
+    cached = _run(tiny_data, tmp_path / "cached", settings, scene_cache=True)
     assert (tiny_data / "scene_cache").is_dir()
     for stage in ("stage1", "stage2_full", "bc", "bc_grid"):
         a, b = (nn.load_npz(tmp_path / run / stage / "best.npz") for run in ("plain", "cached"))
@@ -168,6 +165,6 @@ def test_a_cached_run_equals_the_in_memory_run_bit_for_bit(tiny_data, tmp_path, 
     # a second cached run reads the folders the first one wrote
     folders = sorted(p.name for p in (tiny_data / "scene_cache").iterdir())
     assert len(folders) == 3                                  # train, val, test
-    again = _run(tiny_data, tmp_path / "again", monkeypatch, settings, scene_cache=True)
+    again = _run(tiny_data, tmp_path / "again", settings, scene_cache=True)
     assert sorted(p.name for p in (tiny_data / "scene_cache").iterdir()) == folders
     assert again["metrics"] == cached["metrics"]

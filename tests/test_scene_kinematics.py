@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.path import Path as PolygonPath
 
+from goirl_ref import commands
 from goirl_ref.scene.provenance import content_fingerprint
 from goirl_ref.scene.synthetic import dataset, make_map, make_scenario, make_scenarios, simulate_traffic
 from goirl_ref.scene.synthetic.kinematics import (FOCAL_KINDS, REAL_FOCAL_SHARES, displacement_speed, focal_kinds,
@@ -228,11 +229,12 @@ def test_recheck_keeps_the_finished_manifest_until_a_file_is_rewritten(tmp_path,
 
 def test_generate_main_records_the_focal_mix_in_the_manifest(tmp_path, monkeypatch):
     monkeypatch.setattr(dataset, "REAL_LOGS_DIR", tmp_path / "no_logs")           # no comparison here
-    args = Namespace(out=str(tmp_path / "data"), n_train=0, n_val=0, n_test=3, seed=1, focal_mix="real")
-    assert dataset.generate_main(args) == 0
+    args = Namespace(out=str(tmp_path / "data"), n_train=0, n_val=0, n_test=3, seed=1, focal_mix="real",
+                     allow_stale=False, real_maps=None, real_map_share=0.0)
+    assert commands.generate_main(args) == 0
     manifest = json.loads((tmp_path / "data" / "manifest.json").read_text())
     traffic = manifest["settings"]["traffic"]
     assert traffic["focal_mix"] == "real" and traffic["parked_density"] == MIX_TRAFFIC["parked_density"]
     assert traffic["stop_wait"] == list(MIX_TRAFFIC["stop_wait"]) and "comparison" not in manifest["report"]
     with pytest.raises(ValueError, match="other settings"):          # the same folder, the default mix
-        dataset.generate_main(Namespace(**{**vars(args), "focal_mix": "synthetic"}))
+        commands.generate_main(Namespace(**{**vars(args), "focal_mix": "synthetic"}))
