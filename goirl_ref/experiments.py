@@ -426,11 +426,14 @@ def goirl_predict_all(params2, cache: Stage1Memo, scenes, config, seed=0, batch_
 
 def demonstration_fde_all(params2, cache: Stage1Memo, gt, grids, config, batch_size=64) -> dict:
     """``model.demonstration_fde`` of every scene of the stage-1 memo ``cache``, ``batch_size`` scenes per
-    call (only one batch of stage-1 outputs in memory): the batch means weighted by batch size."""
+    call (only one batch of stage-1 outputs in memory): the batch means weighted by batch size (up to
+    ``batch_size`` scenes: the one call's result as it is)."""
     n = len(cache.scenes)
     parts = [(min(batch_size, n - i), model.demonstration_fde(params2, cache.rows(slice(i, i + batch_size)),
                                                               gt[i:i + batch_size], grids, config))
              for i in range(0, n, batch_size)]
+    if len(parts) == 1:
+        return parts[0][1]
     return {k: float(sum(size * part[k] for size, part in parts) / n) for k in parts[0][1]}
 
 

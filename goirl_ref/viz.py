@@ -21,6 +21,7 @@ from matplotlib.figure import Figure    # write_figures: no pyplot, the caller's
 from goirl_ref.irl.grid import Grid
 from goirl_ref.irl.mdp import END, MOVES, N_ACTIONS
 from goirl_ref.model import focal_future
+from goirl_ref.scene.cache import summaries
 
 DRIVABLE_COLOR, DRIVABLE_ALPHA = "#7A7A7A", 0.5
 LANE_COLOR = "#E0E0E0"
@@ -291,7 +292,7 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4)
     fig_dir = Path(out_dir) / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    gt, _ = focal_future(test_scenes, preds[next(iter(preds))][0].shape[2])
+    gt, _ = focal_future(summaries(test_scenes), preds[next(iter(preds))][0].shape[2])   # no scene loaded
     methods = [m for m in preds if "K=1" not in m][:4]
     fig = Figure(figsize=(3.2 * n_examples, 3.2 * len(methods)))
     axes = fig.subplots(len(methods), n_examples, squeeze=False)
