@@ -16,10 +16,13 @@ def _add_data_args(p, default_data="data/synthetic"):
     p.add_argument("--av2-dir", default=None,
                    help="folder of real Argoverse 2 scenarios (train/ val/ test/ with one folder per "
                         "scenario) to use instead of --data")
-    p.add_argument("--scene-cache", action="store_true",
-                   help="keep the preprocessed scenes (and stage-1 outputs) on disk in <data>/scene_cache/ "
-                        "(or <av2-dir>/scene_cache/), reused by the next run, and read only each batch into "
-                        "memory (same numbers as without)")
+    p.add_argument("--no-scene-cache", action="store_true",
+                   help="hold every preprocessed scene (and its stage-1 outputs) in memory instead of the scene "
+                        "cache: by default they are kept on disk in <data>/scene_cache/ (or <av2-dir>/scene_cache/), "
+                        "read one batch at a time and reused by the next command on the same data and config "
+                        "(same numbers either way)")
+    p.add_argument("--scene-cache-dir", default=None, metavar="DIR",
+                   help="keep the scene cache in DIR instead of beside the data (e.g. data on a read-only disk)")
 
 
 DEBUG_HELP = "on an error, show the full traceback instead of one line"

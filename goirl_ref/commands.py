@@ -25,7 +25,6 @@ from goirl_ref import experiments as ex, viz
 from goirl_ref.barricade_experiment import barricade_experiment
 from goirl_ref.model import ABLATIONS, CONFIG_NAMES, RUN_CONFIG, GoIRLConfig
 from goirl_ref.scene import provenance
-from goirl_ref.scene.cache import prepare_cached, scene_cache_root
 from goirl_ref.parallel import check_backend, side_by_side
 
 # the demo's model is the run's: the small config on the 2-m drivable-area lattice (model.COARSE_DA; a
@@ -86,13 +85,28 @@ def _refuse_other_config(run_dir: Path, config: GoIRLConfig, command: str):
                          f"pass --out NEW_DIR")
 
 
-def _splits(data_dir, av2_dir, config, names=("train", "val", "test"), limits=None, cache_root=None):
-    out = {}
+SCENE_CACHE = True     # train / run / evaluate / demo keep the preprocessed scenes in <data>/scene_cache/
+
+
+def scene_cache_root(scene_cache, data_dir=None, av2_dir=None) -> Path | None:
+    """Where a command's scene cache lives (``scene.cache``): None for ``scene_cache`` False (every scene
+    in memory), ``<av2_dir or data_dir>/scene_cache`` for True, else the folder ``scene_cache``.
+
+    Beside the data by default: the key depends on the data, the preprocessing config and the code, not
+    on the run, so every run, seed and command on the same data reads the one copy."""
+    if scene_cache is False or scene_cache is None:
+        return None
+    if scene_cache is True:
+        return Path(av2_dir if av2_dir is not None else data_dir) / "scene_cache"
+    return Path(scene_cache)
+
+
+def _splits(data_dir, av2_dir, config, names=("train", "val", "test"), limits=None, scene_cache=False):
+    out, root = {}, scene_cache_root(scene_cache, data_dir, av2_dir)
     for split in names:
         limit = None if limits is None else limits.get(split)
-        scenarios = ex.load_split_scenarios(data_dir, split, av2_dir, limit=limit)
-        scenes, kept, skipped = (ex.prepare(scenarios, config) if cache_root is None     # cache: read per batch
-                                 else prepare_cached(scenarios, config, cache_root, ex.prepare))
+        scenarios = ex.load_split_scenarios(data_dir, split, av2_dir, limit=limit, lazy=root is not None)
+        scenes, kept, skipped = ex.prepare_split(scenarios, config, root)
         if not scenes:
             raise ValueError(f"split {split}: no usable scene (skipped: {skipped})")
         if skipped:
@@ -137,6 +151,15 @@ SETTINGS_OPTIONS = ("steps", "batch_size", "validate_every", "seed", "workers", 
                     "ablations")
 
 
+def _scene_cache(args):
+    """``scene_cache`` of a parsed ``train`` / ``run`` / ``evaluate`` command line: ``--scene-cache-dir``
+    (a folder), ``--no-scene-cache`` (False) or ``SCENE_CACHE``; both flags at once raise ValueError."""
+    if args.scene_cache_dir is not None and args.no_scene_cache:
+        raise ValueError("--no-scene-cache and --scene-cache-dir contradict each other: pass one of them")
+    return Path(args.scene_cache_dir) if args.scene_cache_dir is not None else (not args.no_scene_cache
+                                                                                 and SCENE_CACHE)
+
+
 def _settings(args) -> ex.RunSettings:
     """The RunSettings of a parsed ``train`` / ``run`` / ``evaluate`` command line: ``RunSettings()``
     with the options of ``SETTINGS_OPTIONS`` that command has (``evaluate`` has only ``--seed``)."""
@@ -146,17 +169,19 @@ def _settings(args) -> ex.RunSettings:
 
 def train_stage(run_dir, stage: str, settings: ex.RunSettings, data_dir=None, av2_dir=None,
                 config_name: str | None = None, dtype: str | None = None, ablation: str = "full",
-                allow_stale: bool = False, scene_cache=None) -> None:
+                allow_stale: bool = False, scene_cache=SCENE_CACHE) -> None:
     """``train``: ``stage`` "1" (encoders + reward head, MaxEnt), "2" (the decoder variant ``ablation``
     on the folder's best stage 1), "bc_grid" (the grid BC on it) or "bc" (the agent BC, for
     ``settings.agent_bc_steps``) into ``run_dir`` (resumed if present), on the train / val
     splits of ``data_dir`` (generated) or ``av2_dir`` (real Argoverse 2). ``config_name`` / ``dtype``:
-    the model of a new folder (``_config_for``); ``allow_stale``: see ``provenance.check_data``."""
+    the model of a new folder (``_config_for``); ``allow_stale``: see ``provenance.check_data``;
+    ``scene_cache``: True (the scenes in ``<data>/scene_cache/``, read per batch), False (in memory) or
+    the cache's folder (``scene_cache_root``; the same numbers either way)."""
     provenance.check_data(data_dir, av2_dir, allow_stale)  # stale / mixed data: refused unless allow_stale
     run_dir = Path(run_dir)
     config = _config_for(run_dir, config_name, dtype)
     params1 = ex.load_best(run_dir / "stage1") if stage in ("2", "bc_grid") else None   # before the data
-    data = _splits(data_dir, av2_dir, config, ("train", "val"), cache_root=scene_cache)
+    data = _splits(data_dir, av2_dir, config, ("train", "val"), scene_cache=scene_cache)
     (train, train_scenarios), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
         if stage == "1":
@@ -176,7 +201,7 @@ def train_main(args) -> int:
         settings = replace(settings, bc_steps=args.steps)
     train_stage(args.run, args.stage, settings, data_dir=args.data, av2_dir=args.av2_dir,
                 config_name=args.config, dtype=args.dtype, ablation=args.ablation, allow_stale=args.allow_stale,
-                scene_cache=scene_cache_root(args))
+                scene_cache=_scene_cache(args))
     return 0
 
 
@@ -229,15 +254,16 @@ def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True, 
 
 
 def evaluate_run(run_dir, settings: ex.RunSettings, data_dir=None, av2_dir=None, split: str = "test",
-                 out_dir=None, allow_stale: bool = False, command: str | None = None, scene_cache=None) -> None:
+                 out_dir=None, allow_stale: bool = False, command: str | None = None,
+                 scene_cache=SCENE_CACHE) -> None:
     """``evaluate``: every trained variant of ``run_dir`` and the baselines on ``split`` (metrics, the
     barricade experiment, figures) into ``out_dir`` (default ``<run>/results``). ``command``: recorded
-    in the results (None: this process's ``sys.argv``)."""
+    in the results (None: this process's ``sys.argv``); ``scene_cache`` as in ``train_stage``."""
     provenance.check_data(data_dir, av2_dir, allow_stale)  # stale / mixed data: refused unless allow_stale
     run_dir = Path(run_dir)
     config = _config_for(run_dir)
     settings = replace(settings, ablations=tuple(ABLATIONS))                          # every variant trained
-    data = _splits(data_dir, av2_dir, config, ("train", split), cache_root=scene_cache)
+    data = _splits(data_dir, av2_dir, config, ("train", split), scene_cache=scene_cache)
     data["test"] = data[split]
     command = " ".join(sys.argv) if command is None else command
     with threadpool_limits(1):
@@ -247,13 +273,13 @@ def evaluate_run(run_dir, settings: ex.RunSettings, data_dir=None, av2_dir=None,
 def evaluate_main(args) -> int:
     evaluate_run(args.run, _settings(args), data_dir=args.data, av2_dir=args.av2_dir, split=args.split,
                  out_dir=args.out, allow_stale=args.allow_stale, command=args.command_line,
-                 scene_cache=scene_cache_root(args))
+                 scene_cache=_scene_cache(args))
     return 0
 
 
 def dataset_run(run_dir, settings: ex.RunSettings, data_dir=None, av2_dir=None, config_name: str | None = None,
                 dtype: str | None = None, allow_stale: bool = False, command: str | None = None,
-                scene_cache=None) -> None:
+                scene_cache=SCENE_CACHE) -> None:
     """``run``, the scaled-down dataset run: stage 1, stage 2 for every ablation of ``settings``, both BCs,
     evaluation on test, the barricade experiment, into ``run_dir`` (resumed if present). Arguments as
     in ``train_stage`` and ``evaluate_run``."""
@@ -261,7 +287,7 @@ def dataset_run(run_dir, settings: ex.RunSettings, data_dir=None, av2_dir=None, 
     run_dir = Path(run_dir)
     config = _config_for(run_dir, config_name, dtype)
     t0 = time.time()
-    data = _splits(data_dir, av2_dir, config, cache_root=scene_cache)
+    data = _splits(data_dir, av2_dir, config, scene_cache=scene_cache)
     (train, train_scenarios), (val, _) = data["train"], data["val"]
     print(f"preprocessed {sum(len(v[0]) for v in data.values())} scenes in {time.time() - t0:.0f} s")
     command = " ".join(sys.argv) if command is None else command
@@ -274,12 +300,13 @@ def dataset_run(run_dir, settings: ex.RunSettings, data_dir=None, av2_dir=None, 
 def run_main(args) -> int:
     dataset_run(args.run, _settings(args), data_dir=args.data, av2_dir=args.av2_dir, config_name=args.config,
                 dtype=args.dtype, allow_stale=args.allow_stale, command=args.command_line,
-                scene_cache=scene_cache_root(args))
+                scene_cache=_scene_cache(args))
     return 0
 
 
-def demo_run(out_dir, seed: int = 0) -> None:
-    """``demo``: generate a small synthetic set, train both stages and BC briefly, evaluate, write figures."""
+def demo_run(out_dir, seed: int = 0, scene_cache=SCENE_CACHE) -> None:
+    """``demo``: generate a small synthetic set, train both stages and BC briefly, evaluate, write figures
+    (``scene_cache`` as in ``train_stage``; True: in ``<out>/data/scene_cache/``)."""
     from goirl_ref.scene.synthetic.dataset import generate_dataset
     out = Path(out_dir)
     t0 = time.time()
@@ -288,7 +315,7 @@ def demo_run(out_dir, seed: int = 0) -> None:
     generate_dataset(data_dir, n_train=96, n_val=16, n_test=32, seed=seed, progress=False)
     config = _config_for(out, DEMO_CONFIG)
     settings = replace(DEMO_SETTINGS, seed=seed)
-    data = _splits(str(data_dir), None, config)
+    data = _splits(str(data_dir), None, config, scene_cache=scene_cache)
     (train, train_scenarios), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
         _train_all(train, val, train_scenarios, config, out, settings)

@@ -16,6 +16,7 @@ the best parameters so far are kept in ``best.npz``; the test split is only read
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import asdict, dataclass
 from functools import partial
@@ -31,9 +32,11 @@ from goirl_ref.baselines import (
 from goirl_ref.metrics import (cluster_of, difference_table, forecasting_metrics, metric_table, mode_spread,
                                paired_differences, per_scene_metrics, save_per_scene, summarize)
 from goirl_ref.reward_probe import ordering_table
-from goirl_ref.scene.barricade_data import augment_barricades
-from goirl_ref.scene.cache import RowStore, SceneCache, prepare_cached, summaries
-from goirl_ref.scene.preprocess import preprocess
+from goirl_ref.scene import barricade_data
+from goirl_ref.scene.barricade_data import augment_barricade, augment_barricades
+from goirl_ref.scene.cache import MappedScenarios, RowStore, SceneCache, ScenarioFiles, prepare_cached, summaries
+from goirl_ref.scene.preprocess import prepare_scenes
+from goirl_ref.scene.provenance import code_fingerprint, modules_behind
 from goirl_ref.scene.npz import load_scenario_npz
 from goirl_ref.parallel import check_backend, joblib_backend, parallel_loss_and_grads
 from goirl_ref.train import epoch_order, train_loop
@@ -87,10 +90,12 @@ BC_NAMES = {"bc": "BC (agent feature, from scratch)", "bc_grid": "BC (stage-1 gr
 
 # ------------------------------------------------------------------------------------------- data
 
-def load_split_scenarios(data_dir=None, split="train", av2_dir=None, limit=None) -> list:
+def load_split_scenarios(data_dir=None, split="train", av2_dir=None, limit=None, lazy=False):
     """The raw ``Scenario``s of one split, from ``--data`` or ``--av2-dir`` (``prepare`` preprocesses
     them): ``<data_dir>/<split>/*.npz`` (generated) or ``<av2_dir>/<split>/*/`` (real Argoverse 2
-    scenario folders). Raises ValueError when the folder is missing or empty."""
+    scenario folders), the first ``limit`` in name order. A list, or with ``lazy`` a
+    ``scene.cache.ScenarioFiles`` that reads a file when indexed (nothing read yet). Raises ValueError
+    when the folder is missing or empty."""
     if av2_dir is not None:
         from goirl_ref.scene.av2 import load_scenario
         folder = Path(av2_dir) / split
@@ -107,27 +112,29 @@ def load_split_scenarios(data_dir=None, split="train", av2_dir=None, limit=None)
     if not items:
         raise ValueError(f"load_split_scenarios: no scenarios in {folder} (generate them with `python -m goirl_ref "
                          f"generate --out {data_dir}` or pass --av2-dir)")
-    return [reader(p) for p in items[:limit]]
+    files = ScenarioFiles(items[:limit], reader)
+    return files if lazy else list(files)
 
 
 def prepare(scenarios, config: model.GoIRLConfig):
     """Preprocess scenarios; keep those with a fully observed future of t_f steps whose focal agent
-    is on the grid. Returns (scenes, kept scenarios, skipped: dict reason -> count)."""
-    scenes, kept, skipped = [], [], {}
-    t_f = config.stage2.t_f
-    for scenario in scenarios:
-        try:
-            scene = preprocess(scenario, config.preprocess)
-        except ValueError as exc:
-            reason = str(exc).split(":")[0][:60]
-            skipped[reason] = skipped.get(reason, 0) + 1
-            continue
-        if len(scene.focal_future_valid) < t_f or not np.all(scene.focal_future_valid[:t_f]):
-            skipped["future not fully observed"] = skipped.get("future not fully observed", 0) + 1
-            continue
-        scenes.append(scene)
-        kept.append(scenario)
-    return scenes, kept, skipped
+    is on the grid. Returns (scenes, kept scenarios, skipped: dict reason -> count)
+    (``scene.preprocess.prepare_scenes`` with ``config.preprocess`` and ``config.stage2.t_f``)."""
+    return prepare_scenes(scenarios, config.preprocess, config.stage2.t_f)
+
+
+def prepare_split(scenarios, config: model.GoIRLConfig, cache_root=None):
+    """``prepare`` in memory (``cache_root`` None: a list of SceneInputs) or through the scene cache in
+    ``cache_root`` (a ``SceneCache``, read per batch; ``scenarios`` then a ``ScenarioFiles``, whose kept
+    part is returned as one too). Returns (scenes, kept scenarios, skipped)."""
+    if cache_root is None:
+        return prepare(scenarios, config)
+    if not isinstance(scenarios, ScenarioFiles):
+        raise ValueError(f"prepare_split: the scene cache reads a ScenarioFiles (load_split_scenarios(..., "
+                         f"lazy=True)), got {type(scenarios).__name__}")
+    scenes, rows, skipped = prepare_cached(scenarios, scenarios.fingerprint(), config.preprocess, config.stage2.t_f,
+                                           cache_root)
+    return scenes, scenarios[rows], skipped
 
 
 def _grids(scenes):
@@ -148,7 +155,7 @@ class Stage1Memo:
         if batch_size < 1:
             raise ValueError(f"Stage1Memo: batch_size must be >= 1, got {batch_size}")
         self.params1, self.scenes, self.config, self.batch_size = params1, scenes, config, int(batch_size)
-        # the rows of a SceneCache go to a temporary file beside it (1.5 MB a scene at the small config)
+        # the rows of a SceneCache go to a temporary file in its folder (1.5 MB a scene at the small config)
         self.done = RowStore(scenes.folder) if isinstance(scenes, SceneCache) else {}
         self._stacked = None
 
@@ -177,9 +184,9 @@ class Stage1Memo:
     def rows(self, idx) -> dict:
         idx = np.atleast_1d(np.arange(len(self.scenes))[idx])
         self._encode([int(i) for i in dict.fromkeys(idx.tolist()) if int(i) not in self.done])
-        first = self.done[int(idx[0])]            # arrays are stacked; ragged records (agent_context) listed
-        return {k: (list if isinstance(first[k], tuple) else np.stack)([self.done[int(i)][k] for i in idx])
-                for k in first}
+        got = [self.done[int(i)] for i in idx]    # one read per scene of a RowStore
+        return {k: (list if isinstance(got[0][k], tuple) else np.stack)([row[k] for row in got])  # records listed
+                for k in got[0]}
 
     def all(self, progress=False) -> dict:
         """Every scene's outputs stacked ({key: (N, ...)}); kept, and the per-scene rows become views of it."""
@@ -256,9 +263,7 @@ def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, pro
     if config.stage1.barricade_augment > 0:
         if scenarios is None:
             raise ValueError("train_stage1: barricade_augment needs the training scenarios (scenarios=...)")
-        augmented = augment_barricades(scenarios, config.stage1.barricade_augment, seed=settings.seed)
-        scenes = (prepare_cached(augmented, config, scenes.folder.parent, prepare) if isinstance(scenes, SceneCache)
-                  else prepare(augmented, config))[0]
+        scenes = _augmented_scenes(scenes, scenarios, config, settings.seed)
     if isinstance(settings.workers, bool) or not isinstance(settings.workers, int) or settings.workers < 1:
         raise ValueError(f"train_stage1: RunSettings.workers must be an int >= 1, got {settings.workers!r}")
     check_backend(settings.backend, settings.scheduler, settings.workers)
@@ -288,6 +293,19 @@ def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, pro
                    checkpoint_every=settings.checkpoint_every, config={"stage": 1, **asdict(settings)},
                    progress=progress, desc="stage 1")
     return load_best(run_dir)
+
+
+def _augmented_scenes(scenes, scenarios, config, seed):
+    """The stage-1 training scenes with ``augment_barricades`` applied to their ``scenarios``: in memory for
+    a list, through the scene cache (its own folder beside ``scenes``', one scenario at a time) for a
+    SceneCache."""
+    p = config.stage1.barricade_augment
+    if not isinstance(scenes, SceneCache):
+        return prepare(augment_barricades(scenarios, p, seed=seed), config)[0]
+    augmented = MappedScenarios(scenarios, partial(augment_barricade, probability=p, seed=seed))
+    record = [scenes.key, scenes.rows.tolist(), p, seed, code_fingerprint(modules_behind(barricade_data))]
+    fingerprint = hashlib.sha256(json.dumps(record).encode()).hexdigest()[:16]
+    return prepare_cached(augmented, fingerprint, config.preprocess, config.stage2.t_f, scenes.folder.parent)[0]
 
 
 def stage1_shard_loss(params, config, scenes):
@@ -414,10 +432,10 @@ def bc_grid_predict_all(params, cache: Stage1Memo, config, batch_size=8):
 def goirl_predict_all(params2, cache: Stage1Memo, scenes, config, seed=0, batch_size=8, n_plans=None,
                       progress=False):
     """GoIRL predictions for every scene, ``batch_size`` scenes per call, from the stage-1 memo of ``scenes``."""
-    preds, probs = [], []
+    preds, probs, grids = [], [], _grids(scenes)
     for i in tqdm(range(0, len(scenes), batch_size), desc="GoIRL predict", disable=not progress):
         rng = np.random.default_rng([seed, i])
-        pred, prob, _ = model.predict_from_stage1(params2, cache.rows(slice(i, i + batch_size)), _grids(scenes),
+        pred, prob, _ = model.predict_from_stage1(params2, cache.rows(slice(i, i + batch_size)), grids,
                                                   config, rng, n_plans)
         preds.append(pred)
         probs.append(prob)

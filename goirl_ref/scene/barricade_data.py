@@ -88,12 +88,16 @@ def augment_barricades(scenarios, probability: float, seed: int = 0) -> list:
     """
     if not 0.0 <= probability <= 1.0:
         raise ValueError(f"augment_barricades: probability must lie in [0, 1], got {probability}")
-    out = []
-    for i, scenario in enumerate(scenarios):
-        rng = np.random.default_rng([seed, i])
-        polygon = random_barricade(scenario, rng) if probability > 0 and rng.random() < probability else None
-        out.append(scenario if polygon is None else block(scenario, polygon))
-    return out
+    return [augment_barricade(scenario, i, probability, seed) for i, scenario in enumerate(scenarios)]
+
+
+def augment_barricade(scenario: Scenario, i: int, probability: float, seed: int = 0) -> Scenario:
+    """Scene ``i`` of ``augment_barricades``: with ``probability`` (drawn from ``default_rng([seed, i])``)
+    ``scenario`` with one ``random_barricade``, else ``scenario`` itself; one at a time, so a split
+    streamed from disk is augmented without holding it."""
+    rng = np.random.default_rng([seed, i])
+    polygon = random_barricade(scenario, rng) if probability > 0 and rng.random() < probability else None
+    return scenario if polygon is None else block(scenario, polygon)
 
 
 def junction_barricade_set(n: int, seed: int = 0, layouts=JUNCTION_LAYOUTS, max_decision_time: float = 2.0,

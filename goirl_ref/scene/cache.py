@@ -1,29 +1,43 @@
-"""Preprocessed scenes on disk: one ``.npz`` per ``SceneInputs``, read back per batch.
+"""Preprocessed scenes on disk, read back one batch at a time: the scene cache.
 
-A split of 2,000 preprocessed scenes plus their stage-1 outputs does not fit beside a training run when
-every scene is held in memory. ``prepare_cached`` writes each scene once into a cache folder and returns a
-``SceneCache``: a sequence (``len``, ``cache[i]`` -> ``SceneInputs``, ``cache[a:b]`` -> a ``SceneCache``)
-that the training loops index like a list, so only the current batch is loaded. The small per-scene arrays
-whole-split code reads (ground truth, focal history, ids) are kept in memory (``summaries``).
-``RowStore`` holds the stage-1 outputs of such a split in a temporary file instead of a dict.
+A split held in memory costs, per training scene, its raw ``Scenario`` (about 90 kB), its ``SceneInputs``
+(about 320 kB) and, once stage 2 has drawn it, its stage-1 outputs (about 1.5 MB; the small config on the
+2-m lattice), so a run's memory grows with the split. With the cache:
 
-Layout (``root`` e.g. ``<data>/scene_cache``)::
+- ``ScenarioFiles``: the raw scenarios of a split as a sequence that reads a file when indexed; its
+  ``fingerprint()`` hashes the files' bytes (and the reading code) one file at a time.
+- ``prepare_cached``: preprocesses the split one scenario at a time into a cache folder (one file per kept
+  scene) and returns a ``SceneCache``, a sequence (``len``, ``cache[i]`` -> SceneInputs read from disk,
+  ``cache[a:b]`` / ``cache[int array]`` -> a SceneCache) that the training loops index like a list.
+  The small arrays whole-split code reads (focal history and future, ids) stay in memory: ``summaries``.
+- ``RowStore``: the stage-1 outputs of a cached split in an anonymous temporary file instead of a dict.
 
-    <root>/<key>/scene_00000.npz ...   one SceneInputs each (pickle-free, exact round trip)
-    <root>/<key>/index.npz             written last: which scenarios were kept, the skip counts, the
-                                       small arrays of ``summaries``
+So only the current batch, the summaries and fixed-size parts (the validation scenes, the test memo)
+are in memory, whatever the size of the training split. Numbers are the same bits as in memory: a
+scene file holds every array as it was (dtype, shape, bytes), the rows come back as written.
 
-``key`` (16 hex digits) hashes the preprocess config, ``t_f``, the scenarios' ``content_fingerprint`` and
-the source of the preprocessing code, so another config, other data or other code gets another folder
-and an existing folder is reused as it is. Every file is written to a temporary name and renamed into
-place (``os.replace``), and the index comes last: a crash leaves no file that reads as valid, and a folder
-without its index is rebuilt. A file that cannot be read raises a one-line ValueError naming it.
+Layout (``root``, e.g. ``<data>/scene_cache``)::
+
+    <root>/<key>/scene_00000.bin ...   one SceneInputs each (``save_scene``)
+    <root>/<key>/index.npz             written last: the kept rows, skip counts, each scene file's source
+                                       and size, and the summary arrays
+
+``key`` (16 hex digits, ``cache_key``) hashes the preprocessing config, ``t_f``, the data fingerprint,
+the source of the preprocessing and cache code and the numpy / scipy versions: other data, another config
+or other code gets another folder, and a folder with an index is reused as it is. Every file is written to
+a temporary name and renamed into place, the index last, so a crash leaves no file that reads as valid.
+
+What is checked: a folder without a readable index of its key is rebuilt (a crash, a damaged index); at
+open every scene file's size is compared with the index and a missing or truncated one is rebuilt from its
+source scenario (one line on stderr says which); at read a file's stamp (format, key, row, source) and the
+CRC-32 of its arrays are checked, and a damaged file raises a one-line ValueError naming it.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import platform
 import sys
 import tempfile
 import zipfile
@@ -34,20 +48,23 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+import scipy
 from scipy import sparse
 
 from goirl_ref.irl.grid import Grid
-from goirl_ref.scene.preprocess import SceneInputs
-from goirl_ref.scene.provenance import code_fingerprint, content_fingerprint
+from goirl_ref.scene.preprocess import SceneInputs, prepare_scenes
+from goirl_ref.scene.provenance import code_fingerprint, modules_behind
 
-CACHE_FORMAT = "goirl-ref-scene-cache-v1"
-_READ_ERRORS = (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
+CACHE_FORMAT = "goirl-ref-scene-cache-v2"
+MAGIC = b"GOIRLSC2"                    # first bytes of a scene file
+ALIGN = 64                             # arrays start at multiples of 64 bytes in a scene file's blob
+_READ_ERRORS = (ValueError, OSError, EOFError, KeyError, TypeError, zipfile.BadZipFile, zlib.error)
 
 
 # ------------------------------------------------------------------------------------- one scene file
 
 def _encode(name: str, value, arrays: dict) -> str:
-    """Put one SceneInputs field into ``arrays`` (npz members named ``name`` or ``name.part``); its kind."""
+    """Put one SceneInputs field into ``arrays`` (entries ``name`` or ``name.part``); returns its kind."""
     if isinstance(value, str):
         arrays[name] = np.array(value)
         return "str"
@@ -76,32 +93,34 @@ def _encode(name: str, value, arrays: dict) -> str:
     return "array"
 
 
-def _decode(data, name: str, kind: str):
+def _decode(arrays: dict, name: str, kind: str):
+    """The SceneInputs field ``name`` of kind ``kind`` back from ``arrays`` (``_encode``'s inverse)."""
     if kind == "str":
-        return str(data[name])
+        return str(arrays[name])
     if kind == "grid":
-        h, w, res, ox, oy = data[name]
+        h, w, res, ox, oy = arrays[name]
         return Grid(int(h), int(w), float(res), (float(ox), float(oy)))
     if kind == "csr":
-        return sparse.csr_matrix((data[f"{name}.data"], data[f"{name}.indices"], data[f"{name}.indptr"]),
-                                 shape=tuple(int(n) for n in data[f"{name}.shape"]))
+        return sparse.csr_matrix((arrays[f"{name}.data"], arrays[f"{name}.indices"], arrays[f"{name}.indptr"]),
+                                 shape=tuple(int(n) for n in arrays[f"{name}.shape"]))
     if kind == "csr_tuple":
-        return tuple(_decode(data, f"{name}.{k}", "csr") for k in range(int(data[f"{name}.n"])))
+        return tuple(_decode(arrays, f"{name}.{k}", "csr") for k in range(int(arrays[f"{name}.n"])))
     if kind == "int_tuple":
-        return tuple(int(v) for v in data[name])
+        return tuple(int(v) for v in arrays[name])
     if kind == "int":
-        return int(data[name])
+        return int(arrays[name])
     if kind == "float":
-        return float(data[name])
-    return data[name]
+        return float(arrays[name])
+    return arrays[name]
 
 
-def _write_atomic(path: Path, arrays: dict) -> None:
-    """``np.savez_compressed`` to a temporary name beside ``path``, flushed to disk, then renamed onto it."""
+def _replace_atomic(path: Path, write) -> None:
+    """``write(handle)`` into a temporary file beside ``path``, flushed to disk, then renamed onto ``path``
+    (a reader sees the old file or the whole new one; a crash leaves only a hidden ``.tmp`` file)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as handle:
-            np.savez_compressed(handle, **arrays)
+            write(handle)
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
@@ -109,43 +128,111 @@ def _write_atomic(path: Path, arrays: dict) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def save_scene(scene: SceneInputs, path, key: str) -> Path:
-    """Write one ``SceneInputs`` to ``path`` atomically (no pickle); ``load_scene(path, key)`` reads it back
-    field for field, bit for bit (dtypes, CSR index arrays and tuples as they were)."""
+def save_scene(scene: SceneInputs, path, stamp: dict) -> int:
+    """Write one ``SceneInputs`` to ``path`` atomically; returns the file's size in bytes.
+
+    File: ``MAGIC``, the header's length (8 bytes, little endian), a JSON header (``stamp``, e.g.
+    {"key", "row", "source"}; each field's kind; each array's dtype, shape and offset; the CRC-32 of the
+    blob) and the blob (every array's bytes at ``ALIGN``-byte offsets) compressed with zlib. One read and
+    one decompression per scene (an ``.npz`` of the 90 arrays of a scene reads about 20 x slower)."""
     arrays, kinds = {}, {}
     for f in fields(SceneInputs):
         kinds[f.name] = _encode(f.name, getattr(scene, f.name), arrays)
-    arrays.update(format=np.array(CACHE_FORMAT), key=np.array(key), kinds=np.array(json.dumps(kinds)))
+    parts, table, offset = [], [], 0
+    for name, value in arrays.items():
+        data = np.ascontiguousarray(value).tobytes()
+        pad = -offset % ALIGN
+        parts += [b"\0" * pad, data]
+        offset += pad
+        table.append([name, value.dtype.str, list(value.shape), offset])
+        offset += len(data)
+    blob = b"".join(parts)
+    header = json.dumps({"format": CACHE_FORMAT, **stamp, "kinds": kinds, "arrays": table,
+                         "crc32": zlib.crc32(blob)}).encode()
+    body = MAGIC + len(header).to_bytes(8, "little") + header + zlib.compress(blob, 1)
+    _replace_atomic(Path(path), lambda handle: handle.write(body))
+    return len(body)
+
+
+def _damaged(path: Path, why: str) -> ValueError:
+    return ValueError(f"{path}: damaged scene-cache file ({why}); remove {path.parent} to rebuild the cache")
+
+
+def load_scene(path, stamp: dict) -> SceneInputs:
+    """The ``SceneInputs`` of a ``save_scene`` file whose stamp is ``stamp``, field for field and bit for bit
+    (dtypes, CSR index arrays, tuples; every array its own writeable copy). A file that is unreadable,
+    truncated, of another stamp or whose CRC-32 does not match raises a one-line ValueError naming it."""
     path = Path(path)
-    _write_atomic(path, arrays)
-    return path
-
-
-def _open_checked(path: Path, key: str, what: str):
-    """The loaded npz at ``path`` if it is a ``what`` file of this cache format and ``key``, else ValueError."""
     try:
-        data = np.load(path, allow_pickle=False)
-        stamp = (str(data["format"]), str(data["key"]))
+        body = path.read_bytes()
+        n = int.from_bytes(body[len(MAGIC):len(MAGIC) + 8], "little")
+        header = json.loads(body[len(MAGIC) + 8:len(MAGIC) + 8 + n]) if body[:len(MAGIC)] == MAGIC else None
+        blob = zlib.decompress(body[len(MAGIC) + 8 + n:]) if isinstance(header, dict) else None
     except _READ_ERRORS as err:
-        raise ValueError(f"{path}: corrupt scene-cache {what} ({type(err).__name__}: {err}); delete it to "
-                         f"rebuild the cache") from None
-    if stamp != (CACHE_FORMAT, key):
-        raise ValueError(f"{path}: scene-cache {what} of format {stamp[0]} and key {stamp[1]}, expected "
-                         f"{CACHE_FORMAT} and {key}; delete it to rebuild the cache")
-    return data
+        raise _damaged(path, f"{type(err).__name__}: {' '.join(str(err).split())}") from None
+    if blob is None:
+        raise _damaged(path, "not a scene-cache file")
+    found = {k: header.get(k) for k in ("format", *stamp)}
+    if found != {"format": CACHE_FORMAT, **stamp}:
+        raise _damaged(path, f"stamp {found}, expected {({'format': CACHE_FORMAT, **stamp})}")
+    if zlib.crc32(blob) != header["crc32"]:
+        raise _damaged(path, "CRC-32 mismatch")
+    arrays = {}
+    for name, dtype, shape, offset in header["arrays"]:
+        size = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+        arrays[name] = np.frombuffer(blob, dtype=dtype, count=size // np.dtype(dtype).itemsize,
+                                     offset=offset).reshape(shape).copy()
+    return SceneInputs(**{f.name: _decode(arrays, f.name, header["kinds"][f.name]) for f in fields(SceneInputs)})
 
 
-def load_scene(path, key: str) -> SceneInputs:
-    """The ``SceneInputs`` of a ``save_scene`` file; ValueError naming the file when it is unreadable,
-    truncated, of another cache key or missing a field."""
-    path = Path(path)
-    with _open_checked(path, key, "scene file") as data:
-        try:
-            kinds = json.loads(str(data["kinds"]))
-            return SceneInputs(**{f.name: _decode(data, f.name, kinds[f.name]) for f in fields(SceneInputs)})
-        except _READ_ERRORS as err:
-            raise ValueError(f"{path}: corrupt scene-cache scene file ({type(err).__name__}: {err}); delete it "
-                             f"to rebuild the cache") from None
+# ------------------------------------------------------------------------------- raw scenarios, lazily
+
+class ScenarioFiles(Sequence):
+    """The raw ``Scenario``s of a split, read from their files when indexed: ``len``, ``files[i]`` ->
+    ``reader(paths[i])`` (read every time), ``files[slice]`` / ``files[int array]`` -> a ScenarioFiles.
+
+    ``paths``: one file (``.npz``) or folder (an Argoverse 2 scenario) per scenario; ``reader``: the function
+    that reads one (``scene.npz.load_scenario_npz``, ``scene.av2.load_scenario``)."""
+
+    def __init__(self, paths, reader):
+        self.paths, self.reader = [Path(p) for p in paths], reader
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice) or (isinstance(i, (list, np.ndarray)) and np.ndim(i) == 1):
+            return ScenarioFiles([self.paths[int(r)] for r in np.arange(len(self))[i]], self.reader)
+        return self.reader(self.paths[i])          # IndexError past the end ends iteration
+
+    def fingerprint(self) -> str:
+        """16 hex digits of sha256 over every file's name and bytes (an Argoverse 2 folder: each file in it,
+        in name order) and the source of the reading code, one file in memory at a time."""
+        digest = hashlib.sha256(code_fingerprint(modules_behind(sys.modules[self.reader.__module__])).encode())
+        for path in self.paths:
+            for item in sorted(p for p in path.iterdir() if p.is_file()) if path.is_dir() else [path]:
+                digest.update(f"{path.name}/{item.name}\0".encode())
+                with open(item, "rb") as handle:
+                    for chunk in iter(lambda: handle.read(1 << 20), b""):
+                        digest.update(chunk)
+        digest.update(f"n={len(self.paths)}".encode())
+        return digest.hexdigest()[:16]
+
+
+class MappedScenarios(Sequence):
+    """``fn(base[i], i)`` for every ``i`` of the sequence ``base``, computed when indexed (e.g. the
+    barricade augmentation of ``ScenarioFiles``, one scenario at a time)."""
+
+    def __init__(self, base: Sequence, fn):
+        self.base, self.fn = base, fn
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i):
+        if not isinstance(i, (int, np.integer)):
+            raise TypeError(f"MappedScenarios: index with an int, got {type(i).__name__}")
+        return self.fn(self.base[i], int(i))
 
 
 # -------------------------------------------------------------------------------------- the sequence
@@ -169,21 +256,24 @@ class SceneCache(Sequence):
     """Preprocessed scenes in a cache folder, loaded when indexed: ``len``, ``cache[i]`` -> SceneInputs
     (read from disk each time), ``cache[slice]`` / ``cache[int array]`` -> a SceneCache of those scenes.
 
-    ``folder``: the cache folder; ``files``: one scene file per scene, in order; ``summary``: {name: (N, ...)}
-    arrays of ``SUMMARY_FIELDS`` and ``scenario_id`` (N,) str, kept in memory."""
+    ``folder``: the cache folder; ``key``: its ``cache_key``; ``rows``: the folder's scene numbers of these
+    scenes (N,); ``sources``: each one's source file name (N,); ``summary``: {name: (N, ...)} arrays of
+    ``SUMMARY_FIELDS`` and ``scenario_id``, kept in memory."""
 
-    def __init__(self, folder, key: str, files: list, summary: dict):
-        self.folder, self.key, self.files, self.summary = Path(folder), key, list(files), summary
+    def __init__(self, folder, key: str, rows, sources, summary: dict):
+        self.folder, self.key, self.rows, self.sources = Path(folder), key, np.asarray(rows), np.asarray(sources)
+        self.summary = summary
 
     def __len__(self) -> int:
-        return len(self.files)
+        return len(self.rows)
 
     def __getitem__(self, i):
         if isinstance(i, slice) or (isinstance(i, (list, np.ndarray)) and np.ndim(i) == 1):
-            rows = np.arange(len(self))[i]
-            return SceneCache(self.folder, self.key, [self.files[r] for r in rows],
-                              {k: v[rows] for k, v in self.summary.items()})
-        return load_scene(self.files[i], self.key)        # IndexError past the end ends iteration
+            pick = np.arange(len(self))[i]
+            return SceneCache(self.folder, self.key, self.rows[pick], self.sources[pick],
+                              {k: v[pick] for k, v in self.summary.items()})
+        row = int(self.rows[i])                         # IndexError past the end ends iteration
+        return load_scene(_scene_file(self.folder, row), _stamp(self.key, row, self.sources[i]))
 
     def summaries(self) -> list:
         """One ``SceneSummary`` per scene, from memory."""
@@ -200,34 +290,49 @@ def summaries(scenes) -> Sequence:
 
 # ------------------------------------------------------------------------------------------ building
 
-def cache_key(scenarios, config, fingerprint: str | None = None) -> str:
-    """16 hex digits of sha256 over the cache format, ``config.preprocess``, ``config.stage2.t_f``, the
-    scenarios' ``content_fingerprint`` (or the given ``fingerprint``) and the preprocessing source code."""
-    from goirl_ref.irl import grid, quantize
-    from goirl_ref.scene import geometry, preprocess, scenario
-    code = code_fingerprint([sys.modules[__name__], grid, quantize, geometry, preprocess, scenario])
-    record = {"format": CACHE_FORMAT, "preprocess": asdict(config.preprocess), "t_f": config.stage2.t_f,
-              "data": fingerprint or content_fingerprint(scenarios), "code": code}
+def cache_key(fingerprint: str, preprocess_config, t_f: int) -> str:
+    """16 hex digits of sha256 over the cache format, the data ``fingerprint`` (``ScenarioFiles.fingerprint``),
+    ``preprocess_config``, ``t_f``, the source of the preprocessing and cache code and the numpy / scipy
+    versions (preprocessing with another version may differ in the last bit from what is on disk)."""
+    code = code_fingerprint(modules_behind(sys.modules[__name__]))
+    record = {"format": CACHE_FORMAT, "data": fingerprint, "preprocess": asdict(preprocess_config), "t_f": t_f,
+              "code": code, "numpy": np.__version__, "scipy": scipy.__version__, "python": platform.python_version()}
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _scene_file(folder: Path, j: int) -> Path:
-    return folder / f"scene_{j:05d}.npz"
+def _scene_file(folder: Path, row: int) -> Path:
+    return folder / f"scene_{row:05d}.bin"
+
+
+def _stamp(key: str, row: int, source) -> dict:
+    return {"key": key, "row": int(row), "source": str(source)}
+
+
+def _source_name(scenarios, i: int, scenario) -> str:
+    """What a scene file says it came from: the raw file's name for ``ScenarioFiles``, else the id."""
+    return scenarios.paths[i].name if isinstance(scenarios, ScenarioFiles) else str(scenario.scenario_id)
 
 
 def _read_index(folder: Path, key: str):
-    with _open_checked(folder / "index.npz", key, "index") as data:
-        try:
-            n = int(data["n"])
+    """(summary, kept, skipped, sources, sizes) of ``folder/index.npz``, or None when it is missing,
+    unreadable or of another key (the folder is then rebuilt)."""
+    path = folder / "index.npz"
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if (str(data["format"]), str(data["key"])) != (CACHE_FORMAT, key):
+                raise ValueError(f"format {data['format']} and key {data['key']}, expected {CACHE_FORMAT} and {key}")
             summary = {k: data[k] for k in ("scenario_id", *SUMMARY_FIELDS)}
-            kept, skipped = data["kept"], json.loads(str(data["skipped"]))
-        except _READ_ERRORS as err:
-            raise ValueError(f"{folder / 'index.npz'}: corrupt scene-cache index ({type(err).__name__}: "
-                             f"{err}); delete it to rebuild the cache") from None
-    if any(len(v) != n for v in summary.values()) or len(kept) != n:
-        raise ValueError(f"{folder / 'index.npz'}: corrupt scene-cache index (arrays of other lengths than "
-                         f"n={n}); delete it to rebuild the cache")
-    return SceneCache(folder, key, [_scene_file(folder, j) for j in range(n)], summary), kept, skipped
+            kept, sizes, sources = data["kept"], data["sizes"], data["sources"]
+            skipped = json.loads(str(data["skipped"]))
+        if any(len(v) != len(kept) for v in (*summary.values(), sizes, sources)):
+            raise ValueError("arrays of different lengths")
+    except _READ_ERRORS as err:
+        print(f"scene cache: {path} unreadable ({type(err).__name__}: {' '.join(str(err).split())}); "
+              f"rebuilding {folder}", file=sys.stderr)
+        return None
+    return summary, kept, skipped, sources, sizes
 
 
 def _stack(name: str, values: list, folder: Path) -> np.ndarray:
@@ -237,40 +342,63 @@ def _stack(name: str, values: list, folder: Path) -> np.ndarray:
     return np.stack(values)
 
 
-def prepare_cached(scenarios, config, root, prepare):
-    """``prepare(scenarios, config)`` through the cache in ``root``: (SceneCache, kept scenarios, skipped).
-
-    ``prepare``: the in-memory preprocessing (``experiments.prepare``), called one scenario at a time so
-    only one preprocessed scene is in memory while the cache is built. A complete folder of the same key
-    is read instead (its skip counts come from the index)."""
-    scenarios = list(scenarios)
-    key = cache_key(scenarios, config)
-    folder = Path(root) / key
-    if (folder / "index.npz").exists():
-        cache, kept, skipped = _read_index(folder, key)
-        return cache, [scenarios[int(i)] for i in kept], skipped
+def _build(scenarios, folder: Path, key: str, preprocess_config, t_f: int):
+    """Preprocess ``scenarios`` one at a time into ``folder``; the index last. Returns what ``_read_index`` does."""
     folder.mkdir(parents=True, exist_ok=True)
-    t_f = config.stage2.t_f
-    kept_rows, skipped, small = [], {}, {k: [] for k in ("scenario_id", *SUMMARY_FIELDS)}
-    for row, scenario in enumerate(scenarios):
-        scenes, _, why = prepare([scenario], config)
+    kept, skipped, sources, sizes = [], {}, [], []
+    small = {k: [] for k in ("scenario_id", *SUMMARY_FIELDS)}
+    for i, scenario in enumerate(scenarios):
+        scenes, _, why = prepare_scenes([scenario], preprocess_config, t_f)
         for reason, count in why.items():
             skipped[reason] = skipped.get(reason, 0) + count
         if not scenes:
             continue
-        scene = scenes[0]
-        save_scene(scene, _scene_file(folder, len(kept_rows)), key)
-        kept_rows.append(row)
+        scene, row, source = scenes[0], len(kept), _source_name(scenarios, i, scenario)
+        sizes.append(save_scene(scene, _scene_file(folder, row), _stamp(key, row, source)))
+        kept.append(i)
+        sources.append(source)
         for name, value in zip(small, (scene.scenario_id, scene.agent_history[0], scene.agent_history_valid[0],
                                        scene.focal_future[:t_f], scene.focal_future_valid[:t_f])):
             small[name].append(value)
     summary = {name: _stack(name, values, folder) if values else np.zeros(0) for name, values in small.items()}
     summary["scenario_id"] = np.array(small["scenario_id"], dtype=np.str_)
-    _write_atomic(folder / "index.npz", {**summary, "format": np.array(CACHE_FORMAT), "key": np.array(key),
-                                         "n": np.array(len(kept_rows)), "kept": np.array(kept_rows, np.int64),
-                                         "skipped": np.array(json.dumps(skipped))})
-    return (SceneCache(folder, key, [_scene_file(folder, j) for j in range(len(kept_rows))], summary),
-            [scenarios[i] for i in kept_rows], skipped)
+    index = {**summary, "format": np.array(CACHE_FORMAT), "key": np.array(key), "kept": np.array(kept, np.int64),
+             "sources": np.array(sources, dtype=np.str_), "sizes": np.array(sizes, np.int64),
+             "skipped": np.array(json.dumps(skipped))}
+    _replace_atomic(folder / "index.npz", lambda handle: np.savez(handle, **index))
+    return summary, np.array(kept, np.int64), skipped, np.array(sources, dtype=np.str_), np.array(sizes, np.int64)
+
+
+def _repair(scenarios, folder: Path, key: str, kept, sources, sizes, preprocess_config, t_f: int) -> None:
+    """Rewrite every scene file that is missing or not of its indexed size from its source scenario."""
+    bad = [row for row, size in enumerate(sizes) if not _scene_file(folder, row).exists()
+           or _scene_file(folder, row).stat().st_size != size]
+    for row in bad:
+        scenes, _, _ = prepare_scenes([scenarios[int(kept[row])]], preprocess_config, t_f)
+        if not scenes or save_scene(scenes[0], _scene_file(folder, row), _stamp(key, row, sources[row])) != sizes[row]:
+            raise ValueError(f"{_scene_file(folder, row)}: rebuilding it gave another scene than the index "
+                             f"describes; remove {folder} to rebuild the cache")
+    if bad:
+        print(f"scene cache: rebuilt {len(bad)} missing or truncated scene file(s) in {folder}", file=sys.stderr)
+
+
+def prepare_cached(scenarios, fingerprint: str, preprocess_config, t_f: int, root):
+    """``scene.preprocess.prepare_scenes`` through the cache in ``root``: (SceneCache, kept rows, skipped).
+
+    ``scenarios``: a sequence of ``Scenario`` (``ScenarioFiles``, ``MappedScenarios`` or a list), read one
+    at a time; ``fingerprint``: what identifies them (``ScenarioFiles.fingerprint()``); ``kept rows``: the
+    indices into ``scenarios`` of the kept scenes (``scenarios[rows]`` are the kept scenarios);
+    ``skipped``: reason -> count. A folder of the same key is read instead of preprocessing (scene
+    files missing or truncated are rebuilt from their scenarios)."""
+    key = cache_key(fingerprint, preprocess_config, t_f)
+    folder = Path(root) / key
+    found = _read_index(folder, key)
+    if found is None:
+        found = _build(scenarios, folder, key, preprocess_config, t_f)
+    else:
+        _repair(scenarios, folder, key, found[1], found[3], found[4], preprocess_config, t_f)
+    summary, kept, skipped, sources, _ = found
+    return SceneCache(folder, key, np.arange(len(kept)), sources, summary), kept, skipped
 
 
 # ------------------------------------------------------------------------------- stage-1 rows on disk
@@ -281,14 +409,15 @@ class RowStore:
     ``store[i] = row`` appends every ndarray of ``row`` (and of the NamedTuples it holds, e.g.
     ``AgentContext``) to the file and keeps only (offset, dtype, shape) in memory; ``store[i]`` reads them
     back (``os.pread``: bit for bit, read-only arrays). Scalars stay in memory. The file has no name
-    (``tempfile.TemporaryFile``), so it disappears with the process, crash or not; a forked child reads it
-    too. ``folder``: where the file's disk space comes from (None: the system temp folder)."""
+    (``tempfile.TemporaryFile``), so it disappears with the process, crash or not; a forked child can read
+    it, but only the process that made the store writes to it (two writers would share the offsets).
+    ``folder``: where the file's disk space comes from (None: the system temp folder)."""
 
     def __init__(self, folder=None):
         if folder is not None:
             Path(folder).mkdir(parents=True, exist_ok=True)
         self._file = tempfile.TemporaryFile(prefix="stage1-rows-", dir=folder)
-        self._end, self._where = 0, {}
+        self._end, self._where, self._pid = 0, {}, os.getpid()
 
     def _put(self, value):
         if isinstance(value, np.ndarray):
@@ -312,15 +441,13 @@ class RowStore:
     def __contains__(self, i) -> bool:
         return i in self._where
 
+    def __len__(self) -> int:
+        return len(self._where)
+
     def __setitem__(self, i, row: dict):
+        if os.getpid() != self._pid:
+            raise ValueError(f"RowStore: written from process {os.getpid()}, made by {self._pid} (one writer)")
         self._where[i] = {k: self._put(v) for k, v in row.items()}
 
     def __getitem__(self, i) -> dict:
         return {k: self._get(w) for k, w in self._where[i].items()}
-
-
-def scene_cache_root(args) -> Path | None:
-    """``<--av2-dir or --data>/scene_cache`` when the command line asked for ``--scene-cache``, else None."""
-    if not getattr(args, "scene_cache", False):
-        return None
-    return Path(getattr(args, "av2_dir", None) or args.data) / "scene_cache"

@@ -380,3 +380,23 @@ def preprocess(scenario: Scenario, config: PreprocessConfig = PreprocessConfig()
     return SceneInputs(scenario_id=scenario.scenario_id, origin=origin, rotation=rotation, heading=heading,
                        **agents, **lanes, **drivable, fine_grid=fine, coarse_grid=coarse,
                        adaptor_index=adaptor, demo_cells=demo_cells, demo_length=int(demo_length))
+
+
+def prepare_scenes(scenarios, config: PreprocessConfig, t_f: int):
+    """Preprocess ``scenarios``; keep those with a fully observed future of ``t_f`` steps whose focal agent
+    is on the grid. Returns (scenes, kept scenarios, skipped: dict reason -> count); a scenario that
+    ``preprocess`` refuses counts under the first 60 characters of its message before the first colon."""
+    scenes, kept, skipped = [], [], {}
+    for scenario in scenarios:
+        try:
+            scene = preprocess(scenario, config)
+        except ValueError as exc:
+            reason = str(exc).split(":")[0][:60]
+            skipped[reason] = skipped.get(reason, 0) + 1
+            continue
+        if len(scene.focal_future_valid) < t_f or not np.all(scene.focal_future_valid[:t_f]):
+            skipped["future not fully observed"] = skipped.get("future not fully observed", 0) + 1
+            continue
+        scenes.append(scene)
+        kept.append(scenario)
+    return scenes, kept, skipped

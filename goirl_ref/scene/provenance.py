@@ -58,7 +58,13 @@ def _project_module(value):
 def generator_modules() -> list:
     """The modules whose source makes scenes: the dataset module and the ``goirl_ref`` modules its
     globals come from, transitively (this module excluded: it only describes data). Sorted by name."""
-    found, todo = {}, [_dataset_module()]
+    return modules_behind(_dataset_module())
+
+
+def modules_behind(root: ModuleType) -> list:
+    """``root`` and the ``goirl_ref`` modules its globals come from, transitively (this module excluded),
+    sorted by name: the code whose source decides what ``root`` computes."""
+    found, todo = {}, [root]
     while todo:
         module = todo.pop()
         if module.__name__ in found or module.__name__ == __name__:
