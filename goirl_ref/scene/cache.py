@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import platform
 import sys
@@ -177,11 +178,8 @@ def load_scene(path, stamp: dict) -> SceneInputs:
         raise _damaged(path, f"stamp {found}, expected {({'format': CACHE_FORMAT, **stamp})}")
     if zlib.crc32(blob) != header["crc32"]:
         raise _damaged(path, "CRC-32 mismatch")
-    arrays = {}
-    for name, dtype, shape, offset in header["arrays"]:
-        size = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
-        arrays[name] = np.frombuffer(blob, dtype=dtype, count=size // np.dtype(dtype).itemsize,
-                                     offset=offset).reshape(shape).copy()
+    arrays = {name: np.frombuffer(blob, dtype=dtype, count=math.prod(shape), offset=offset).reshape(shape).copy()
+              for name, dtype, shape, offset in header["arrays"]}
     return SceneInputs(**{f.name: _decode(arrays, f.name, header["kinds"][f.name]) for f in fields(SceneInputs)})
 
 
