@@ -183,7 +183,7 @@ def test_missing_index_truncated_files_and_damaged_index_are_rebuilt(files, tmp_
     assert_same_scene(_cached(part, tmp_path)[0][3], want[3])
 
 
-def test_row_store_returns_what_it_was_given(files, tmp_path):
+def test_row_store_returns_what_it_was_given(files, tmp_path, monkeypatch):
     scenes, _, _ = ex.prepare(list(files[:3]), TINY)
     out = model.stage1_outputs(model.init_goirl(np.random.default_rng(0), TINY)[0], scenes, TINY)
     store = sc.RowStore(tmp_path)
@@ -206,6 +206,21 @@ def test_row_store_returns_what_it_was_given(files, tmp_path):
     store._pid = os.getpid() + 1                              # as in a forked child
     with pytest.raises(ValueError, match=r"^RowStore: written from process \d+, made by \d+ \(one writer\)$"):
         store[3] = rows[0]
+    full = sc.RowStore(tmp_path)
+
+    def no_space(*args):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(sc.os, "pwrite", no_space)
+    with pytest.raises(ValueError, match=rf"^RowStore: cannot write stage-1 rows in {tmp_path} \(No space left "
+                                         r"on device\); free disk space, or pass --scene-cache-dir DIR or"):
+        full[0] = rows[0]
+
+
+def test_an_unwritable_cache_folder_is_a_one_line_error(files, tmp_path):
+    (tmp_path / "file").write_text("not a folder")
+    with pytest.raises(ValueError, match=r"^cannot write the scene cache in .*file/[0-9a-f]{16} \(.*\): pass "
+                                         r"--scene-cache-dir DIR \(a writable folder\) or --no-scene-cache$"):
+        _cached(files[:2], tmp_path / "file")
 
 
 def test_stage1_memo_of_a_scene_cache_equals_the_in_memory_memo(files, tmp_path):

@@ -340,9 +340,18 @@ def _stack(name: str, values: list, folder: Path) -> np.ndarray:
     return np.stack(values)
 
 
+def _writable(folder: Path) -> None:
+    """Make ``folder`` (and its parents), or raise a one-line ValueError saying how to do without it."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"cannot write the scene cache in {folder} ({err.strerror or err}): pass "
+                         f"--scene-cache-dir DIR (a writable folder) or --no-scene-cache") from None
+
+
 def _build(scenarios, folder: Path, key: str, preprocess_config, t_f: int):
     """Preprocess ``scenarios`` one at a time into ``folder``; the index last. Returns what ``_read_index`` does."""
-    folder.mkdir(parents=True, exist_ok=True)
+    _writable(folder)
     kept, skipped, sources, sizes = [], {}, [], []
     small = {k: [] for k in ("scenario_id", *SUMMARY_FIELDS)}
     for i, scenario in enumerate(scenarios):
@@ -413,14 +422,21 @@ class RowStore:
 
     def __init__(self, folder=None):
         if folder is not None:
-            Path(folder).mkdir(parents=True, exist_ok=True)
+            _writable(Path(folder))
+        self.folder = folder
         self._file = tempfile.TemporaryFile(prefix="stage1-rows-", dir=folder)
         self._end, self._where, self._pid = 0, {}, os.getpid()
 
     def _put(self, value):
         if isinstance(value, np.ndarray):
             data = np.ascontiguousarray(value).tobytes()
-            os.pwrite(self._file.fileno(), data, self._end)
+            try:
+                if os.pwrite(self._file.fileno(), data, self._end) != len(data):
+                    raise OSError("short write")
+            except OSError as err:                 # e.g. the disk is full: the run resumes from its checkpoint
+                raise ValueError(f"RowStore: cannot write stage-1 rows in {self.folder or tempfile.gettempdir()} "
+                                 f"({err.strerror or err}); free disk space, or pass --scene-cache-dir DIR or "
+                                 f"--no-scene-cache") from None
             self._end += len(data)
             return ("array", self._end - len(data), value.dtype.str, value.shape)
         if isinstance(value, tuple) and hasattr(value, "_fields"):
