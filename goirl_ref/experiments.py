@@ -297,8 +297,8 @@ def train_stage1(scenes, val_scenes, config, run_dir, settings: RunSettings, pro
 
 def _augmented_scenes(scenes, scenarios, config, seed):
     """The stage-1 training scenes with ``augment_barricades`` applied to their ``scenarios``: in memory for
-    a list, through the scene cache (its own folder beside ``scenes``', one scenario at a time) for a
-    SceneCache."""
+    a list; for a SceneCache through the scene cache, one scenario at a time, into a folder beside its own
+    (keyed by its key, its rows, the probability, the seed and the barricade code)."""
     p = config.stage1.barricade_augment
     if not isinstance(scenes, SceneCache):
         return prepare(augment_barricades(scenarios, p, seed=seed), config)[0]
