@@ -2,6 +2,7 @@
 stage-1 row store, and whole tiny runs whose every parameter and number equal the in-memory run's."""
 import json
 import os
+import weakref
 from dataclasses import fields, replace
 
 import numpy as np
@@ -143,6 +144,22 @@ def test_prepare_cached_matches_prepare_and_is_reused(files, tmp_path, monkeypat
     assert len(keys) == 4 and cache.key in keys
     assert _cached(files, tmp_path, other)[0].folder != cache.folder
     assert len([p for p in tmp_path.iterdir() if p.is_dir()]) == 2
+
+
+def test_building_the_cache_holds_one_scene_at_a_time(files, tmp_path, monkeypatch):
+    """When scene k is written no array of an earlier scene is alive (the summaries are copies, not views
+    that would keep each scene's agent arrays): the build's memory does not grow with the split."""
+    alive, held = [], []
+    save = sc.save_scene
+
+    def counting_save(scene, path, stamp):
+        held.append(sum(ref() is not None for ref in alive))
+        alive.extend(weakref.ref(getattr(scene, name)) for name in ("agent_history", "agent_history_valid",
+                                                                     "focal_future", "focal_future_valid"))
+        return save(scene, path, stamp)
+    monkeypatch.setattr(sc, "save_scene", counting_save)
+    assert len(_cached(files, tmp_path)[0]) == 8
+    assert held == [0] * 8
 
 
 def test_missing_index_truncated_files_and_damaged_index_are_rebuilt(files, tmp_path, capsys):

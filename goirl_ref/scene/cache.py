@@ -366,7 +366,7 @@ def _build(scenarios, folder: Path, key: str, preprocess_config, t_f: int):
         sources.append(source)
         for name, value in zip(small, (scene.scenario_id, scene.agent_history[0], scene.agent_history_valid[0],
                                        scene.focal_future[:t_f], scene.focal_future_valid[:t_f])):
-            small[name].append(value)
+            small[name].append(np.array(value))     # a copy: a view would keep the scene's whole array alive
     summary = {name: _stack(name, values, folder) if values else np.zeros(0) for name, values in small.items()}
     summary["scenario_id"] = np.array(small["scenario_id"], dtype=np.str_)
     index = {**summary, "format": np.array(CACHE_FORMAT), "key": np.array(key), "kept": np.array(kept, np.int64),
