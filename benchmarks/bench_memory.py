@@ -10,7 +10,8 @@ run on the same data does), trains stage 1 for ``--steps`` steps of 4 scenes, th
 resident set (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) after preparing and at the end, the
 preparation time, the wall time per stage-1 and stage-2 step (the one validation at the last step
 included) and what the cache adds to a step: reading 4 training scenes (``scenes[i]``) and the 4 rows
-of the memo (``Stage1Memo.rows``), mean of 20 batches. All rows print side by side with the load average.
+of the memo (``Stage1Memo.rows``), mean of 20 batches. All rows print side by side with the load average,
+and below them the size of one scene's stage-1 memo row and of one scene file of the cache.
 
 The training split of size N holds N files that cycle through ``--base`` generated scenes (hard links
 named anew), so a large split costs no generation time; every file is read, preprocessed and held
@@ -75,6 +76,11 @@ def child(data: Path, mode: str, steps: int, config_name: str) -> dict:
                                          [rng.choice(len(train), 4, replace=False) for _ in range(20)])
         encoded = np.array(sorted(memo.done._where if hasattr(memo.done, "_where") else memo.done))
         out["memo_rows_ms"] = _mean_ms(memo.rows, [rng.choice(encoded, 4) for _ in range(20)])
+        row = memo.done[int(encoded[0])]
+        out["memo_row_mb"] = sum(a.nbytes for v in row.values() for a in (v if isinstance(v, tuple) else [v])
+                                 if isinstance(a, np.ndarray)) / 2**20
+    if root is not None:                                # the scene files of the training split on disk
+        out["scene_file_kb"] = sum(f.stat().st_size for f in train.folder.glob("scene_*.bin")) / len(train) / 1024
     out["peak_mb"] = _peak_mb()
     return out
 
@@ -141,6 +147,8 @@ def main(argv=None):
           f"files cycling through {args.base} generated scenes; one process per row; "
           f"load average {load_start[0]:.2f} at the start, {load_end[0]:.2f} at the end; {time.time() - t0:.0f} s")
     print(table(rows))
+    print(f"a stage-1 memo row (one scene's stage-1 outputs): {rows[0]['memo_row_mb']:.2f} MB; a scene file of "
+          f"the cache: {rows[1]['scene_file_kb']:.0f} kB on disk (mean over the {rows[1]['size']} training scenes)")
     small, large = args.sizes
     for mode in MODES:
         a, b = (next(r for r in rows if r["size"] == s and r["mode"] == mode) for s in (small, large))

@@ -37,4 +37,5 @@ def test_bench_memory_data_and_child(tmp_path):
     row = bench_memory.child(folders[6], "cache", steps=1, config_name="small_da2")
     assert len(list((folders[6] / "scene_cache").iterdir())) == 2           # train and val
     assert row["peak_mb"] >= row["peak_after_prepare_mb"] > 0 and row["read_scenes_ms"] > 0
+    assert row["memo_row_mb"] > 0.1 and 1 < row["scene_file_kb"] < 1000
     assert "| 6 | cache |" in bench_memory.table([{"size": 6, "mode": "cache", **row}])
