@@ -223,6 +223,9 @@ def test_row_store_returns_what_it_was_given(files, tmp_path, monkeypatch):
     store._pid = os.getpid() + 1                              # as in a forked child
     with pytest.raises(ValueError, match=r"^RowStore: written from process \d+, made by \d+ \(one writer\)$"):
         store[3] = rows[0]
+    handle = store._file
+    del store
+    assert handle.closed                                      # closed with the store, no ResourceWarning
     full = sc.RowStore(tmp_path)
 
     def no_space(*args):

@@ -41,6 +41,7 @@ import os
 import platform
 import sys
 import tempfile
+import weakref
 import zipfile
 import zlib
 from collections.abc import Sequence
@@ -426,6 +427,7 @@ class RowStore:
         self.folder = folder
         self._file = tempfile.TemporaryFile(prefix="stage1-rows-", dir=folder)
         self._end, self._where, self._pid = 0, {}, os.getpid()
+        weakref.finalize(self, self._file.close)         # closed (and its disk space freed) with the store
 
     def _put(self, value):
         if isinstance(value, np.ndarray):
