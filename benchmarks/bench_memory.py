@@ -62,10 +62,10 @@ def child(data: Path, mode: str, steps: int, config_name: str) -> dict:
     splits = {split: ex.prepare_split(ex.load_split_scenarios(data, split, lazy=root is not None), config, root)
               for split in ("train", "val")}
     out = {"prepare_s": time.perf_counter() - t0, "peak_after_prepare_mb": _peak_mb()}
-    (train, train_scenarios, _), (val, _, _) = splits["train"], splits["val"]
+    (train, _, _), (val, _, _) = splits["train"], splits["val"]
     with tempfile.TemporaryDirectory() as run, threadpool_limits(1):
         t0 = time.perf_counter()
-        params1 = ex.train_stage1(train, val, config, run, settings, progress=False, scenarios=train_scenarios)
+        params1 = ex.train_stage1(train, val, config, run, settings, progress=False)
         out["stage1_step_s"] = (time.perf_counter() - t0) / steps
         memo = ex.Stage1Memo(params1, train, config, settings.batch_size)
         t0 = time.perf_counter()

@@ -23,7 +23,7 @@ from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex, viz
 from goirl_ref.barricade_experiment import barricade_experiment
-from goirl_ref.model import ABLATIONS, CONFIG_NAMES, RUN_CONFIG, GoIRLConfig
+from goirl_ref.model import ABLATIONS, CONFIG_NAMES, RUN_CONFIG, GoIRLConfig, drop_retired_fields
 from goirl_ref.scene import provenance
 from goirl_ref.parallel import check_backend, side_by_side
 
@@ -77,9 +77,10 @@ def _config_for(run_dir: Path, name: str | None = None, dtype: str | None = None
 def _refuse_other_config(run_dir: Path, config: GoIRLConfig, command: str):
     """A folder whose ``config.json`` is not ``config`` field for field (e.g. a demo folder of an older
     version, whose file lacks a newer field) would be resumed with its old checkpoints and report their
-    numbers as this version's: raise ValueError instead."""
+    numbers as this version's: raise ValueError instead. ``model.RETIRED_FIELDS`` at the value the code
+    always uses are the same model and do not count (``model.drop_retired_fields``)."""
     path = run_dir / "config.json"
-    if path.exists() and json.loads(path.read_text()) != json.loads(config.to_json()):
+    if path.exists() and drop_retired_fields(json.loads(path.read_text())) != json.loads(config.to_json()):
         raise ValueError(f"{run_dir} holds a run of another model config (its config.json differs from what "
                          f"`{command}` trains now, e.g. made by an older version): remove the folder or "
                          f"pass --out NEW_DIR")
@@ -182,10 +183,10 @@ def train_stage(run_dir, stage: str, settings: ex.RunSettings, data_dir=None, av
     config = _config_for(run_dir, config_name, dtype)
     params1 = ex.load_best(run_dir / "stage1") if stage in ("2", "bc_grid") else None   # before the data
     data = _splits(data_dir, av2_dir, config, ("train", "val"), scene_cache=scene_cache)
-    (train, train_scenarios), (val, _) = data["train"], data["val"]
+    (train, _), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
         if stage == "1":
-            ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
+            ex.train_stage1(train, val, config, run_dir, settings)
         elif stage == "2":
             ex.train_stage2(params1, train, val, config, run_dir, settings, ablation=ablation)
         elif stage == "bc_grid":
@@ -205,12 +206,12 @@ def train_main(args) -> int:
     return 0
 
 
-def _train_all(train, val, train_scenarios, config, run_dir, settings):
+def _train_all(train, val, config, run_dir, settings):
     """Stage 1, then stage 2 for every ablation in ``settings.ablations`` and the grid BC, all on the same
     frozen stage-1 memos; and the agent-feature BC (beside the GoIRL stages, in a second process, with
     ``settings.side_by_side``)."""
     def goirl():
-        params1 = ex.train_stage1(train, val, config, run_dir, settings, scenarios=train_scenarios)
+        params1 = ex.train_stage1(train, val, config, run_dir, settings)
         cache = ex.Stage1Memo(params1, train, config, settings.batch_size)     # shared by every ablation
         val_cache = ex.Stage1Memo(params1, val[:settings.n_val], config)
         for ablation in settings.ablations:
@@ -247,7 +248,7 @@ def _evaluate(run_dir, config, settings, data, out_dir, command, progress=True, 
     meta = {"command": command, "split": split, "n_train": len(train), "n_test": len(test), "seed": settings.seed,
             "seconds": round(time.time() - t0, 1), "n_plans_eval": config.stage2.n_plans_eval}
     result = ex.write_results(out_dir, rows, barricade, meta)
-    figures = viz.write_figures(out_dir, test, preds, examples)
+    figures = viz.write_figures(out_dir, test, preds, examples, methods=ex.FIGURE_METHODS)
     print((Path(out_dir) / "results.md").read_text())
     print("figures:", ", ".join(str(f) for f in figures))
     return result
@@ -288,11 +289,11 @@ def dataset_run(run_dir, settings: ex.RunSettings, data_dir=None, av2_dir=None, 
     config = _config_for(run_dir, config_name, dtype)
     t0 = time.time()
     data = _splits(data_dir, av2_dir, config, scene_cache=scene_cache)
-    (train, train_scenarios), (val, _) = data["train"], data["val"]
+    (train, _), (val, _) = data["train"], data["val"]
     print(f"preprocessed {sum(len(v[0]) for v in data.values())} scenes in {time.time() - t0:.0f} s")
     command = " ".join(sys.argv) if command is None else command
     with threadpool_limits(1):
-        _train_all(train, val, train_scenarios, config, run_dir, settings)
+        _train_all(train, val, config, run_dir, settings)
         _evaluate(run_dir, config, settings, data, run_dir / "results", command)
     print(f"dataset run finished in {(time.time() - t0) / 60:.1f} min: {run_dir}")
 
@@ -316,9 +317,9 @@ def demo_run(out_dir, seed: int = 0, scene_cache=SCENE_CACHE) -> None:
     config = _config_for(out, DEMO_CONFIG)
     settings = replace(DEMO_SETTINGS, seed=seed)
     data = _splits(str(data_dir), None, config, scene_cache=scene_cache)
-    (train, train_scenarios), (val, _) = data["train"], data["val"]
+    (train, _), (val, _) = data["train"], data["val"]
     with threadpool_limits(1):
-        _train_all(train, val, train_scenarios, config, out, settings)
+        _train_all(train, val, config, out, settings)
         _evaluate(out, config, settings, data, out / "results", "python -m goirl_ref demo", progress=False)
     print(f"demo finished in {time.time() - t0:.0f} s; results in {out / 'results'}")
 
@@ -367,6 +368,7 @@ def evaluate_real_main(args) -> int:
         evaluate_real(args.run, args.logs, args.out, args.data, args.n_observed, args.n_future, args.stride,
                       args.seed, command=args.command_line)
     print((Path(args.out) / "results.md").read_text())
+    print("figures:", Path(args.out) / "figures" / "predictions.png")
     return 0
 
 

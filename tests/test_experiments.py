@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from goirl_ref import commands, experiments as ex, model, nn
+from goirl_ref import commands, experiments as ex, model, nn, viz
 from goirl_ref.metrics import load_per_scene
 from goirl_ref.model import GoIRLConfig
 from goirl_ref.scene.synthetic.dataset import generate_dataset
@@ -33,7 +33,21 @@ def test_cli_help_for_every_command():
         assert "usage: python -m goirl_ref" in res.stdout
 
 
-def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path):
+def _record_panels(monkeypatch):
+    """Every ``viz.plot_prediction_scene`` call of the figure writers, as its title (they still draw)."""
+    titles = []
+
+    def recorded(*args, **kwargs):
+        ax = plot(*args, **kwargs)
+        titles.append(ax.get_title())
+        return ax
+    plot = viz.plot_prediction_scene
+    monkeypatch.setattr(viz, "plot_prediction_scene", recorded)
+    return titles
+
+
+def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
+    panels = _record_panels(monkeypatch)
     settings = ex.RunSettings(stage1_steps=2, stage2_steps=3, batch_size=2, validate_every=2,
                               n_val=2, n_barricade=4, ablations=("full", "no_refine"), lr=2e-3)
     (tmp_path / "run").mkdir()
@@ -84,6 +98,12 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path):
     assert set(result["differences"]) == expected - {"GoIRL"}
     assert all(f"| {name} | " in table.split("| GoIRL - method |")[1] for name in expected - {"GoIRL"})
     assert (tmp_path / "run" / "results" / "figures" / "predictions.png").stat().st_size > 1000
+    # predictions.png: a row per method of FIGURE_METHODS (at most 4), each of 4 test scenes in a panel
+    assert ex.FIGURE_METHODS == ("GoIRL", bc_agent, bc_grid, ex.LANE_ROUTES)
+    rows = [panels[4 * r].split("\n")[0] for r in range(4)]
+    assert rows == list(ex.FIGURE_METHODS) and all(len(t.split("\n")) == 3 for t in panels[:16])
+    assert all(t.split("\n")[2].startswith("ground truth: ") for t in panels[:16])
+    assert [t.split("\n")[0] for t in panels[16:]][:2] == ["GoIRL: before", "GoIRL: blocked"]   # barricade.png
     # every stage kept its best parameters and a log with a validation entry
     for stage in ("stage1", "stage2_full", "stage2_no_refine", "bc", "bc_grid"):
         log = json.loads((tmp_path / "run" / stage / "log.json").read_text())
@@ -210,14 +230,6 @@ def test_stage1_memo_of_given_outputs_encodes_nothing(tiny_data):
             np.testing.assert_array_equal(got[k], edited[k][idx], err_msg=k)
 
 
-def test_barricade_augment_needs_the_training_scenarios(tiny_data, tmp_path):
-    from dataclasses import replace as dc_replace
-    config = dc_replace(TINY, stage1=dc_replace(TINY.stage1, barricade_augment=0.5))
-    scenes, _, _ = ex.prepare(ex.load_split_scenarios(tiny_data, "train"), config)
-    with pytest.raises(ValueError, match="barricade_augment needs the training scenarios"):
-        ex.train_stage1(scenes, scenes, config, tmp_path, ex.RunSettings(stage1_steps=1), progress=False)
-
-
 def test_stage1_with_two_workers_takes_the_single_process_steps(tiny_data, tmp_path):
     """``RunSettings.workers = 2``: each minibatch is split over 2 loky processes; in float64 the
     trained parameters equal the one-process run's (the per-step gradients agree to ~1e-16)."""
@@ -244,3 +256,19 @@ def test_named_configs():
     assert GoIRLConfig.from_json(da2.to_json()) == da2
     with pytest.raises(ValueError, match="unknown config"):
         GoIRLConfig.named("tiny")
+
+
+@pytest.mark.parametrize("field, off, on", [("occupancy_channel", False, True), ("barricade_augment", 0.0, 0.5),
+                                            ("da_edge_norm", False, True)])
+def test_config_json_with_a_retired_field(field, off, on):
+    """A run folder's config.json written with a retired stage-1 switch loads at the value the code always
+    uses (the same model) and is refused, naming the field, at any other value."""
+    raw = json.loads(GoIRLConfig.named("small_da2").to_json())
+    assert model.RETIRED_FIELDS["stage1"][field] == off and field not in raw["stage1"]
+    raw["stage1"][field] = off
+    assert GoIRLConfig.from_json(json.dumps(raw)) == GoIRLConfig.named("small_da2")
+    assert raw["stage1"][field] == off                                  # the parsed input is not changed
+    raw["stage1"][field] = on
+    with pytest.raises(ValueError, match=rf"^GoIRLConfig.from_json: stage1\.{field} = {on!r}: a model trained "
+                                         r"with a switch this code does not have \(it loads only at "):
+        GoIRLConfig.from_json(json.dumps(raw))

@@ -296,34 +296,6 @@ def test_a_cached_run_equals_the_in_memory_run_bit_for_bit(tiny_data, tmp_path):
     assert again["metrics"] == cached["metrics"]
 
 
-def test_barricade_augmented_stage1_through_the_cache_equals_in_memory(tiny_data, files, tmp_path):
-    config = replace(TINY, stage1=replace(TINY.stage1, barricade_augment=0.7))
-    settings = ex.RunSettings(stage1_steps=3, batch_size=2, validate_every=3, n_val=2)
-    val_files = ex.load_split_scenarios(tiny_data, "val", lazy=True)
-    scenes, kept, _ = ex.prepare(list(files), config)
-    val = ex.prepare(list(val_files), config)[0]
-    ex.train_stage1(scenes, val, config, tmp_path / "plain", settings, progress=False, scenarios=kept)
-    cache, kept_c, _ = ex.prepare_split(files, config, tmp_path / "cache")
-    val_c = ex.prepare_split(val_files, config, tmp_path / "cache")[0]
-    assert isinstance(kept_c, sc.ScenarioFiles)
-    ex.train_stage1(cache, val_c, config, tmp_path / "cached", settings, progress=False, scenarios=kept_c)
-    _same_stage(tmp_path / "plain", tmp_path / "cached", "stage1")
-    assert len(list((tmp_path / "cache").iterdir())) == 3      # train, val and the augmented train scenes
-    # on the default 100-m grid the barricades reach the scenes: the cached augmented scenes are the
-    # in-memory ones, and not the plain ones
-    wide = replace(config, preprocess=replace(PreprocessConfig(), horizon=10))
-    plain = ex.prepare(list(files), wide)[0]
-    cache, kept_c, _ = ex.prepare_split(files, wide, tmp_path / "cache")
-    want = ex._augmented_scenes(plain, ex.prepare(list(files), wide)[1], wide, seed=0)
-    got = ex._augmented_scenes(cache, kept_c, wide, seed=0)
-    assert isinstance(got, sc.SceneCache) and len(got) == len(want) == 8
-    for a, b in zip(got, want):
-        assert_same_scene(a, b)
-    assert sum(len(a.da_nodes) < len(b.da_nodes) for a, b in zip(want, plain)) >= 2
-    with pytest.raises(ValueError, match=r"^prepare_split: the scene cache reads a ScenarioFiles"):
-        ex.prepare_split(list(files), config, tmp_path / "cache")
-
-
 def test_scene_cache_options(tmp_path, capsys):
     assert commands.scene_cache_root(False, "d") is None
     assert commands.scene_cache_root(True, "d") == commands.Path("d") / "scene_cache"

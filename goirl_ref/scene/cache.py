@@ -218,22 +218,6 @@ class ScenarioFiles(Sequence):
         return digest.hexdigest()[:16]
 
 
-class MappedScenarios(Sequence):
-    """``fn(base[i], i)`` for every ``i`` of the sequence ``base``, computed when indexed (e.g. the
-    barricade augmentation of ``ScenarioFiles``, one scenario at a time)."""
-
-    def __init__(self, base: Sequence, fn):
-        self.base, self.fn = base, fn
-
-    def __len__(self) -> int:
-        return len(self.base)
-
-    def __getitem__(self, i):
-        if not isinstance(i, (int, np.integer)):
-            raise TypeError(f"MappedScenarios: index with an int, got {type(i).__name__}")
-        return self.fn(self.base[i], int(i))
-
-
 # -------------------------------------------------------------------------------------- the sequence
 
 class SceneSummary(NamedTuple):
@@ -393,10 +377,10 @@ def _repair(scenarios, folder: Path, key: str, kept, sources, sizes, preprocess_
 def prepare_cached(scenarios, fingerprint: str, preprocess_config, t_f: int, root):
     """``scene.preprocess.prepare_scenes`` through the cache in ``root``: (SceneCache, kept rows, skipped).
 
-    ``scenarios``: a sequence of ``Scenario`` (``ScenarioFiles``, ``MappedScenarios`` or a list), read one
-    at a time; ``fingerprint``: what identifies them (``ScenarioFiles.fingerprint()``); ``kept rows``: the
-    indices into ``scenarios`` of the kept scenes (``scenarios[rows]`` are the kept scenarios);
-    ``skipped``: reason -> count. A folder of the same key is read instead of preprocessing (scene
+    ``scenarios``: a sequence of ``Scenario`` (a ``ScenarioFiles`` or a list), read one at a time;
+    ``fingerprint``: what identifies them (``ScenarioFiles.fingerprint()``); ``kept rows``: the indices
+    into ``scenarios`` of the kept scenes (``scenarios[rows]`` are the kept scenarios); ``skipped``:
+    reason -> count. A folder of the same key is read instead of preprocessing (scene
     files missing or truncated are rebuilt from their scenarios)."""
     key = cache_key(fingerprint, preprocess_config, t_f)
     folder = Path(root) / key
