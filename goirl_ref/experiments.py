@@ -31,7 +31,8 @@ from goirl_ref.baselines import (
 from goirl_ref.metrics import (cluster_of, difference_table, forecasting_metrics, metric_table, mode_spread,
                                paired_differences, per_scene_metrics, save_per_scene, summarize)
 from goirl_ref.reward_probe import ordering_table
-from goirl_ref.scene.preprocess import preprocess
+from goirl_ref.scene.cache import RowStore, SceneCache, ScenarioFiles, prepare_cached, summaries
+from goirl_ref.scene.preprocess import prepare_scenes
 from goirl_ref.scene.npz import load_scenario_npz
 from goirl_ref.parallel import check_backend, joblib_backend, parallel_loss_and_grads
 from goirl_ref.train import epoch_order, train_loop
@@ -85,10 +86,12 @@ BC_NAMES = {"bc": "BC (agent feature, from scratch)", "bc_grid": "BC (stage-1 gr
 
 # ------------------------------------------------------------------------------------------- data
 
-def load_split_scenarios(data_dir=None, split="train", av2_dir=None, limit=None) -> list:
+def load_split_scenarios(data_dir=None, split="train", av2_dir=None, limit=None, lazy=False):
     """The raw ``Scenario``s of one split, from ``--data`` or ``--av2-dir`` (``prepare`` preprocesses
     them): ``<data_dir>/<split>/*.npz`` (generated) or ``<av2_dir>/<split>/*/`` (real Argoverse 2
-    scenario folders). Raises ValueError when the folder is missing or empty."""
+    scenario folders), the first ``limit`` in name order. A list, or with ``lazy`` a
+    ``scene.cache.ScenarioFiles`` that reads a file when indexed (nothing read yet). Raises ValueError
+    when the folder is missing or empty."""
     if av2_dir is not None:
         from goirl_ref.scene.av2 import load_scenario
         folder = Path(av2_dir) / split
@@ -105,27 +108,29 @@ def load_split_scenarios(data_dir=None, split="train", av2_dir=None, limit=None)
     if not items:
         raise ValueError(f"load_split_scenarios: no scenarios in {folder} (generate them with `python -m goirl_ref "
                          f"generate --out {data_dir}` or pass --av2-dir)")
-    return [reader(p) for p in items[:limit]]
+    files = ScenarioFiles(items[:limit], reader)
+    return files if lazy else list(files)
 
 
 def prepare(scenarios, config: model.GoIRLConfig):
     """Preprocess scenarios; keep those with a fully observed future of t_f steps whose focal agent
-    is on the grid. Returns (scenes, kept scenarios, skipped: dict reason -> count)."""
-    scenes, kept, skipped = [], [], {}
-    t_f = config.stage2.t_f
-    for scenario in scenarios:
-        try:
-            scene = preprocess(scenario, config.preprocess)
-        except ValueError as exc:
-            reason = str(exc).split(":")[0][:60]
-            skipped[reason] = skipped.get(reason, 0) + 1
-            continue
-        if len(scene.focal_future_valid) < t_f or not np.all(scene.focal_future_valid[:t_f]):
-            skipped["future not fully observed"] = skipped.get("future not fully observed", 0) + 1
-            continue
-        scenes.append(scene)
-        kept.append(scenario)
-    return scenes, kept, skipped
+    is on the grid. Returns (scenes, kept scenarios, skipped: dict reason -> count)
+    (``scene.preprocess.prepare_scenes`` with ``config.preprocess`` and ``config.stage2.t_f``)."""
+    return prepare_scenes(scenarios, config.preprocess, config.stage2.t_f)
+
+
+def prepare_split(scenarios, config: model.GoIRLConfig, cache_root=None):
+    """``prepare`` in memory (``cache_root`` None: a list of SceneInputs) or through the scene cache in
+    ``cache_root`` (a ``SceneCache``, read per batch; ``scenarios`` then a ``ScenarioFiles``, whose kept
+    part is returned as one too). Returns (scenes, kept scenarios, skipped)."""
+    if cache_root is None:
+        return prepare(scenarios, config)
+    if not isinstance(scenarios, ScenarioFiles):
+        raise ValueError(f"prepare_split: the scene cache reads a ScenarioFiles (load_split_scenarios(..., "
+                         f"lazy=True)), got {type(scenarios).__name__}")
+    scenes, rows, skipped = prepare_cached(scenarios, scenarios.fingerprint(), config.preprocess, config.stage2.t_f,
+                                           cache_root)
+    return scenes, scenarios[rows], skipped
 
 
 def _grids(scenes):
@@ -146,7 +151,9 @@ class Stage1Memo:
         if batch_size < 1:
             raise ValueError(f"Stage1Memo: batch_size must be >= 1, got {batch_size}")
         self.params1, self.scenes, self.config, self.batch_size = params1, scenes, config, int(batch_size)
-        self.done, self._stacked = {}, None
+        # the rows of a SceneCache go to a temporary file in its folder (1.5 MB a scene at the small config)
+        self.done = RowStore(scenes.folder) if isinstance(scenes, SceneCache) else {}
+        self._stacked = None
 
     @classmethod
     def of_outputs(cls, outputs: dict) -> "Stage1Memo":
@@ -173,9 +180,9 @@ class Stage1Memo:
     def rows(self, idx) -> dict:
         idx = np.atleast_1d(np.arange(len(self.scenes))[idx])
         self._encode([int(i) for i in dict.fromkeys(idx.tolist()) if int(i) not in self.done])
-        first = self.done[int(idx[0])]            # arrays are stacked; ragged records (agent_context) listed
-        return {k: (list if isinstance(first[k], tuple) else np.stack)([self.done[int(i)][k] for i in idx])
-                for k in first}
+        got = [self.done[int(i)] for i in idx]    # one read per scene of a RowStore
+        return {k: (list if isinstance(got[0][k], tuple) else np.stack)([row[k] for row in got])  # records listed
+                for k in got[0]}
 
     def all(self, progress=False) -> dict:
         """Every scene's outputs stacked ({key: (N, ...)}); kept, and the per-scene rows become views of it."""
@@ -305,8 +312,8 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
     cache = Stage1Memo(params1, scenes, cfg, settings.batch_size) if cache is None else cache
     val_scenes = val_scenes[:settings.n_val]
     val_rows = (Stage1Memo(params1, val_scenes, cfg) if val_cache is None else val_cache).all()
-    gt, _ = model.focal_future(scenes, cfg.stage2.t_f)
-    val_gt, _ = model.focal_future(val_scenes, cfg.stage2.t_f)
+    gt, _ = model.focal_future(summaries(scenes), cfg.stage2.t_f)
+    val_gt, _ = model.focal_future(summaries(val_scenes), cfg.stage2.t_f)
     grids = _grids(scenes)
     counter = {"step": len(log_steps(run_dir))}
 
@@ -336,7 +343,7 @@ def train_bc(scenes, val_scenes, config, run_dir, settings: RunSettings, progres
     run_dir = Path(run_dir) / "bc"
     params = bc.init_bc(np.random.default_rng([settings.seed, 3]), config)
     val_scenes = val_scenes[:settings.n_val]
-    val_gt, _ = model.focal_future(val_scenes, config.stage2.t_f)
+    val_gt, _ = model.focal_future(summaries(val_scenes), config.stage2.t_f)
     counter = {"step": len(log_steps(run_dir))}
 
     def loss_and_grads(p, idx):
@@ -371,8 +378,8 @@ def train_bc_grid(params1, scenes, val_scenes, config, run_dir, settings: RunSet
     cache = Stage1Memo(params1, scenes, config, settings.batch_size) if cache is None else cache
     val_scenes = val_scenes[:settings.n_val]
     val_cache = Stage1Memo(params1, val_scenes, config) if val_cache is None else val_cache
-    gt, _ = model.focal_future(scenes, config.stage2.t_f)
-    val_gt, _ = model.focal_future(val_scenes, config.stage2.t_f)
+    gt, _ = model.focal_future(summaries(scenes), config.stage2.t_f)
+    val_gt, _ = model.focal_future(summaries(val_scenes), config.stage2.t_f)
     counter = {"step": len(log_steps(run_dir))}
 
     def loss_and_grads(p, idx):
@@ -402,14 +409,27 @@ def bc_grid_predict_all(params, cache: Stage1Memo, config, batch_size=8):
 def goirl_predict_all(params2, cache: Stage1Memo, scenes, config, seed=0, batch_size=8, n_plans=None,
                       progress=False):
     """GoIRL predictions for every scene, ``batch_size`` scenes per call, from the stage-1 memo of ``scenes``."""
-    preds, probs = [], []
+    preds, probs, grids = [], [], _grids(scenes)
     for i in tqdm(range(0, len(scenes), batch_size), desc="GoIRL predict", disable=not progress):
         rng = np.random.default_rng([seed, i])
-        pred, prob, _ = model.predict_from_stage1(params2, cache.rows(slice(i, i + batch_size)), _grids(scenes),
+        pred, prob, _ = model.predict_from_stage1(params2, cache.rows(slice(i, i + batch_size)), grids,
                                                   config, rng, n_plans)
         preds.append(pred)
         probs.append(prob)
     return np.concatenate(preds), np.concatenate(probs)
+
+
+def demonstration_fde_all(params2, cache: Stage1Memo, gt, grids, config, batch_size=64) -> dict:
+    """``model.demonstration_fde`` of every scene of the stage-1 memo ``cache``, ``batch_size`` scenes per
+    call (only one batch of stage-1 outputs in memory): the batch means weighted by batch size (up to
+    ``batch_size`` scenes: the one call's result as it is)."""
+    n = len(cache.scenes)
+    parts = [(min(batch_size, n - i), model.demonstration_fde(params2, cache.rows(slice(i, i + batch_size)),
+                                                              gt[i:i + batch_size], grids, config))
+             for i in range(0, n, batch_size)]
+    if len(parts) == 1:
+        return parts[0][1]
+    return {k: float(sum(size * part[k] for size, part in parts) / n) for k in parts[0][1]}
 
 
 # ------------------------------------------------------------------------------------- evaluation
@@ -429,6 +449,7 @@ FIGURE_METHODS = ("GoIRL", *BC_NAMES.values(), LANE_ROUTES)
 
 def fit_cv_grid(train_scenes, t_f: int) -> FittedConstantVelocity:
     """CV-6 with its speed x yaw-rate grid fitted on the training scenes' focal futures."""
+    train_scenes = summaries(train_scenes)
     valid = np.stack([s.agent_history_valid[0] for s in train_scenes])
     future, _ = model.focal_future(train_scenes, t_f)
     return FittedConstantVelocity().fit(model.focal_history(train_scenes), future, valid=valid)
@@ -438,7 +459,7 @@ def _goirl_row(params2, cache: Stage1Memo, test_scenes, gt, config, seed, progre
     """(row with "k6", "k1", "demo"; (pred, prob)) of one GoIRL decoder on the stage-1 memo of ``test_scenes``."""
     pred, prob = goirl_predict_all(params2, cache, test_scenes, config, seed=seed, progress=progress)
     row = _both_k(pred, prob, gt)
-    row["demo"] = model.demonstration_fde(params2, cache.all(), gt, _grids(test_scenes), config)
+    row["demo"] = demonstration_fde_all(params2, cache, gt, _grids(test_scenes), config)
     return row, (pred, prob)
 
 
@@ -455,9 +476,10 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     of trained methods also hold ``training`` (``training_record``)."""
     run_dir = Path(run_dir)
     t_f = config.stage2.t_f
-    gt, _ = model.focal_future(test_scenes, t_f)
-    hist = model.focal_history(test_scenes)
-    hist_valid = np.stack([s.agent_history_valid[0] for s in test_scenes])
+    test_heads, train_heads = summaries(test_scenes), summaries(train_scenes)    # SceneCache: nothing loaded
+    gt, _ = model.focal_future(test_heads, t_f)
+    hist = model.focal_history(test_heads)
+    hist_valid = np.stack([s.agent_history_valid[0] for s in test_heads])
     rows, preds = {}, {}
     for name, (params1, params2) in (pretrained or {}).items():
         cache = Stage1Memo(params1, test_scenes, config).fill(progress=progress)
@@ -483,13 +505,15 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
                           else bc_grid_predict_all(params, cache, config))
             rows[name], preds[name] = _both_k(pred, prob, gt), (pred, prob)
             rows[name]["training"] = training_record(run_dir / folder)
-    train_hist = model.focal_history(train_scenes)
-    train_valid = np.stack([s.agent_history_valid[0] for s in train_scenes])
-    train_fut, _ = model.focal_future(train_scenes, t_f)
+    train_hist = model.focal_history(train_heads)
+    train_valid = np.stack([s.agent_history_valid[0] for s in train_heads])
+    train_fut, _ = model.focal_future(train_heads, t_f)
     knn = NearestNeighbour().fit(train_hist, train_fut, valid=train_valid)
     pred, prob = knn.predict(hist, t_f, k=6, valid=hist_valid)
     rows["nearest neighbour"], preds["nearest neighbour"] = _both_k(pred, prob, gt), (pred, prob)
-    pred, prob = lane_route_multimodal(test_scenarios, test_scenes, t_f)
+    routes = [lane_route_multimodal(test_scenarios[i:i + 64], test_scenes[i:i + 64], t_f)   # 64 scenes loaded
+              for i in range(0, len(test_scenes), 64)]
+    pred, prob = np.concatenate([r[0] for r in routes]), np.concatenate([r[1] for r in routes])
     rows[LANE_ROUTES], preds[LANE_ROUTES] = _both_k(pred, prob, gt), (pred, prob)
     pred, prob = constant_velocity_multimodal(hist, t_f, valid=hist_valid)
     rows["constant velocity (K=6: speed x yaw rate)"] = _both_k(pred, prob, gt)
@@ -498,7 +522,7 @@ def evaluate_all(run_dir, config, train_scenes, test_scenes, settings: RunSettin
     rows[CV_FIT], preds[CV_FIT] = _both_k(pred, prob, gt), (pred, prob)
     pred, prob = constant_velocity(hist, t_f, valid=hist_valid)
     rows["constant velocity (K=1)"], preds["constant velocity (K=1)"] = _both_k(pred, prob, gt), (pred, prob)
-    ids = [s.scenario_id for s in test_scenes]
+    ids = [s.scenario_id for s in test_heads]
     for name, (pred, prob) in preds.items():          # per-scene values for the paired bootstrap (write_results)
         rows[name]["per_scene"] = {"scenario_id": ids, **per_scene_metrics(pred, prob, gt)}
     return rows, preds

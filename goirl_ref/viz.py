@@ -33,6 +33,7 @@ from goirl_ref.irl.grid import Grid
 from goirl_ref.irl.mdp import END, MOVES, N_ACTIONS
 from goirl_ref.metrics import SENSOR_ID, SYNTHETIC_ID
 from goirl_ref.model import focal_future
+from goirl_ref.scene.cache import summaries
 from goirl_ref.scene.synthetic.layouts import LAYOUTS
 from goirl_ref.scene.synthetic.real_maps import REAL_LAYOUT
 from goirl_ref.scene.synthetic.recording import classify_future
@@ -534,7 +535,7 @@ def write_figures(out_dir, test_scenes, preds, barricade_examples, n_examples=4,
     fig_dir.mkdir(parents=True, exist_ok=True)
     written = []
     rows = _prediction_rows(preds, methods)
-    gt, _ = focal_future(test_scenes, preds[rows[0]][0].shape[2])
+    gt, _ = focal_future(summaries(test_scenes), preds[rows[0]][0].shape[2])   # nothing loaded
     shown = example_scenes(test_scenes, n_examples)
     fig = Figure(figsize=(4.2 * len(shown), 4.7 * len(rows)))
     axes = fig.subplots(len(rows), len(shown), squeeze=False)

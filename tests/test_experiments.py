@@ -100,9 +100,10 @@ def test_tiny_dataset_run_writes_every_result(tiny_data, tmp_path, monkeypatch):
     assert (tmp_path / "run" / "results" / "figures" / "predictions.png").stat().st_size > 1000
     # predictions.png: a row per method of FIGURE_METHODS (at most 4), each of 4 test scenes in a panel
     assert ex.FIGURE_METHODS == ("GoIRL", bc_agent, bc_grid, ex.LANE_ROUTES)
-    rows = [panels[4 * r].split("\n")[0] for r in range(4)]
-    assert rows == list(ex.FIGURE_METHODS) and all(len(t.split("\n")) == 3 for t in panels[:16])
-    assert all(t.split("\n")[2].startswith("ground truth: ") for t in panels[:16])
+    # a title: the method (wrapped at 40 characters), the scene's source, its ground-truth manoeuvre
+    methods = [" ".join(t.split("\n")[:-2]) for t in panels[:16]]
+    assert methods == [name for name in ex.FIGURE_METHODS for _ in range(4)]
+    assert all(t.split("\n")[-1].startswith("ground truth: ") for t in panels[:16])
     assert [t.split("\n")[0] for t in panels[16:]][:2] == ["GoIRL: before", "GoIRL: blocked"]   # barricade.png
     # every stage kept its best parameters and a log with a validation entry
     for stage in ("stage1", "stage2_full", "stage2_no_refine", "bc", "bc_grid"):

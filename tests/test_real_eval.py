@@ -137,6 +137,7 @@ def test_evaluate_real_end_to_end_on_windows_named_like_sensor_logs(tmp_path, mo
     assert (tmp_path / "out" / "figures" / "predictions.png").stat().st_size > 1000
     methods = [m for m in ex.FIGURE_METHODS if m in per_scene]
     assert len(titles) == len(methods) * min(4, n) and methods[0] == "GoIRL"
-    assert [t.split("\n")[0] for t in titles[::min(4, n)]] == methods
-    assert all(t.split("\n")[1] in ("Argoverse 2 log logA", "Argoverse 2 log logB") for t in titles)
-    assert all(re.fullmatch(r"sweep 0[012]0, track t[1-4]", t.split("\n")[2]) for t in titles)
+    # a title: the method (wrapped at 40 characters), the log, the sweep and track, the manoeuvre
+    assert [" ".join(t.split("\n")[:-3]) for t in titles[::min(4, n)]] == methods
+    assert all(t.split("\n")[-3] in ("Argoverse 2 log logA", "Argoverse 2 log logB") for t in titles)
+    assert all(re.fullmatch(r"sweep 0[012]0, track t[1-4]", t.split("\n")[-2]) for t in titles)
