@@ -323,7 +323,7 @@ print(f"{len(windows)} windows of log {real_logs[0].name[:8]} at stride 50, {len
 #
 # or `GOIRL_FULL_RUN=1 python tutorials/render.py 06_` to run them from this notebook. The results
 # land in `runs/dataset/results/` (results.json, results.md, figures/); checkpoints and logs in
-# `runs/dataset/stage1/`, `stage2_<ablation>/` and `bc/`; `python -m goirl_ref.checkpoint --run RUN --data
+# `runs/dataset/stage1/`, `stage2_<ablation>/`, `bc/` and `bc_grid/`; `python -m goirl_ref checkpoint --run RUN --data
 # DATA` copies GoIRL of a finished run into a checkpoint folder like `toy_data/checkpoint`. `--av2-dir`
 # takes real Argoverse 2 scenario folders instead of `--data`. The cell below only reads: it shows a
 # finished full run if there is one.

@@ -314,13 +314,11 @@ assert np.all((mass_cf >= 0) & (mass_cf <= 1))
 # > off-road, and blocking drops the blocked cells from between the road levels towards off-road
 # (section 2); GoIRL's mass and its plans leave the block and move to the free routes (section 3), as
 # lane routes, which read the block off the map, do by rule, while CV-6 cannot react. Under the
-# counterfactual reward of section 5 no plan enters the block, yet in the rendered run about 5 % of the
-# trajectory mass still does (4 % on the blocked scene): what remains is lost in decoding, not in
-# planning. The levers for a reward
-# that encodes drivability more strongly are switches of `Stage1Config`, off in the paper's
-# configuration: `occupancy_channel` (one more `C_fine` channel, 1 where a DA node feeds the cell) and
-# `barricade_augment` (random barricades off the demonstrated path in stage-1 training scenes,
-# `scene.barricade_data.augment_barricades`).
+# counterfactual reward of section 5 no plan enters the block, yet some trajectory mass still does
+# (printed above): what remains is lost in decoding, not in planning. Two switches that would make the
+# reward encode drivability more strongly, an occupancy channel in `C_fine` and random barricades in
+# stage-1 training scenes, were measured and did not earn their place over three seeds on validation
+# ([docs/studies.md](../docs/studies.md#stage-1-drivability-levers-and-grids)).
 #
 # **BC.** The documented dataset run ([docs/results.md](../docs/results.md#the-scaled-down-dataset-run),
 # written by `benchmarks/readme_results.py --docs`) runs this experiment for three training seeds on 60
