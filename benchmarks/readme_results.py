@@ -50,6 +50,8 @@ import numpy as np
 from goirl_ref.experiments import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED
 from goirl_ref.metrics import PER_SCENE_KEYS, cluster_of, interval_cell, load_per_scene, paired_differences
 
+from bench_common import cpu_model, load_average, write_doc_block
+
 REPO = Path(__file__).resolve().parents[1]
 MAIN_COLUMNS = (("minADE6", "k6", "min_ade"), ("minFDE6", "k6", "min_fde"), ("MR6", "k6", "miss"),
                 ("brier-minFDE6", "k6", "brier_min_fde"), ("Brier6", "k6", "brier"), ("minFDE1", "k1", "min_fde"),
@@ -62,20 +64,6 @@ PACKAGES = ("numpy", "scipy", "scikit-learn", "matplotlib", "pyarrow", "threadpo
 
 
 # ------------------------------------------------------------------------------------ the machine
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def load_average() -> list:
-    return [round(x, 2) for x in os.getloadavg()]
-
 
 def git_commit() -> str:
     def git(*args):
@@ -443,12 +431,7 @@ def headline_markdown(report: dict) -> str:
 
 def write_block(path: Path, name: str, text: str) -> None:
     """Replace what stands between ``<!-- results:NAME -->`` and ``<!-- /results:NAME -->`` in ``path``."""
-    begin, end = f"<!-- results:{name} -->", f"<!-- /results:{name} -->"
-    doc = path.read_text()
-    if doc.count(begin) != 1 or doc.count(end) != 1 or doc.index(begin) > doc.index(end):
-        raise ValueError(f"readme_results: {path} needs one '{begin}' line before one '{end}' line")
-    head, rest = doc.split(begin)
-    path.write_text(head + begin + "\n" + text.strip("\n") + "\n" + end + rest.split(end, 1)[1])
+    write_doc_block(path, name, text, tag="results")
 
 
 def main(argv=None) -> int:

@@ -1,6 +1,7 @@
 """Shared test fixtures: small hand-built scenes, lane graphs and DA lattices used by several test files
 (test modules import these from here, never from each other)."""
 import importlib.util
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -170,7 +171,11 @@ TINY_RUN_CONFIG = replace(_BASE, preprocess=PreprocessConfig(grid_size=40, horiz
 
 
 def benchmark_script(name: str):
-    """Import ``benchmarks/<name>.py`` (not a package) as a module."""
+    """Import ``benchmarks/<name>.py`` (not a package) as a module, with ``benchmarks/`` on ``sys.path`` as
+    when the script runs (the scripts import their sibling ``bench_common``)."""
+    folder = str(REPO / "benchmarks")
+    if folder not in sys.path:
+        sys.path.insert(0, folder)
     spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
