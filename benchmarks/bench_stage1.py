@@ -22,15 +22,22 @@ preprocessed on the 2-m drivable-area lattice of ``run``'s default model (``mode
 ``small_da2``), against the same 1-m single-process float64 baseline: under Linux's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``)
 the workers share their session's CPU share with the parent, so on a busy machine they gain nothing.
 
-    pip install -e . && python benchmarks/bench_stage1.py [--reps 5] [--threads 1] [--batch 4] [--jobs 2]
+    pip install -e . && python benchmarks/bench_stage1.py [--reps 5] [--threads 1] [--batch 4] [--jobs 2] [--quick]
+        [--json PATH] [--doc docs/benchmarks.md]
+    python benchmarks/bench_stage1.py --render benchmarks/results/bench_stage1.json [--doc docs/benchmarks.md]
 
-Prints the NumPy / torch time ratio and scenes/s and writes benchmarks/results/bench_stage1.json.
+Prints the NumPy / torch time ratio and scenes/s and writes benchmarks/results/bench_stage1.json (``--json``)
+with the command, date, CPU model, cores and load average at the start and end. ``--doc FILE`` also writes
+the tables and that line between ``<!-- bench:stage1 -->`` and ``<!-- /bench:stage1 -->`` of FILE;
+``--render JSON`` measures nothing and writes the block of a saved result. ``--quick`` (one rep, B = 2) is a
+check that the script runs, and its block says so.
 """
 import argparse
 import importlib.util
 import json
-import platform
 import os
+import platform
+import sys
 import time
 from dataclasses import replace
 from functools import partial
@@ -45,7 +52,7 @@ from goirl_ref.scene.preprocess import PreprocessConfig, preprocess
 from goirl_ref.scene.synthetic import make_scenarios
 from goirl_ref.parallel import parallel_loss_and_grads
 
-from bench_common import Float32Torch
+from bench_common import Float32Torch, end_provenance, provenance_line, start_provenance, write_doc_block
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "bench_stage1.json"
@@ -163,18 +170,46 @@ def run(reps, threads, n_scenes, jobs=2):
     }
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--reps", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--batch", type=int, default=4)
-    parser.add_argument("--jobs", type=int, default=2)
-    args = parser.parse_args()
-    result = run(args.reps, args.threads, args.batch, args.jobs)
-    med, sizes = result["median_ms"], result["setting"]["sizes"]
-    print(f"stage 1 (SMALL, {result['n_params']} parameters), B = {args.batch} synthetic scenes "
+BLOCK = "stage1"            # docs/benchmarks.md: <!-- bench:stage1 --> ... <!-- /bench:stage1 -->
+THROUGHPUT_ROWS = (("1proc_float64", "1 process float64"), ("1proc_float32", "1 process float32"),
+                   ("{j}proc_float64", "{j} processes float64"), ("{j}proc_float32", "{j} processes float32"))
+LATTICES = (("1-m DA lattice (the paper's)", ""), ("2-m DA lattice (run's default, small_da2)", "_da2"))
+
+
+def markdown(result: dict) -> str:
+    """The block of docs/benchmarks.md: the training-step table (NumPy / torch side by side), the throughput
+    table and the provenance line, from a ``run`` result (or a saved bench_stage1.json)."""
+    med, sizes, setting = result["median_ms"], result["setting"]["sizes"], result["setting"]
+    tp, j = result["throughput_scenes_per_s"], result["jobs"]
+    base = tp["1proc_float64"]
+    lines = [f"Stage 1, SMALL config ({result['n_params']:,} parameters), B = {setting['batch']} synthetic scenes "
+             f"({sizes['agents']} agents, {sizes['lane_nodes']:,} lane nodes, {sizes['da_nodes']:,} DA nodes, "
+             f"{sizes['da_edges']:,} DA edges on the 1-m lattice), {result['machine']['threads']} thread(s) per "
+             f"side, median of {setting['reps']}:", "",
+             "| training step (forward + NLL + backward) | NumPy (ms) | torch (ms) | NumPy / torch |",
+             "|---|---:|---:|---:|",
+             f"| float64, wall | {med['numpy']:.1f} | {med['torch']:.1f} | {result['ratio_numpy_over_torch']:.2f} |",
+             f"| float64, CPU time | {med['numpy_cpu']:.1f} | {med['torch_cpu']:.1f} | {result['ratio_cpu_time']:.2f} |",
+             f"| float32, wall | {med['numpy32']:.1f} | {med['torch32']:.1f} | "
+             f"{result['ratio_numpy_over_torch_float32']:.2f} |", "",
+             "Training throughput (collate + step), scenes/s, and in brackets against 1 process float64 on the 1-m "
+             "lattice:", "",
+             "| lattice | " + " | ".join(label.format(j=j) for _, label in THROUGHPUT_ROWS) + " |",
+             "|---|" + "---:|" * len(THROUGHPUT_ROWS)]
+    for lattice, suffix in LATTICES:
+        lines.append(f"| {lattice} | " + " | ".join(f"{tp[key.format(j=j) + suffix]:.2f} "
+                                                   f"(x{tp[key.format(j=j) + suffix] / base:.2f})"
+                                                   for key, _ in THROUGHPUT_ROWS) + " |")
+    return "\n".join([provenance_line(result.get("provenance")), ""] + lines) + "\n"
+
+
+def report(result: dict) -> None:
+    """Print the result as the script always has."""
+    med, sizes, setting = result["median_ms"], result["setting"]["sizes"], result["setting"]
+    threads, reps = result["machine"]["threads"], setting["reps"]
+    print(f"stage 1 (SMALL, {result['n_params']} parameters), B = {setting['batch']} synthetic scenes "
           f"({sizes['agents']} agents, {sizes['lane_nodes']} lane nodes, {sizes['da_nodes']} DA nodes, "
-          f"{sizes['da_edges']} DA edges), {args.threads} thread(s), median of {args.reps}")
+          f"{sizes['da_edges']} DA edges), {threads} thread(s), median of {reps}")
     print(f"  train step  numpy {med['numpy']:8.1f} ms  torch {med['torch']:8.1f} ms  "
           f"ratio {result['ratio_numpy_over_torch']:.2f}  ({result['scenes_per_s']['numpy']:.1f} scenes/s numpy, "
           f"{result['scenes_per_s']['torch']:.1f} torch)")
@@ -182,19 +217,46 @@ def main():
           f"ratio {result['ratio_cpu_time']:.2f}  (less sensitive to other load on the machine)")
     print(f"  float32     numpy {med['numpy32']:8.1f} ms  torch {med['torch32']:8.1f} ms  "
           f"ratio {result['ratio_numpy_over_torch_float32']:.2f}  (same threads, both float32)")
-    tp, j = result["throughput_scenes_per_s"], args.jobs
+    tp, j = result["throughput_scenes_per_s"], result["jobs"]
     base = tp["1proc_float64"]
     print(f"  throughput (collate + step, scenes/s; x = vs 1 process float64), load average "
           f"{result['load_average'][0]:.2f}:")
-    rows = (("1proc_float64", "1 process  float64"), ("1proc_float32", "1 process  float32"),
-            (f"{j}proc_float64", f"{j} processes float64"), (f"{j}proc_float32", f"{j} processes float32"))
-    for lattice, suffix in (("1-m DA lattice (the paper's)", ""), ("2-m DA lattice (run's default)", "_da2")):
+    for lattice, suffix in LATTICES:
         print(f"   {lattice}:")
-        for key, label in rows:
-            print(f"    {label:22s} {tp[key + suffix]:6.2f}  x{tp[key + suffix] / base:.2f}")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {RESULTS}")
+        for key, label in THROUGHPUT_ROWS:
+            key = key.format(j=j) + suffix
+            print(f"    {label.format(j=j):22s} {tp[key]:6.2f}  x{tp[key] / base:.2f}")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="--reps 1 --batch 2: a check that the script runs")
+    parser.add_argument("--json", type=Path, default=RESULTS, help=f"result file (default {RESULTS.relative_to(ROOT)})")
+    parser.add_argument("--doc", type=Path, default=None, help="a markdown file with the bench:stage1 markers")
+    parser.add_argument("--render", type=Path, default=None, metavar="JSON",
+                        help="measure nothing: print the block of a saved bench_stage1.json (and write it to --doc)")
+    args = parser.parse_args(argv)
+    if args.render is not None:
+        result = json.loads(args.render.read_text())
+    else:
+        reps, batch = (1, 2) if args.quick else (args.reps, args.batch)
+        provenance = start_provenance("bench_stage1.py", argv, args.quick)
+        result = run(reps, args.threads, batch, args.jobs)
+        result["provenance"] = end_provenance(provenance)
+        report(result)
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    text = markdown(result)
+    print(text)
+    if args.doc is not None:
+        write_doc_block(args.doc, BLOCK, text)
+        print(f"updated {args.doc}")
 
 
 if __name__ == "__main__":
