@@ -16,11 +16,16 @@ Training throughput, same run: the training step on B = 4 scenes in one process 
 worker processes (``parallel.parallel_loss_and_grads``, 1 BLAS thread each; deterministic K-means seed so
 both compute the same step).
 
-    pip install -e . && python benchmarks/bench_stage2.py [--reps 5] [--threads 1] [--jobs 2]
+    pip install -e . && python benchmarks/bench_stage2.py [--reps 5] [--threads 1] [--jobs 2] [--quick]
+        [--json PATH] [--doc docs/benchmarks.md]
+    python benchmarks/bench_stage2.py --render benchmarks/results/bench_stage2.json [--doc docs/benchmarks.md]
 
 Prints the NumPy / torch time ratios (of the medians, and the range of the per-pair ratios: on a
 shared machine a slow spell hits one pair, not the median of each side alike) and scenes/s, and writes
-benchmarks/results/bench_stage2.json.
+benchmarks/results/bench_stage2.json (``--json``) with the command, date, CPU model, cores and load average
+at the start and end. ``--doc FILE`` also writes the tables and that line between ``<!-- bench:stage2 -->``
+and ``<!-- /bench:stage2 -->`` of FILE; ``--render JSON`` measures nothing and writes the block of a saved
+result. ``--quick`` (one rep) is a check that the script runs, and its block says so.
 """
 import argparse
 from dataclasses import replace
@@ -28,6 +33,7 @@ import importlib.util
 import json
 import os
 import platform
+import sys
 import time
 from functools import partial
 from pathlib import Path
@@ -41,7 +47,7 @@ from goirl_ref.irl.grid import Grid
 from goirl_ref.decoder.stage2 import FLOAT_INPUTS
 from goirl_ref.parallel import parallel_loss_and_grads
 
-from bench_common import Float32Torch
+from bench_common import Float32Torch, end_provenance, provenance_line, start_provenance, write_doc_block
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "bench_stage2.json"
@@ -192,6 +198,7 @@ def run(reps, threads, jobs=2):
                           for k, v in paired.items()},
         "throughput_scenes_per_s": throughput, "jobs": jobs, "load_average": os.getloadavg(),
         "setting": {"train": {"batch": b, "n_plans": l_train}, "infer": {"batch": 1, "n_plans": l_eval},
+                    "throughput": {"batch": b_tp, "n_plans": l_train},
                     "horizon": 25, "n_bezier": config.n_bezier, "n_modes": config.n_modes, "t_f": config.t_f,
                     "f_agent": 128, "f_coarse": 32, "f_fine": 32, "reps": reps, "dtype": "float64",
                     "config": {k: getattr(config, k) for k in config.__dataclass_fields__}},
@@ -212,15 +219,47 @@ def run(reps, threads, jobs=2):
     }
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--reps", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--jobs", type=int, default=2)
-    args = parser.parse_args()
-    result = run(args.reps, args.threads, args.jobs)
+BLOCK = "stage2"            # docs/benchmarks.md: <!-- bench:stage2 --> ... <!-- /bench:stage2 -->
+
+
+def markdown(result: dict) -> str:
+    """The block of docs/benchmarks.md: NumPy / torch side by side for the training step and inference in
+    float64 and float32 (ratio of the medians and the paired ratios), the CPU-time ratios, NumPy's float32
+    speed-up, the 2-process throughput, and the provenance line; from a ``run`` result or a saved JSON."""
+    med, ratio, pr, st = (result[k] for k in ("median_ms", "ratio_numpy_over_torch", "paired_ratios", "setting"))
+    train, infer = st["train"], st["infer"]
+    rows = ((f"training step, B = {train['batch']}, L = {train['n_plans']}, float64", "train", "train_step"),
+            ("same, float32", "train32", "train_step_float32"),
+            (f"inference, one scene, L = {infer['n_plans']}, float64", "infer", "inference"),
+            ("same, float32", "infer32", "inference_float32"))
+    lines = [f"Stage-2 decoder, paper widths and switches ({result['n_params']:,} parameters), "
+             f"{result['machine']['threads']} thread(s) per side, median of {st['reps']}; the paired ratios are "
+             "each NumPy run over the torch run right after it:", "",
+             "| | NumPy (ms) | torch (ms) | NumPy / torch (of the medians) | paired: min / median / max |",
+             "|---|---:|---:|---:|---:|"]
+    for label, key, name in rows:
+        p = pr[name]
+        lines.append(f"| {label} | {med['numpy_' + key]:.1f} | {med['torch_' + key]:.1f} | {ratio[name]:.2f} | "
+                     f"{p['min']:.2f} / {p['median']:.2f} / {p['max']:.2f} |")
+    for label, key in (("training step, float64, CPU time", "train"), ("inference, float64, CPU time", "infer")):
+        lines.append(f"| {label} | {med[f'numpy_{key}_cpu']:.1f} | {med[f'torch_{key}_cpu']:.1f} | "
+                     f"{ratio[('train_step' if key == 'train' else 'inference') + '_cpu']:.2f} | |")
+    tp, j = result["throughput_scenes_per_s"], result["jobs"]
+    one, many = tp["1proc_float64"], tp[f"{j}proc_float64"]
+    sp = result["float32_speedup_numpy"]
+    lines += ["", f"NumPy float64 / float32 time: x{sp['train_step']:.2f} (training step), x{sp['inference']:.2f} "
+                  "(inference).", "",
+              f"| training throughput, B = {st.get('throughput', {}).get('batch', 4)}, float64 | 1 process | {j} processes "
+              "| speed-up |", "|---|---:|---:|---:|",
+              f"| scenes/s | {one:.2f} | {many:.2f} | x{many / one:.2f} |"]
+    return "\n".join([provenance_line(result.get("provenance")), ""] + lines) + "\n"
+
+
+def report(result: dict) -> None:
+    """Print the result as the script always has."""
     med, ratio = result["median_ms"], result["ratio_numpy_over_torch"]
-    print(f"stage 2, {result['n_params']} parameters, {args.threads} BLAS/torch thread(s), median of {args.reps}")
+    threads, reps = result["machine"]["threads"], result["setting"]["reps"]
+    print(f"stage 2, {result['n_params']} parameters, {threads} BLAS/torch thread(s), median of {reps}")
     print(f"  train step B=2 L=64  numpy {med['numpy_train']:8.1f} ms  torch {med['torch_train']:8.1f} ms  "
           f"ratio {ratio['train_step']:.2f}  ({result['scenes_per_s']['numpy_train']:.1f} scenes/s numpy)")
     print(f"  inference  L=600     numpy {med['numpy_infer']:8.1f} ms  torch {med['torch_infer']:8.1f} ms  "
@@ -236,13 +275,39 @@ def main():
     pr = result["paired_ratios"]
     print("  paired ratios (each NumPy run / the torch run right after it; min / median / max): "
           + ";  ".join(f"{k} {v['min']:.2f} / {v['median']:.2f} / {v['max']:.2f}" for k, v in pr.items()))
-    tp = result["throughput_scenes_per_s"]
-    one, many = tp["1proc_float64"], tp[f"{args.jobs}proc_float64"]
-    print(f"  train throughput B=4 float64: 1 process {one:.2f} scenes/s, {args.jobs} processes {many:.2f} "
+    tp, j = result["throughput_scenes_per_s"], result["jobs"]
+    one, many = tp["1proc_float64"], tp[f"{j}proc_float64"]
+    print(f"  train throughput B=4 float64: 1 process {one:.2f} scenes/s, {j} processes {many:.2f} "
           f"scenes/s (x{many / one:.2f}), load average {result['load_average'][0]:.2f}")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {RESULTS}")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="--reps 1: a check that the script runs")
+    parser.add_argument("--json", type=Path, default=RESULTS, help=f"result file (default {RESULTS.relative_to(ROOT)})")
+    parser.add_argument("--doc", type=Path, default=None, help="a markdown file with the bench:stage2 markers")
+    parser.add_argument("--render", type=Path, default=None, metavar="JSON",
+                        help="measure nothing: print the block of a saved bench_stage2.json (and write it to --doc)")
+    args = parser.parse_args(argv)
+    if args.render is not None:
+        result = json.loads(args.render.read_text())
+    else:
+        provenance = start_provenance("bench_stage2.py", argv, args.quick)
+        result = run(1 if args.quick else args.reps, args.threads, args.jobs)
+        result["provenance"] = end_provenance(provenance)
+        report(result)
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    text = markdown(result)
+    print(text)
+    if args.doc is not None:
+        write_doc_block(args.doc, BLOCK, text)
+        print(f"updated {args.doc}")
 
 
 if __name__ == "__main__":
