@@ -11,16 +11,23 @@ Both sides run in the same process, interleaved (the order rotates every repetit
 1 thread and once with its default thread count; the median is reported and the ratio is taken
 against the faster torch setting.
 
-    pip install -e . && python benchmarks/bench_irl.py [--reps 9] [--time-dependent]
+    pip install -e . && python benchmarks/bench_irl.py [--reps 9] [--time-dependent] [--quick] [--json PATH]
+        [--doc docs/benchmarks.md]
+    python benchmarks/bench_irl.py --render benchmarks/results/bench_irl.json [--doc docs/benchmarks.md]
 
 Prints the NumPy / torch time ratio per part and in total (wall time against the faster torch setting,
 and CPU time of the calling thread against single-threaded torch, which is the stable figure on a
-loaded machine) and writes benchmarks/results/bench_irl.json.
+loaded machine) and writes benchmarks/results/bench_irl.json (``--json``) with the command, date, CPU
+model, cores and load average at the start and end. ``--doc FILE`` also writes the tables and that line
+between ``<!-- bench:irl -->`` and ``<!-- /bench:irl -->`` of FILE; ``--render JSON`` measures nothing and
+writes the block of a saved result. ``--quick`` (one rep) is a check that the script runs, and its block
+says so.
 """
 import argparse
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -28,6 +35,8 @@ import numpy as np
 
 from goirl_ref.irl import END, expected_svf, sample_plans, shift_maps, soft_value_iteration
 from goirl_ref.irl.mdp import flat_shift
+
+from bench_common import end_provenance, provenance_line, start_provenance, write_doc_block
 
 RESULTS = Path(__file__).resolve().parent / "results" / "bench_irl.json"
 
@@ -244,15 +253,39 @@ def run(reps=9, batch=16, size=25, horizon=25, n_samples=600, time_dependent=Fal
     return result
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--reps", type=int, default=9)
-    parser.add_argument("--time-dependent", action="store_true", help="also time the exact finite-horizon variant")
-    args = parser.parse_args()
-    results = {"stationary": run(reps=args.reps)}
-    if args.time_dependent:
-        results["time_dependent"] = run(reps=args.reps, time_dependent=True)
-    for name, result in results.items():
+BLOCK = "irl"               # docs/benchmarks.md: <!-- bench:irl --> ... <!-- /bench:irl -->
+VARIANTS = ("stationary", "time_dependent")
+PARTS = ("value_iteration", "svf", "sampling", "total")
+
+
+def markdown(results: dict) -> str:
+    """The block of docs/benchmarks.md: per variant, each part's wall time on every side, the NumPy / torch
+    wall ratio (against the faster torch setting) and the CPU-time ratio against torch on 1 thread; and
+    the provenance line. From ``main``'s result (or a saved bench_irl.json)."""
+    lines = [provenance_line(results.get("provenance"))]
+    for name in (v for v in VARIANTS if v in results):
+        result = results[name]
+        st, wall, cpu = result["setting"], result["median_ms"], result["median_cpu_ms"]
+        sides = list(wall)
+        lines += ["", f"{name.replace('_', '-')} value iteration: B = {st['batch']}, {st['grid'][0]} x {st['grid'][1]}, "
+                      f"n_iters = horizon = {st['horizon']}, L = {st['n_samples']} plans per scene, median of "
+                      f"{st['reps']}; wall ratio against {result['torch_reference'].replace('_', ' ')} (the faster "
+                      "torch setting), CPU time of the calling thread against torch on 1 thread:", "",
+                  "| part | " + " | ".join(f"{'NumPy' if s == 'numpy' else s.replace('_', ' ')}, wall (ms)" for s in sides)
+                  + " | NumPy / torch, wall | NumPy, CPU (ms) | torch 1 thread, CPU (ms) | NumPy / torch, CPU |",
+                  "|---|" + "---:|" * (len(sides) + 4)]
+        for part in PARTS:
+            lines.append(f"| {part.replace('_', ' ')} | " + " | ".join(f"{wall[s][part]:.2f}" for s in sides)
+                         + f" | {result['ratio_numpy_over_torch'][part]:.2f} | {cpu['numpy'][part]:.2f} | "
+                           f"{cpu['torch_1_thread'][part]:.2f} | "
+                           f"{result['cpu_ratio_numpy_over_torch_1_thread'][part]:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def report(results: dict) -> None:
+    """Print the result as the script always has."""
+    for name in (v for v in VARIANTS if v in results):
+        result = results[name]
         setting = result["setting"]
         print(f"{name}: B={setting['batch']}, {setting['grid'][0]}x{setting['grid'][1]}, "
               f"n_iters = horizon = {setting['horizon']}, L={setting['n_samples']}, median of {setting['reps']}, "
@@ -266,9 +299,38 @@ def main():
                   + f"{ratio:14.2f}" + f"{cpu['numpy'][p]:16.2f}{cpu['torch_1_thread'][p]:16.2f}"
                   + f"{result['cpu_ratio_numpy_over_torch_1_thread'][p]:8.2f}")
         print(f"  wall-time ratio against {result['torch_reference']} (the faster torch setting)")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=2) + "\n")
-    print(f"wrote {RESULTS}")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reps", type=int, default=9)
+    parser.add_argument("--time-dependent", action="store_true", help="also time the exact finite-horizon variant")
+    parser.add_argument("--quick", action="store_true", help="--reps 1: a check that the script runs")
+    parser.add_argument("--json", type=Path, default=RESULTS, help="result file (default benchmarks/results/"
+                                                                   "bench_irl.json)")
+    parser.add_argument("--doc", type=Path, default=None, help="a markdown file with the bench:irl markers")
+    parser.add_argument("--render", type=Path, default=None, metavar="JSON",
+                        help="measure nothing: print the block of a saved bench_irl.json (and write it to --doc)")
+    args = parser.parse_args(argv)
+    if args.render is not None:
+        results = json.loads(args.render.read_text())
+    else:
+        reps = 1 if args.quick else args.reps
+        provenance = start_provenance("bench_irl.py", argv, args.quick)
+        results = {"stationary": run(reps=reps)}
+        if args.time_dependent:
+            results["time_dependent"] = run(reps=reps, time_dependent=True)
+        results["provenance"] = end_provenance(provenance)
+        report(results)
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    text = markdown(results)
+    print(text)
+    if args.doc is not None:
+        write_doc_block(args.doc, BLOCK, text)
+        print(f"updated {args.doc}")
 
 
 if __name__ == "__main__":
