@@ -475,12 +475,21 @@ def checkpoint_main(args) -> int:
 
 
 def benchmark_main(args) -> int:
-    """``benchmark [NAMES]``: run ``benchmarks/bench_<name>.py`` of the source checkout (default: all)."""
+    """``benchmark [NAMES]``: run ``benchmarks/bench_<name>.py`` of the source checkout (default: all) with its
+    default settings, as ``python benchmarks/bench_<name>.py`` would: its folder on ``sys.path`` (the scripts
+    import their sibling ``bench_common``) and no arguments of ours in ``sys.argv``."""
     import runpy
     bench = Path(__file__).resolve().parents[1] / "benchmarks"
-    for name in args.names or ["irl", "stage1", "stage2"]:
-        path = bench / f"bench_{name}.py"
+    paths = [bench / f"bench_{name}.py" for name in args.names or ["irl", "stage1", "stage2"]]
+    for path in paths:
         if not path.exists():
             raise SystemExit(f"no benchmark {path} (benchmarks live in the source checkout)")
-        runpy.run_path(str(path), run_name="__main__")
+    for path in paths:
+        argv, sys.argv = sys.argv, [str(path)]
+        sys.path.insert(0, str(bench))
+        try:
+            runpy.run_path(str(path), run_name="__main__")
+        finally:
+            sys.argv = argv
+            sys.path.remove(str(bench))
     return 0

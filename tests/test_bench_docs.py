@@ -55,3 +55,30 @@ def test_provenance_line_names_command_machine_load_and_a_quick_check():
     assert started["command"] == "python benchmarks/bench_x.py --reps 3 --doc 'my docs/b.md'"
     assert started["cores"] >= 1 and len(started["load_start"]) == 3 and started["cpu"]
     assert "load_end" in common.end_provenance(started)
+
+
+def test_benchmark_command_runs_a_script_as_python_benchmarks_script_would(tmp_path, monkeypatch):
+    """``python -m goirl_ref benchmark NAME``: the script sees its own folder on sys.path (its sibling
+    imports) and none of our arguments; both are restored afterwards."""
+    import argparse
+    import json
+    import sys
+    from goirl_ref import commands
+    bench = tmp_path / "benchmarks"
+    bench.mkdir()
+    (bench / "bench_sibling_for_test.py").write_text("VALUE = 7\n")
+    (bench / "bench_x.py").write_text("import json, sys\nfrom bench_sibling_for_test import VALUE\n"
+                                      "if __name__ == '__main__':\n"
+                                      "    open(sys.argv[0] + '.out', 'w').write(json.dumps([sys.argv, VALUE]))\n")
+    monkeypatch.setattr(commands, "__file__", str(tmp_path / "goirl_ref" / "commands.py"))
+    monkeypatch.setattr(sys, "argv", ["goirl_ref", "benchmark", "x"])
+    monkeypatch.delitem(sys.modules, "bench_sibling_for_test", raising=False)
+    path_before = list(sys.path)
+    assert commands.benchmark_main(argparse.Namespace(names=["x"])) == 0
+    sys.modules.pop("bench_sibling_for_test", None)
+    assert json.loads((bench / "bench_x.py.out").read_text()) == [[str(bench / "bench_x.py")], 7]
+    assert sys.argv == ["goirl_ref", "benchmark", "x"] and sys.path == path_before
+    (bench / "bench_x.py.out").unlink()
+    with pytest.raises(SystemExit, match="no benchmark"):                  # refused before anything runs
+        commands.benchmark_main(argparse.Namespace(names=["x", "nope"]))
+    assert not (bench / "bench_x.py.out").exists()
