@@ -18,9 +18,15 @@ named anew), so a large split costs no generation time; every file is read, prep
 separately, as distinct scenes would be.
 
     python benchmarks/bench_memory.py [--sizes 500 5000] [--base 500] [--steps 4] [--config small_da2]
+        [--json PATH] [--doc docs/benchmarks.md]
     python benchmarks/bench_memory.py --quick        # 40 and 400 scenes, 2 steps: about 2 minutes
+    python benchmarks/bench_memory.py --render benchmarks/results/bench_memory.json [--doc docs/benchmarks.md]
 
-Data goes to ``--data-root`` (default: a temporary folder, removed at the end).
+Data goes to ``--data-root`` (default: a temporary folder, removed at the end). Writes
+benchmarks/results/bench_memory.json (``--json``: the rows, the settings, and the command, date, CPU model,
+cores and load average at the start and end); ``--doc FILE`` also writes the table and that line between
+``<!-- bench:memory -->`` and ``<!-- /bench:memory -->`` of FILE; ``--render JSON`` measures nothing and
+writes the block of a saved result. A ``--quick`` block says it is a check that the script runs.
 """
 import argparse
 import json
@@ -34,7 +40,11 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_common import end_provenance, provenance_line, start_provenance, write_doc_block
+
 MODES = ("memory", "cache", "cache, reused")
+RESULTS = Path(__file__).resolve().parent / "results" / "bench_memory.json"
+BLOCK = "memory"            # docs/benchmarks.md: <!-- bench:memory --> ... <!-- /bench:memory -->
 
 
 def _peak_mb() -> float:
@@ -115,22 +125,32 @@ def table(rows: list) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=int, nargs=2, default=[500, 5000], metavar=("SMALL", "LARGE"))
-    parser.add_argument("--base", type=int, default=500, help="distinct generated training scenes")
-    parser.add_argument("--steps", type=int, default=4, help="steps of 4 scenes per stage")
-    parser.add_argument("--config", default="small_da2")
-    parser.add_argument("--quick", action="store_true", help="--sizes 40 400 --base 40 --steps 2")
-    parser.add_argument("--data-root", default=None)
-    parser.add_argument("--child", nargs=2, metavar=("DATA", "MODE"), help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
-    if args.quick:
-        args.sizes, args.base, args.steps = [40, 400], 40, 2
-    if args.child:
-        print(json.dumps(child(Path(args.child[0]), args.child[1], args.steps, args.config)))
-        return 0
-    load_start, t0 = os.getloadavg(), time.time()
+def summary(result: dict) -> list:
+    """The lines the script prints and its doc block holds: the setting, the table, one memo row's and one
+    scene file's size, and each way's peak RSS from the small to the large split."""
+    st, rows = result["settings"], result["rows"]
+    small, large = st["sizes"]
+    lines = [f"Config {st['config']}; {st['steps']} steps of 4 scenes per stage; train splits of {small} and {large} "
+             f"files cycling through {st['base']} generated scenes; one process per row; {result['seconds']:.0f} s in "
+             "all.", "", table(rows), "",
+             f"A stage-1 memo row (one scene's stage-1 outputs): {rows[0]['memo_row_mb']:.2f} MB; a scene file of "
+             f"the cache: {rows[1]['scene_file_kb']:.0f} kB on disk (mean over the {rows[1]['size']} training scenes)."]
+    for mode in MODES:
+        a, b = (next(r for r in rows if r["size"] == s and r["mode"] == mode) for s in (small, large))
+        lines.append(f"{mode}: peak RSS x{b['peak_mb'] / a['peak_mb']:.2f} from {small} to {large} training scenes.")
+    return lines
+
+
+def markdown(result: dict) -> str:
+    """The block of docs/benchmarks.md: the provenance line, then ``summary`` (the list items as a list)."""
+    lines = summary(result)
+    head, rest = lines[:-len(MODES)], lines[-len(MODES):]
+    return "\n".join([provenance_line(result.get("provenance")), ""] + head + [""] + [f"- {x}" for x in rest]) + "\n"
+
+
+def measure(args) -> dict:
+    """Every row, each in a fresh process, on data made for it; the result dict ``summary`` reads."""
+    t0 = time.time()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         folders = make_data(Path(args.data_root or tmp), args.sizes, args.base)
@@ -142,17 +162,49 @@ def main(argv=None):
                 if res.returncode:
                     raise SystemExit(f"bench_memory: {mode} at {size} scenes failed:\n{res.stderr}")
                 rows.append({"size": size, "mode": mode, **json.loads(res.stdout.strip().splitlines()[-1])})
-    load_end = os.getloadavg()
-    print(f"config {args.config}; {args.steps} steps of 4 scenes per stage; train splits of {' and '.join(map(str, args.sizes))} "
-          f"files cycling through {args.base} generated scenes; one process per row; "
-          f"load average {load_start[0]:.2f} at the start, {load_end[0]:.2f} at the end; {time.time() - t0:.0f} s")
-    print(table(rows))
-    print(f"a stage-1 memo row (one scene's stage-1 outputs): {rows[0]['memo_row_mb']:.2f} MB; a scene file of "
-          f"the cache: {rows[1]['scene_file_kb']:.0f} kB on disk (mean over the {rows[1]['size']} training scenes)")
-    small, large = args.sizes
-    for mode in MODES:
-        a, b = (next(r for r in rows if r["size"] == s and r["mode"] == mode) for s in (small, large))
-        print(f"{mode}: peak RSS x{b['peak_mb'] / a['peak_mb']:.2f} from {small} to {large} training scenes")
+    return {"settings": {"config": args.config, "steps": args.steps, "sizes": list(args.sizes), "base": args.base},
+            "rows": rows, "seconds": time.time() - t0}
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs=2, default=[500, 5000], metavar=("SMALL", "LARGE"))
+    parser.add_argument("--base", type=int, default=500, help="distinct generated training scenes")
+    parser.add_argument("--steps", type=int, default=4, help="steps of 4 scenes per stage")
+    parser.add_argument("--config", default="small_da2")
+    parser.add_argument("--quick", action="store_true", help="--sizes 40 400 --base 40 --steps 2")
+    parser.add_argument("--data-root", default=None)
+    parser.add_argument("--json", type=Path, default=RESULTS, help="result file (default benchmarks/results/"
+                                                                   "bench_memory.json)")
+    parser.add_argument("--doc", type=Path, default=None, help="a markdown file with the bench:memory markers")
+    parser.add_argument("--render", type=Path, default=None, metavar="JSON",
+                        help="measure nothing: print the block of a saved bench_memory.json (and write it to --doc)")
+    parser.add_argument("--child", nargs=2, metavar=("DATA", "MODE"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.sizes, args.base, args.steps = [40, 400], 40, 2
+    if args.child:
+        print(json.dumps(child(Path(args.child[0]), args.child[1], args.steps, args.config)))
+        return 0
+    if args.render is not None:
+        result = json.loads(args.render.read_text())
+    else:
+        provenance = start_provenance("bench_memory.py", argv, args.quick)
+        result = measure(args)
+        result["provenance"] = end_provenance(provenance)
+        p = result["provenance"]
+        print(f"load average {p['load_start'][0]:.2f} at the start, {p['load_end'][0]:.2f} at the end")
+        print("\n".join(summary(result)))
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    text = markdown(result)
+    if args.render is not None or args.doc is not None:
+        print(text)
+    if args.doc is not None:
+        write_doc_block(args.doc, BLOCK, text)
+        print(f"updated {args.doc}")
     return 0
 
 
