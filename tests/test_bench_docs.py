@@ -2,7 +2,15 @@
 writes into its block from a result dict (hand-made here; the measurements themselves are run by hand)."""
 import pytest
 
-from helpers import benchmark_script
+from helpers import REPO, benchmark_script
+
+
+@pytest.mark.parametrize("script", ["bench_stage1", "bench_stage2", "bench_irl", "bench_memory"])
+def test_docs_benchmarks_md_holds_each_scripts_block_once(script):
+    block = benchmark_script(script).BLOCK
+    doc = (REPO / "docs" / "benchmarks.md").read_text()
+    begin, end = f"<!-- bench:{block} -->", f"<!-- /bench:{block} -->"
+    assert doc.count(begin) == 1 and doc.count(end) == 1 and doc.index(begin) < doc.index(end)
 
 
 def test_write_doc_block_replaces_exactly_the_block(tmp_path):
