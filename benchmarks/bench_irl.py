@@ -267,11 +267,12 @@ def markdown(results: dict) -> str:
         result = results[name]
         st, wall, cpu = result["setting"], result["median_ms"], result["median_cpu_ms"]
         sides = list(wall)
-        lines += ["", f"{name.replace('_', '-')} value iteration: B = {st['batch']}, {st['grid'][0]} x {st['grid'][1]}, "
-                      f"n_iters = horizon = {st['horizon']}, L = {st['n_samples']} plans per scene, median of "
-                      f"{st['reps']}; wall ratio against {result['torch_reference'].replace('_', ' ')} (the faster "
+        lines += ["", f"{name.replace('_', '-')} value iteration: B = {st['batch']}, "
+                      f"{st['grid'][0]} x {st['grid'][1]}, n_iters = horizon = {st['horizon']}, "
+                      f"L = {st['n_samples']} plans per scene, median of {st['reps']}; wall ratio against {result['torch_reference'].replace('_', ' ')} (the faster "
                       "torch setting), CPU time of the calling thread against torch on 1 thread:", "",
-                  "| part | " + " | ".join(f"{'NumPy' if s == 'numpy' else s.replace('_', ' ')}, wall (ms)" for s in sides)
+                  "| part | " + " | ".join(f"{'NumPy' if s == 'numpy' else s.replace('_', ' ')}, wall (ms)"
+                                           for s in sides)
                   + " | NumPy / torch, wall | NumPy, CPU (ms) | torch 1 thread, CPU (ms) | NumPy / torch, CPU |",
                   "|---|" + "---:|" * (len(sides) + 4)]
         for part in PARTS:

@@ -189,7 +189,8 @@ def markdown(result: dict) -> str:
              "| training step (forward + NLL + backward) | NumPy (ms) | torch (ms) | NumPy / torch |",
              "|---|---:|---:|---:|",
              f"| float64, wall | {med['numpy']:.1f} | {med['torch']:.1f} | {result['ratio_numpy_over_torch']:.2f} |",
-             f"| float64, CPU time | {med['numpy_cpu']:.1f} | {med['torch_cpu']:.1f} | {result['ratio_cpu_time']:.2f} |",
+             f"| float64, CPU time | {med['numpy_cpu']:.1f} | {med['torch_cpu']:.1f} | "
+             f"{result['ratio_cpu_time']:.2f} |",
              f"| float32, wall | {med['numpy32']:.1f} | {med['torch32']:.1f} | "
              f"{result['ratio_numpy_over_torch_float32']:.2f} |", "",
              "Training throughput (collate + step), scenes/s, and in brackets against 1 process float64 on the 1-m "

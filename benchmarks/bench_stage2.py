@@ -249,8 +249,8 @@ def markdown(result: dict) -> str:
     sp = result["float32_speedup_numpy"]
     lines += ["", f"NumPy float64 / float32 time: x{sp['train_step']:.2f} (training step), x{sp['inference']:.2f} "
                   "(inference).", "",
-              f"| training throughput, B = {st.get('throughput', {}).get('batch', 4)}, float64 | 1 process | {j} processes "
-              "| speed-up |", "|---|---:|---:|---:|",
+              f"| training throughput, B = {st.get('throughput', {}).get('batch', 4)}, float64 | 1 process | "
+              f"{j} processes | speed-up |", "|---|---:|---:|---:|",
               f"| scenes/s | {one:.2f} | {many:.2f} | x{many / one:.2f} |"]
     return "\n".join([provenance_line(result.get("provenance")), ""] + lines) + "\n"
 

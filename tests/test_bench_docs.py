@@ -104,10 +104,11 @@ def render_through_main(script, result, tmp_path):
     import json
     (tmp_path / "r.json").write_text(json.dumps(result))
     doc = tmp_path / "doc.md"
-    doc.write_text(f"before\n<!-- bench:{script.BLOCK} -->\n(not yet measured)\n<!-- /bench:{script.BLOCK} -->\nafter\n")
+    begin, end = f"<!-- bench:{script.BLOCK} -->", f"<!-- /bench:{script.BLOCK} -->"
+    doc.write_text(f"before\n{begin}\n(not yet measured)\n{end}\nafter\n")
     script.main(["--render", str(tmp_path / "r.json"), "--doc", str(doc)])
     text = script.markdown(result)
-    assert doc.read_text() == f"before\n<!-- bench:{script.BLOCK} -->\n{text}<!-- /bench:{script.BLOCK} -->\nafter\n"
+    assert doc.read_text() == f"before\n{begin}\n{text}{end}\nafter\n"
     return text
 
 
@@ -127,7 +128,8 @@ def test_bench_stage1_block(tmp_path):
     for row in ("| float64, wall | 400.0 | 500.0 | 0.80 |", "| float64, CPU time | 390.0 | 600.0 | 0.65 |",
                 "| float32, wall | 300.0 | 250.0 | 1.20 |",
                 "| 1-m DA lattice (the paper's) | 2.00 (x1.00) | 4.00 (x2.00) | 3.00 (x1.50) | 5.00 (x2.50) |",
-                "| 2-m DA lattice (run's default, small_da2) | 6.00 (x3.00) | 7.00 (x3.50) | 8.00 (x4.00) | 10.00 (x5.00) |",
+                "| 2-m DA lattice (run's default, small_da2) | 6.00 (x3.00) | 7.00 (x3.50) | 8.00 (x4.00) | "
+                "10.00 (x5.00) |",
                 "B = 4 synthetic scenes (53 agents, 1,416 lane nodes, 6,797 DA nodes, 167,578 DA edges",
                 "2 processes float32", "median of 5"):
         assert row in text, row
@@ -156,7 +158,8 @@ def test_bench_stage2_block(tmp_path):
                 "| same, float32 | 420.0 | 380.0 | 1.11 | 1.00 / 1.10 / 1.20 |",
                 "| training step, float64, CPU time | 340.0 | 420.0 | 0.82 | |",
                 "| inference, float64, CPU time | 550.0 | 490.0 | 1.13 | |",
-                "x1.25 (training step), x1.33 (inference)", "| training throughput, B = 4, float64 | 1 process | 2 processes",
+                "x1.25 (training step), x1.33 (inference)",
+                "| training throughput, B = 4, float64 | 1 process | 2 processes",
                 "| scenes/s | 4.00 | 6.00 | x1.50 |", "320,431 parameters"):
         assert row in text, row
 
