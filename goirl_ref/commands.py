@@ -31,7 +31,7 @@ from goirl_ref.scene import provenance
 from goirl_ref.parallel import check_backend, side_by_side
 
 # the demo's model is the run's: the small config on the 2-m drivable-area lattice (model.COARSE_DA; a
-# stage-1 step about 4 x faster, docs/benchmarks.md). The budget keeps the demo near a minute of CPU on
+# stage-1 step several times cheaper than on the 1-m lattice, docs/scale.md). The budget keeps the demo near a minute of CPU on
 # its longer branch (the agent BC, GoIRL's 160 steps, beside the GoIRL stages), so it fits in 2 minutes on
 # 2 cores; the pre-trained checkpoint carries the trained model's numbers, the short training shows
 # where 80 steps per stage get. The time line the demo prints says where the seconds went.

@@ -26,7 +26,7 @@ def tanh(x, out=None):
     with numpy's ``exp`` for float32.
 
     Why not ``np.tanh``: numpy's float64 tanh is a scalar loop on CPUs without AVX-512 (about 3 x
-    slower than ``expit`` on the 2-core AMD EPYC of docs/benchmarks.md), and the decoder evaluates
+    slower than ``expit`` there), and the decoder evaluates
     it on (L, H, A) arrays; in float32 numpy's ``exp`` is faster than both its ``tanh`` and ``expit``.
     Accuracy: absolute error <= 4e-16 (float64) and <= 2.4e-7 (float32) for every x
     (``tests/test_nn_activations.py``); the relative error is larger only where |tanh x| is tiny, far
