@@ -52,7 +52,7 @@ def score_run(run_dir, data_dir, split, train=None, limit=None) -> dict:
         cfg = replace(config, stage2=replace(config.stage2, predict_cluster_on=rule))
         preds, probs = [], []
         for i in range(0, len(scenes), 8):            # the batches and plan seeds of goirl_predict_all
-            pred, prob, extras = model.predict_from_stage1(params2, memo.rows(slice(i, i + 8)), ex._grids(scenes),
+            pred, prob, extras = model.predict_from_stage1(params2, memo.rows(slice(i, i + 8)), ex.data._grids(scenes),
                                                            cfg, np.random.default_rng([seed, i]))
             preds.append(pred)
             probs.append(prob)

@@ -79,7 +79,7 @@ def main(argv=None) -> int:
             params2 = ex.train_stage2(params1, train, val, config, out, settings, variant, memo, pick)
             pred, prob = ex.goirl_predict_all(params2, val_memo, val, cfg, seed=args.seed)
             rows[f"GoIRL ({variant})"] = {**_row(pred, prob, gt),
-                                          **model.demonstration_fde(params2, val_memo.all(), gt, ex._grids(val), cfg),
+                                          **model.demonstration_fde(params2, val_memo.all(), gt, ex.data._grids(val), cfg),
                                           "best_step": json.loads((out / f"stage2_{variant}" / "best.json").read_text())["step"],
                                           "seconds": round(time.time() - t1, 1)}
             print(variant, rows[f"GoIRL ({variant})"], flush=True)

@@ -20,6 +20,7 @@ from threadpoolctl import threadpool_limits
 
 from goirl_ref import experiments as ex, model, nn
 from goirl_ref.commands import _config_for
+from goirl_ref.train import epoch_order
 
 
 def main():
@@ -41,20 +42,20 @@ def main():
         cache, val_cache = ex.Stage1Memo(params1, train, config).fill(), ex.Stage1Memo(params1, val, config)
         gt, _ = model.focal_future(train, config.stage2.t_f)
         val_gt, _ = model.focal_future(val, config.stage2.t_f)
-        grids = ex._grids(train)
+        grids = ex.data._grids(train)
         for n_plans in [int(x) for x in args.plans.split(",")]:
             cfg = replace(config, stage2=replace(config.stage2, n_plans_train=n_plans))
             params = model.init_goirl(np.random.default_rng([0, 2]), cfg)[1]
             opt = nn.AdamW(params, lr=ex.RunSettings().lr, weight_decay=ex.RunSettings().weight_decay)
             t0 = time.perf_counter()
             for step in range(args.steps):
-                idx = ex.epoch_order(len(train), step, 4, 2)
+                idx = epoch_order(len(train), step, 4, 2)
                 _, _, grads = model.stage2_loss_and_grads(params, cache.rows(idx), gt[idx], grids, cfg,
                                                           np.random.default_rng([0, 20, step]))
                 opt.step(grads)
             per_step = (time.perf_counter() - t0) / args.steps
             pred, prob = ex.goirl_predict_all(params, val_cache, val, cfg)
-            rows[n_plans] = {"seconds_per_step": per_step, **ex._val_metrics(pred, prob, val_gt)}
+            rows[n_plans] = {"seconds_per_step": per_step, **ex.training._val_metrics(pred, prob, val_gt)}
             print(n_plans, rows[n_plans], flush=True)
     out = Path(__file__).resolve().parent / "results"
     out.mkdir(exist_ok=True)

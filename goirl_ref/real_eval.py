@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from goirl_ref import experiments as ex, viz
+from goirl_ref import experiments as ex, model, viz
 from goirl_ref.metrics import (cluster_of, difference_table, forecasting_metrics, metric_table, save_per_scene,
                                summarize)
 from goirl_ref.model import GoIRLConfig
@@ -122,9 +122,9 @@ def evaluate_real(run_dir, logs_dir, out_dir, data_dir=None, n_observed=20, n_fu
     train, _, _ = ex.prepare(ex.load_split_scenarios(data_dir, "train"), config)
     rows, preds = ex.evaluate_all(run_dir, config, train, scenes, settings, progress=progress, test_scenarios=kept)
     rows, ids, per_scene = ex.split_per_scene(rows)
-    gt, _ = ex.model.focal_future(scenes, config.stage2.t_f)
+    gt, _ = model.focal_future(scenes, config.stage2.t_f)
     dt = np.array([s.timestamps[1] - s.timestamps[0] for s in kept])
-    masks = history_subsets(ex.model.focal_history(scenes), np.stack([s.agent_history_valid[0] for s in scenes]), dt)
+    masks = history_subsets(model.focal_history(scenes), np.stack([s.agent_history_valid[0] for s in scenes]), dt)
     logs = np.array([log_of[i] for i in ids])
     differences = ex.bootstrap_differences(per_scene, ids)
     subsets = {name: _subset_report(preds, gt, ids, per_scene, np.flatnonzero(mask)) for name, mask in masks.items()

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from goirl_ref import commands, experiments as ex, model, nn, viz
+from goirl_ref import bc, commands, experiments as ex, model, nn, viz
 from goirl_ref.metrics import load_per_scene
 from goirl_ref.model import GoIRLConfig
 from goirl_ref.scene.synthetic.dataset import generate_dataset
@@ -129,7 +129,7 @@ def test_train_stage_bc_grid_reads_the_trained_stage1(tiny_data, tmp_path):
     assert log["step"] == 2 and [v["step"] for v in log["validation"]] == [1, 2]
     kept = ex.kept_validation(run / "bc_grid")
     assert kept["brier_min_fde6"] == min(v["brier_min_fde6"] for v in log["validation"])
-    assert set(ex.load_best(run / "bc_grid")) == set(ex.bc.init_bc_grid(np.random.default_rng(0), TINY))
+    assert set(ex.load_best(run / "bc_grid")) == set(bc.init_bc_grid(np.random.default_rng(0), TINY))
 
 
 def test_side_by_side_run_gives_the_same_numbers_as_one_process(tiny_data, tmp_path):

@@ -60,7 +60,7 @@ def cycles(graph: dict) -> list:
 
 def test_the_package_imports_without_a_circle():
     graph = import_graph()
-    assert len(graph) > 40 and "goirl_ref.reward_probe" in graph["goirl_ref.experiments"]
+    assert len(graph) > 40 and "goirl_ref.reward_probe" in graph["goirl_ref.experiments.reports"]
     assert cycles(graph) == []
     assert cycles({"a": {"b"}, "b": {"a"}}) == [["a", "b"]]               # the check finds one
 

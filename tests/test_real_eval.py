@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-from goirl_ref import commands, experiments as ex, real_eval, viz
+from goirl_ref import commands, experiments as ex, model, real_eval, viz
 from goirl_ref.metrics import load_per_scene
 from goirl_ref.scene.synthetic.dataset import generate_dataset
 from helpers import TINY_RUN_CONFIG
@@ -121,7 +121,7 @@ def test_evaluate_real_end_to_end_on_windows_named_like_sensor_logs(tmp_path, mo
     assert result["differences"][ex.BC_NAMES["bc"]]["min_fde6"]["n_clusters"] == len(vehicles)
     assert json.loads((tmp_path / "out" / "results.json").read_text()) == result
     scenes, kept, _ = ex.prepare(windows, TINY_RUN_CONFIG)
-    masks = history_subsets(ex.model.focal_history(scenes), np.stack([s.agent_history_valid[0] for s in scenes]), 0.1)
+    masks = history_subsets(model.focal_history(scenes), np.stack([s.agent_history_valid[0] for s in scenes]), 0.1)
     assert result["meta"]["n_subset"] == {k: int(v.sum()) for k, v in masks.items()}
     reports = {**result["subsets"], **result["per_log"]}
     assert set(result["subsets"]) == {k for k, v in masks.items() if v.any()}
