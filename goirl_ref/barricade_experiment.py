@@ -4,7 +4,7 @@ predictions off an exit arm that becomes undrivable at test time?
 All barricade geometry lives in ``scene.barricade`` (routes, divergence point, the exit-arm block,
 ``barricade_measures``); the junction-heavy top-up set in ``scene.barricade_data``; the stage-1 reward
 probe in ``reward_probe``. This module runs GoIRL, both BCs, lane routes, CV-6 and CV-6 with its grid
-fit on train on the qualifying scenes before and after blocking; ``experiments.barricade_table``
+fit on train on the qualifying scenes before and after blocking; ``experiments.reports.barricade_table``
 formats the summary.
 """
 from __future__ import annotations
@@ -15,10 +15,9 @@ import numpy as np
 
 from goirl_ref import model
 from goirl_ref.baselines import constant_velocity_multimodal, lane_route_multimodal
-from goirl_ref.experiments import (
-    BC_NAMES, CV_FIT, LANE_ROUTES, RunSettings, Stage1Memo, bc_grid_predict_all, bc_predict_all, fit_cv_grid,
-    goirl_predict_all, load_best, prepare,
-)
+from goirl_ref.experiments.data import Stage1Memo, prepare
+from goirl_ref.experiments.evaluation import BC_NAMES, CV_FIT, LANE_ROUTES, fit_cv_grid, goirl_predict_all
+from goirl_ref.experiments.training import RunSettings, bc_grid_predict_all, bc_predict_all, load_best
 from goirl_ref.reward_probe import reward_ordering
 from goirl_ref.scene.barricade import barricade_case, barricade_measures, block
 from goirl_ref.scene.barricade_data import junction_barricade_set

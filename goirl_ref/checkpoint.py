@@ -33,7 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from goirl_ref import model, nn
-from goirl_ref.experiments import Stage1Memo, goirl_predict_all, log_steps, prepare
+from goirl_ref.experiments.data import Stage1Memo, prepare
+from goirl_ref.experiments.evaluation import goirl_predict_all
+from goirl_ref.experiments.training import log_steps
 from goirl_ref.metrics import forecasting_metrics, summarize
 from goirl_ref.scene.npz import load_scenario_npz
 from goirl_ref.scene.synthetic.dataset import DEFAULT_SIZES, _settings as generator_settings
