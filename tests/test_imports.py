@@ -1,10 +1,12 @@
 """The package's import graph (every import, also inside functions): no circle, no lower layer importing
-a top-level module, and no argparse outside the command line."""
+a top-level module, the experiments package's jobs importing only the jobs before them, and no argparse
+outside the command line."""
 import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "goirl_ref"
 LOWER = ("scene", "nn", "irl", "encoder", "decoder")          # subpackages: the layers under the models
+EXPERIMENT_JOBS = ("data", "training", "evaluation", "reports")  # goirl_ref.experiments, each on the ones before
 
 
 def _module_name(path: Path) -> str:
@@ -67,10 +69,28 @@ def test_the_package_imports_without_a_circle():
 
 def test_no_lower_layer_imports_a_top_level_module():
     graph = import_graph()
-    top = {name for name in graph if name.count(".") == 1 and name.split(".")[1] not in LOWER}
+    top = {name for name in graph if name.count(".") >= 1 and name.split(".")[1] not in LOWER}  # experiments.* too
     upward = [(name, dep) for name, deps in graph.items() for dep in deps
               if name.split(".")[1] in LOWER and dep in top]
     assert upward == []
+
+
+def test_the_experiment_jobs_import_only_the_jobs_before_them():
+    graph = import_graph()
+    package = "goirl_ref.experiments"
+    jobs = [f"{package}.{job}" for job in EXPERIMENT_JOBS]
+    assert sorted(name for name in graph if name.startswith(package + ".")) == sorted(jobs)
+    assert set(jobs) <= graph[package]                                   # the package re-exports every job
+    for i, job in enumerate(jobs):
+        assert {dep for dep in graph[job] if dep.startswith(package + ".")} <= set(jobs[:i]), job
+    # import_graph leaves out a module's own parent package, so a job reading the package itself (its
+    # re-exports, a circle through __init__) is looked for here
+    for job in EXPERIMENT_JOBS:
+        nodes = ast.walk(ast.parse((PACKAGE / "experiments" / f"{job}.py").read_text()))
+        itself = [node for node in nodes
+                  if isinstance(node, ast.ImportFrom) and (node.module == package or node.level == 1 and not node.module)
+                  or isinstance(node, ast.Import) and package in [a.name for a in node.names]]
+        assert itself == [], f"{job} imports {package} itself"
 
 
 def test_only_the_command_line_imports_argparse():
