@@ -368,7 +368,7 @@ def log_folders(in_dir) -> list:
 def convert_sensor_logs(in_dir, out_dir, n_observed=20, n_future=30, stride=10, split="test") -> dict:
     """Write every window of every log under ``in_dir`` as an AV2 scenario folder ``<out_dir>/<split>/<id>/``.
 
-    The layout is the one ``--av2-dir`` reads (``experiments.load_split``); ``scene.av2.load_scenario``
+    The layout is the one ``--av2-dir`` reads (``experiments.load_split_scenarios``); ``scene.av2.load_scenario``
     reads each folder back with ``n_observed`` / ``n_future``. Returns {log id: number of windows}.
     """
     counts = {}
