@@ -11,6 +11,13 @@ velocity (K = 6) and nearest neighbour on the same scenes. The test split is nev
 ``--stage1`` is a run folder holding ``stage1/best.npz`` (e.g. from ``python -m goirl_ref train --stage 1``).
 Resumable (each variant's stage-2 folder resumes or is reused). Writes ``<out>/plan_following.json`` and
 ``.md`` (docs/studies.md, "The decoder levers").
+
+    python benchmarks/plan_following.py --combine OUT_1 OUT_2 OUT_3 --out DIR [--doc docs/studies.md]
+
+reads the ``plan_following.json`` of several such folders (one per training seed: each its own stage 1 and
+stage-2 seed), writes ``DIR/plan_following_seeds.{md,json}`` (mean +- sd over the folders of every variant
+they all hold, and per variant the seeds in which it beats ``GoIRL (full)`` on validation brier-minFDE6)
+and, with ``--doc``, the same table between ``<!-- bench:levers-seeds -->`` markers of that file.
 """
 from __future__ import annotations
 
@@ -27,9 +34,11 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from goirl_ref import experiments as ex, model  # noqa: E402
 from goirl_ref.baselines import NearestNeighbour, constant_velocity_multimodal  # noqa: E402
 from goirl_ref.metrics import forecasting_metrics, mode_spread, summarize  # noqa: E402
+from bench_common import write_doc_block  # noqa: E402
 
 VARIANTS = ("full", "paper", "no_plan_anchor", "no_demo_plan", "no_proposal_wta", "random_init_refine",
             "frozen_agent_fusion")
@@ -46,19 +55,78 @@ def _row(pred, prob, gt):
 STUDY_SETTINGS = ex.STUDY_SETTINGS
 
 
+COLUMNS = (("min_fde6", "minFDE6"), ("mr6", "MR6"), ("brier_min_fde6", "brier-minFDE6"), ("spread6", "spread6"),
+           ("demo_fde", "demo FDE"))
+
+
+def combine(reports: list, names: list) -> tuple:
+    """``plan_following.json`` dicts of several seeds -> (json dict, markdown): per row that every report
+    holds, mean and sample sd over the reports of each column, and for GoIRL variants the seeds whose
+    brier-minFDE6 is below that seed's ``GoIRL (full)``."""
+    if len(reports) < 2:
+        raise ValueError(f"plan_following --combine: need at least two folders, got {len(reports)}")
+    rows = [name for name in reports[0]["rows"] if all(name in r["rows"] for r in reports)]
+    out = {"folders": names, "rows": {}}
+    lines = ["| method (validation split) | " + " | ".join(label for _, label in COLUMNS)
+             + " | seeds better than full (brier-minFDE6) |", "|---" * (len(COLUMNS) + 2) + "|"]
+    for name in rows:
+        stats, cells = {}, []
+        for key, _ in COLUMNS:
+            values = [r["rows"][name][key] for r in reports if key in r["rows"][name]]
+            if len(values) == len(reports):
+                stats[key] = {"mean": float(np.mean(values)), "sd": float(np.std(values, ddof=1)), "values": values}
+                cells.append(f"{stats[key]['mean']:.3f} ± {stats[key]['sd']:.3f}")
+            else:
+                cells.append("-")
+        better = "-"
+        if name.startswith("GoIRL (") and name != "GoIRL (full)" and "GoIRL (full)" in rows:
+            wins = [r["rows"][name]["brier_min_fde6"] < r["rows"]["GoIRL (full)"]["brier_min_fde6"] for r in reports]
+            stats["seeds_better_than_full"] = int(sum(wins))
+            better = f"{sum(wins)} of {len(reports)}"
+        out["rows"][name] = stats
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {better} |")
+    steps = sorted({r["meta"]["steps"] for r in reports})
+    n_val = sorted({r["meta"]["n_val"] for r in reports})
+    text = "\n".join(lines) + (f"\n\nMean ± sample sd over {len(reports)} training seeds (each its own stage 1 and "
+                               f"stage-2 seed), {'/'.join(map(str, n_val))} validation scenes, "
+                               f"{'/'.join(map(str, steps))} stage-2 steps per variant; made by "
+                               f"`python benchmarks/plan_following.py --combine {' '.join(names)}`.\n")
+    return out, text
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--stage1", required=True, help="run folder with stage1/best.npz")
+    ap.add_argument("--combine", nargs="+", default=None, metavar="FOLDER",
+                    help="combine the plan_following.json of these folders (one per seed) instead of training")
+    ap.add_argument("--doc", default=None, help="with --combine: also write the table into this markdown file")
+    ap.add_argument("--data", default=None)
+    ap.add_argument("--stage1", default=None, help="run folder with stage1/best.npz")
     ap.add_argument("--out", required=True)
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(model.ABLATIONS))
     ap.add_argument("--steps", type=int, default=STUDY_SETTINGS.stage2_steps)
     ap.add_argument("--n-train", type=int, default=None)
     ap.add_argument("--n-val", type=int, default=150, help="validation scenes scored (64 pick each model's best step)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--config", default="small", choices=model.CONFIG_NAMES,
+                    help="the config the stage-1 folder was trained with (default small)")
     args = ap.parse_args(argv)
     out = Path(args.out)
-    config = model.GoIRLConfig.named("small")
+    if args.combine:
+        files = [Path(folder) / "plan_following.json" for folder in args.combine]
+        missing = [str(f) for f in files if not f.exists()]
+        if missing:
+            raise SystemExit(f"plan_following --combine: no plan_following.json in {', '.join(missing)}")
+        report, text = combine([json.loads(f.read_text()) for f in files], list(args.combine))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "plan_following_seeds.json").write_text(json.dumps(report, indent=1))
+        (out / "plan_following_seeds.md").write_text(text)
+        if args.doc:
+            write_doc_block(args.doc, "levers-seeds", text)
+        print(text)
+        return 0
+    if not (args.data and args.stage1):
+        ap.error("--data and --stage1 are needed (or --combine)")
+    config = model.GoIRLConfig.named(args.config)
     settings = replace(STUDY_SETTINGS, stage2_steps=args.steps, seed=args.seed, ablations=tuple(args.variants))
     t0, load0 = time.time(), os.getloadavg()
     train, _, _ = ex.prepare(ex.load_split_scenarios(args.data, "train", limit=args.n_train), config)
@@ -99,7 +167,7 @@ def main(argv=None) -> int:
         lines.append(f"| {name} | {r['min_fde6']:.3f} | {r['mr6']:.3f} | {r['brier_min_fde6']:.3f} | {r['min_ade6']:.3f} "
                      f"| {r['spread6']:.3f} | {demo} | {r.get('best_step', '-')} |")
     text = "\n".join(lines) + (f"\n\n{len(val)} validation scenes, {len(train)} training scenes, {args.steps} stage-2 "
-                               f"steps per variant, one seed ({args.seed}); {meta['cpu']}, {meta['cores']} cores, "
+                               f"steps per variant, config {args.config}, one seed ({args.seed}); {meta['cpu']}, {meta['cores']} cores, "
                                f"load {load0[0]:.1f} -> {meta['load_end'][0]:.1f}, {meta['wall_s'] / 60:.1f} min.\n")
     out.mkdir(parents=True, exist_ok=True)
     (out / "plan_following.json").write_text(json.dumps({"rows": rows, "meta": meta}, indent=1))

@@ -65,3 +65,30 @@ def test_lateral_error_splits_the_best_mode_along_and_across_the_true_direction(
     assert row["mean |across|"] == pytest.approx(0.3, abs=1e-12) and row["mean along"] == pytest.approx(1.3 / 3)
     with pytest.raises(ValueError, match="pred must be"):
         le.decompose(pred[0], gt)
+
+
+def test_plan_following_combine_averages_seeds_and_counts_wins(tmp_path):
+    pf = benchmark_script("plan_following")
+
+    def report(full, anchor, steps=300):
+        row = lambda b: {"min_fde6": b - 0.5, "mr6": 0.1, "brier_min_fde6": b, "spread6": 2.0, "demo_fde": 1.0}
+        return {"rows": {"GoIRL (full)": row(full), "GoIRL (no_plan_anchor)": row(anchor),
+                         "nearest neighbour": {k: v for k, v in row(2.0).items() if k != "demo_fde"}},
+                "meta": {"steps": steps, "n_val": 150}}
+    reports = [report(1.0, 1.2), report(1.1, 1.0), report(1.2, 1.5)]
+    out, text = pf.combine(reports, ["a", "b", "c"])
+    full = out["rows"]["GoIRL (full)"]["brier_min_fde6"]
+    assert full["mean"] == pytest.approx(1.1) and full["sd"] == pytest.approx(0.1)
+    assert out["rows"]["GoIRL (no_plan_anchor)"]["seeds_better_than_full"] == 1      # only seed b: 1.0 < 1.1
+    assert "| GoIRL (no_plan_anchor) | 0.733 ± 0.252 |" in text and "| 1 of 3 |" in text
+    assert "| nearest neighbour |" in text and text.split("| nearest neighbour |")[1].split("\n")[0].count(" - ") == 2
+    with pytest.raises(ValueError, match="at least two"):
+        pf.combine(reports[:1], ["a"])
+    doc = tmp_path / "doc.md"
+    doc.write_text("x\n<!-- bench:levers-seeds -->\nold\n<!-- /bench:levers-seeds -->\ny\n")
+    for i, r in enumerate(reports):
+        (tmp_path / f"s{i}").mkdir()
+        (tmp_path / f"s{i}" / "plan_following.json").write_text(__import__("json").dumps(r))
+    assert pf.main(["--combine", *(str(tmp_path / f"s{i}") for i in range(3)), "--out", str(tmp_path / "o"),
+                    "--doc", str(doc)]) == 0
+    assert "| 1 of 3 |" in doc.read_text() and "old" not in doc.read_text() and doc.read_text().endswith("y\n")
