@@ -92,3 +92,14 @@ def test_plan_following_combine_averages_seeds_and_counts_wins(tmp_path):
     assert pf.main(["--combine", *(str(tmp_path / f"s{i}") for i in range(3)), "--out", str(tmp_path / "o"),
                     "--doc", str(doc)]) == 0
     assert "| 1 of 3 |" in doc.read_text() and "old" not in doc.read_text() and doc.read_text().endswith("y\n")
+
+
+def test_readme_figure_draws_turning_scenes_first(tmp_path):
+    rf = benchmark_script("readme_figure")
+    from goirl_ref.checkpoint import load_pretrained, toy_split
+    from goirl_ref import viz
+    config, _, _ = load_pretrained()
+    scenes, _ = toy_split(config)
+    picked = rf.pick_scenes(scenes, 3)
+    assert len(picked) == 3 and all(viz.ground_truth_maneuver(scenes[i]) in ("left", "right") for i in picked)
+    assert rf.main(["--out", str(tmp_path / "f.png"), "--n", "1"]) == 0 and (tmp_path / "f.png").stat().st_size > 1000
