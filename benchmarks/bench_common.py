@@ -1,6 +1,7 @@
 """Shared by the benchmark scripts: the torch twins in float32 (bench_stage1.py / bench_stage2.py), and the
 marked block of a markdown file a script writes its measured table into, with the line that says where and
 how it was measured (bench_irl / bench_stage1 / bench_stage2 / bench_memory ``--doc``, readme_results.py)."""
+import json
 import os
 import platform
 import shlex
@@ -73,3 +74,37 @@ def provenance_line(provenance) -> str:
     quick = " **`--quick`: a check that the script runs, not a measurement.**" if p.get("quick") else ""
     return (f"Measured {p['date']} by `{p['command']}` on {p['cpu']} ({p['cores']} cores), load average "
             f"{p['load_start'][0]:.2f} at the start and {p['load_end'][0]:.2f} at the end.{quick}")
+
+
+def add_result_args(parser, results: Path, block: str) -> None:
+    """``--json`` (the result file, default ``results``), ``--doc`` (a markdown file with the ``bench:BLOCK``
+    markers) and ``--render JSON`` (measure nothing, show a saved result) of a benchmark script."""
+    parser.add_argument("--json", type=Path, default=results,
+                        help=f"result file (default benchmarks/results/{results.name})")
+    parser.add_argument("--doc", type=Path, default=None, help=f"a markdown file with the bench:{block} markers")
+    parser.add_argument("--render", type=Path, default=None, metavar="JSON",
+                        help=f"measure nothing: print the block of a saved {results.name} (and write it to --doc)")
+
+
+def measure_or_load(args, script: str, argv, measure, report) -> dict:
+    """The result of a benchmark script run with ``add_result_args``: the saved ``--render`` file, or
+    ``measure()`` with its provenance (``start_provenance`` / ``end_provenance``), printed by
+    ``report(result)`` and written to ``--json``."""
+    if args.render is not None:
+        return json.loads(args.render.read_text())
+    provenance = start_provenance(script, argv, args.quick)
+    result = measure()
+    result["provenance"] = end_provenance(provenance)
+    report(result)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.json}")
+    return result
+
+
+def publish(args, block: str, text: str) -> None:
+    """Print a script's markdown ``text`` and, with ``--doc``, write it into that file's ``bench:BLOCK``."""
+    print(text)
+    if args.doc is not None:
+        write_doc_block(args.doc, block, text)
+        print(f"updated {args.doc}")

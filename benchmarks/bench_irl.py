@@ -24,7 +24,6 @@ writes the block of a saved result. ``--quick`` (one rep) is a check that the sc
 says so.
 """
 import argparse
-import json
 import os
 import platform
 import sys
@@ -36,7 +35,7 @@ import numpy as np
 from goirl_ref.irl import END, expected_svf, sample_plans, shift_maps, soft_value_iteration
 from goirl_ref.irl.mdp import flat_shift
 
-from bench_common import end_provenance, provenance_line, start_provenance, write_doc_block
+from bench_common import add_result_args, measure_or_load, provenance_line, publish
 
 RESULTS = Path(__file__).resolve().parent / "results" / "bench_irl.json"
 
@@ -308,30 +307,17 @@ def main(argv=None):
     parser.add_argument("--reps", type=int, default=9)
     parser.add_argument("--time-dependent", action="store_true", help="also time the exact finite-horizon variant")
     parser.add_argument("--quick", action="store_true", help="--reps 1: a check that the script runs")
-    parser.add_argument("--json", type=Path, default=RESULTS, help="result file (default benchmarks/results/"
-                                                                   "bench_irl.json)")
-    parser.add_argument("--doc", type=Path, default=None, help="a markdown file with the bench:irl markers")
-    parser.add_argument("--render", type=Path, default=None, metavar="JSON",
-                        help="measure nothing: print the block of a saved bench_irl.json (and write it to --doc)")
+    add_result_args(parser, RESULTS, BLOCK)
     args = parser.parse_args(argv)
-    if args.render is not None:
-        results = json.loads(args.render.read_text())
-    else:
-        reps = 1 if args.quick else args.reps
-        provenance = start_provenance("bench_irl.py", argv, args.quick)
+    reps = 1 if args.quick else args.reps
+
+    def measure():
         results = {"stationary": run(reps=reps)}
         if args.time_dependent:
             results["time_dependent"] = run(reps=reps, time_dependent=True)
-        results["provenance"] = end_provenance(provenance)
-        report(results)
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
-        print(f"wrote {args.json}")
-    text = markdown(results)
-    print(text)
-    if args.doc is not None:
-        write_doc_block(args.doc, BLOCK, text)
-        print(f"updated {args.doc}")
+        return results
+    results = measure_or_load(args, "bench_irl.py", argv, measure, report)
+    publish(args, BLOCK, markdown(results))
 
 
 if __name__ == "__main__":

@@ -34,7 +34,6 @@ check that the script runs, and its block says so.
 """
 import argparse
 import importlib.util
-import json
 import os
 import platform
 import sys
@@ -52,7 +51,7 @@ from goirl_ref.scene.preprocess import PreprocessConfig, preprocess
 from goirl_ref.scene.synthetic import make_scenarios
 from goirl_ref.parallel import parallel_loss_and_grads
 
-from bench_common import Float32Torch, end_provenance, provenance_line, start_provenance, write_doc_block
+from bench_common import Float32Torch, add_result_args, measure_or_load, provenance_line, publish
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "bench_stage1.json"
@@ -237,27 +236,11 @@ def main(argv=None):
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="--reps 1 --batch 2: a check that the script runs")
-    parser.add_argument("--json", type=Path, default=RESULTS, help=f"result file (default {RESULTS.relative_to(ROOT)})")
-    parser.add_argument("--doc", type=Path, default=None, help="a markdown file with the bench:stage1 markers")
-    parser.add_argument("--render", type=Path, default=None, metavar="JSON",
-                        help="measure nothing: print the block of a saved bench_stage1.json (and write it to --doc)")
+    add_result_args(parser, RESULTS, BLOCK)
     args = parser.parse_args(argv)
-    if args.render is not None:
-        result = json.loads(args.render.read_text())
-    else:
-        reps, batch = (1, 2) if args.quick else (args.reps, args.batch)
-        provenance = start_provenance("bench_stage1.py", argv, args.quick)
-        result = run(reps, args.threads, batch, args.jobs)
-        result["provenance"] = end_provenance(provenance)
-        report(result)
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"wrote {args.json}")
-    text = markdown(result)
-    print(text)
-    if args.doc is not None:
-        write_doc_block(args.doc, BLOCK, text)
-        print(f"updated {args.doc}")
+    reps, batch = (1, 2) if args.quick else (args.reps, args.batch)
+    result = measure_or_load(args, "bench_stage1.py", argv, lambda: run(reps, args.threads, batch, args.jobs), report)
+    publish(args, BLOCK, markdown(result))
 
 
 if __name__ == "__main__":
