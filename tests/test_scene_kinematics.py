@@ -12,9 +12,11 @@ from matplotlib.path import Path as PolygonPath
 from goirl_ref import commands
 from goirl_ref.scene.provenance import content_fingerprint
 from goirl_ref.scene.synthetic import dataset, make_map, make_scenario, make_scenarios, simulate_traffic
-from goirl_ref.scene.synthetic.kinematics import (FOCAL_KINDS, REAL_FOCAL_SHARES, displacement_speed, focal_kinds,
-                                                  focal_shares, park_vehicles)
-from goirl_ref.scene.synthetic.realism import REAL_LOGS_DIR, realism_comparison, realism_report, real_windows
+from goirl_ref.scene.synthetic.kinematics import (FOCAL_KINDS, LOT_ACROSS_SHARE, LOT_DRIVABLE_SHARE, LOT_SHARE,
+                                                  REAL_FOCAL_SHARES, displacement_speed, focal_kinds, focal_shares,
+                                                  park_vehicles)
+from goirl_ref.scene.synthetic.realism import (REAL_LOGS_DIR, placement, realism_comparison, realism_report,
+                                              real_windows)
 from goirl_ref.scene.synthetic.recording import MIX_TRAFFIC, RecordingConfig, split_options
 
 T = np.arange(50) * 0.1
@@ -105,8 +107,14 @@ def test_focal_mix_gives_the_requested_shares_on_the_drivable_area(mix):
     shares = focal_shares(mix)
     for kind in FOCAL_KINDS:
         assert abs(np.sum(kinds == kind) - shares[kind] * n) <= 3, (kind, np.sum(kinds == kind))
-    for s in scenes:
-        assert _on_drivable_area(s).all(), s.scenario_id
+    for s in scenes:                  # every vehicle that moves is on the drivable area (lot cars may not be)
+        first = s.positions[np.arange(s.n_agents), np.argmax(s.valid, axis=1)]
+        travel = np.where(s.valid, np.hypot(*(s.positions - first[:, None]).transpose(2, 0, 1)), 0.0)
+        moves = np.repeat(travel.max(axis=1, keepdims=True) > 1.0, s.valid.shape[1], axis=1)
+        on = np.zeros(s.valid.shape, dtype=bool)
+        on[s.valid] = _on_drivable_area(s)
+        assert on[moves & s.valid].all(), s.scenario_id
+        assert moves.any()
 
 
 def test_starting_and_stopping_focals_keep_acceleration_limits():
@@ -122,25 +130,49 @@ def test_starting_and_stopping_focals_keep_acceleration_limits():
     assert np.all(v[kinds == "starting", 0] < 0.5) and np.all(v[kinds == "stopping", -1] < 0.5)
 
 
-def test_parked_cars_stand_in_bays_beside_the_rightmost_lanes():
+def test_parked_cars_stand_in_bays_and_lots_beside_the_rightmost_lanes():
+    """Bay cars on an added drivable rectangle beside the lane, heading along it; lot cars further out,
+    along or across the lane, some with their space on the drivable area; every parked car clear of
+    every lane, standing still. Shares near LOT_SHARE / LOT_ACROSS_SHARE / LOT_DRIVABLE_SHARE."""
     rng = np.random.default_rng(3)
-    map_data = make_map(rng, "straight")
-    result = simulate_traffic(map_data, rng, 40)
-    grown, parked_map = park_vehicles(result, map_data, rng, density=1 / 15)
-    k = len(grown.length) - len(result.length)
-    assert k >= 3 and len(parked_map.drivable_areas) == len(map_data.drivable_areas) + k
-    assert len(map_data.drivable_areas) == len(parked_map.drivable_areas) - k        # the input map is kept
-    xy = grown.positions[-k:]
-    assert np.all(grown.active[-k:]) and np.all(grown.speed[-k:] == 0.0) and np.all(xy == xy[:, :1])
-    centre = xy[:, 0]
-    inside = np.zeros(k, dtype=bool)
-    for polygon in parked_map.drivable_areas[-k:]:
-        inside |= PolygonPath(polygon).contains_points(centre)
-    assert inside.all()
-    for lane in map_data.lanes.values():          # clear of every lane: > half lane width + 0.9 m off its centre
-        d = np.hypot(*(centre[:, None] - lane.centerline[None]).transpose(2, 0, 1)).min(axis=1)
-        half = 0.5 * np.hypot(*(lane.left_boundary[0] - lane.right_boundary[0]))
-        assert np.all(d > half + 0.9)
+    maps = [make_map(rng, "straight") for _ in range(10)]
+    counts = dict(cars=0, lot=0, across=0, lot_on=0)
+    for map_data in maps:
+        result = simulate_traffic(map_data, rng, 40)
+        grown, parked_map = park_vehicles(result, map_data, rng, density=1 / 10)
+        k = len(grown.length) - len(result.length)
+        assert k >= 3
+        xy, heading = grown.positions[-k:], grown.headings[-k:, 0]
+        assert np.all(grown.active[-k:]) and np.all(grown.speed[-k:] == 0.0) and np.all(xy == xy[:, :1])
+        centre = xy[:, 0]
+        spaces = parked_map.drivable_areas[len(map_data.drivable_areas):]
+        on = np.zeros(k, dtype=bool)
+        for polygon in spaces:
+            on |= PolygonPath(polygon).contains_points(centre)
+        assert on.sum() == len(spaces) <= k                   # one added space per car on the drivable area
+        distance = np.full(k, np.inf)
+        lane_heading = np.zeros(k)
+        for lane in map_data.lanes.values():        # clear of every lane: > half lane width + 0.9 m off its centre
+            c = np.asarray(lane.centerline)
+            d = np.hypot(*(centre[:, None] - c[None]).transpose(2, 0, 1))
+            half = 0.5 * np.hypot(*(lane.left_boundary[0] - lane.right_boundary[0]))
+            assert np.all(d.min(axis=1) > half + 0.9)
+            nearer = d.min(axis=1) < distance
+            tangent = np.diff(c, axis=0)[np.minimum(d.argmin(axis=1), len(c) - 2)]
+            lane_heading = np.where(nearer, np.arctan2(tangent[:, 1], tangent[:, 0]), lane_heading)
+            distance = np.minimum(distance, d.min(axis=1))
+        off = np.abs((heading - lane_heading + np.pi / 2) % np.pi - np.pi / 2)
+        assert np.all((off < 1e-6) | (np.abs(off - np.pi / 2) < 1e-6))     # along the lane or at right angles
+        lot = distance > 3.4                                   # bays stand 2.85 m out, lots from 3.95 m
+        assert np.all(on[~lot])
+        counts["cars"] += k
+        counts["lot"] += lot.sum()
+        counts["across"] += (lot & (off > 1.0)).sum()
+        counts["lot_on"] += (lot & on).sum()
+    assert counts["cars"] >= 100
+    assert abs(counts["lot"] / counts["cars"] - LOT_SHARE) < 0.12
+    assert abs(counts["across"] / counts["lot"] - LOT_ACROSS_SHARE) < 0.15
+    assert abs(counts["lot_on"] / counts["lot"] - LOT_DRIVABLE_SHARE) < 0.15
     same, same_map = park_vehicles(result, map_data, rng, density=0.0)
     assert same is result and same_map is map_data
 
@@ -163,6 +195,34 @@ def test_realism_report_of_a_stationary_track():
         assert report[name] == dict(p5=0.0, p50=0.0, p95=0.0), name
     assert report["maneuvers"]["stationary"] == 1.0
     assert report["constant_velocity"] == dict(min_ade=0.0, min_fde=0.0, miss_rate=0.0)
+    where = placement(_stationary_scene())
+    assert report["stationary_placement"] == {
+        "in lane": float(where["lane_distance"] < 1.5), "beside a lane": float(1.5 <= where["lane_distance"] < 4.0),
+        "away from the lanes": float(where["lane_distance"] >= 4.0),
+        "off the drivable area": float(not where["on_drivable"]), "across the lane": float(where["across"])}
+
+
+def test_placement_of_a_hand_built_stationary_focal():
+    """Lane distance, drivable area and "across" of a focal put by hand on the straight layout's lanes."""
+    s = _stationary_scene()
+    f, p = s.focal_index, s.n_observed - 1
+    lane = next(iter(s.map.lanes.values()))
+    c = np.asarray(lane.centerline)
+    direction = np.arctan2(*(c[1] - c[0])[::-1])
+    normal = np.array([-np.sin(direction), np.cos(direction)])
+    for offset, turn, lane_distance_below, on, across in ((0.0, 0.0, 0.3, True, False),
+                                                         (0.0, np.pi / 2, 0.3, True, True),
+                                                         (0.0, np.pi + 0.2, 0.3, True, False),
+                                                         (60.0, 0.0, np.inf, False, False)):
+        positions, headings = s.positions.copy(), s.headings.copy()
+        positions[f] = c[len(c) // 2] + offset * normal
+        headings[f] = direction + turn
+        where = placement(replace(s, positions=positions, headings=headings))
+        assert where["on_drivable"] == on and where["across"] == across, (offset, turn, where)
+        if np.isfinite(lane_distance_below):
+            assert where["lane_distance"] < lane_distance_below
+        else:
+            assert where["lane_distance"] > 4.0
 
 
 def test_realism_comparison_writes_table_and_figure(tmp_path):

@@ -21,10 +21,26 @@ every 1 s; 986 windows, which overlap, so they are far from 986 independent cars
 
     python -c "from goirl_ref.scene.synthetic import realism as r; print(r.realism_report(r.real_windows())['kinds'])"
 
-Parked vehicles (``park_vehicles``) stand in parking bays beside the rightmost lane of a road: a
-bay is a drivable-area rectangle added to the map along the lane's right boundary, so the car is on
-the drivable area without blocking the lane (moving traffic does not see it). Their true speed is 0;
-the recording adds the same tracking noise as to every other vehicle.
+Parked vehicles (``park_vehicles``) stand beside the rightmost lane of a road, in one of two places:
+
+* a kerb bay: a drivable-area rectangle added to the map along the lane's right boundary, so the car is
+  on the drivable area without blocking the lane, heading along it;
+* a lot (``LOT_SHARE`` of them): a parking lot or driveway further out, ``LOT_GAP`` beyond the lane's
+  edge, heading along the lane or across it (``LOT_ACROSS_SHARE``); its space is part of the drivable
+  area (a rectangle added to the map) for ``LOT_DRIVABLE_SHARE`` of the lot cars, off it otherwise.
+
+Moving traffic does not see parked cars. Their true speed is 0; the recording adds the same tracking
+noise as to every other vehicle. The lot shares come from where the stationary focal cars of the two
+real logs stand (``realism.placement_shares``; of 657 stationary windows, 26 % stand in a lane, 30 %
+beside one and 44 % 4 m or more from any lane centreline, 26 % off the drivable area and 16 % across the
+lane), which a kerb bay alone (every parked car beside a lane, on the drivable area, along the lane)
+does not cover::
+
+    python -c "from goirl_ref.scene.synthetic import realism as r; print(r.realism_report(r.real_windows())['stationary_placement'])"
+
+``LOT_SHARE`` = 0.44 / (0.30 + 0.44) of the cars not in a lane stand away from the lanes;
+``LOT_DRIVABLE_SHARE`` = 1 - 0.26 / 0.44 of those on the drivable area; ``LOT_ACROSS_SHARE`` = 0.16 / 0.44
+across (every car standing across a lane counted as a lot car); all rounded to one decimal.
 """
 from __future__ import annotations
 
@@ -41,6 +57,10 @@ SLOW_SPEED = 2.0          # m/s, median speed of a slow window (the synthetic mi
 REAL_FOCAL_SHARES = dict(moving=0.224, slow=0.042, starting=0.032, stopping=0.035, stationary=0.666)
 BAY_LENGTH, BAY_WIDTH = 7.0, 2.4         # m, a parking bay
 BAY_SPACING = 7.5                        # m, least distance between two parked cars on a lane
+LOT_SHARE = 0.6                          # of parked cars: in a lot or driveway, not a kerb bay
+LOT_DRIVABLE_SHARE = 0.4                 # of lot cars: their space is on the drivable area
+LOT_ACROSS_SHARE = 0.4                   # of lot cars: standing across the lane direction
+LOT_GAP = (1.0, 6.0)                     # m, clearance between the lane's edge and a lot car's near side
 
 
 def displacement_speed(xy, dt: float) -> np.ndarray:
@@ -96,9 +116,12 @@ def park_vehicles(result, map_data: MapData, rng: np.random.Generator, density: 
     """Parked cars beside the rightmost non-intersection lanes of one run, ``density`` per metre of lane.
 
     Per lane a Poisson number of cars at uniform arclengths (4 m clear of the lane ends, at least
-    ``BAY_SPACING`` apart), each centred ``half width + 1.1 m`` right of the centreline and heading
-    along it. Returns ``(TrafficResult with the parked cars appended as rows, MapData with one bay
-    polygon per car added to the drivable areas)``; with no car, the inputs unchanged.
+    ``BAY_SPACING`` apart). A bay car is centred ``half width + 1.1 m`` right of the centreline and heads
+    along it. A lot car (``LOT_SHARE``) heads along the lane or, with ``LOT_ACROSS_SHARE``, at right
+    angles to it, and its near side is ``LOT_GAP`` (uniform) beyond the lane's right edge. Returns
+    ``(TrafficResult with the parked cars appended as rows, MapData with a bay polygon per bay car and a
+    space polygon per lot car on the drivable area (LOT_DRIVABLE_SHARE) added to the drivable areas)``;
+    with no car, the inputs unchanged.
     """
     g, n_steps = result.graph, result.active.shape[1]
     lanes = np.flatnonzero(~g.is_intersection & (g.right < 0) & (g.length > 2 * BAY_LENGTH))
@@ -113,12 +136,20 @@ def park_vehicles(result, map_data: MapData, rng: np.random.Generator, density: 
         return result, map_data
     point, tangent, _ = locate(g, lane, s)
     right = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)
-    offset = np.array([_half_width(map_data, g.ids[k], p) for k, p in zip(lane, point)]) + 1.1
-    centre = point + offset[:, None] * right
-    heading = np.arctan2(tangent[:, 1], tangent[:, 0])
-    corners = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) * [BAY_LENGTH, BAY_WIDTH]
-    bays = [c + corners[:, :1] * t + corners[:, 1:] * -r for c, t, r in zip(centre, tangent, right)]
     k = lane.size
+    half_width = np.array([_half_width(map_data, g.ids[j], p) for j, p in zip(lane, point)])
+    lot = rng.random(k) < LOT_SHARE
+    across = lot & (rng.random(k) < LOT_ACROSS_SHARE)
+    on_drivable = ~lot | (rng.random(k) < LOT_DRIVABLE_SHARE)
+    half_depth = np.where(across, BAY_LENGTH, BAY_WIDTH) / 2          # the space's extent away from the lane
+    offset = np.where(lot, half_width + rng.uniform(*LOT_GAP, k) + half_depth, half_width + 1.1)
+    centre = point + offset[:, None] * right
+    heading = np.arctan2(tangent[:, 1], tangent[:, 0]) + np.where(across, np.pi / 2, 0.0)
+    corners = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) * [BAY_LENGTH, BAY_WIDTH]
+    forward = np.stack([np.cos(heading), np.sin(heading)], axis=1)                   # the car's own axes
+    side = np.stack([-forward[:, 1], forward[:, 0]], axis=1)
+    bays = [c + corners[:, :1] * f + corners[:, 1:] * sd
+            for c, f, sd, keep_space in zip(centre, forward, side, on_drivable) if keep_space]
     parked = dict(
         positions=np.repeat(centre[:, None], n_steps, axis=1), headings=np.repeat(heading[:, None], n_steps, axis=1),
         velocities=np.zeros((k, n_steps, 2)), speed=np.zeros((k, n_steps)), active=np.ones((k, n_steps), bool),

@@ -11,7 +11,12 @@ Per focal agent, from its recorded track (every step valid):
 * yaw rate: 0.2-s central differences of the unwrapped recorded headings (rad/s);
 * distance: path length over the window, summed over 1-s chords (tracking noise adds little);
 * kind: ``kinematics.focal_kinds`` (moving / slow / starting / stopping / stationary), whose
-  ``stationary`` share is the share of windows whose focal never exceeds 0.5 m/s.
+  ``stationary`` share is the share of windows whose focal never exceeds 0.5 m/s;
+* where a stationary focal stands (``placement``): its present position's distance to the nearest
+  lane centreline (in a lane: < ``IN_LANE`` m; beside it: < ``AWAY`` m; away from the lanes beyond),
+  whether it is on the drivable area, and whether it stands across the nearest lane's direction
+  (heading more than 30 degrees off it, either way round). ``kinematics.park_vehicles`` takes its lot
+  shares from these numbers on the real logs.
 """
 from __future__ import annotations
 
@@ -19,6 +24,8 @@ import json
 from pathlib import Path
 
 import numpy as np
+
+from matplotlib.path import Path as PolygonPath
 
 from goirl_ref.scene.av2_toy_data import SENSOR_LOGS_DIR
 from goirl_ref.scene.npz import load_generated_split
@@ -33,6 +40,42 @@ HISTOGRAMS = (("speed", "speed (m/s)", (0.0, 16.0)),
               ("acceleration", "acceleration (m/s^2)", (-5.0, 5.0)),
               ("yaw_rate", "yaw rate (rad/s)", (-1.0, 1.0)),
               ("distance", "distance over the window (m)", (0.0, 70.0)))
+
+
+IN_LANE, AWAY = 1.5, 4.0      # m from the nearest lane centreline: in a lane / beside it / away from the lanes
+ACROSS = np.pi / 6            # rad off the nearest lane's direction (either way round): standing across it
+PLACEMENTS = ("in lane", "beside a lane", "away from the lanes", "off the drivable area", "across the lane")
+
+
+def placement(s: Scenario) -> dict:
+    """Where ``s``'s focal stands at the present: ``lane_distance`` (m, to the nearest centreline vertex),
+    ``on_drivable`` (inside a drivable-area polygon) and ``across`` (heading more than ``ACROSS`` off the
+    direction of the nearest centreline segment, modulo pi). A map without lanes: distance inf, not across."""
+    f, p = s.focal_index, s.n_observed - 1
+    xy, heading = s.positions[f, p], s.headings[f, p]
+    distance, direction = np.inf, heading
+    for lane in s.map.lanes.values():
+        c = np.asarray(lane.centerline, dtype=np.float64)
+        d = np.hypot(*(c - xy).T)
+        i = int(np.argmin(d))
+        if d[i] < distance and len(c) > 1:
+            j = min(i, len(c) - 2)
+            distance, direction = float(d[i]), float(np.arctan2(*(c[j + 1] - c[j])[::-1]))
+    off = abs((heading - direction + np.pi / 2) % np.pi - np.pi / 2)
+    on = any(PolygonPath(np.asarray(poly)).contains_point(xy) for poly in s.map.drivable_areas)
+    return dict(lane_distance=distance, on_drivable=bool(on), across=bool(off > ACROSS))
+
+
+def placement_shares(samples: dict) -> dict:
+    """``PLACEMENTS`` shares over the stationary focal windows of ``focal_samples`` (None without any)."""
+    stationary = samples["kind"] == "stationary"
+    if not stationary.any():
+        return None
+    d = samples["lane_distance"][stationary]
+    return {"in lane": float(np.mean(d < IN_LANE)), "beside a lane": float(np.mean((d >= IN_LANE) & (d < AWAY))),
+            "away from the lanes": float(np.mean(d >= AWAY)),
+            "off the drivable area": float(np.mean(~samples["on_drivable"][stationary])),
+            "across the lane": float(np.mean(samples["across"][stationary]))}
 
 
 def real_windows(log_dir=REAL_LOGS_DIR, n_observed: int = 20, n_future: int = 30, stride: int = 10) -> list:
@@ -53,7 +96,7 @@ def focal_samples(scenes) -> dict:
     per-scene values (``distance``, ``kind``, ``maneuver``, ``layout``, constant-velocity ``ade`` /
     ``fde``, ``n_agents``, ``n_present``), as numpy arrays."""
     out = {k: [] for k in ("speed", "acceleration", "yaw_rate", "distance", "kind", "maneuver", "layout", "ade",
-                           "fde", "n_agents", "n_present")}
+                           "fde", "n_agents", "n_present", "lane_distance", "on_drivable", "across")}
     for s in scenes:
         xy, heading, t = _focal_track(s)
         p, f = s.n_observed - 1, s.focal_index
@@ -76,6 +119,8 @@ def focal_samples(scenes) -> dict:
         out["fde"].append(error[-1])
         out["n_agents"].append(s.n_agents)
         out["n_present"].append(int(s.valid[:, p].sum()))
+        for k, v in placement(s).items():
+            out[k].append(v)
     if not out["kind"]:
         raise ValueError("realism_report: no scenes")
     for k in ("speed", "acceleration", "yaw_rate"):
@@ -95,6 +140,7 @@ def summarize(samples: dict) -> dict:
         n_scenes=n, speed=_percentiles(samples["speed"]), acceleration=_percentiles(samples["acceleration"]),
         yaw_rate=_percentiles(samples["yaw_rate"]), distance=_percentiles(samples["distance"]),
         kinds={k: round(float(np.mean(samples["kind"] == k)), 4) for k in FOCAL_KINDS},
+        stationary_placement={k: round(v, 4) for k, v in (placement_shares(samples) or {}).items()},
         maneuvers={m: round(float(np.mean(samples["maneuver"] == m)), 4) for m in MANEUVERS},
         layouts={str(k): int(c) for k, c in zip(layouts, counts)},
         agents=dict(mean_per_scene=round(float(np.mean(samples["n_agents"])), 2),
@@ -110,7 +156,8 @@ def realism_report(split_dir_or_scenarios) -> dict:
     Returns a dict with ``n_scenes``; ``speed`` / ``acceleration`` / ``yaw_rate`` 5/50/95 percentiles
     of the focal agents over all their steps (m/s, m/s^2, rad/s) and ``distance`` percentiles over
     scenes (m; see the module docstring); ``kinds`` shares of ``kinematics.FOCAL_KINDS`` (``stationary``:
-    the stationary share); ``maneuvers`` shares of the ground-truth futures (``classify_futures``);
+    the stationary share); ``stationary_placement`` the ``PLACEMENTS`` shares of the stationary focals
+    (``placement``; empty without any); ``maneuvers`` shares of the ground-truth futures (``classify_futures``);
     ``layouts`` counts (from ``city``); ``agents`` mean agents per scene and valid at the present;
     ``constant_velocity`` minADE / minFDE @1 and miss rate (FDE > 2 m) of extrapolating the focal's
     recorded velocity at the present step.
@@ -126,6 +173,7 @@ def _rows(report: dict) -> list:
     for name, unit in (("speed", "m/s"), ("acceleration", "m/s^2"), ("yaw_rate", "rad/s"), ("distance", "m")):
         rows += [(f"focal {name} {k} ({unit})", v) for k, v in report[name].items()]
     rows += [(f"kind {k}", v) for k, v in report["kinds"].items()]
+    rows += [(f"stationary focals: {k}", v) for k, v in report.get("stationary_placement", {}).items()]
     rows += [(f"share {m}", v) for m, v in report["maneuvers"].items()]
     rows += [(f"layout {k}", v) for k, v in report["layouts"].items()]
     rows += [(f"agents {k}", v) for k, v in report["agents"].items()]

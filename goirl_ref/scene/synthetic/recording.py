@@ -38,8 +38,12 @@ from goirl_ref.scene.synthetic.traffic import LaneGraph, TrafficResult, simulate
 
 MANEUVERS = ("left", "right", "straight", "lane_change", "stationary")
 # traffic settings a kinematic focal mix gets unless given: parked cars, and stops long enough that
-# cars stand, start and stop within a 5-s window
-MIX_TRAFFIC = dict(parked_density=1 / 40, stop_share=0.3, stop_wait=(2.0, 10.0))
+# cars stand, start and stop within a 5-s window. The three numbers set where the stationary focals
+# stand (a stationary pick is drawn among every stationary vehicle of a run, so parked cars and
+# waiting cars compete): with them, "real" gives 26 % of the stationary focals in a lane (waiting, as
+# at a signal) and 74 % parked, of which 10 % of those waiting in a lane start off within 3 s, as on
+# the real logs (26 %, 74 % and 11 %; realism.placement_shares, docs/data.md)
+MIX_TRAFFIC = dict(parked_density=1 / 160, stop_share=0.4, stop_wait=(2.0, 30.0))
 
 
 @dataclass(frozen=True)
