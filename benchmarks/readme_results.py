@@ -22,6 +22,10 @@ side by side; each seed's wall time and load are recorded as measured, under the
 ``--real-logs DIR`` adds ``python -m goirl_ref evaluate-real`` of every seed's run on those Argoverse 2
 sensor logs and the real-track tables.
 
+With ``--docs`` the results go into README.md's headline block and docs/results.md's dataset-run block,
+and the generated data's realism comparison (test split beside the real logs) into docs/data.md's
+realism block and docs/figures/realism.png.
+
 Writes DIR/readme_results.md (the markdown for docs/results.md: data fingerprints, commands, git commit,
 package versions, CPU, cores, load average, wall time per step, the main and barricade tables with
 mean +- sample standard deviation and min-max over the seeds) and DIR/readme_results.json (the same
@@ -434,6 +438,21 @@ def write_block(path: Path, name: str, text: str) -> None:
     write_doc_block(path, name, text, tag="results")
 
 
+REALISM_BLOCK = "realism"                    # docs/data.md: the data's realism comparison
+REALISM_FIGURE = REPO / "docs" / "figures" / "realism.png"
+
+
+def realism_markdown(data: Path, command: str) -> str:
+    """docs/data.md's realism block: ``generate``'s ``realism_comparison.md`` of ``data`` (its test split
+    beside the real logs' windows) without its title and figure link, under a line naming the command;
+    the figure is linked as ``figures/realism.png`` (``main`` copies it there)."""
+    lines = (data / "realism_comparison.md").read_text().splitlines()
+    table = [line for line in lines[1:] if not line.startswith("![")]
+    head = (f"The test split of the README's run (`{command}`, step `generate`) beside every focal window of "
+            "the two vendored sensor logs, by `realism.realism_comparison`:")
+    return "\n".join([head, *table]).rstrip() + "\n\n![realism: synthetic test split and real logs](figures/realism.png)\n"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, help="output folder (data/, runs/seed_<k>/, readme_results.*)")
@@ -549,7 +568,10 @@ def main(argv=None) -> int:
         write_block(REPO / "README.md", README_BLOCK, headline_markdown(report))
         body = markdown(report).split("\n", 1)[1]                   # without its "# README results" title
         write_block(REPO / "docs" / "results.md", RESULTS_BLOCK, body)
-        print(f"wrote the results into {REPO / 'README.md'} and {REPO / 'docs' / 'results.md'}")
+        write_block(REPO / "docs" / "data.md", REALISM_BLOCK, realism_markdown(data, meta["command"]))
+        REALISM_FIGURE.write_bytes((data / "realism_comparison.png").read_bytes())
+        print(f"wrote the results into {REPO / 'README.md'}, {REPO / 'docs' / 'results.md'} and "
+              f"{REPO / 'docs' / 'data.md'} (figure {REALISM_FIGURE})")
     return 0
 
 

@@ -224,3 +224,15 @@ def test_write_block_replaces_only_the_marked_text_and_refuses_a_file_without_ma
     assert doc.read_text() == "intro\n<!-- results:x -->\nagain\n<!-- /results:x -->\noutro\n"
     with pytest.raises(ValueError, match="needs one '<!-- results:y -->' line"):
         rr.write_block(doc, "y", "text")
+
+
+def test_realism_markdown_is_generate_s_comparison_under_its_command(tmp_path):
+    rr = _script()
+    (tmp_path / "realism_comparison.md").write_text("# Realism: synthetic split and real logs\n\n| quantity | synthetic |"
+                                                    " real logs |\n|---|---|---|\n| kind stationary | 0.65 | 0.6663 |\n"
+                                                    "\n![histograms](realism_comparison.png)\n")
+    text = rr.realism_markdown(tmp_path, "python benchmarks/readme_results.py --out X")
+    assert text.splitlines()[0].startswith("The test split of the README's run (`python benchmarks/readme_results.py "
+                                           "--out X`")
+    assert "| kind stationary | 0.65 | 0.6663 |" in text and "realism_comparison.png" not in text
+    assert text.endswith("(figures/realism.png)\n") and "# Realism" not in text
