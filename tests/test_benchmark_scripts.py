@@ -65,6 +65,14 @@ def test_lateral_error_splits_the_best_mode_along_and_across_the_true_direction(
     assert row["mean |across|"] == pytest.approx(0.3, abs=1e-12) and row["mean along"] == pytest.approx(1.3 / 3)
     with pytest.raises(ValueError, match="pred must be"):
         le.decompose(pred[0], gt)
+    masks = {"stationary": np.array([False, False, True]), "moving": np.array([True, True, False]),
+             "none": np.zeros(3, dtype=bool)}
+    six = np.concatenate([pred, np.repeat(pred[:, :1] + 100.0, 4, axis=1)], axis=1)   # 4 far modes: K = 6
+    tables = le.subset_tables({"m": (six, None), "one mode": (pred[:, :1], None)}, gt, masks)
+    assert list(tables) == ["all", "stationary", "moving"] and list(tables["all"]) == ["m"]
+    assert tables["all"]["m"] == {"n": 3, **row}
+    assert tables["moving"]["m"]["n"] == 2 and tables["moving"]["m"]["mean along"] == pytest.approx(0.5)
+    assert tables["stationary"]["m"]["mean |across|"] == pytest.approx(0.4)
 
 
 def test_plan_following_combine_averages_seeds_and_counts_wins(tmp_path):
