@@ -15,8 +15,8 @@ from goirl_ref.scene.synthetic import dataset, make_map, make_scenario, make_sce
 from goirl_ref.scene.synthetic.kinematics import (FOCAL_KINDS, LOT_ACROSS_SHARE, LOT_DRIVABLE_SHARE, LOT_SHARE,
                                                   REAL_FOCAL_SHARES, displacement_speed, focal_kinds, focal_shares,
                                                   park_vehicles)
-from goirl_ref.scene.synthetic.realism import (REAL_LOGS_DIR, placement, realism_comparison, realism_report,
-                                              real_windows)
+from goirl_ref.scene.synthetic.realism import (PLACEMENTS, REAL_LOGS_DIR, placement, realism_comparison,
+                                              realism_distance, realism_report, real_windows)
 from goirl_ref.scene.synthetic.recording import MIX_TRAFFIC, RecordingConfig, split_options
 
 T = np.arange(50) * 0.1
@@ -223,6 +223,35 @@ def test_placement_of_a_hand_built_stationary_focal():
             assert where["lane_distance"] < lane_distance_below
         else:
             assert where["lane_distance"] > 4.0
+
+
+def _hand_samples(speed_shift=0.0, kinds=("moving", "stationary"), maneuvers=("straight", "stationary"),
+                  lane_distance=(0.0, 0.5)):
+    """A two-window ``focal_samples`` dict by hand (per-step samples of five steps)."""
+    return dict(speed=np.array([0.0, 1.0, 2.0, 3.0, 4.0]) + speed_shift, acceleration=np.array([-1.0, 0.0, 1.0, 0.0, 0.0]),
+                distance=np.array([0.0, 10.0]), kind=np.array(kinds), maneuver=np.array(maneuvers),
+                lane_distance=np.array(lane_distance), on_drivable=np.array([True, True]),
+                across=np.array([False, False]))
+
+
+def test_realism_distance_by_hand():
+    """Zero for a set against itself; a shift of the speeds by c adds c / sd(real speeds); the share terms
+    are total-variation distances (kinds, manoeuvres) and the mean placement difference."""
+    real = _hand_samples()
+    d = realism_distance(real, real)
+    assert set(d) == {"speed", "acceleration", "distance", "kinds", "stationary_placement", "maneuvers", "total"}
+    assert all(v == 0.0 for v in d.values())
+    shifted = realism_distance(_hand_samples(speed_shift=0.5), real)
+    assert shifted["speed"] == pytest.approx(0.5 / np.std([0.0, 1, 2, 3, 4]), rel=1e-12)
+    assert shifted["total"] == pytest.approx(shifted["speed"], rel=1e-12)
+    other = realism_distance(_hand_samples(kinds=("moving", "slow"), maneuvers=("left", "stationary"),
+                                           lane_distance=(0.0, 5.0)), real)
+    assert other["kinds"] == pytest.approx(0.5) and other["maneuvers"] == pytest.approx(0.5)
+    assert other["stationary_placement"] == 1.0      # no stationary focal: the largest placement distance
+    moved = realism_distance(_hand_samples(lane_distance=(0.0, 5.0)), real)   # in lane -> away from the lanes
+    assert moved["stationary_placement"] == pytest.approx(2 / len(PLACEMENTS))
+    with pytest.raises(ValueError, match="distance: samples must be finite"):
+        realism_distance(real, {**real, "distance": np.array([1.0, 1.0])})
 
 
 def test_realism_comparison_writes_table_and_figure(tmp_path):

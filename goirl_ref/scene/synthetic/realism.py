@@ -17,6 +17,9 @@ Per focal agent, from its recorded track (every step valid):
   whether it is on the drivable area, and whether it stands across the nearest lane's direction
   (heading more than 30 degrees off it, either way round). ``kinematics.park_vehicles`` takes its lot
   shares from these numbers on the real logs.
+
+``realism_distance`` folds two sets' samples into one number (smaller: closer), the criterion by
+which ``benchmarks/mix_realism.py`` chooses the kinematic mix's traffic settings.
 """
 from __future__ import annotations
 
@@ -165,6 +168,41 @@ def realism_report(split_dir_or_scenarios) -> dict:
     scenes = (load_generated_split(split_dir_or_scenarios) if isinstance(split_dir_or_scenarios, (str, Path))
               else split_dir_or_scenarios)
     return summarize(focal_samples(scenes))
+
+
+# the per-step / per-window samples ``realism_distance`` compares as distributions, and the shares
+DISTANCE_SAMPLES = ("speed", "acceleration", "distance")
+DISTANCE_SHARES = ("kinds", "stationary_placement", "maneuvers")
+
+
+def realism_distance(synthetic: dict, real: dict) -> dict:
+    """How far a synthetic set's ``focal_samples`` lie from a real set's: one term per quantity, and their sum.
+
+    For each of ``DISTANCE_SAMPLES`` the 1-Wasserstein distance between the two samples divided by the
+    real sample's standard deviation (scale-free); for each of ``DISTANCE_SHARES`` the total-variation
+    distance between the two share vectors, ``0.5 * sum |p - q|`` (in [0, 1]; the placement shares are
+    five overlapping yes/no shares, so there it is the mean absolute difference). The yaw rate is left
+    out: it is set by the recording's heading noise, not by the traffic. Returns ``{term: value,
+    "total": sum}``.
+    """
+    from scipy.stats import wasserstein_distance
+    out = {}
+    for name in DISTANCE_SAMPLES:
+        a, b = np.asarray(synthetic[name], np.float64), np.asarray(real[name], np.float64)
+        if not (np.isfinite(a).all() and np.isfinite(b).all()) or b.std() == 0:
+            raise ValueError(f"realism_distance: {name}: samples must be finite and the real one not constant")
+        out[name] = float(wasserstein_distance(a, b) / b.std())
+    kinds = [np.array([np.mean(s["kind"] == k) for k in FOCAL_KINDS]) for s in (synthetic, real)]
+    maneuvers = [np.array([np.mean(s["maneuver"] == m) for m in MANEUVERS]) for s in (synthetic, real)]
+    out["kinds"] = float(0.5 * np.abs(kinds[0] - kinds[1]).sum())
+    placements = [placement_shares(s) for s in (synthetic, real)]
+    if placements[1] is None:
+        raise ValueError("realism_distance: the real set has no stationary focal")
+    out["stationary_placement"] = (1.0 if placements[0] is None else
+                                   float(np.mean([abs(placements[0][k] - placements[1][k]) for k in PLACEMENTS])))
+    out["maneuvers"] = float(0.5 * np.abs(maneuvers[0] - maneuvers[1]).sum())
+    out["total"] = float(sum(out.values()))
+    return out
 
 
 def _rows(report: dict) -> list:
