@@ -17,7 +17,7 @@ from goirl_ref.scene.synthetic.kinematics import (FOCAL_KINDS, LOT_ACROSS_SHARE,
                                                   park_vehicles)
 from goirl_ref.scene.synthetic.realism import (PLACEMENTS, REAL_LOGS_DIR, placement, realism_comparison,
                                               realism_distance, realism_report, real_windows)
-from goirl_ref.scene.synthetic.recording import MIX_TRAFFIC, RecordingConfig, split_options
+from goirl_ref.scene.synthetic.recording import MIX_RECORDING, MIX_TRAFFIC, RecordingConfig, split_options
 
 T = np.arange(50) * 0.1
 
@@ -54,14 +54,15 @@ def test_focal_mix_option_is_checked_and_sets_traffic_defaults():
         with pytest.raises(ValueError, match="focal_mix"):
             RecordingConfig(focal_mix=bad)
     traffic, recording = split_options(focal_mix="real")
-    assert recording.focal_mix == "real"
+    assert recording.focal_mix == "real" and recording.junction_share == MIX_RECORDING["junction_share"] == 0.0
     assert (traffic.parked_density, traffic.stop_share, traffic.stop_wait) == (
         MIX_TRAFFIC["parked_density"], MIX_TRAFFIC["stop_share"], MIX_TRAFFIC["stop_wait"])
-    traffic, _ = split_options(focal_mix="real", parked_density=0.01)
+    traffic, recording = split_options(focal_mix="real", parked_density=0.01, junction_share=0.5)
     assert traffic.parked_density == 0.01 and traffic.stop_share == MIX_TRAFFIC["stop_share"]
+    assert recording.junction_share == 0.5
     traffic, recording = split_options()
-    assert (traffic.parked_density, traffic.stop_share, traffic.stop_wait, recording.focal_mix) == (
-        0.0, 0.1, (1.0, 3.0), "synthetic")
+    assert (traffic.parked_density, traffic.stop_share, traffic.stop_wait, recording.focal_mix,
+            recording.junction_share) == (0.0, 0.1, (1.0, 3.0), "synthetic", 0.85)
 
 
 # ------------------------------------------------------------------------- default output unchanged

@@ -148,7 +148,7 @@ def park_vehicles(result, map_data: MapData, rng: np.random.Generator, density: 
     corners = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) * [BAY_LENGTH, BAY_WIDTH]
     forward = np.stack([np.cos(heading), np.sin(heading)], axis=1)                   # the car's own axes
     side = np.stack([-forward[:, 1], forward[:, 0]], axis=1)
-    bays = [c + corners[:, :1] * f + corners[:, 1:] * sd
+    spaces = [c + corners[:, :1] * f + corners[:, 1:] * sd
             for c, f, sd, keep_space in zip(centre, forward, side, on_drivable) if keep_space]
     parked = dict(
         positions=np.repeat(centre[:, None], n_steps, axis=1), headings=np.repeat(heading[:, None], n_steps, axis=1),
@@ -156,4 +156,4 @@ def park_vehicles(result, map_data: MapData, rng: np.random.Generator, density: 
         lane=np.repeat(lane[:, None], n_steps, axis=1), s_lane=np.repeat(s[:, None], n_steps, axis=1),
         length=rng.uniform(4.0, 5.2, k), is_bus=np.zeros(k, bool))
     grown = result._replace(**{name: np.concatenate([getattr(result, name), value]) for name, value in parked.items()})
-    return grown, replace(map_data, drivable_areas=list(map_data.drivable_areas) + bays)
+    return grown, replace(map_data, drivable_areas=list(map_data.drivable_areas) + spaces)

@@ -10,9 +10,9 @@ n_future`` steps starting at ``warmup + window_shifts`` around a different focal
   turns at ``turn_share`` among them (``_pick_focals``);
 * focal kinematics (``focal_mix``, default "synthetic": the choice above): with shares of the
   ``kinematics.FOCAL_KINDS`` (moving / slow / starting / stopping / stationary, from the true window),
-  each pick is of the kind furthest below its share (``_pick_by_kind``); moving picks keep the junction
-  and turn shares. ``split_options`` then gives the traffic parked cars and longer stops
-  (``MIX_TRAFFIC``) unless those options are set;
+  each pick is of the kind furthest below its share (``_pick_by_kind``); moving picks keep the turn
+  share. ``split_options`` then gives the traffic parked cars and longer stops (``MIX_TRAFFIC``) and the
+  moving picks no junction preference (``MIX_RECORDING``) unless those options are set;
 * manoeuvre labels of the true future: ``classify_futures`` into ``MANEUVERS`` (left / right /
   straight / lane change / stationary) from the heading change and the lateral offset;
 * recording: positions get AR(1) tracking noise, velocities and headings white noise; another vehicle
@@ -38,12 +38,15 @@ from goirl_ref.scene.synthetic.traffic import LaneGraph, TrafficResult, simulate
 
 MANEUVERS = ("left", "right", "straight", "lane_change", "stationary")
 # traffic settings a kinematic focal mix gets unless given: parked cars, and stops long enough that
-# cars stand, start and stop within a 5-s window. The three numbers set where the stationary focals
-# stand (a stationary pick is drawn among every stationary vehicle of a run, so parked cars and
-# waiting cars compete): with them, "real" gives 26 % of the stationary focals in a lane (waiting, as
-# at a signal) and 74 % parked, of which 10 % of those waiting in a lane start off within 3 s, as on
-# the real logs (26 %, 74 % and 11 %; realism.placement_shares, docs/data.md)
+# cars stand, start and stop within a 5-s window. A stationary pick is drawn among every stationary
+# vehicle of a run, so parked cars and cars waiting in a lane compete: these numbers put about a quarter
+# of the stationary focals waiting in a lane and the rest parked, as on the real logs
+# (realism.placement_shares, docs/data.md). With MIX_RECORDING, moving picks do not favour junction
+# decisions. Both were chosen by benchmarks/mix_realism.py: of its 18 candidates (stop share, parked
+# density, junction share) this one's validation split lies closest to the real logs
+# (realism.realism_distance; docs/data.md)
 MIX_TRAFFIC = dict(parked_density=1 / 160, stop_share=0.4, stop_wait=(2.0, 30.0))
+MIX_RECORDING = dict(junction_share=0.0)
 
 
 @dataclass(frozen=True)
@@ -69,18 +72,19 @@ class RecordingConfig:
 
 def split_options(**options) -> tuple:
     """Keyword options -> ``(TrafficConfig, RecordingConfig)``; ValueError names unknown ones. With a
-    kinematic ``focal_mix`` the traffic options missing from ``options`` default to ``MIX_TRAFFIC``."""
+    kinematic ``focal_mix`` the options missing from ``options`` default to ``MIX_TRAFFIC`` and
+    ``MIX_RECORDING``."""
     traffic_names = {f.name for f in fields(TrafficConfig)}
     recording_names = {f.name for f in fields(RecordingConfig)}
     unknown = sorted(set(options) - traffic_names - recording_names)
     if unknown:
         raise ValueError(f"unknown option(s) {unknown}; known: TrafficConfig {sorted(traffic_names)}, "
                          f"RecordingConfig {sorted(recording_names)}")
-    recording = RecordingConfig(**{k: v for k, v in options.items() if k in recording_names})
+    recording = {k: v for k, v in options.items() if k in recording_names}
     traffic = {k: v for k, v in options.items() if k in traffic_names}
-    if focal_shares(recording.focal_mix) is not None:
-        traffic = {**MIX_TRAFFIC, **traffic}
-    return TrafficConfig(**traffic), recording
+    if focal_shares(recording.get("focal_mix", RecordingConfig.focal_mix)) is not None:
+        traffic, recording = {**MIX_TRAFFIC, **traffic}, {**MIX_RECORDING, **recording}
+    return TrafficConfig(**traffic), RecordingConfig(**recording)
 
 
 def settings_dict(traffic: TrafficConfig, recording: RecordingConfig) -> dict:
