@@ -40,8 +40,7 @@ from goirl_ref.baselines import NearestNeighbour, constant_velocity_multimodal  
 from goirl_ref.metrics import forecasting_metrics, mode_spread, summarize  # noqa: E402
 from bench_common import write_doc_block  # noqa: E402
 
-VARIANTS = ("full", "paper", "no_plan_anchor", "no_demo_plan", "no_proposal_wta", "random_init_refine",
-            "frozen_agent_fusion")
+VARIANTS = ("full", "paper", "no_plan_anchor", "no_demo_plan", "no_demo_refine")
 
 
 def _row(pred, prob, gt):

@@ -8,9 +8,7 @@
 
 Training has two stages (Sec. 3.6): ``stage1_loss`` trains the encoders and the reward head with the
 MaxEnt objective (``stage1_validation`` scores it); ``stage2_loss_and_grads`` keeps everything the reward
-depends on fixed and trains the decoder with ``L_P + L_T + L_G + 3 L_cls`` (Eq. 12) and, with
-``Stage2Config.train_agent_fusion``, the L2A / A2A fusion steps that produce ``h_0``
-(``encoder.agent_context``: stage 1 gives them no gradient). ``decode_demonstration`` is the
+depends on fixed and trains the decoder with ``L_P + L_T + L_G + 3 L_cls`` (Eq. 12) from stage 1's target-agent feature. ``decode_demonstration`` is the
 plan-faithfulness diagnostic: how far from the truth does the decoder end when handed the
 demonstration plan itself?
 
@@ -29,13 +27,10 @@ import numpy as np
 from goirl_ref.decoder.stage2 import (Stage2Config, Stage2Inputs, init_stage2, stage2_backward, stage2_forward,
                                       stage2_loss_from_outputs)
 from goirl_ref.decoder.inference import stage2_predict
-from goirl_ref.encoder.agent_context import (agent_contexts, agent_feature_backward, agent_feature_forward,
-                                             agent_fusion_params)
 from goirl_ref.encoder.stage1 import (PAPER, SMALL, Stage1Batch, Stage1Config, collate, init_stage1,
                                       stage1_backward, stage1_forward)
 from goirl_ref.irl import expected_svf, maxent_nll, plan_log_prob, sample_plans, soft_value_iteration
 from goirl_ref.nn import check_finite
-from goirl_ref.nn import subparams as nn_subparams
 from goirl_ref.scene.preprocess import PreprocessConfig
 
 # The decoder at a size that trains in minutes on 2 cores (docs/choices.md, "Departures from the paper"); the
@@ -45,11 +40,8 @@ STAGE2_SMALL = Stage2Config(d_state_coarse=16, d_state_reward=8, d_state_loc=8, 
                             n_res_blocks=1, n_plans_train=32, n_plans_eval=600)
 STAGE2_PAPER = Stage2Config()
 
-# The paper's decoder exactly: none of the miniature's levers (``Stage2Config`` docstring). The agent
-# fusion stays trained: the paper does not say stage 2 freezes it (docs/choices.md, "L2A and A2A are trained
-# in stage 2").
-PAPER_SWITCHES = {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False, "demo_plan_weight": 0.0,
-                  "demo_refine_weight": 0.0}
+# The paper's decoder exactly: none of the miniature's levers (``Stage2Config`` docstring).
+PAPER_SWITCHES = {"plan_anchor": False, "demo_plan_weight": 0.0, "demo_refine_weight": 0.0}
 
 ABLATIONS = {
     "full": {},                                        # the miniature's defaults
@@ -61,10 +53,6 @@ ABLATIONS = {
     "no_plan_anchor": {"plan_anchor": False},          # ... and one row per miniature lever
     "no_demo_plan": {"demo_plan_weight": 0.0, "demo_refine_weight": 0.0},   # no teacher forcing at all
     "no_demo_refine": {"demo_refine_weight": 0.0},     # the decoded demonstration's proposal only
-    "no_proposal_wta": {"proposal_wta": False},
-    "random_init_refine": {"zero_init_refine": False},
-    "frozen_agent_fusion": {"train_agent_fusion": False},
-    "no_wta_no_zero_init": {"proposal_wta": False, "zero_init_refine": False},  # both off (docs/studies.md)
 }
 
 
@@ -80,7 +68,8 @@ RUN_CONFIG = "small_da2"     # `train` / `run` / `evaluate` of a folder without 
 # Fields that run folders' config.json may hold but the configs do not have, with the value the code
 # always computes with: a file holding that value is the same model and loads; any other value names a
 # model this code cannot rebuild, and ``GoIRLConfig.from_json`` refuses it.
-RETIRED_FIELDS = {"stage1": {"occupancy_channel": False, "barricade_augment": 0.0, "da_edge_norm": False}}
+RETIRED_FIELDS = {"stage1": {"occupancy_channel": False, "barricade_augment": 0.0, "da_edge_norm": False},
+                  "stage2": {"zero_init_refine": False, "proposal_wta": False, "train_agent_fusion": False}}
 
 
 def drop_retired_fields(raw: dict) -> dict:
@@ -210,35 +199,14 @@ def stage1_outputs(params1: dict, scenes, config: GoIRLConfig) -> dict:
     Returns a dict of batched arrays: ``target_feature`` (B, F), ``C_fine`` (B, F_d, 100, 100),
     ``C_coarse`` (B, F_c, 25, 25), ``reward`` / ``goal_reward`` (B, 25, 25), and ``start`` (B, 2) the
     agent's coarse cell (``demo_cells[:, 0]``), ``history`` (B, T_obs, 2), the demonstration plan
-    ``demo_cells`` (B, H, 2) / ``demo_lengths`` (B,), and ``agent_context``: a list of B
-    ``encoder.agent_context.AgentContext`` (what L2A + A2A read)."""
+    ``demo_cells`` (B, H, 2) / ``demo_lengths`` (B,)."""
     batch = collate(scenes)
     outputs1, _ = stage1_forward(params1, batch, config.stage1)
     out = {k: getattr(outputs1, k) for k in STAGE1_KEYS}
     out["start"] = batch.demo_cells[:, 0]
     out["history"] = focal_history(scenes)
     out["demo_cells"], out["demo_lengths"] = batch.demo_cells, batch.demo_lengths
-    out["agent_context"] = agent_contexts(params1, batch, outputs1)
     return out
-
-
-def decoder_params(params2: dict) -> dict:
-    """The decoder's own parameters (``stage2_forward``'s keys): ``params2`` without ``agent_fusion.*``."""
-    return {k: v for k, v in params2.items() if not k.startswith("agent_fusion.")}
-
-
-def agent_feature(params2: dict, s1out: dict, config: GoIRLConfig):
-    """``h_0``'s input: stage 1's ``target_feature``, or L2A + A2A re-run with the stage-2 weights
-    ``agent_fusion.*`` (``Stage2Config.train_agent_fusion``). Returns (B, F) and the cache (or None)."""
-    if not config.stage2.train_agent_fusion:
-        return s1out["target_feature"], None
-    s1 = config.stage1
-    params = nn_subparams(params2, "agent_fusion")
-    if not params:
-        raise ValueError("agent_feature: Stage2Config.train_agent_fusion is on but params2 holds no agent_fusion.* "
-                         "weights (a checkpoint of the frozen reading: use the frozen_agent_fusion ablation, or "
-                         "start stage 2 with model.init_stage2_for)")
-    return agent_feature_forward(params, s1out["agent_context"], s1.radius_l2a, s1.radius_a2a)
 
 
 def sample_from_policy(s1out: dict, config: GoIRLConfig, rng, n_plans: int):
@@ -251,34 +219,26 @@ def sample_from_policy(s1out: dict, config: GoIRLConfig, rng, n_plans: int):
     return vi, cells, lengths
 
 
-def stage2_inputs(s1out: dict, plan_cells, plan_lengths, grids, agent_feature=None, demo=False) -> Stage2Inputs:
+def stage2_inputs(s1out: dict, plan_cells, plan_lengths, grids, demo=False) -> Stage2Inputs:
     """``grids`` = (coarse_grid, fine_grid) of the scenes (identical for every scene of a config);
-    ``agent_feature`` (B, F) replaces stage 1's ``target_feature``; ``demo`` passes the demonstration plan."""
-    feature = s1out["target_feature"] if agent_feature is None else agent_feature
+    ``demo`` passes the demonstration plan."""
     demo_cells, demo_lengths = (s1out["demo_cells"], s1out["demo_lengths"]) if demo else (None, None)
     return Stage2Inputs(plan_cells, plan_lengths, s1out["C_coarse"], s1out["reward"], s1out["C_fine"],
-                        feature, s1out["history"], grids[0], grids[1], demo_cells, demo_lengths)
+                        s1out["target_feature"], s1out["history"], grids[0], grids[1], demo_cells, demo_lengths)
 
 
 def stage2_loss_and_grads(params2: dict, s1out: dict, gt, grids, config: GoIRLConfig, rng):
     """One stage-2 training step on frozen stage-1 outputs (``stage1_outputs``; no gradient reaches
     anything the reward depends on). Plans: ``config.stage2.n_plans_train`` per scene, fewer than at
     evaluation, since the decoder back-propagates through every plan; with ``Stage2Config.decodes_demo`` the
-    demonstration plan is decoded too (teacher forcing). With ``train_agent_fusion`` the gradient of the
-    agent feature continues into ``agent_fusion.*`` (L2A + A2A).
+    demonstration plan is decoded too (teacher forcing).
 
     Returns (loss, parts dict, grads with the keys of params2)."""
     _, cells, lengths = sample_from_policy(s1out, config, rng, config.stage2.n_plans_train)
-    feature, cache_a = agent_feature(params2, s1out, config)
-    inputs = stage2_inputs(s1out, cells, lengths, grids, feature, demo=config.stage2.decodes_demo)
-    outputs2, cache2 = stage2_forward(decoder_params(params2), inputs, config.stage2, rng, training=True)
+    inputs = stage2_inputs(s1out, cells, lengths, grids, demo=config.stage2.decodes_demo)
+    outputs2, cache2 = stage2_forward(params2, inputs, config.stage2, rng, training=True)
     loss, parts, d_outputs = stage2_loss_from_outputs(outputs2, gt, config.stage2)
-    grads, d_inputs = stage2_backward(d_outputs, cache2)
-    if cache_a is not None:
-        grads.update({f"agent_fusion.{k}": v for k, v in
-                      agent_feature_backward(d_inputs["agent_feature"], cache_a).items()})
-        for k in params2:                               # a step whose scenes have no edges of a layer
-            grads.setdefault(k, np.zeros_like(params2[k]))
+    grads, _ = stage2_backward(d_outputs, cache2)
     return loss, parts, grads
 
 
@@ -288,9 +248,7 @@ def predict_from_stage1(params2: dict, s1out: dict, grids, config: GoIRLConfig, 
     Returns (trajectories (B, K, t_f, 2), p (B, K), extras: policy, plans and the Stage2Outputs)."""
     n_plans = config.stage2.n_plans_eval if n_plans is None else n_plans
     vi, cells, lengths = sample_from_policy(s1out, config, rng, n_plans)
-    feature, _ = agent_feature(params2, s1out, config)
-    outputs2 = stage2_predict(decoder_params(params2), stage2_inputs(s1out, cells, lengths, grids, feature),
-                              config.stage2)
+    outputs2 = stage2_predict(params2, stage2_inputs(s1out, cells, lengths, grids), config.stage2)
     extras = {"policy": vi.policy, "plan_cells": cells, "plan_lengths": lengths, "stage2": outputs2}
     return outputs2.trajectories, outputs2.p, extras
 
@@ -306,9 +264,7 @@ def decode_demonstration(params2: dict, s1out: dict, grids, config: GoIRLConfig)
     k = config.stage2.n_modes
     cells = np.repeat(s1out["demo_cells"][:, None], k, axis=1)
     lengths = np.repeat(s1out["demo_lengths"][:, None], k, axis=1)
-    feature, _ = agent_feature(params2, s1out, config)
-    outputs2 = stage2_predict(decoder_params(params2), stage2_inputs(s1out, cells, lengths, grids, feature),
-                              config.stage2)
+    outputs2 = stage2_predict(params2, stage2_inputs(s1out, cells, lengths, grids), config.stage2)
     return outputs2.trajectories[:, 0], outputs2.proposals[:, 0]
 
 
@@ -334,17 +290,11 @@ def predict(params1: dict, params2: dict, scenes, config: GoIRLConfig, rng, n_pl
 
 
 def init_goirl(rng, config: GoIRLConfig):
-    """Fresh (params1, params2); with ``train_agent_fusion`` params2 holds ``agent_fusion.*``, a copy of
-    params1's L2A / A2A (``init_stage2_for`` re-copies them from a trained stage 1)."""
-    params1 = init_stage1(rng, config.stage1)
-    return params1, init_stage2_for(rng, config, params1)
+    """Fresh (params1, params2)."""
+    return init_stage1(rng, config.stage1), init_stage2_for(rng, config)
 
 
-def init_stage2_for(rng, config: GoIRLConfig, params1: dict) -> dict:
-    """Fresh decoder parameters (``init_stage2``) plus, with ``train_agent_fusion``, ``agent_fusion.*``
-    started from ``params1``'s L2A / A2A weights (the agent feature stage 1 produces)."""
+def init_stage2_for(rng, config: GoIRLConfig) -> dict:
+    """Fresh decoder parameters (``init_stage2``) at the widths of ``config``'s stage 1."""
     s1 = config.stage1
-    params2 = init_stage2(rng, config.stage2, s1.feature, s1.reward_channels, s1.da_feature)
-    if config.stage2.train_agent_fusion:
-        params2.update({f"agent_fusion.{k}": v for k, v in agent_fusion_params(params1).items()})
-    return params2
+    return init_stage2(rng, config.stage2, s1.feature, s1.reward_channels, s1.da_feature)

@@ -18,8 +18,7 @@ from goirl_ref.decoder.inference import _plan_features, _proposals, live_rows_of
 from goirl_ref.decoder.proposal import n_points_of
 from goirl_ref.decoder.stage2 import _anchor_plans
 
-PAPER = {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False, "demo_plan_weight": 0.0,
-         "demo_refine_weight": 0.0}
+PAPER = {"plan_anchor": False, "demo_plan_weight": 0.0, "demo_refine_weight": 0.0}
 SWITCHES = {"miniature": {}, "paper": PAPER, "no_refine": {"refine": False}, "no_bezier": {"bezier": False},
             "no_recurrent": {"recurrent": False}, "no_p_mcmc": {"use_p_mcmc": False},
             "paper_no_bezier": {**PAPER, "bezier": False}, "endpoint": {"predict_cluster_on": "endpoint"}}

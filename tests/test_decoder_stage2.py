@@ -10,18 +10,17 @@ from goirl_ref import nn
 from goirl_ref.decoder import (Stage2Config, Stage2Inputs, init_stage2, predict, stage2_backward, stage2_forward,
                                stage2_loss, stage2_loss_from_outputs)
 
-PAPER = {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False, "demo_plan_weight": 0.0,
-         "demo_refine_weight": 0.0}
+PAPER = {"plan_anchor": False, "demo_plan_weight": 0.0, "demo_refine_weight": 0.0}
 ABLATIONS = {"miniature": {}, "paper": PAPER, "no_refine": {"refine": False}, "no_bezier": {"bezier": False},
              "no_recurrent": {"recurrent": False}, "no_p_mcmc": {"use_p_mcmc": False},
              "no_bezier_no_recurrent": {"bezier": False, "recurrent": False},
              "paper_no_refine": {**PAPER, "refine": False}, "paper_no_bezier_no_recurrent":
              {**PAPER, "bezier": False, "recurrent": False}, "no_plan_anchor": {"plan_anchor": False},
-             "no_proposal_wta": {"proposal_wta": False}, "no_demo_plan": {"demo_plan_weight": 0.0},
+             "no_demo_plan": {"demo_plan_weight": 0.0},
              "no_demo_refine": {"demo_refine_weight": 0.0},
              "demo_refine_only": {"demo_plan_weight": 0.0}, "demo_refine_no_refine": {"refine": False},
              "demo_refine_no_p_mcmc": {"use_p_mcmc": False, "demo_refine_weight": 2.5}}
-ZERO_INIT = ("proposal.phi.1.", "proposal.oneshot.1.", "refine.reg.")   # zero-initialised output layers
+ZERO_INIT = ("proposal.phi.1.", "proposal.oneshot.1.")   # zero-initialised output layers (the anchors' residuals)
 FLOAT_INPUTS = ("coarse_features", "reward", "fine_features", "agent_feature", "history")
 
 
@@ -227,19 +226,15 @@ def test_predict_cluster_on_changes_prediction_only(rng):
 
 
 def test_demo_refine_teacher_forces_the_refinement(rng):
-    """``demo_refine_weight``: the decoded demonstration's proposal is refined on its own (one mode);
-    with the zero-initialised offset head it comes back unchanged; its Huber term adds exactly its
-    own gradient to the offset head's bias (sum over scenes of the term's gradient) and nothing to
-    the classification head (a one-mode softmax is constant)."""
+    """``demo_refine_weight``: the decoded demonstration's proposal is refined on its own (one mode),
+    as the refinement of K copies of it would refine it; its Huber term adds exactly its own gradient
+    to the offset head's bias (sum over scenes of the term's gradient) and nothing to the
+    classification head (a one-mode softmax is constant)."""
     from dataclasses import replace
     config = twin.tiny_config()
     inputs = twin.random_inputs(rng, config)
     gt = twin.random_gt(rng, inputs.agent_feature.shape[0], config.t_f)
-    fresh = init_stage2(rng, config, inputs.agent_feature.shape[1], inputs.coarse_features.shape[1],
-                        inputs.fine_features.shape[1])
-    out = stage2_forward(fresh, inputs, config, training=True)[0]
-    np.testing.assert_array_equal(out.demo_trajectory, out.demo_proposal)      # zero offsets at init
-    _, params, _ = setup(rng, config)                                        # random offset head
+    _, params, _ = setup(rng, config)
     off = replace(config, demo_refine_weight=0.0)
     out_on, cache = stage2_forward(params, inputs, config, training=True)
     out_off = stage2_forward(params, inputs, off, training=True)[0]
@@ -271,9 +266,8 @@ def test_parameter_key_layout():
                       "proposal.h0", "proposal.attention", "proposal.gru", "proposal.phi", "refine.loc",
                       "refine.blocks", "refine.reg", "refine.cls"}
     assert params["proposal.gru.weight_ih"].shape == (3 * 128, 2 * 64 + 4)       # + the anchor of the point
-    assert not params["proposal.phi.1.weight"].any() and not params["refine.reg.weight"].any()   # zero init
-    paper = init_stage2(np.random.default_rng(0), Stage2Config(plan_anchor=False, zero_init_refine=False),
-                        128, 32, 32)
+    assert not params["proposal.phi.1.weight"].any() and params["refine.reg.weight"].any()   # anchor residual: 0
+    paper = init_stage2(np.random.default_rng(0), Stage2Config(plan_anchor=False), 128, 32, 32)
     assert paper["proposal.gru.weight_ih"].shape == (3 * 128, 2 * 64 + 2)
     assert paper["proposal.phi.1.weight"].any() and paper["refine.reg.weight"].any()
     assert params["refine.reg.weight"].shape == (60, 128)

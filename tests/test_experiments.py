@@ -197,14 +197,9 @@ def test_stage1_memo_equals_the_precomputed_cache(tiny_data):
     for idx in ([2, 0], [0, 5, 2], slice(1, 4)):
         got = memo.rows(idx)
         rows = np.arange(len(scenes))[idx]
-        want = {k: (v[idx] if isinstance(v, np.ndarray) else [v[i] for i in rows]) for k, v in full.items()}
+        want = {k: v[rows] for k, v in full.items()}
         assert set(got) == set(want)
         for k in want:
-            if isinstance(want[k], list):                         # agent_context: one record per scene
-                for g, w in zip(got[k], want[k], strict=True):
-                    for a, b in zip(g, w, strict=True):
-                        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=k)
-                continue
             np.testing.assert_allclose(got[k], want[k], rtol=1e-12, atol=1e-12, err_msg=k)
     assert sorted(memo.done) == [0, 1, 2, 3, 5]          # each scene encoded once, only when drawn
 
@@ -223,11 +218,7 @@ def test_stage1_memo_of_given_outputs_encodes_nothing(tiny_data):
     assert memo.params1 is None and memo.all() is edited
     for idx in ([3, 1], slice(0, 2)):
         got = memo.rows(idx)
-        rows = np.arange(len(scenes))[idx]
         for k in full:
-            if not isinstance(edited[k], np.ndarray):             # agent_context records: the same objects
-                assert all(g is edited[k][i] for g, i in zip(got[k], rows, strict=True)), k
-                continue
             np.testing.assert_array_equal(got[k], edited[k][idx], err_msg=k)
 
 

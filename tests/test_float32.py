@@ -107,8 +107,7 @@ def test_stage2_config_dtype_is_checked():
         Stage2Config(dtype="int8")
 
 
-@pytest.mark.parametrize("switches", [{}, {"plan_anchor": False, "zero_init_refine": False, "proposal_wta": False,
-                                            "demo_plan_weight": 0.0}, {"bezier": False, "recurrent": False}],
+@pytest.mark.parametrize("switches", [{}, {"plan_anchor": False, "demo_plan_weight": 0.0}, {"bezier": False, "recurrent": False}],
                          ids=["miniature", "paper", "one_shot_points"])
 def test_stage2_float32_forward_backward_match_float64(rng, switches):
     config, inputs, params, gt = _stage2_setup(rng, **switches)

@@ -139,7 +139,7 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
         d = row["min_fde6"]
         assert f"| {method} | {rr._short(main_table[method]['minFDE6'])} |" in headline
         assert headline.count(interval_cell(d)) >= 2                      # the table cell and the sentence
-        word = "ahead of" if d["high"] < 0 else "behind" if d["low"] > 0 else "level with"
+        word = "ahead of" if d["high"] < 0 else "behind" if d["low"] > 0 else "level with (the interval holds 0)"
         assert f"- GoIRL is {word} {method}" in headline
     assert f"GoIRL {rr._short(barricade['GoIRL']['mass entering, before'])} -> " in headline
 

@@ -213,13 +213,8 @@ def test_row_store_returns_what_it_was_given(files, tmp_path, monkeypatch):
         back = store[j]
         assert set(back) == set(row)
         for k, v in row.items():
-            if k == "agent_context":
-                assert type(back[k]) is type(v) and back[k].target == v.target
-                for u, w in zip(back[k], v):
-                    np.testing.assert_array_equal(u, w)
-            else:
-                assert np.asarray(back[k]).dtype == np.asarray(v).dtype
-                np.testing.assert_array_equal(back[k], v)
+            assert np.asarray(back[k]).dtype == np.asarray(v).dtype
+            np.testing.assert_array_equal(back[k], v)
     store._pid = os.getpid() + 1                              # as in a forked child
     with pytest.raises(ValueError, match=r"^RowStore: written from process \d+, made by \d+ \(one writer\)$"):
         store[3] = rows[0]
@@ -253,10 +248,7 @@ def test_stage1_memo_of_a_scene_cache_equals_the_in_memory_memo(files, tmp_path)
         a, b = plain.rows(idx), disk.rows(idx)
         assert set(a) == set(b)
         for k in a:
-            if k == "agent_context":                          # a list of records, one per scene
-                assert all(np.array_equal(u, v) for x, y in zip(a[k], b[k]) for u, v in zip(x, y))
-            else:
-                assert np.array_equal(a[k], b[k]), k
+            assert np.array_equal(a[k], b[k]), k
     assert len(disk.done) == 5                                # scenes 5, 1, 0, 2, 7, each encoded once
 
 

@@ -193,13 +193,7 @@ def loss(out, gt, config, torch, winner=None):
     else:
         winner = torch.as_tensor(np.asarray(winner))
     rows = torch.arange(b_)
-    if config.proposal_wta:                        # the best of the L proposals (min FDE)
-        props = out["proposals"]
-        best = torch.argmin(torch.linalg.norm(props[:, :, -1] - gt[:, None, -1], dim=-1), dim=1)
-        l_p = huber(props[rows, best], gt, torch).mean()
-    else:
-        l_p = huber(modes[rows, winner], gt, torch).mean()
-    parts = {"proposal": l_p,
+    parts = {"proposal": huber(modes[rows, winner], gt, torch).mean(),
              "trajectory": huber(traj[rows, winner], gt, torch).mean(),
              "goal": huber(traj[rows, winner][:, -1:], gt[:, -1:], torch).mean()}
     if config.refine:

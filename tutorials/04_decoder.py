@@ -210,22 +210,22 @@ plt.tight_layout()
 # *untrained* anchored decoder already drives the plan from the agent to its last cell centre at
 # constant speed: hence its fair minFDE in section 1, where a trained stage 1 samples plans that end in
 # the right places. Below: the demonstration plan (the ground truth in coarse cells), its anchors, and
-# its proposal from two fresh decoders, the default and the paper's (`plan_anchor=False, zero_init_refine=False`).
+# its proposal from two fresh decoders, the default and the paper's (`plan_anchor=False`).
 
 # %%
 rows1 = memo.rows(slice(example, example + 1))
 one_cells, one_length = rows1["demo_cells"][:, None], rows1["demo_lengths"][:, None]   # (1, 1, H, 2), (1, 1)
 anchors = decoder.anchor.plan_anchors(one_cells, one_length, scene.coarse_grid, n + 1, bezier=True)[0, 0]
 one_xy = scene.coarse_grid.center_of(one_cells[0, 0, :one_length[0, 0]])          # (length, 2) cell centres
-paper_cfg = replace(config, stage2=replace(s2cfg, plan_anchor=False, zero_init_refine=False))
+paper_cfg = replace(config, stage2=replace(s2cfg, plan_anchor=False))
 fresh_out, end_gap = {}, {}
 fig, axes = plt.subplots(1, 2, figsize=(12, 5))
 for ax, (name, cfg) in zip(axes, (("anchored (default)", config), ("paper decoder", paper_cfg))):
     with threadpool_limits(1):
-        weights = model.init_stage2_for(np.random.default_rng(7), cfg, params1)
+        weights = model.init_stage2_for(np.random.default_rng(7), cfg)
         inputs = model.stage2_inputs(rows1, np.repeat(one_cells, K, axis=1), np.repeat(one_length, K, axis=1),
-                                     grids, model.agent_feature(weights, rows1, cfg)[0])   # the plan as all K plans
-        o = fresh_out[name] = stage2_forward(model.decoder_params(weights), inputs, cfg.stage2)[0]
+                                     grids)                                             # the plan as all K plans
+        o = fresh_out[name] = stage2_forward(weights, inputs, cfg.stage2)[0]
     end_gap[name] = float(np.linalg.norm(o.proposals[0, 0, -1] - one_xy[-1]))
     scene_axes(ax, title=f"{name}, untrained: ends {end_gap[name]:.1e} m from the plan's end")
     viz.plot_grid_lines(scene.coarse_grid, ax=ax, color="w", linewidth=0.3)
@@ -238,7 +238,7 @@ for ax, (name, cfg) in zip(axes, (("anchored (default)", config), ("paper decode
 plt.tight_layout()
 anchored = fresh_out["anchored (default)"]
 assert np.allclose(anchors[0], 0.0) and np.allclose(anchors[-1], one_xy[-1])
-assert np.allclose(anchored.points[0, 0], anchors, atol=1e-9) and np.all(anchored.offsets == 0)   # zero init
+assert np.allclose(anchored.points[0, 0], anchors, atol=1e-9)       # the residual phi starts at zero
 assert end_gap["anchored (default)"] < 1e-9 and end_gap["paper decoder"] > 1.0
 
 # %% [markdown]
@@ -334,19 +334,17 @@ viz.plot_prediction_scene(scene, refined, out.p[0], ax=ax, ground_truth=future, 
 #
 # Winner-takes-all: only the winning mode is regressed, so the others are free to cover other
 # manoeuvres. The loop over scenes must equal `decoder.loss.stage2_loss_from_outputs` (which also
-# returns the gradient) with the paper's switches (`proposal_wta=False, demo_plan_weight=0,
-# demo_refine_weight=0`). The miniature's defaults ([docs/choices.md](../docs/choices.md#the-decoder-levers),
-# checked at the end of the cell) put $\mathcal{L}^P_{reg}$ on the best of the $L$ *proposals* and add
-# two teacher-forcing terms: the Huber loss of the demonstration plan's proposal, and of it refined.
+# returns the gradient) with the paper's switches (`demo_plan_weight=0, demo_refine_weight=0`). The
+# miniature's defaults ([docs/choices.md](../docs/choices.md#the-decoder-levers), checked at the end of
+# the cell) add two teacher-forcing terms: the Huber loss of the demonstration plan's proposal, and of it
+# refined.
 
 # %%
 batch, rng = np.arange(4), np.random.default_rng(21)
 s1_batch, y_batch = memo.rows(batch), gt[batch]
 with threadpool_limits(1):
     _, cells, lengths = model.sample_from_policy(s1_batch, config, rng, s2cfg.n_plans_train)
-    feature, _ = model.agent_feature(params2, s1_batch, config)
-    outputs, _ = stage2_forward(model.decoder_params(params2),
-                                model.stage2_inputs(s1_batch, cells, lengths, grids, feature, demo=True), s2cfg, rng)
+    outputs, _ = stage2_forward(params2, model.stage2_inputs(s1_batch, cells, lengths, grids, demo=True), s2cfg, rng)
 
 
 def huber_mean(a, b):
@@ -368,7 +366,7 @@ by_hand = {k: float(np.mean(v)) for k, v in by_hand.items()}
 by_hand["total"] = (by_hand["proposal"] + s2cfg.alpha * by_hand["trajectory"] + s2cfg.beta * by_hand["goal"]
                     + s2cfg.gamma * by_hand["cls"])
 
-paper_loss = replace(s2cfg, proposal_wta=False, demo_plan_weight=0.0, demo_refine_weight=0.0)  # Eq. (12) as written
+paper_loss = replace(s2cfg, demo_plan_weight=0.0, demo_refine_weight=0.0)  # Eq. (12) as written
 loss, parts, d_outputs = stage2_loss_from_outputs(outputs, y_batch, paper_loss)
 print(f"{'part':11s} {'by hand':>10s} {'library':>10s}")
 for name in ("proposal", "trajectory", "goal", "cls", "total"):
@@ -380,16 +378,14 @@ losing[np.arange(len(batch)), winners] = False
 assert not np.any(d_outputs["trajectories"][losing]) and not np.any(d_outputs["modes"][losing])
 print("winners k*:", winners, "  gradients for the backward:", {k: v.shape for k, v in d_outputs.items()})
 
-# the default loss: L^P of the best of the L proposals, the demonstration plan's proposal, and it refined
-best = np.argmin(np.linalg.norm(outputs.proposals[:, :, -1] - y_batch[:, None, -1], axis=-1), axis=1)
-default = {"proposal": np.mean([huber_mean(outputs.proposals[b, best[b]], y) for b, y in enumerate(y_batch)]),
-           "demo": np.mean([huber_mean(outputs.demo_proposal[b], y) for b, y in enumerate(y_batch)]),
+# the default loss adds the demonstration plan's proposal and it refined
+default = {"demo": np.mean([huber_mean(outputs.demo_proposal[b], y) for b, y in enumerate(y_batch)]),
            "demo_refined": np.mean([huber_mean(outputs.demo_trajectory[b], y) for b, y in enumerate(y_batch)])}
 loss_default, parts_default, _ = stage2_loss_from_outputs(outputs, y_batch, s2cfg)
 print("default loss, by hand:", {k: round(float(v), 6) for k, v in default.items()}, f"total {loss_default:.6f}")
 for name, value in default.items():
     assert np.isclose(value, parts_default[name], rtol=1e-12), name
-assert np.isclose(loss_default, default["proposal"] + by_hand["trajectory"] + by_hand["goal"]
+assert np.isclose(loss_default, by_hand["proposal"] + by_hand["trajectory"] + by_hand["goal"]
                   + s2cfg.gamma * by_hand["cls"] + s2cfg.demo_plan_weight * default["demo"]
                   + s2cfg.demo_refine_weight * default["demo_refined"], rtol=1e-12)
 

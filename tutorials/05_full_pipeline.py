@@ -213,9 +213,8 @@ print("distinct plan end cells per scene:", [len(np.unique(e, axis=0)) for e in 
 #
 # ## 5. Stage 2: the hierarchical decoder (Sec. 3.5, 3.6)
 #
-# Stage 2 freezes stage 1, so its outputs are computed once per scene (`experiments.Stage1Memo`); only
-# the agent-side fusion (L2A, A2A), which lies solely on the path to the decoder's agent feature, trains
-# on with the decoder (`Stage2Config.train_agent_fusion`). Per step and scene the decoder gets $L = 32$
+# Stage 2 freezes stage 1, so its outputs are computed once per scene (`experiments.Stage1Memo`) and the
+# decoder reads the target agent's fused feature as stage 1 left it. Per step and scene the decoder gets $L = 32$
 # fresh plans, embeds every state from $\mathcal{C}_{coarse}$, $\mathcal{R}$ and its location (Eq. (5)),
 # runs a BiGRU over the plan, and a GRU with soft attention emits $n + 1 = 6$ Bézier control points
 # (Eq. (6)-(7)) of a 30-step proposal (Eq. (8)-(9)). K-means groups the proposals into $K = 6$ modes
@@ -231,7 +230,7 @@ gt, _ = model.focal_future(test, config.stage2.t_f)
 grids = (test[0].coarse_grid, test[0].fine_grid)
 with threadpool_limits(1):
     test_cache = ex.Stage1Memo(params1, test, config)
-    params2_init = model.init_stage2_for(np.random.default_rng([0, 2]), config, params1)
+    params2_init = model.init_stage2_for(np.random.default_rng([0, 2]), config)
     for name, weights in (("fresh decoder", params2_init), ("checkpoint", params2)):
         loss, parts, grads = model.stage2_loss_and_grads(weights, test_cache.rows(np.arange(4)), gt[:4], grids,
                                                          config, np.random.default_rng(3))
@@ -329,7 +328,7 @@ with threadpool_limits(1):
         "default, fresh": model.demonstration_fde(params2_init, test_rows, gt, grids, config),
         "default, checkpoint": model.demonstration_fde(params2, test_rows, gt, grids, config),
         "paper switches, fresh": model.demonstration_fde(
-            model.init_stage2_for(np.random.default_rng([0, 2]), paper_cfg, params1), test_rows, gt, grids, paper_cfg)}
+            model.init_stage2_for(np.random.default_rng([0, 2]), paper_cfg), test_rows, gt, grids, paper_cfg)}
 plan_end = faithfulness["default, fresh"]["demo_plan_end"]
 print(f"demonstration plan decoded on the {N_TEST} test scenes, mean FDE (m); its last cell centre is "
       f"{plan_end:.2f} m from the true end")

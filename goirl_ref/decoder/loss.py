@@ -10,12 +10,10 @@ Backward: the winner is a discrete choice of the forward pass (no gradient); eac
 (``nn.huber_distance_backward``, ``nn.hinge_backward`` with upstream ``1/B`` for the batch mean) lands
 on row ``k*`` of the modes / trajectories and on every entry of ``P_cls``.
 
-Two terms the paper does not have, each a ``Stage2Config`` switch (``stage2_loss_from_outputs``):
-``proposal_wta`` takes ``L_reg^P`` from the best of the L proposals instead of the winning cluster mean
-(``best_proposal_loss``), and ``demo_plan_weight`` adds the Huber loss of the decoded demonstration plan
-(teacher forcing); their gradients land on that proposal alone. ``demo_refine_weight`` adds the Huber
-loss of that proposal after refinement (its gradient reaches the refinement and, through it, the
-proposal).
+Two terms the paper does not have, each a ``Stage2Config`` weight (``stage2_loss_from_outputs``):
+``demo_plan_weight`` adds the Huber loss of the decoded demonstration plan (teacher forcing; its
+gradient lands on that proposal alone), ``demo_refine_weight`` the Huber loss of that proposal after
+refinement (its gradient reaches the refinement and, through it, the proposal).
 
 One function serves GoIRL's stage 2 (``modes`` = the cluster means, ``p_cls`` = the refinement's
 classification, or None with ``refine=False``) and the behaviour-cloning baseline (no proposal
@@ -78,37 +76,18 @@ def wta_loss(trajectories, gt, config, *, modes=None, p_cls=None):
     return loss, parts, d_outputs
 
 
-def best_proposal_loss(proposals, gt):
-    """``L_reg^P`` with ``Stage2Config.proposal_wta``: winner-takes-all over the L proposals themselves,
-    ``l* = argmin_l ||\\bar y^l_{t_f} - y^GT_{t_f}||``, ``L = (1/t_f) sum_t Huber(||\\bar y^{l*}_t - y^GT_t||)``,
-    batch mean. Inputs: proposals (B, L, t_f, 2), gt (B, t_f, 2). Returns (loss, dproposals)."""
-    b_ = proposals.shape[0]
-    rows = np.arange(b_)
-    best = np.argmin(np.linalg.norm(proposals[:, :, -1] - gt[:, None, -1], axis=-1), axis=1)
-    l_p, c_p = nn.huber_distance_forward(proposals[rows, best], gt)
-    dproposals = np.zeros_like(proposals)
-    dproposals[rows, best] = nn.huber_distance_backward(np.full(b_, 1.0 / b_, dtype=proposals.dtype), c_p)
-    return float(l_p.mean()), dproposals
-
-
 def stage2_loss_from_outputs(outputs, gt, config):
     """Eq. (12) of a ``stage2_forward``'s ``Stage2Outputs`` -> (loss, parts, d_outputs for ``stage2_backward``).
 
     ``wta_loss`` with ``modes = outputs.modes`` and ``p_cls = outputs.p_cls`` (None with refine=False).
-    The miniature's switches (``Stage2Config``): ``proposal_wta`` takes ``L_reg^P`` from the best of
-    the L proposals (``best_proposal_loss``) instead of the winning cluster mean; a forward that decoded
-    the demonstration plan adds ``demo_plan_weight * (1/t_f) sum_t Huber(||\\bar y^{demo}_t - y^GT_t||)``
+    The miniature's teacher forcing (``Stage2Config``): a forward that decoded the demonstration plan adds ``demo_plan_weight * (1/t_f) sum_t Huber(||\\bar y^{demo}_t - y^GT_t||)``
     (teacher forcing: the decoder learns to follow the plan that produced the truth), ``parts["demo"]``,
     and one that refined it adds ``demo_refine_weight`` times the same loss of the refined demonstration
     (``outputs.demo_trajectory``), ``parts["demo_refined"]``.
     """
     c = config
     gt = np.asarray(gt, dtype=outputs.trajectories.dtype)
-    loss, parts, d_outputs = wta_loss(outputs.trajectories, gt, c, modes=None if c.proposal_wta else outputs.modes,
-                                      p_cls=outputs.p_cls)
-    if c.proposal_wta:
-        parts["proposal"], d_outputs["proposals"] = best_proposal_loss(outputs.proposals, gt)
-        loss += parts["proposal"]
+    loss, parts, d_outputs = wta_loss(outputs.trajectories, gt, c, modes=outputs.modes, p_cls=outputs.p_cls)
     for part, output, weight in (("demo", "demo_proposal", c.demo_plan_weight),
                                  ("demo_refined", "demo_trajectory", c.demo_refine_weight)):
         pred = getattr(outputs, output)

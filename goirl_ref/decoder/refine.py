@@ -42,20 +42,16 @@ class RefineCache(NamedTuple):
     position_scale: float
 
 
-def init_refine(rng, f_fine, f_agent, n_points, t_f, d_loc, d_refine, n_blocks, zero_offsets=False):
+def init_refine(rng, f_fine, f_agent, n_points, t_f, d_loc, d_refine, n_blocks):
     """Parameters: ``loc.*`` (``nn.init_mlp(2 n_points -> d_loc -> d_loc)``, n_points = T_obs + t_f),
     ``blocks.{j}.*`` (``nn.init_residual_block``; block 0: F_d + F + d_loc -> d_refine, then
-    d_refine -> d_refine), ``reg.{weight, bias}`` (d_refine -> 2 t_f), ``cls.{weight, bias}`` (d_refine -> 1).
-
-    ``zero_offsets`` (``Stage2Config.zero_init_refine``): ``reg`` starts at zero, so an untrained
-    refinement returns the modes unchanged (the default init adds random offsets of about 0.6 m)."""
+    d_refine -> d_refine), ``reg.{weight, bias}`` (d_refine -> 2 t_f), ``cls.{weight, bias}`` (d_refine -> 1)."""
     params = {f"loc.{k}": v for k, v in nn.init_mlp(rng, 2 * n_points, d_loc, d_loc).items()}
     f_in = f_fine + f_agent + d_loc
     for j in range(n_blocks):
         params.update({f"blocks.{j}.{k}": v for k, v in nn.init_residual_block(rng, f_in, d_refine).items()})
         f_in = d_refine
-    params.update({f"reg.{k}": (np.zeros_like(v) if zero_offsets else v)
-                   for k, v in nn.init_linear(rng, f_in, 2 * t_f).items()})
+    params.update({f"reg.{k}": v for k, v in nn.init_linear(rng, f_in, 2 * t_f).items()})
     params.update({f"cls.{k}": v for k, v in nn.init_linear(rng, f_in, 1).items()})
     return params
 

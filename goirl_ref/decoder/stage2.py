@@ -58,9 +58,6 @@ class Stage2Config:
 
     * ``plan_anchor``: every emitted point is the plan's polyline at its arc-length fraction plus a
       learned, zero-initialised residual (``decoder.anchor``), so the trajectory starts out *on* its plan.
-    * ``zero_init_refine``: the refinement's offset head starts at zero (``refine.init_refine``).
-    * ``proposal_wta``: ``L_reg^P`` is the Huber loss of the best of the L proposals (min FDE) instead
-      of the winning cluster mean (``decoder.loss``): every proposal learns to be good for its plan.
     * ``demo_plan_weight``: weight of a teacher-forcing term: the demonstration plan is decoded beside
       the sampled ones (outside K-means) and its proposal regressed on the ground truth (0 = off).
     * ``demo_refine_weight``: the same for the refinement: the demonstration's proposal is refined on
@@ -68,9 +65,6 @@ class Stage2Config:
       trajectory regressed on the ground truth (0 = off; needs ``refine``). Without it the refinement
       only ever sees the winning K-means mode, which is usually far from the truth, and learns offsets
       that pull a good mode off its plan (the decoded demonstration's FDE rises during training).
-    * ``train_agent_fusion``: stage 2 also trains L2A + A2A, the fusion steps that lie only on the
-      path to ``h_0`` (``model``; the paper does not say stage 2 freezes them, and nothing in stage 1
-      trains them). Read by ``model``; the decoder itself only sees the agent feature.
     * ``predict_cluster_on``: what K-means clusters when predicting (``"trajectory"``: the flattened
       proposals; ``"endpoint"``: their final points; ``decoder.cluster``). Training always clusters
       the trajectories (``stage2_forward(training=True)``), so this switch needs no retraining.
@@ -107,11 +101,8 @@ class Stage2Config:
     gamma: float = 3.0
     kmeans_seed: int = 0
     plan_anchor: bool = True
-    zero_init_refine: bool = True
-    proposal_wta: bool = True
     demo_plan_weight: float = 1.0
     demo_refine_weight: float = 3.0   # chosen on validation over 1 and 0 (docs/choices.md)
-    train_agent_fusion: bool = True
     predict_cluster_on: str = "trajectory"
     dtype: str = "float64"
 
@@ -201,7 +192,7 @@ def init_stage2(rng, config: Stage2Config, f_agent, f_coarse, f_fine):
                                         anchored=c.plan_anchor))]
     if c.refine:
         parts.append(("refine", init_refine(rng, f_fine, f_agent, c.t_obs + c.t_f, c.t_f, c.d_loc, c.d_refine,
-                                            c.n_res_blocks, zero_offsets=c.zero_init_refine)))
+                                            c.n_res_blocks)))
     return {f"{name}.{k}": v for name, sub in parts for k, v in sub.items()}
 
 

@@ -94,7 +94,7 @@ class Stage1Memo:
 
     def _keep(self, stacked) -> "Stage1Memo":
         self._stacked = stacked
-        self.done = {i: {k: v[i] for k, v in stacked.items()} for i in range(len(self.scenes))}  # lists too
+        self.done = {i: {k: v[i] for k, v in stacked.items()} for i in range(len(self.scenes))}
         return self
 
     def _encode(self, missing, progress=False):
@@ -113,8 +113,7 @@ class Stage1Memo:
         idx = np.atleast_1d(np.arange(len(self.scenes))[idx])
         self._encode([int(i) for i in dict.fromkeys(idx.tolist()) if int(i) not in self.done])
         got = [self.done[int(i)] for i in idx]    # one read per scene of a RowStore
-        return {k: (list if isinstance(got[0][k], tuple) else np.stack)([row[k] for row in got])  # records listed
-                for k in got[0]}
+        return {k: np.stack([row[k] for row in got]) for k in got[0]}
 
     def all(self, progress=False) -> dict:
         """Every scene's outputs stacked ({key: (N, ...)}); kept, and the per-scene rows become views of it."""

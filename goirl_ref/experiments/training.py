@@ -154,7 +154,7 @@ def train_stage2(params1, scenes, val_scenes, config, run_dir, settings: RunSett
                  cache=None, val_cache=None, progress=True) -> dict:
     cfg = config.with_ablation(ablation)
     run_dir = Path(run_dir) / f"stage2_{ablation}"
-    params = model.init_stage2_for(np.random.default_rng([settings.seed, 2]), cfg, params1)
+    params = model.init_stage2_for(np.random.default_rng([settings.seed, 2]), cfg)
     # the training memo encodes each step's new scenes in one pass (batch_size = the step's batch)
     cache = Stage1Memo(params1, scenes, cfg, settings.batch_size) if cache is None else cache
     val_scenes = val_scenes[:settings.n_val]

@@ -398,9 +398,8 @@ def prepare_cached(scenarios, fingerprint: str, preprocess_config, t_f: int, roo
 class RowStore:
     """A dict-like ``{scene index: {name: row}}`` whose arrays live in an anonymous temporary file.
 
-    ``store[i] = row`` appends every ndarray of ``row`` (and of the NamedTuples it holds, e.g.
-    ``AgentContext``) to the file and keeps only (offset, dtype, shape) in memory; ``store[i]`` reads them
-    back (``os.pread``: bit for bit, read-only arrays). Scalars stay in memory. The file has no name
+    ``store[i] = row`` appends every ndarray of ``row`` to the file and keeps only (offset, dtype, shape)
+    in memory; ``store[i]`` reads them back (``os.pread``: bit for bit, read-only arrays). Scalars stay in memory. The file has no name
     (``tempfile.TemporaryFile``), so it disappears with the process, crash or not; a forked child can read
     it, but only the process that made the store writes to it (two writers would share the offsets).
     ``folder``: where the file's disk space comes from (None: the system temp folder)."""
@@ -425,8 +424,6 @@ class RowStore:
                                  f"--no-scene-cache") from None
             self._end += len(data)
             return ("array", self._end - len(data), value.dtype.str, value.shape)
-        if isinstance(value, tuple) and hasattr(value, "_fields"):
-            return ("record", type(value), [self._put(v) for v in value])
         return ("value", value)
 
     def _get(self, where):
@@ -434,8 +431,6 @@ class RowStore:
             _, offset, dtype, shape = where
             size = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
             return np.frombuffer(os.pread(self._file.fileno(), size, offset), dtype=dtype).reshape(shape)
-        if where[0] == "record":
-            return where[1](*[self._get(w) for w in where[2]])
         return where[1]
 
     def __contains__(self, i) -> bool:
