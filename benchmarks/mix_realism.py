@@ -1,7 +1,7 @@
 """Choose the kinematic mix's traffic settings by how close its scenes come to the real logs.
 
     python benchmarks/mix_realism.py --out OUT [--seed 7] [--n 300] [--jobs 2] \
-        [--real-maps toy_data/argoverse2/scenario --real-map-share 0.15] [--real-logs DIR]
+        [--real-maps toy_data/argoverse2/scenario --real-map-share 0.15] [--real-logs DIR] [--doc docs/studies.md]
 
 ``--focal-mix real`` fixes the shares of the five focal kinds; what it leaves open is the traffic those
 focals are drawn from: how many cars stand parked (``parked_density``), how many stop and wait
@@ -14,7 +14,8 @@ total is the one ``recording.MIX_TRAFFIC`` / ``MIX_RECORDING`` hold.
 
 No model is trained or scored: the choice reads generated validation scenes and the real logs'
 track statistics, never a forecasting result. Writes ``OUT/mix_realism.{json,md}`` (one row per
-candidate, best first) and ``OUT/<candidate>/`` (its generated split); rerunning resumes.
+candidate, best first) and ``OUT/<candidate>/`` (its generated split); rerunning resumes. ``--doc``
+also writes the table between the ``<!-- bench:mix-realism -->`` markers of that markdown file.
 """
 import argparse
 import itertools
@@ -23,6 +24,8 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_common import write_doc_block  # noqa: E402
 from goirl_ref.scene.npz import load_generated_split
 from goirl_ref.scene.synthetic import realism
 from goirl_ref.scene.synthetic.dataset import generate_dataset
@@ -68,17 +71,24 @@ def main(argv=None) -> int:
     parser.add_argument("--real-maps", default="toy_data/argoverse2/scenario")
     parser.add_argument("--real-map-share", type=float, default=0.15)
     parser.add_argument("--real-logs", default=str(realism.REAL_LOGS_DIR))
+    parser.add_argument("--doc", default=None, help="also write the table into this markdown file")
     args = parser.parse_args(argv)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     real = realism.focal_samples(realism.real_windows(args.real_logs))
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        rows = list(pool.map(score, itertools.repeat(args), CANDIDATES, itertools.repeat(real)))
+    jobs = (itertools.repeat(args), CANDIDATES, itertools.repeat(real))
+    if args.jobs == 1:
+        rows = list(map(score, *jobs))
+    else:
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            rows = list(pool.map(score, *jobs))
     rows.sort(key=lambda r: r["distance"]["total"])
     command = "python benchmarks/mix_realism.py " + " ".join(argv if argv is not None else sys.argv[1:])
     out = Path(args.out)
     (out / "mix_realism.json").write_text(json.dumps(dict(command=command, real=realism.summarize(real),
                                                           candidates=rows), indent=1) + "\n")
     (out / "mix_realism.md").write_text("# Kinematic mix: realism of each candidate\n\n" + markdown(rows, command))
+    if args.doc:
+        write_doc_block(args.doc, "mix-realism", markdown(rows, command))
     print(markdown(rows, command))
     return 0
 

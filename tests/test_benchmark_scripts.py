@@ -1,5 +1,6 @@
 """Every script in ``benchmarks/`` imports (its ``main`` is not run): a renamed library function must
 break this test, not the next person who runs the benchmark."""
+import json
 import subprocess
 import sys
 
@@ -111,3 +112,32 @@ def test_readme_figure_draws_turning_scenes_first(tmp_path):
     picked = rf.pick_scenes(scenes, 3)
     assert len(picked) == 3 and all(viz.ground_truth_maneuver(scenes[i]) in ("left", "right") for i in picked)
     assert rf.main(["--out", str(tmp_path / "f.png"), "--n", "1"]) == 0 and (tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_mix_realism_ranks_candidates_by_their_realism_distance(tmp_path, monkeypatch):
+    """Two candidates on 4 validation scenes each: the table is sorted by the total, each row's terms are
+    ``realism_distance`` of that candidate's generated split against the real windows, and ``--doc``
+    writes the table between its markers."""
+    from goirl_ref.scene.npz import load_generated_split
+    from goirl_ref.scene.synthetic import realism
+    mr = benchmark_script("mix_realism")
+    candidates = [dict(stop_share=0.1, parked_density=1 / 640, junction_share=0.0),
+                  dict(stop_share=0.4, parked_density=1 / 160, junction_share=0.85)]
+    monkeypatch.setattr(mr, "CANDIDATES", candidates)
+    doc = tmp_path / "doc.md"
+    doc.write_text("before\n<!-- bench:mix-realism -->\nold\n<!-- /bench:mix-realism -->\nafter\n")
+    out = tmp_path / "out"
+    assert mr.main(["--out", str(out), "--n", "4", "--jobs", "1", "--real-map-share", "0", "--doc", str(doc)]) == 0
+    report = json.loads((out / "mix_realism.json").read_text())
+    rows = report["candidates"]
+    assert [r["name"] for r in rows] != [] and {r["name"] for r in rows} == {mr.name_of(c) for c in candidates}
+    assert [r["distance"]["total"] for r in rows] == sorted(r["distance"]["total"] for r in rows)
+    real = realism.focal_samples(realism.real_windows())
+    for r in rows:
+        again = realism.realism_distance(realism.focal_samples(load_generated_split(out / r["name"] / "val")), real)
+        assert r["distance"] == pytest.approx(again, rel=1e-12)
+        assert f"| {r['name']} | " in doc.read_text()
+    assert mr.name_of(candidates[0]) == "stop0.1_park1in640_junction0"
+    text = doc.read_text()
+    assert text.startswith("before\n<!-- bench:mix-realism -->\n| candidate |") and text.endswith("after\n")
+    assert "old" not in text

@@ -250,17 +250,21 @@ def test_named_configs():
         GoIRLConfig.named("tiny")
 
 
-@pytest.mark.parametrize("field, off, on", [("occupancy_channel", False, True), ("barricade_augment", 0.0, 0.5),
-                                            ("da_edge_norm", False, True)])
-def test_config_json_with_a_retired_field(field, off, on):
-    """A run folder's config.json written with a retired stage-1 switch loads at the value the code always
+@pytest.mark.parametrize("section, field, off, on", [("stage1", "occupancy_channel", False, True),
+                                                     ("stage1", "barricade_augment", 0.0, 0.5),
+                                                     ("stage1", "da_edge_norm", False, True),
+                                                     ("stage2", "zero_init_refine", False, True),
+                                                     ("stage2", "proposal_wta", False, True),
+                                                     ("stage2", "train_agent_fusion", False, True)])
+def test_config_json_with_a_retired_field(section, field, off, on):
+    """A run folder's config.json written with a retired switch loads at the value the code always
     uses (the same model) and is refused, naming the field, at any other value."""
     raw = json.loads(GoIRLConfig.named("small_da2").to_json())
-    assert model.RETIRED_FIELDS["stage1"][field] == off and field not in raw["stage1"]
-    raw["stage1"][field] = off
+    assert model.RETIRED_FIELDS[section][field] == off and field not in raw[section]
+    raw[section][field] = off
     assert GoIRLConfig.from_json(json.dumps(raw)) == GoIRLConfig.named("small_da2")
-    assert raw["stage1"][field] == off                                  # the parsed input is not changed
-    raw["stage1"][field] = on
-    with pytest.raises(ValueError, match=rf"^GoIRLConfig.from_json: stage1\.{field} = {on!r}: a model trained "
+    assert raw[section][field] == off                                   # the parsed input is not changed
+    raw[section][field] = on
+    with pytest.raises(ValueError, match=rf"^GoIRLConfig.from_json: {section}\.{field} = {on!r}: a model trained "
                                          r"with a switch this code does not have \(it loads only at "):
         GoIRLConfig.from_json(json.dumps(raw))

@@ -317,8 +317,8 @@ assert g6["brier_min_fde"] < cv6["brier_min_fde"]
 # what it decodes (`model.demonstration_fde`; `demo_fde_proposal` before refinement, `demo_fde` after).
 # The demonstration's last cell centre itself (`demo_plan_end`) is where a perfectly plan-following
 # decoder would end. We measure it for a fresh default decoder, the checkpoint's, and a fresh decoder
-# with the paper's switches (`GoIRLConfig.with_ablation("paper")`: no plan anchors, random-initialised
-# refinement, the cluster-mean $\mathcal{L}^P$, no demonstration term).
+# with the paper's switches (`GoIRLConfig.with_ablation("paper")`: no plan anchors, no demonstration
+# terms).
 
 # %%
 test_rows = test_cache.all()
