@@ -8,9 +8,9 @@
 
 Training has two stages (Sec. 3.6): ``stage1_loss`` trains the encoders and the reward head with the
 MaxEnt objective (``stage1_validation`` scores it); ``stage2_loss_and_grads`` keeps everything the reward
-depends on fixed and trains the decoder with ``L_P + L_T + L_G + 3 L_cls`` (Eq. 12) from stage 1's target-agent feature. ``decode_demonstration`` is the
-plan-faithfulness diagnostic: how far from the truth does the decoder end when handed the
-demonstration plan itself?
+depends on fixed and trains the decoder with ``L_P + L_T + L_G + 3 L_cls`` (Eq. 12) from stage 1's
+target-agent feature. ``decode_demonstration`` is the plan-faithfulness diagnostic: how far from the
+truth does the decoder end when handed the demonstration plan itself?
 
 The behaviour-cloning counterparts (a stage-1 encoder with a regression head, and a head on the frozen
 stage 1's grid features) live in ``goirl_ref.bc``.

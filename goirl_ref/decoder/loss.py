@@ -80,10 +80,11 @@ def stage2_loss_from_outputs(outputs, gt, config):
     """Eq. (12) of a ``stage2_forward``'s ``Stage2Outputs`` -> (loss, parts, d_outputs for ``stage2_backward``).
 
     ``wta_loss`` with ``modes = outputs.modes`` and ``p_cls = outputs.p_cls`` (None with refine=False).
-    The miniature's teacher forcing (``Stage2Config``): a forward that decoded the demonstration plan adds ``demo_plan_weight * (1/t_f) sum_t Huber(||\\bar y^{demo}_t - y^GT_t||)``
-    (teacher forcing: the decoder learns to follow the plan that produced the truth), ``parts["demo"]``,
-    and one that refined it adds ``demo_refine_weight`` times the same loss of the refined demonstration
-    (``outputs.demo_trajectory``), ``parts["demo_refined"]``.
+    The miniature's teacher forcing (``Stage2Config``): a forward that decoded the demonstration plan
+    adds ``demo_plan_weight * (1/t_f) sum_t Huber(||\\bar y^{demo}_t - y^GT_t||)`` (the decoder learns to
+    follow the plan that produced the truth), ``parts["demo"]``, and one that refined it adds
+    ``demo_refine_weight`` times the same loss of the refined demonstration (``outputs.demo_trajectory``),
+    ``parts["demo_refined"]``.
     """
     c = config
     gt = np.asarray(gt, dtype=outputs.trajectories.dtype)
