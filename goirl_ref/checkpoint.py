@@ -294,7 +294,7 @@ def checkpoint_readme(meta: dict) -> str:
         f"| `config.json` | the `GoIRLConfig` of the run (`GoIRLConfig.named(\"{meta['config']}\")`) |",
         f"| `stage1/best.npz` | stage 1 (encoders, fusion, adaptor, reward head): {params['stage1']['arrays']} arrays, "
         f"{params['stage1']['values']:,} parameters |",
-        f"| `stage2_full/best.npz` | stage 2 (decoder and the stage-2 L2A / A2A copy): "
+        f"| `stage2_full/best.npz` | stage 2 (the decoder): "
         f"{params['stage2_full']['arrays']} arrays, {params['stage2_full']['values']:,} parameters |",
         "| `meta.json` | the commands, data seed and fingerprints, kept steps, test metrics, sha256 of the files "
         "above, the toy-split metrics |", "",

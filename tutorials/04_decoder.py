@@ -83,7 +83,7 @@ maneuvers = [infos[s.scenario_id].maneuver for s in scenes]
 print(f"{len(scenes)} scenes at a junction decision (skipped: {skipped}); manoeuvres {dict(Counter(maneuvers))}")
 metrics, predictions = {}, {}
 with threadpool_limits(1):
-    for name, weights in (("untrained decoder", model.init_stage2_for(np.random.default_rng(0), config, params1)),
+    for name, weights in (("untrained decoder", model.init_stage2_for(np.random.default_rng(0), config)),
                           ("trained decoder", params2)):
         pred, prob, _ = model.predict_from_stage1(weights, cache, grids, config, np.random.default_rng(5),
                                                   n_plans=200)
@@ -91,7 +91,7 @@ with threadpool_limits(1):
         print(f"{name:18s} minADE6 {metrics[name]['min_ade']:5.2f} m, minFDE6 {metrics[name]['min_fde']:5.2f} m, "
               f"brier-minFDE6 {metrics[name]['brier_min_fde']:5.2f}, miss rate {metrics[name]['miss']:.2f}")
 trained_m, fresh_m = metrics["trained decoder"], metrics["untrained decoder"]
-assert len(scenes) >= 4 and trained_m["min_ade"] < 0.9 * fresh_m["min_ade"]        # measured: 0.84, 0.58 (FAST)
+assert len(scenes) >= 4 and trained_m["min_ade"] < 0.9 * fresh_m["min_ade"]        # measured: 0.89, 0.54 (FAST)
 assert trained_m["min_fde"] < 0.95 * fresh_m["min_fde"] and trained_m["brier_min_fde"] < 0.95 * fresh_m["brier_min_fde"]
 
 move = pred[:, :, -1] - pred[:, :, -6]                                           # the trained decoder's

@@ -292,8 +292,8 @@ cv6, cv1 = rows["constant velocity (K=6: speed x yaw rate)"]["k6"], rows["consta
 print(f"minFDE6: GoIRL {g6['min_fde']:.2f} m, untrained decoder {u6['min_fde']:.2f} m, CV K=6 {cv6['min_fde']:.2f} m"
       f"; GoIRL minFDE1 {g1['min_fde']:.2f} m, CV K=1 {cv1['min_fde']:.2f} m")
 np.testing.assert_allclose(prob_goirl.sum(axis=1), 1.0, atol=1e-12)
-assert g6["min_fde"] < 0.85 * u6["min_fde"]                 # measured: 0.70 (default), 0.59 (FAST)
-assert g6["min_fde"] < 0.85 * cv6["min_fde"]                # measured: 0.71 (default), 0.46 (FAST)
+assert g6["min_fde"] < 0.85 * u6["min_fde"]                 # measured: 0.81 (default), 0.76 (FAST)
+assert g6["min_fde"] < 0.85 * cv6["min_fde"]                # measured: 0.82 (default), 0.54 (FAST)
 assert g6["brier_min_fde"] < cv6["brier_min_fde"]
 
 # %% [markdown]
@@ -337,7 +337,7 @@ for name, m in faithfulness.items():
     print(f"{name:22s} {m['demo_fde_proposal']:9.2f} {m['demo_fde']:8.2f}")
 default, paper = faithfulness["default, checkpoint"], faithfulness["paper switches, fresh"]
 assert np.isclose(faithfulness["default, fresh"]["demo_fde_proposal"], plan_end, atol=1e-9)   # on the plan
-assert default["demo_fde_proposal"] < 1.2 * plan_end and default["demo_fde"] < 1.2 * plan_end   # ~1.03 x, ~0.94 x
+assert default["demo_fde_proposal"] < 1.2 * plan_end and default["demo_fde"] < 1.2 * plan_end   # ~1.03 x, ~0.96 x
 assert paper["demo_fde_proposal"] > 5 * plan_end                                       # ~13 x
 
 # %% [markdown]
