@@ -399,9 +399,10 @@ class RowStore:
     """A dict-like ``{scene index: {name: row}}`` whose arrays live in an anonymous temporary file.
 
     ``store[i] = row`` appends every ndarray of ``row`` to the file and keeps only (offset, dtype, shape)
-    in memory; ``store[i]`` reads them back (``os.pread``: bit for bit, read-only arrays). Scalars stay in memory. The file has no name
-    (``tempfile.TemporaryFile``), so it disappears with the process, crash or not; a forked child can read
-    it, but only the process that made the store writes to it (two writers would share the offsets).
+    in memory; ``store[i]`` reads them back (``os.pread``: bit for bit, read-only arrays). Scalars stay
+    in memory. The file has no name (``tempfile.TemporaryFile``), so it disappears with the process, crash
+    or not; a forked child can read it, but only the process that made the store writes to it (two
+    writers would share the offsets).
     ``folder``: where the file's disk space comes from (None: the system temp folder)."""
 
     def __init__(self, folder=None):
