@@ -41,7 +41,7 @@ STAGE2_SMALL = Stage2Config(d_state_coarse=16, d_state_reward=8, d_state_loc=8, 
 STAGE2_PAPER = Stage2Config()
 
 # The paper's decoder exactly: none of the miniature's levers (``Stage2Config`` docstring).
-PAPER_SWITCHES = {"plan_anchor": False, "demo_plan_weight": 0.0, "demo_refine_weight": 0.0}
+PAPER_SWITCHES = {"plan_anchor": False, "anchor_speed": False}
 
 ABLATIONS = {
     "full": {},                                        # the miniature's defaults
@@ -50,9 +50,8 @@ ABLATIONS = {
     "no_bezier": {"bezier": False},
     "no_recurrent": {"recurrent": False},
     "no_p_mcmc": {"use_p_mcmc": False},
-    "no_plan_anchor": {"plan_anchor": False},          # ... and one row per miniature lever
-    "no_demo_plan": {"demo_plan_weight": 0.0, "demo_refine_weight": 0.0},   # no teacher forcing at all
-    "no_demo_refine": {"demo_refine_weight": 0.0},     # the decoded demonstration's proposal only
+    "no_plan_anchor": {"plan_anchor": False, "anchor_speed": False},   # ... and one row per miniature lever
+    "anchor_speed": {"anchor_speed": True},
 }
 
 
@@ -69,7 +68,8 @@ RUN_CONFIG = "small_da2"     # `train` / `run` / `evaluate` of a folder without 
 # always computes with: a file holding that value is the same model and loads; any other value names a
 # model this code cannot rebuild, and ``GoIRLConfig.from_json`` refuses it.
 RETIRED_FIELDS = {"stage1": {"occupancy_channel": False, "barricade_augment": 0.0, "da_edge_norm": False},
-                  "stage2": {"zero_init_refine": False, "proposal_wta": False, "train_agent_fusion": False}}
+                  "stage2": {"zero_init_refine": False, "proposal_wta": False, "train_agent_fusion": False,
+                             "demo_plan_weight": 0.0, "demo_refine_weight": 0.0}}
 
 
 def drop_retired_fields(raw: dict) -> dict:
@@ -219,23 +219,20 @@ def sample_from_policy(s1out: dict, config: GoIRLConfig, rng, n_plans: int):
     return vi, cells, lengths
 
 
-def stage2_inputs(s1out: dict, plan_cells, plan_lengths, grids, demo=False) -> Stage2Inputs:
-    """``grids`` = (coarse_grid, fine_grid) of the scenes (identical for every scene of a config);
-    ``demo`` passes the demonstration plan."""
-    demo_cells, demo_lengths = (s1out["demo_cells"], s1out["demo_lengths"]) if demo else (None, None)
+def stage2_inputs(s1out: dict, plan_cells, plan_lengths, grids) -> Stage2Inputs:
+    """``grids`` = (coarse_grid, fine_grid) of the scenes (identical for every scene of a config)."""
     return Stage2Inputs(plan_cells, plan_lengths, s1out["C_coarse"], s1out["reward"], s1out["C_fine"],
-                        s1out["target_feature"], s1out["history"], grids[0], grids[1], demo_cells, demo_lengths)
+                        s1out["target_feature"], s1out["history"], grids[0], grids[1])
 
 
 def stage2_loss_and_grads(params2: dict, s1out: dict, gt, grids, config: GoIRLConfig, rng):
     """One stage-2 training step on frozen stage-1 outputs (``stage1_outputs``; no gradient reaches
     anything the reward depends on). Plans: ``config.stage2.n_plans_train`` per scene, fewer than at
-    evaluation, since the decoder back-propagates through every plan; with ``Stage2Config.decodes_demo`` the
-    demonstration plan is decoded too (teacher forcing).
+    evaluation, since the decoder back-propagates through every plan.
 
     Returns (loss, parts dict, grads with the keys of params2)."""
     _, cells, lengths = sample_from_policy(s1out, config, rng, config.stage2.n_plans_train)
-    inputs = stage2_inputs(s1out, cells, lengths, grids, demo=config.stage2.decodes_demo)
+    inputs = stage2_inputs(s1out, cells, lengths, grids)
     outputs2, cache2 = stage2_forward(params2, inputs, config.stage2, rng, training=True)
     loss, parts, d_outputs = stage2_loss_from_outputs(outputs2, gt, config.stage2)
     grads, _ = stage2_backward(d_outputs, cache2)

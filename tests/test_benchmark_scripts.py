@@ -80,7 +80,8 @@ def test_plan_following_combine_averages_seeds_and_counts_wins(tmp_path):
     pf = benchmark_script("plan_following")
 
     def report(full, anchor, steps=300):
-        row = lambda b: {"min_fde6": b - 0.5, "mr6": 0.1, "brier_min_fde6": b, "spread6": 2.0, "demo_fde": 1.0}
+        row = lambda b: {"min_fde6": b - 0.5, "mr6": 0.1, "brier_min_fde6": b, "spread6": 2.0, "demo_fde": 1.0,
+                         "min_fde6_moving": b + 1.0}
         return {"rows": {"GoIRL (full)": row(full), "GoIRL (no_plan_anchor)": row(anchor),
                          "nearest neighbour": {k: v for k, v in row(2.0).items() if k != "demo_fde"}},
                 "meta": {"steps": steps, "n_val": 150}}
@@ -91,6 +92,7 @@ def test_plan_following_combine_averages_seeds_and_counts_wins(tmp_path):
     assert out["rows"]["GoIRL (no_plan_anchor)"]["seeds_better_than_full"] == 1      # only seed b: 1.0 < 1.1
     assert "| GoIRL (no_plan_anchor) | 0.733 ± 0.252 |" in text and "| 1 of 3 |" in text
     assert "| nearest neighbour |" in text and text.split("| nearest neighbour |")[1].split("\n")[0].count(" - ") == 2
+    assert "| minFDE6 moving |" in text and "| 2.100 ± 0.100 | - |" in text          # full's moving column
     with pytest.raises(ValueError, match="at least two"):
         pf.combine(reports[:1], ["a"])
     doc = tmp_path / "doc.md"

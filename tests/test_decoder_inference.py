@@ -18,12 +18,12 @@ from goirl_ref.decoder.inference import _plan_features, _proposals, live_rows_of
 from goirl_ref.decoder.proposal import n_points_of
 from goirl_ref.decoder.stage2 import _anchor_plans
 
-PAPER = {"plan_anchor": False, "demo_plan_weight": 0.0, "demo_refine_weight": 0.0}
+PAPER = {"plan_anchor": False}
 SWITCHES = {"miniature": {}, "paper": PAPER, "no_refine": {"refine": False}, "no_bezier": {"bezier": False},
             "no_recurrent": {"recurrent": False}, "no_p_mcmc": {"use_p_mcmc": False},
-            "paper_no_bezier": {**PAPER, "bezier": False}, "endpoint": {"predict_cluster_on": "endpoint"}}
-FIELDS = ("proposals", "points", "assignments", "modes", "p_mcmc", "offsets", "trajectories", "p_cls", "p",
-          "demo_proposal", "demo_trajectory")
+            "paper_no_bezier": {**PAPER, "bezier": False}, "endpoint": {"predict_cluster_on": "endpoint"},
+            "anchor_speed": {"anchor_speed": True}}
+FIELDS = ("proposals", "points", "assignments", "modes", "p_mcmc", "offsets", "trajectories", "p_cls", "p")
 
 
 def setup(rng, config, l=40, horizon=7, full_length=False):
@@ -45,16 +45,12 @@ def assert_same_bits(a, b):
 
 
 @pytest.mark.parametrize("name", list(SWITCHES))
-@pytest.mark.parametrize("demo", [False, True], ids=["plans", "with_demo_plan"])
-def test_float64_prediction_is_the_readable_forward_bit_for_bit(rng, name, demo):
+def test_float64_prediction_is_the_readable_forward_bit_for_bit(rng, name):
     config = twin.tiny_config(**SWITCHES[name])
     inputs, params = setup(rng, config)
-    if not demo:
-        inputs = inputs._replace(demo_cells=None, demo_lengths=None)
     readable = stage2_forward(params, inputs, config)[0]
     assert_same_bits(readable, stage2_predict(params, inputs, config))
     assert_same_bits(readable, predict(params, inputs, config))
-    assert (readable.demo_proposal is not None) == (demo and config.decodes_demo)
 
 
 @pytest.mark.parametrize("full_length", [False, True], ids=["padded", "all_valid"])
@@ -96,7 +92,7 @@ def test_live_rows_attention_decoder_equals_the_readable_proposals(rng, anchored
     inputs, params = setup(rng, config, l=30, horizon=8)
     features, mask = readable_plan_features(inputs, params, config)
     n_points = n_points_of(config.n_bezier, config.t_f, config.bezier)
-    anchors = _anchor_plans(inputs.plan_cells, inputs.plan_lengths, inputs.coarse_grid, n_points, config)
+    anchors = _anchor_plans(inputs.plan_cells, inputs.plan_lengths, inputs, n_points, config)
     (expected, expected_points), _ = proposal_forward(
         features, mask, inputs.agent_feature, nn.subparams(params, "proposal"), n_points=n_points, t_f=config.t_f,
         bezier=True, recurrent=True, position_scale=config.position_scale, anchors=anchors)
@@ -119,12 +115,8 @@ def test_float32_prediction_stays_float32_and_follows_the_readable_forward(rng, 
     readable = stage2_forward(params, inputs, config)[0]
     fast = stage2_predict(params, inputs, config, assignments=readable.assignments)
     reference64 = stage2_forward(params, inputs, replace(config, dtype="float64"), assignments=readable.assignments)[0]
-    for field in ("proposals", "points", "modes", "p_mcmc", "offsets", "trajectories", "p_cls", "p", "demo_proposal",
-                  "demo_trajectory"):
+    for field in ("proposals", "points", "modes", "p_mcmc", "offsets", "trajectories", "p_cls", "p"):
         x, y, z = getattr(readable, field), getattr(fast, field), getattr(reference64, field)
-        assert (x is None) == (y is None) == (z is None) == (field.startswith("demo") and name == "paper"), field
-        if x is None:
-            continue
         assert x.dtype == y.dtype == np.float32, field                     # no silent upcast
         np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-4, err_msg=field)
         np.testing.assert_allclose(y, z, rtol=1e-4, atol=1e-4, err_msg=field)

@@ -10,16 +10,13 @@ from goirl_ref import nn
 from goirl_ref.decoder import (Stage2Config, Stage2Inputs, init_stage2, predict, stage2_backward, stage2_forward,
                                stage2_loss, stage2_loss_from_outputs)
 
-PAPER = {"plan_anchor": False, "demo_plan_weight": 0.0, "demo_refine_weight": 0.0}
+PAPER = {"plan_anchor": False}
 ABLATIONS = {"miniature": {}, "paper": PAPER, "no_refine": {"refine": False}, "no_bezier": {"bezier": False},
              "no_recurrent": {"recurrent": False}, "no_p_mcmc": {"use_p_mcmc": False},
              "no_bezier_no_recurrent": {"bezier": False, "recurrent": False},
              "paper_no_refine": {**PAPER, "refine": False}, "paper_no_bezier_no_recurrent":
              {**PAPER, "bezier": False, "recurrent": False}, "no_plan_anchor": {"plan_anchor": False},
-             "no_demo_plan": {"demo_plan_weight": 0.0},
-             "no_demo_refine": {"demo_refine_weight": 0.0},
-             "demo_refine_only": {"demo_plan_weight": 0.0}, "demo_refine_no_refine": {"refine": False},
-             "demo_refine_no_p_mcmc": {"use_p_mcmc": False, "demo_refine_weight": 2.5}}
+             "anchor_speed_no_bezier": {"anchor_speed": True, "bezier": False}}
 ZERO_INIT = ("proposal.phi.1.", "proposal.oneshot.1.")   # zero-initialised output layers (the anchors' residuals)
 FLOAT_INPUTS = ("coarse_features", "reward", "fine_features", "agent_feature", "history")
 
@@ -54,18 +51,8 @@ def compare_with_twin(torch, params, inputs, gt, config, rtol=1e-8):
     total.backward()
     for name in ("proposals", "modes", "p_mcmc", "offsets", "trajectories", "p") + (("p_cls",) if config.refine else ()):
         assert_close(getattr(outputs, name), out_t[name].detach().numpy(), rtol=1e-10, name=name)
-    assert ("demo" in parts) == ("demo" in parts_t) == (config.demo_plan_weight > 0)
-    assert ("demo_refined" in parts) == ("demo_refined" in parts_t) == config.refines_demo
-    assert (outputs.demo_proposal is not None) == config.decodes_demo
-    assert (outputs.demo_trajectory is not None) == config.refines_demo
-    for name in ("proposal", "trajectory", "goal", "cls", "demo", "demo_refined"):
-        if name in parts:
-            assert_close(parts[name], parts_t[name].item(), rtol=1e-10, name=f"loss part {name}")
-    if config.decodes_demo:
-        assert_close(outputs.demo_proposal, out_t["demo_proposal"].detach().numpy(), rtol=1e-10, name="demo")
-    if config.refines_demo:
-        assert_close(outputs.demo_trajectory, out_t["demo_trajectory"].detach().numpy(), rtol=1e-10,
-                     name="demo refined")
+    for name in ("proposal", "trajectory", "goal", "cls"):
+        assert_close(parts[name], parts_t[name].item(), rtol=1e-10, name=f"loss part {name}")
     assert_close(loss, total.item(), rtol=1e-10, name="loss")
     # gradients that vanish mathematically (refine.cls.bias always: softmax is shift invariant; all of
     # refine.cls.* when the K modes coincide) are round-off on both sides: both must be below 1e-13 of
@@ -225,39 +212,6 @@ def test_predict_cluster_on_changes_prediction_only(rng):
         Stage2Config(predict_cluster_on="goal")
 
 
-def test_demo_refine_teacher_forces_the_refinement(rng):
-    """``demo_refine_weight``: the decoded demonstration's proposal is refined on its own (one mode),
-    as the refinement of K copies of it would refine it; its Huber term adds exactly its own gradient
-    to the offset head's bias (sum over scenes of the term's gradient) and nothing to the
-    classification head (a one-mode softmax is constant)."""
-    from dataclasses import replace
-    config = twin.tiny_config()
-    inputs = twin.random_inputs(rng, config)
-    gt = twin.random_gt(rng, inputs.agent_feature.shape[0], config.t_f)
-    _, params, _ = setup(rng, config)
-    off = replace(config, demo_refine_weight=0.0)
-    out_on, cache = stage2_forward(params, inputs, config, training=True)
-    out_off = stage2_forward(params, inputs, off, training=True)[0]
-    assert out_off.demo_trajectory is None and cache.demo_refine
-    np.testing.assert_array_equal(out_on.demo_proposal, out_off.demo_proposal)
-    offsets = stage2_forward(params, inputs._replace(plan_cells=np.repeat(inputs.demo_cells[:, None], 12, axis=1),
-                                                     plan_lengths=np.repeat(inputs.demo_lengths[:, None], 12,
-                                                                            axis=1)), config)[0]
-    np.testing.assert_allclose(out_on.demo_trajectory, offsets.trajectories[:, 0], rtol=0, atol=1e-12)
-    loss_on, parts_on, d_on = stage2_loss_from_outputs(out_on, gt, config)
-    loss_off, parts_off, _ = stage2_loss_from_outputs(out_off, gt, off)
-    assert "demo_refined" not in parts_off and parts_on["demo_refined"] > 0
-    assert np.isclose(loss_on - loss_off, config.demo_refine_weight * parts_on["demo_refined"], rtol=1e-12)
-    assignments = out_on.assignments
-    g_on = stage2_loss(params, inputs, gt, config, assignments=assignments)[2]
-    g_off = stage2_loss(params, inputs, gt, off, assignments=assignments)[2]
-    np.testing.assert_allclose(g_on["refine.reg.bias"] - g_off["refine.reg.bias"],
-                               d_on["demo_trajectory"].sum(axis=0).reshape(-1), rtol=1e-10, atol=1e-14)
-    np.testing.assert_allclose(g_on["refine.cls.weight"], g_off["refine.cls.weight"], rtol=1e-12, atol=1e-15)
-    with pytest.raises(ValueError, match="demo_refine_weight"):
-        Stage2Config(demo_refine_weight=-1.0)
-
-
 def test_parameter_key_layout():
     config = Stage2Config()
     params = init_stage2(np.random.default_rng(0), config, 128, 32, 32)
@@ -301,40 +255,3 @@ def test_config_and_input_validation(rng):
     with pytest.raises(ValueError, match="Stage2Inputs"):
         stage2_forward(params, tuple(inputs), config)
     assert isinstance(inputs, Stage2Inputs)
-
-
-def test_decoded_demonstration_leaves_the_sampled_plans_alone(rng):
-    """The teacher-forcing helpers (plan L + 1): with the paper's switches the demonstration is never
-    decoded, whether given or not (the same outputs, bit for bit, and gradients); with the defaults it
-    changes none of the L sampled plans' outputs and adds its own gradient to the shared parameters."""
-    from dataclasses import replace
-    config = twin.tiny_config()
-    inputs, params, gt = setup(rng, config)
-    no_demo = inputs._replace(demo_cells=None, demo_lengths=None)
-    paper = twin.tiny_config(**PAPER)
-    paper_params = init_stage2(rng, paper, inputs.agent_feature.shape[1], inputs.coarse_features.shape[1],
-                               inputs.fine_features.shape[1])
-    with_demo, cache = stage2_forward(paper_params, inputs, paper, training=True)
-    without = stage2_forward(paper_params, no_demo, paper, training=True)[0]
-    assert cache.n_demo == 0 and cache.demo_refine == () and with_demo.demo_proposal is None
-    for name, value in with_demo._asdict().items():
-        if value is not None:
-            np.testing.assert_array_equal(value, getattr(without, name), err_msg=name)
-    g_with = stage2_loss(paper_params, inputs, gt, paper, assignments=with_demo.assignments)[2]
-    g_without = stage2_loss(paper_params, no_demo, gt, paper, assignments=with_demo.assignments)[2]
-    for k in g_with:
-        np.testing.assert_array_equal(g_with[k], g_without[k], err_msg=k)
-
-    on, cache = stage2_forward(params, inputs, config, training=True)
-    off = stage2_forward(params, no_demo, config, assignments=on.assignments)[0]
-    assert cache.n_demo == 1 and on.demo_proposal.shape == (2, config.t_f, 2)
-    assert off.demo_proposal is None and off.demo_trajectory is None
-    for name in ("proposals", "points", "modes", "p_mcmc", "trajectories", "p_cls", "p"):
-        np.testing.assert_allclose(getattr(on, name), getattr(off, name), rtol=1e-12, atol=1e-14, err_msg=name)
-    g_on = stage2_loss(params, inputs, gt, config, assignments=on.assignments)[2]
-    g_off = stage2_loss(params, no_demo, gt, config, assignments=on.assignments)[2]
-    assert np.max(np.abs(g_on["proposal.h0.weight"] - g_off["proposal.h0.weight"])) > 1e-6
-    weights_off = replace(config, demo_plan_weight=0.0, demo_refine_weight=0.0)
-    g_zero = stage2_loss(params, inputs, gt, weights_off, assignments=on.assignments)[2]
-    for k in g_zero:
-        np.testing.assert_allclose(g_zero[k], g_off[k], rtol=1e-10, atol=1e-14, err_msg=k)

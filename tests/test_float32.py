@@ -85,7 +85,7 @@ def _stage2_setup(rng, **kw):
     import twin_stage2 as twin
     from goirl_ref.decoder import init_stage2
     config = twin.tiny_config(**kw)
-    inputs = twin.random_inputs(rng, config)               # with a demonstration plan (teacher forcing)
+    inputs = twin.random_inputs(rng, config)
     params = init_stage2(rng, config, inputs.agent_feature.shape[1], inputs.coarse_features.shape[1],
                          inputs.fine_features.shape[1])
     params = {k: (0.3 * rng.normal(size=v.shape) if not v.any() else v) for k, v in params.items()}  # zero-init layers
@@ -107,8 +107,8 @@ def test_stage2_config_dtype_is_checked():
         Stage2Config(dtype="int8")
 
 
-@pytest.mark.parametrize("switches", [{}, {"plan_anchor": False, "demo_plan_weight": 0.0}, {"bezier": False, "recurrent": False}],
-                         ids=["miniature", "paper", "one_shot_points"])
+@pytest.mark.parametrize("switches", [{}, {"plan_anchor": False}, {"bezier": False, "recurrent": False},
+                                      {"anchor_speed": True}], ids=["miniature", "paper", "one_shot_points", "anchor_speed"])
 def test_stage2_float32_forward_backward_match_float64(rng, switches):
     config, inputs, params, gt = _stage2_setup(rng, **switches)
     loss64, grads64, din64, out64 = _stage2_step(params, inputs, gt, config)

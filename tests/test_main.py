@@ -127,7 +127,7 @@ def test_demo_refuses_a_folder_of_another_config(tmp_path, capsys):
     from goirl_ref.commands import DEMO_CONFIG
     from goirl_ref.model import GoIRLConfig
     old = json.loads(GoIRLConfig.named(DEMO_CONFIG).to_json())
-    del old["stage2"]["demo_refine_weight"]                     # a config without one of the fields
+    del old["stage2"]["predict_cluster_on"]                     # a config without one of the fields
     (tmp_path / "config.json").write_text(json.dumps(old))
     assert main(["demo", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err

@@ -144,22 +144,17 @@ def forward(p, inputs, config, assignments, torch, t_inputs=None):
     t = t_inputs or {}
     get = lambda name: t[name] if name in t else torch.tensor(np.asarray(getattr(inputs, name)))  # noqa: E731
     cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
-    demo = inputs.demo_cells is not None and config.decodes_demo
-    if demo:                                       # the demonstration plan decoded as plan L + 1
-        cells = np.concatenate([cells, np.asarray(inputs.demo_cells)[:, None]], axis=1)
-        lengths = np.concatenate([lengths, np.asarray(inputs.demo_lengths)[:, None]], axis=1)
     anchors = None
     if config.plan_anchor:                         # data (the plan's polyline), not a parameter
         from goirl_ref.decoder.anchor import plan_anchors
         n_points = config.n_bezier + 1 if config.bezier else config.t_f
-        anchors = torch.tensor(plan_anchors(cells, lengths, inputs.coarse_grid, n_points, config.bezier)
+        speed = dict(history=np.asarray(inputs.history), t_f=config.t_f) if config.anchor_speed else {}
+        anchors = torch.tensor(plan_anchors(cells, lengths, inputs.coarse_grid, n_points, config.bezier, **speed)
                                .reshape(-1, n_points, 2))
     E, mask = plan_encoder(sub(p, "plan_encoder"), cells, lengths, get("coarse_features"),
                            get("reward"), inputs.coarse_grid, config.position_scale, torch)
     proposals = proposal(sub(p, "proposal"), E, mask, get("agent_feature"), config, torch, anchors=anchors)
     out = {}
-    if demo:
-        out["demo_proposal"], proposals = proposals[:, -1], proposals[:, :-1]
     modes, p_mcmc = cluster_means(proposals, assignments, config.n_modes, torch)
     out.update(proposals=proposals, modes=modes, p_mcmc=p_mcmc)
     if config.refine:
@@ -170,10 +165,6 @@ def forward(p, inputs, config, assignments, torch, t_inputs=None):
                    p=fused / fused.sum(1, keepdim=True) if config.use_p_mcmc else p_cls)
     else:
         out.update(trajectories=modes, offsets=torch.zeros_like(modes), p=p_mcmc)
-    if demo and config.refines_demo:               # the demonstration's proposal refined on its own
-        out["demo_trajectory"] = refine(sub(p, "refine"), out["demo_proposal"][:, None], get("history"),
-                                        get("fine_features"), inputs.fine_grid, get("agent_feature"),
-                                        config, torch)[0][:, 0]
     return out
 
 
@@ -205,12 +196,6 @@ def loss(out, gt, config, torch, winner=None):
         parts["cls"] = torch.zeros(())
     total = (parts["proposal"] + config.alpha * parts["trajectory"] + config.beta * parts["goal"]
              + config.gamma * parts["cls"])
-    if "demo_proposal" in out and config.demo_plan_weight > 0:
-        parts["demo"] = huber(out["demo_proposal"], gt, torch).mean()
-        total = total + config.demo_plan_weight * parts["demo"]
-    if "demo_trajectory" in out:
-        parts["demo_refined"] = huber(out["demo_trajectory"], gt, torch).mean()
-        total = total + config.demo_refine_weight * parts["demo_refined"]
     return total, parts, winner.numpy()
 
 
@@ -262,10 +247,9 @@ def random_inputs(rng, config, b=2, l=12, horizon=5, f_agent=7, f_coarse=5, f_fi
     cells, lengths = random_plans(rng, b, l, horizon, coarse_grid)
     history = np.cumsum(rng.normal(0.8, 0.3, size=(b, config.t_obs, 2)), axis=1)
     history = history - history[:, -1:]                                    # present position at the origin
-    demo_cells, demo_lengths = random_plans(rng, b, 1, horizon, coarse_grid)   # the demonstration plan
     return Stage2Inputs(cells, lengths, rng.normal(size=(b, f_coarse, 6, 6)), -rng.uniform(0.1, 3, size=(b, 6, 6)),
                         rng.normal(size=(b, f_fine, 24, 24)), rng.normal(size=(b, f_agent)), history,
-                        coarse_grid, fine_grid, demo_cells[:, 0], demo_lengths[:, 0])
+                        coarse_grid, fine_grid)
 
 
 def random_gt(rng, b, t_f):

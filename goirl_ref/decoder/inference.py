@@ -29,9 +29,8 @@ from goirl_ref.decoder.bezier import bezier_forward
 from goirl_ref.decoder.cluster import cluster_mean_forward
 from goirl_ref.decoder.plan_encoder import plan_mask, state_rows
 from goirl_ref.decoder.proposal import n_points_of, proposal_forward
-from goirl_ref.decoder.stage2 import (Stage2Config, Stage2Inputs, Stage2Outputs, _anchor_plans,
-                                      _append_demonstration_plan, _cast, _demonstration_terms, _kmeans_assignments,
-                                      _refine_and_fuse, check_inputs)
+from goirl_ref.decoder.stage2 import (Stage2Config, Stage2Inputs, Stage2Outputs, _anchor_plans, _cast,
+                                      _kmeans_assignments, _refine_and_fuse, check_inputs)
 from goirl_ref.nn.activations import tanh
 from goirl_ref.nn.attention import masked_softmax
 from goirl_ref.nn.rnn import _input_bias, _recurrent_step
@@ -52,21 +51,18 @@ def stage2_predict(params, inputs: Stage2Inputs, config: Stage2Config, assignmen
     params, inputs = _cast(params, inputs, np.dtype(c.dtype))
     live = live_rows_of(c.dtype)
     n_points = n_points_of(c.n_bezier, c.t_f, c.bezier)
-    cells, lengths, n_demo = _append_demonstration_plan(inputs, c)
+    cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
     plan_features, mask = _plan_features(cells, lengths, inputs, nn.subparams(params, "plan_encoder"), c, live)
-    anchors = _anchor_plans(cells, lengths, inputs.coarse_grid, n_points, c)
+    anchors = _anchor_plans(cells, lengths, inputs, n_points, c)
     proposals, points = _proposals(plan_features, mask, inputs.agent_feature, nn.subparams(params, "proposal"),
                                    c, n_points, anchors, live)
     nn.check_finite("stage2 proposals", proposals)
-    proposals, points, demo_proposal, demo_trajectory, _ = _demonstration_terms(
-        proposals, points, n_demo, inputs, params, c)
     if assignments is None:
         assignments = _kmeans_assignments(proposals, c, None, training=False)
     (modes, p_mcmc), _ = cluster_mean_forward(proposals, assignments, c.n_modes)
     (trajectories, offsets, p_cls, p), _, _ = _refine_and_fuse(modes, p_mcmc, inputs, params, c)
     nn.check_finite("stage2 trajectories", trajectories)
-    return Stage2Outputs(proposals, points, np.asarray(assignments), modes, p_mcmc, offsets, trajectories, p_cls, p,
-                         demo_proposal, demo_trajectory)
+    return Stage2Outputs(proposals, points, np.asarray(assignments), modes, p_mcmc, offsets, trajectories, p_cls, p)
 
 
 def predict(params, inputs: Stage2Inputs, config: Stage2Config) -> Stage2Outputs:

@@ -10,11 +10,6 @@ Backward: the winner is a discrete choice of the forward pass (no gradient); eac
 (``nn.huber_distance_backward``, ``nn.hinge_backward`` with upstream ``1/B`` for the batch mean) lands
 on row ``k*`` of the modes / trajectories and on every entry of ``P_cls``.
 
-Two terms the paper does not have, each a ``Stage2Config`` weight (``stage2_loss_from_outputs``):
-``demo_plan_weight`` adds the Huber loss of the decoded demonstration plan (teacher forcing; its
-gradient lands on that proposal alone), ``demo_refine_weight`` the Huber loss of that proposal after
-refinement (its gradient reaches the refinement and, through it, the proposal).
-
 One function serves GoIRL's stage 2 (``modes`` = the cluster means, ``p_cls`` = the refinement's
 classification, or None with ``refine=False``) and the behaviour-cloning baseline (no proposal
 term: ``modes=None``, so ``L = L_T + L_G + gamma L_cls``).
@@ -77,26 +72,7 @@ def wta_loss(trajectories, gt, config, *, modes=None, p_cls=None):
 
 
 def stage2_loss_from_outputs(outputs, gt, config):
-    """Eq. (12) of a ``stage2_forward``'s ``Stage2Outputs`` -> (loss, parts, d_outputs for ``stage2_backward``).
-
-    ``wta_loss`` with ``modes = outputs.modes`` and ``p_cls = outputs.p_cls`` (None with refine=False).
-    The miniature's teacher forcing (``Stage2Config``): a forward that decoded the demonstration plan
-    adds ``demo_plan_weight * (1/t_f) sum_t Huber(||\\bar y^{demo}_t - y^GT_t||)`` (the decoder learns to
-    follow the plan that produced the truth), ``parts["demo"]``, and one that refined it adds
-    ``demo_refine_weight`` times the same loss of the refined demonstration (``outputs.demo_trajectory``),
-    ``parts["demo_refined"]``.
-    """
-    c = config
-    gt = np.asarray(gt, dtype=outputs.trajectories.dtype)
-    loss, parts, d_outputs = wta_loss(outputs.trajectories, gt, c, modes=outputs.modes, p_cls=outputs.p_cls)
-    for part, output, weight in (("demo", "demo_proposal", c.demo_plan_weight),
-                                 ("demo_refined", "demo_trajectory", c.demo_refine_weight)):
-        pred = getattr(outputs, output)
-        if pred is not None and weight > 0:                  # teacher forcing: (1/t_f) sum_t Huber, batch mean
-            b_ = gt.shape[0]
-            l_d, c_d = nn.huber_distance_forward(pred, gt)
-            parts[part] = float(l_d.mean())
-            d_outputs[output] = weight * nn.huber_distance_backward(np.full(b_, 1.0 / b_, dtype=gt.dtype), c_d)
-            loss += weight * parts[part]
-    parts["total"] = loss
-    return loss, parts, d_outputs
+    """Eq. (12) of a ``stage2_forward``'s ``Stage2Outputs`` -> (loss, parts, d_outputs for ``stage2_backward``):
+    ``wta_loss`` with ``modes = outputs.modes`` and ``p_cls = outputs.p_cls`` (None with refine=False)."""
+    return wta_loss(outputs.trajectories, np.asarray(gt, dtype=outputs.trajectories.dtype), config,
+                    modes=outputs.modes, p_cls=outputs.p_cls)

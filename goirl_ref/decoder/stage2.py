@@ -17,11 +17,10 @@ probability source must stay on. ``bezier`` / ``recurrent``: see ``decoder.propo
 
 ``stage2_forward`` and ``stage2_backward`` read as the paper's path, top to bottom (backward: bottom
 to top), one commented step per equation. The miniature's levers (``Stage2Config``, docs/choices.md
-"The decoder levers") enter through the helpers at the end of the module, each call marked
-``# lever ...``: ``_append_demonstration_plan``, ``_demonstration_terms`` and
-``_demonstration_backward`` (teacher forcing), ``_anchor_plans`` (``plan_anchor``); with
-``model.ABLATIONS["paper"]`` each of them hands its input back unchanged. ``_kmeans_assignments``
-reads ``predict_cluster_on`` (what K-means sees at prediction).
+"The decoder levers") enter through one helper at the end of the module, its call marked
+``# lever ...``: ``_anchor_plans`` (``plan_anchor``, ``anchor_speed``); with ``model.ABLATIONS["paper"]``
+it returns None and the decoder is the paper's. ``_kmeans_assignments`` reads ``predict_cluster_on``
+(what K-means sees at prediction).
 """
 from __future__ import annotations
 
@@ -58,13 +57,9 @@ class Stage2Config:
 
     * ``plan_anchor``: every emitted point is the plan's polyline at its arc-length fraction plus a
       learned, zero-initialised residual (``decoder.anchor``), so the trajectory starts out *on* its plan.
-    * ``demo_plan_weight``: weight of a teacher-forcing term: the demonstration plan is decoded beside
-      the sampled ones (outside K-means) and its proposal regressed on the ground truth (0 = off).
-    * ``demo_refine_weight``: the same for the refinement: the demonstration's proposal is refined on
-      its own (a one-mode ``refine_forward``; its ``P_cls`` is 1 and gets no gradient) and the refined
-      trajectory regressed on the ground truth (0 = off; needs ``refine``). Without it the refinement
-      only ever sees the winning K-means mode, which is usually far from the truth, and learns offsets
-      that pull a good mode off its plan (the decoded demonstration's FDE rises during training).
+    * ``anchor_speed`` (needs ``plan_anchor``): the anchors sit along the plan at the arc length the
+      agent covers at its present speed (continued straight on past the plan's end), not at fractions
+      of the plan's own length: the plan gives the path, the history the speed (``decoder.anchor``).
     * ``predict_cluster_on``: what K-means clusters when predicting (``"trajectory"``: the flattened
       proposals; ``"endpoint"``: their final points; ``decoder.cluster``). Training always clusters
       the trajectories (``stage2_forward(training=True)``), so this switch needs no retraining.
@@ -101,8 +96,7 @@ class Stage2Config:
     gamma: float = 3.0
     kmeans_seed: int = 0
     plan_anchor: bool = True
-    demo_plan_weight: float = 1.0
-    demo_refine_weight: float = 3.0   # chosen on validation over 1 and 0 (docs/choices.md)
+    anchor_speed: bool = False
     predict_cluster_on: str = "trajectory"
     dtype: str = "float64"
 
@@ -117,26 +111,15 @@ class Stage2Config:
             raise ValueError(f"Stage2Config.n_modes must be >= 2 (the hinge loss compares modes), got {self.n_modes}")
         if min(self.n_plans_train, self.n_plans_eval) < self.n_modes:
             raise ValueError("Stage2Config: n_plans_train and n_plans_eval must be >= n_modes")
+        if self.anchor_speed and not self.plan_anchor:
+            raise ValueError("Stage2Config: anchor_speed places the plan anchors; it needs plan_anchor=True")
         if not self.refine and not self.use_p_mcmc:
             raise ValueError("Stage2Config: refine=False and use_p_mcmc=False leave no probability source")
-        for name in ("demo_plan_weight", "demo_refine_weight"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"Stage2Config.{name} must be >= 0, got {getattr(self, name)}")
         if self.predict_cluster_on not in CLUSTER_ON:
             raise ValueError(f"Stage2Config.predict_cluster_on must be one of {CLUSTER_ON}, got "
                              f"{self.predict_cluster_on!r}")
         if not self.position_scale > 0:
             raise ValueError(f"Stage2Config.position_scale must be > 0, got {self.position_scale}")
-
-    @property
-    def refines_demo(self) -> bool:
-        """Whether a training forward refines the decoded demonstration (``demo_refine_weight``)."""
-        return self.refine and self.demo_refine_weight > 0
-
-    @property
-    def decodes_demo(self) -> bool:
-        """Whether a training forward decodes the demonstration plan (either teacher-forcing term on)."""
-        return self.demo_plan_weight > 0 or self.refines_demo
 
 
 FLOAT_INPUTS = ("coarse_features", "reward", "fine_features", "agent_feature", "history")  # cast to dtype
@@ -152,8 +135,6 @@ class Stage2Inputs(NamedTuple):
     history: np.ndarray           # (B, T_obs, 2) focal history, agent frame
     coarse_grid: object           # irl.grid.Grid of the coarse maps
     fine_grid: object             # irl.grid.Grid of the fine map
-    demo_cells: Optional[np.ndarray] = None     # (B, H, 2) demonstration plan (teacher forcing), or None
-    demo_lengths: Optional[np.ndarray] = None   # (B,)
 
 
 class Stage2Outputs(NamedTuple):
@@ -166,8 +147,6 @@ class Stage2Outputs(NamedTuple):
     trajectories: np.ndarray      # (B, K, t_f, 2) Y = \bar Y + Delta Y
     p_cls: Optional[np.ndarray]   # (B, K), None with refine=False
     p: np.ndarray                 # (B, K) fused probabilities, Eq. (11)
-    demo_proposal: Optional[np.ndarray] = None  # (B, t_f, 2) proposal of the demonstration plan, or None
-    demo_trajectory: Optional[np.ndarray] = None  # (B, t_f, 2) that proposal refined (demo_refine_weight)
 
 
 class Stage2Cache(NamedTuple):
@@ -177,8 +156,6 @@ class Stage2Cache(NamedTuple):
     refine: tuple                 # () with refine=False
     fusion: tuple                 # () unless refine and use_p_mcmc
     config: Stage2Config
-    n_demo: int = 0               # 1 when the demonstration plan was decoded after the L sampled plans
-    demo_refine: tuple = ()       # refinement cache of the demonstration's proposal (refines_demo)
 
 
 def init_stage2(rng, config: Stage2Config, f_agent, f_coarse, f_fine):
@@ -240,31 +217,24 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     (B, L) int: skip K-means and use this clustering (the torch twin reuses the NumPy one).
     ``training``: K-means clusters the flattened proposals (the training step's clustering);
     otherwise what ``config.predict_cluster_on`` says.
-    With ``inputs.demo_cells`` given and ``config.decodes_demo`` the demonstration plan is decoded too,
-    as plan L + 1 that K-means never sees (``outputs.demo_proposal``), and with ``config.refines_demo``
-    its proposal is refined on its own (``outputs.demo_trajectory``).
     Returns (Stage2Outputs, Stage2Cache).
     """
     check_inputs(params, inputs, config)
     c = config
     params, inputs = _cast(params, inputs, np.dtype(c.dtype))
     n_points = n_points_of(c.n_bezier, c.t_f, c.bezier)
-    # lever demo_plan_weight / demo_refine_weight (docs/choices.md, "The decoder levers"): plan L + 1
-    cells, lengths, n_demo = _append_demonstration_plan(inputs, c)
+    cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
     # Eq. (5): e(s_i) = [f_1(C_coarse(s_i)), f_2(R(s_i)), f_3(I(s_i))] along each plan, BiGRU -> E(tau)
     (plan_features, _, mask), c_pe = plan_encoder_forward(
         cells, lengths, inputs.coarse_features, inputs.reward, inputs.coarse_grid,
         nn.subparams(params, "plan_encoder"), c.position_scale)
-    anchors = _anchor_plans(cells, lengths, inputs.coarse_grid, n_points, c)   # lever plan_anchor (docs/choices.md)
+    anchors = _anchor_plans(cells, lengths, inputs, n_points, c)   # levers plan_anchor, anchor_speed (docs/choices.md)
     # Eq. (6)-(9): h_0 from the agent feature, GRU + soft attention -> p_0..p_n, proposal = B(t_s / t_f)
     (proposals, points), c_prop = proposal_forward(
         plan_features, mask, inputs.agent_feature, nn.subparams(params, "proposal"),
         n_points=n_points, t_f=c.t_f, bezier=c.bezier, recurrent=c.recurrent,
         position_scale=c.position_scale, anchors=anchors)
     nn.check_finite("stage2 proposals", proposals)
-    # lever demo_plan_weight / demo_refine_weight: plan L + 1 taken off, refined on its own (docs/choices.md)
-    proposals, points, demo_proposal, demo_trajectory, c_demo = _demonstration_terms(
-        proposals, points, n_demo, inputs, params, c)
     # K-means of the L proposals -> K modes \bar Y (cluster means), P_mcmc (each cluster's share of L);
     # at prediction the lever predict_cluster_on picks what K-means sees (docs/choices.md, "Decoder")
     if assignments is None:
@@ -274,8 +244,8 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     (trajectories, offsets, p_cls, p), c_ref, c_fuse = _refine_and_fuse(modes, p_mcmc, inputs, params, c)
     nn.check_finite("stage2 trajectories", trajectories)
     outputs = Stage2Outputs(proposals, points, np.asarray(assignments), modes, p_mcmc, offsets, trajectories,
-                            p_cls, p, demo_proposal, demo_trajectory)
-    return outputs, Stage2Cache(c_pe, c_prop, c_cl, c_ref, c_fuse, c, n_demo, c_demo)
+                            p_cls, p)
+    return outputs, Stage2Cache(c_pe, c_prop, c_cl, c_ref, c_fuse, c)
 
 
 def _cast(params, inputs: Stage2Inputs, dt):
@@ -319,10 +289,8 @@ def stage2_backward(d_outputs, cache: Stage2Cache):
     cluster means -> member proposals -> Eq. (9)-(6) Bezier, GRU + attention, ``h_0`` -> Eq. (5)
     BiGRU and state MLPs. The K-means assignment is a discrete forward choice (no gradient).
 
-    ``d_outputs``: dict with any of ``proposals``, ``modes``, ``trajectories``, ``p_cls``, ``p``,
-    ``demo_proposal``, ``demo_trajectory`` (shapes as in Stage2Outputs; ``p_cls`` / ``p`` gradients need
-    refine=True, ``demo_proposal`` a forward that decoded the demonstration plan, ``demo_trajectory``
-    one that refined it).
+    ``d_outputs``: dict with any of ``proposals``, ``modes``, ``trajectories``, ``p_cls``, ``p`` (shapes
+    as in Stage2Outputs; ``p_cls`` / ``p`` gradients need refine=True).
     Returns (grads with the keys of params, d_inputs dict: ``agent_feature``, ``coarse_features``,
     ``reward``, ``history`` and ``fine_features`` (the last two only with refine=True)).
     """
@@ -336,8 +304,6 @@ def stage2_backward(d_outputs, cache: Stage2Cache):
                                        cache.cluster)
     if "proposals" in d_outputs:
         dproposals = dproposals + d_outputs["proposals"]
-    # lever demo_plan_weight / demo_refine_weight (docs/choices.md, "The decoder levers"): plan L + 1
-    dproposals, d_fine_inputs = _demonstration_backward(d_outputs, cache, dproposals, d_fine_inputs, grads)
     # Eq. (9)-(6): Bezier -> control points -> GRU + soft attention -> E(tau) and h_0
     dplan, dagent, g_prop = proposal_backward(dproposals, cache.proposal)
     nn.accumulate(grads, g_prop, "proposal")
@@ -352,16 +318,11 @@ def stage2_backward(d_outputs, cache: Stage2Cache):
 
 def _check_output_gradients(d_outputs, cache: Stage2Cache):
     """ValueError for an upstream gradient the forward's outputs cannot take."""
-    unknown = set(d_outputs) - {"proposals", "modes", "trajectories", "p_cls", "p", "demo_proposal",
-                                "demo_trajectory"}
+    unknown = set(d_outputs) - {"proposals", "modes", "trajectories", "p_cls", "p"}
     if unknown:
         raise ValueError(f"stage2_backward: no gradient flows through {sorted(unknown)}")
     if not cache.config.refine and {"p_cls", "p"} & set(d_outputs):
         raise ValueError("stage2_backward: with refine=False the probabilities are P_mcmc (no gradient)")
-    if not cache.n_demo and {"demo_proposal", "demo_trajectory"} & set(d_outputs):
-        raise ValueError("stage2_backward: the forward decoded no demonstration plan")
-    if "demo_trajectory" in d_outputs and not cache.demo_refine:
-        raise ValueError("stage2_backward: the forward refined no demonstration plan")
 
 
 def _refine_and_fuse_backward(d_outputs, cache: Stage2Cache, grads):
@@ -389,78 +350,20 @@ def _refine_and_fuse_backward(d_outputs, cache: Stage2Cache, grads):
     return dmodes + dm, {"history": dhistory, "fine_features": dfine, "agent_feature": dagent}
 
 
-# --------------------------------------------------------------- lever: teacher forcing, plan anchors
+# --------------------------------------------------------------------------- lever: plan anchors
 # The miniature's levers (Stage2Config, docs/choices.md "The decoder levers"); with
-# model.ABLATIONS["paper"] every helper below returns its input unchanged (or None).
+# model.ABLATIONS["paper"] the helper below returns None.
 
-def _append_demonstration_plan(inputs: Stage2Inputs, config: Stage2Config):
-    """``demo_plan_weight`` / ``demo_refine_weight``: the demonstration plan joins the L sampled plans as
-    plan L + 1 (decoded by the same networks in the same batch).
-
-    Returns (cells (B, L + n_demo, H, 2), lengths (B, L + n_demo), n_demo): n_demo = 1 when
-    ``inputs.demo_cells`` is given and ``config.decodes_demo``, else 0 (the sampled plans as they are).
-    """
-    cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
-    if inputs.demo_cells is None or not config.decodes_demo:
-        return cells, lengths, 0
-    demo_cells, demo_lengths = np.asarray(inputs.demo_cells), np.asarray(inputs.demo_lengths)
-    if demo_cells.shape != (cells.shape[0],) + cells.shape[2:] or demo_lengths.shape != cells.shape[:1]:
-        raise ValueError(f"stage2: demo_cells must be (B, H, 2) = {(cells.shape[0],) + cells.shape[2:]} "
-                         f"and demo_lengths (B,), got {demo_cells.shape}, {demo_lengths.shape}")
-    return (np.concatenate([cells, demo_cells[:, None]], axis=1),
-            np.concatenate([lengths, demo_lengths[:, None]], axis=1), 1)
-
-
-def _anchor_plans(cells, lengths, coarse_grid, n_points: int, config: Stage2Config):
+def _anchor_plans(cells, lengths, inputs: Stage2Inputs, n_points: int, config: Stage2Config):
     """``plan_anchor``: (B * L, n_points, 2) anchors of every plan in the compute dtype
-    (``decoder.anchor.plan_anchors``), or None when the lever is off."""
+    (``decoder.anchor.plan_anchors``; with ``anchor_speed`` at the history's present speed), or None
+    when the lever is off."""
     if not config.plan_anchor:
         return None
-    anchors = plan_anchors(cells, lengths, coarse_grid, n_points, config.bezier).reshape(-1, n_points, 2)
+    speed = dict(history=inputs.history, t_f=config.t_f) if config.anchor_speed else {}
+    anchors = plan_anchors(cells, lengths, inputs.coarse_grid, n_points, config.bezier, **speed)
+    anchors = anchors.reshape(-1, n_points, 2)
     return anchors.astype(np.dtype(config.dtype), copy=False)
-
-
-def _demonstration_terms(proposals, points, n_demo: int, inputs: Stage2Inputs, params, config: Stage2Config):
-    """Takes the decoded demonstration (plan L + 1) off the L sampled plans, so K-means never sees it,
-    and with ``demo_refine_weight`` (``config.refines_demo``) refines its proposal on its own: a one-mode
-    ``refine_forward`` (offsets only, its ``P_cls`` is 1).
-
-    Returns (proposals (B, L, t_f, 2), points, demo_proposal (B, t_f, 2) or None, demo_trajectory
-    (B, t_f, 2) or None, refinement cache of the demonstration or ()).
-    """
-    if not n_demo:
-        return proposals, points, None, None, ()
-    demo_proposal, proposals, points = proposals[:, -1], proposals[:, :-1], points[:, :-1]
-    if not config.refines_demo:
-        return proposals, points, demo_proposal, None, ()
-    (demo_trajectory, _, _), c_demo = refine_forward(
-        demo_proposal[:, None], inputs.history, inputs.fine_features, inputs.fine_grid, inputs.agent_feature,
-        nn.subparams(params, "refine"), n_blocks=config.n_res_blocks, position_scale=config.position_scale)
-    return proposals, points, demo_proposal, demo_trajectory[:, 0], c_demo
-
-
-def _demonstration_backward(d_outputs, cache: Stage2Cache, dproposals, d_fine_inputs, grads):
-    """Backward of ``_demonstration_terms``: the gradient of plan L + 1 (``demo_proposal``, plus what
-    ``demo_trajectory`` sends back through its refinement, whose ``refine.*`` gradients are added to
-    ``grads`` and whose input gradients to ``d_fine_inputs``) joins the L sampled plans' gradients.
-
-    Returns (dproposals (B, L + n_demo, t_f, 2), d_fine_inputs).
-    """
-    if not cache.n_demo:
-        return dproposals, d_fine_inputs
-    dt = np.dtype(cache.config.dtype)
-    d_demo = np.zeros_like(dproposals[:, :1]) if "demo_proposal" not in d_outputs \
-        else np.asarray(d_outputs["demo_proposal"], dtype=dt)[:, None]
-    if "demo_trajectory" in d_outputs:
-        d_dt = np.asarray(d_outputs["demo_trajectory"], dtype=dt)[:, None]
-        dm, g_ref, dhistory, dfine, dagent = refine_backward(d_dt, np.zeros(d_dt.shape[:2], dtype=dt),
-                                                             cache.demo_refine)
-        d_demo = d_demo + dm
-        nn.accumulate(grads, g_ref, "refine")
-        d_fine_inputs = {"history": d_fine_inputs["history"] + dhistory,
-                         "fine_features": d_fine_inputs["fine_features"] + dfine,
-                         "agent_feature": d_fine_inputs["agent_feature"] + dagent}
-    return np.concatenate([dproposals, d_demo], axis=1), d_fine_inputs
 
 
 def stage2_loss(params, inputs: Stage2Inputs, gt, config: Stage2Config, rng=None, assignments=None):
