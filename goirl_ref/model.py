@@ -41,7 +41,7 @@ STAGE2_SMALL = Stage2Config(d_state_coarse=16, d_state_reward=8, d_state_loc=8, 
 STAGE2_PAPER = Stage2Config()
 
 # The paper's decoder exactly: none of the miniature's levers (``Stage2Config`` docstring).
-PAPER_SWITCHES = {"plan_anchor": False, "anchor_speed": False}
+PAPER_SWITCHES = {"plan_anchor": False}
 
 ABLATIONS = {
     "full": {},                                        # the miniature's defaults
@@ -50,8 +50,7 @@ ABLATIONS = {
     "no_bezier": {"bezier": False},
     "no_recurrent": {"recurrent": False},
     "no_p_mcmc": {"use_p_mcmc": False},
-    "no_plan_anchor": {"plan_anchor": False, "anchor_speed": False},   # ... and one row per miniature lever
-    "anchor_speed": {"anchor_speed": True},
+    "no_plan_anchor": {"plan_anchor": False},          # ... and one row per miniature lever
 }
 
 

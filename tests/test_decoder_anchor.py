@@ -2,9 +2,7 @@
 import numpy as np
 import pytest
 
-from goirl_ref.decoder import Stage2Config
-from goirl_ref.decoder.anchor import (anchor_fractions, plan_anchors, polyline_at_fractions, polyline_at_lengths,
-                                      present_motion)
+from goirl_ref.decoder.anchor import anchor_fractions, plan_anchors, polyline_at_fractions
 from goirl_ref.decoder.bezier import bezier_forward
 from goirl_ref.decoder.proposal import init_proposal, n_points_of, proposal_forward
 from goirl_ref.irl.grid import Grid
@@ -37,53 +35,6 @@ def test_plan_anchors_start_at_the_agent_and_follow_the_cells():
     short = plan_anchors(cells[None, None], np.array([[2]]), grid, n_points=3, bezier=True)
     np.testing.assert_allclose(short[0, 0, -1], [4.0, 0.0])
     assert np.allclose(anchor_fractions(4, bezier=False), [0.25, 0.5, 0.75, 1.0])
-
-
-def test_polyline_at_lengths_hand_computed():
-    # the L-shaped polyline of length 6 again; past its end it goes on along its last segment (+y)
-    line = np.array([[[0.0, 0.0], [4.0, 0.0], [4.0, 2.0], [4.0, 2.0]]])
-    got = polyline_at_lengths(line, np.array([[0.0, 3.0, 5.0, 6.0, 9.5]]), np.array([[1.0, 0.0]]))
-    np.testing.assert_allclose(got[0], [[0, 0], [3, 0], [4, 1], [4, 2], [4, 5.5]], atol=1e-12)
-    # a polyline of zero length (a plan that never leaves the agent's cell) goes along ``directions``
-    still = polyline_at_lengths(np.zeros((2, 3, 2)), np.array([[0.0, 2.0], [1.0, 4.0]]),
-                                np.array([[0.6, 0.8], [0.0, -1.0]]))
-    np.testing.assert_allclose(still, [[[0, 0], [1.2, 1.6]], [[0, -1], [0, -4]]], atol=1e-12)
-    with pytest.raises(ValueError, match="lengths"):
-        polyline_at_lengths(line, np.array([[-1.0]]), np.array([[1.0, 0.0]]))
-    with pytest.raises(ValueError, match="lengths"):
-        polyline_at_lengths(line, np.array([[np.nan]]), np.array([[1.0, 0.0]]))
-
-
-def test_present_motion_is_the_mean_step_over_the_last_five_steps():
-    t = np.arange(-19, 1, dtype=float)
-    history = np.stack([np.stack([0.8 * t, 0 * t], -1), np.stack([0.3 * t, -0.4 * t], -1), np.zeros((20, 2))])
-    history[0, :14] = 0.0                              # unobserved early steps do not matter ...
-    speed, direction = present_motion(history)
-    np.testing.assert_allclose(speed, [0.8, 0.5, 0.0], atol=1e-12)
-    np.testing.assert_allclose(direction, [[1, 0], [0.6, -0.8], [1, 0]], atol=1e-12)
-    history[0, 14] = 0.0                               # ... one 5 steps back does: the window starts at the origin
-    assert present_motion(history)[0][0] == 0.0
-
-
-def test_speed_anchors_drive_the_plan_at_the_present_speed():
-    grid = Grid.centered(25, 4.0)
-    t_f = 30
-    cells = np.array([[12, 12], [12, 13], [12, 14], [12, 14]])            # 8 m along +x, then padding
-    t = np.arange(-19, 1, dtype=float)
-    moving = np.stack([0.4 * t, 0 * t], -1)                               # 0.4 m per step: 12 m in t_f steps
-    history = np.stack([moving, np.zeros((20, 2))])
-    plans = np.stack([cells, cells])[:, None]                            # (B=2, L=1, H=4, 2)
-    got = plan_anchors(plans, np.array([[3], [3]]), grid, n_points=6, bezier=True, history=history, t_f=t_f)
-    # the mover covers 12 m: 8 m on the plan, then 4 m straight on along its last segment
-    np.testing.assert_allclose(got[0, 0], [[0, 0], [2.4, 0], [4.8, 0], [7.2, 0], [9.6, 0], [12, 0]], atol=1e-12)
-    np.testing.assert_allclose(got[1, 0], 0.0, atol=1e-12)                # the parked car stays put
-    # a plan that ends in the agent's cell: constant velocity along the history
-    stay = plan_anchors(plans[:1], np.array([[1]]), grid, n_points=3, bezier=True, history=history[:1], t_f=t_f)
-    np.testing.assert_allclose(stay[0, 0], [[0, 0], [6, 0], [12, 0]], atol=1e-12)
-    with pytest.raises(ValueError, match="history"):
-        plan_anchors(plans, np.array([[3], [3]]), grid, n_points=6, bezier=True, history=history[:1], t_f=t_f)
-    with pytest.raises(ValueError, match="anchor_speed"):
-        Stage2Config(plan_anchor=False, anchor_speed=True)
 
 
 @pytest.mark.parametrize("recurrent", [True, False])

@@ -21,8 +21,7 @@ from goirl_ref.decoder.stage2 import _anchor_plans
 PAPER = {"plan_anchor": False}
 SWITCHES = {"miniature": {}, "paper": PAPER, "no_refine": {"refine": False}, "no_bezier": {"bezier": False},
             "no_recurrent": {"recurrent": False}, "no_p_mcmc": {"use_p_mcmc": False},
-            "paper_no_bezier": {**PAPER, "bezier": False}, "endpoint": {"predict_cluster_on": "endpoint"},
-            "anchor_speed": {"anchor_speed": True}}
+            "paper_no_bezier": {**PAPER, "bezier": False}, "endpoint": {"predict_cluster_on": "endpoint"}}
 FIELDS = ("proposals", "points", "assignments", "modes", "p_mcmc", "offsets", "trajectories", "p_cls", "p")
 
 
@@ -92,7 +91,7 @@ def test_live_rows_attention_decoder_equals_the_readable_proposals(rng, anchored
     inputs, params = setup(rng, config, l=30, horizon=8)
     features, mask = readable_plan_features(inputs, params, config)
     n_points = n_points_of(config.n_bezier, config.t_f, config.bezier)
-    anchors = _anchor_plans(inputs.plan_cells, inputs.plan_lengths, inputs, n_points, config)
+    anchors = _anchor_plans(inputs.plan_cells, inputs.plan_lengths, inputs.coarse_grid, n_points, config)
     (expected, expected_points), _ = proposal_forward(
         features, mask, inputs.agent_feature, nn.subparams(params, "proposal"), n_points=n_points, t_f=config.t_f,
         bezier=True, recurrent=True, position_scale=config.position_scale, anchors=anchors)

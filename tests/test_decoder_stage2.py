@@ -15,8 +15,7 @@ ABLATIONS = {"miniature": {}, "paper": PAPER, "no_refine": {"refine": False}, "n
              "no_recurrent": {"recurrent": False}, "no_p_mcmc": {"use_p_mcmc": False},
              "no_bezier_no_recurrent": {"bezier": False, "recurrent": False},
              "paper_no_refine": {**PAPER, "refine": False}, "paper_no_bezier_no_recurrent":
-             {**PAPER, "bezier": False, "recurrent": False}, "no_plan_anchor": {"plan_anchor": False},
-             "anchor_speed_no_bezier": {"anchor_speed": True, "bezier": False}}
+             {**PAPER, "bezier": False, "recurrent": False}, "no_plan_anchor": {"plan_anchor": False}}
 ZERO_INIT = ("proposal.phi.1.", "proposal.oneshot.1.")   # zero-initialised output layers (the anchors' residuals)
 FLOAT_INPUTS = ("coarse_features", "reward", "fine_features", "agent_feature", "history")
 

@@ -107,8 +107,8 @@ def test_stage2_config_dtype_is_checked():
         Stage2Config(dtype="int8")
 
 
-@pytest.mark.parametrize("switches", [{}, {"plan_anchor": False}, {"bezier": False, "recurrent": False},
-                                      {"anchor_speed": True}], ids=["miniature", "paper", "one_shot_points", "anchor_speed"])
+@pytest.mark.parametrize("switches", [{}, {"plan_anchor": False}, {"bezier": False, "recurrent": False}],
+                         ids=["miniature", "paper", "one_shot_points"])
 def test_stage2_float32_forward_backward_match_float64(rng, switches):
     config, inputs, params, gt = _stage2_setup(rng, **switches)
     loss64, grads64, din64, out64 = _stage2_step(params, inputs, gt, config)

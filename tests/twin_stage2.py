@@ -148,8 +148,7 @@ def forward(p, inputs, config, assignments, torch, t_inputs=None):
     if config.plan_anchor:                         # data (the plan's polyline), not a parameter
         from goirl_ref.decoder.anchor import plan_anchors
         n_points = config.n_bezier + 1 if config.bezier else config.t_f
-        speed = dict(history=np.asarray(inputs.history), t_f=config.t_f) if config.anchor_speed else {}
-        anchors = torch.tensor(plan_anchors(cells, lengths, inputs.coarse_grid, n_points, config.bezier, **speed)
+        anchors = torch.tensor(plan_anchors(cells, lengths, inputs.coarse_grid, n_points, config.bezier)
                                .reshape(-1, n_points, 2))
     E, mask = plan_encoder(sub(p, "plan_encoder"), cells, lengths, get("coarse_features"),
                            get("reward"), inputs.coarse_grid, config.position_scale, torch)

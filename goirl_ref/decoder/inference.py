@@ -53,7 +53,7 @@ def stage2_predict(params, inputs: Stage2Inputs, config: Stage2Config, assignmen
     n_points = n_points_of(c.n_bezier, c.t_f, c.bezier)
     cells, lengths = np.asarray(inputs.plan_cells), np.asarray(inputs.plan_lengths)
     plan_features, mask = _plan_features(cells, lengths, inputs, nn.subparams(params, "plan_encoder"), c, live)
-    anchors = _anchor_plans(cells, lengths, inputs, n_points, c)
+    anchors = _anchor_plans(cells, lengths, inputs.coarse_grid, n_points, c)
     proposals, points = _proposals(plan_features, mask, inputs.agent_feature, nn.subparams(params, "proposal"),
                                    c, n_points, anchors, live)
     nn.check_finite("stage2 proposals", proposals)

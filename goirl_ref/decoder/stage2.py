@@ -18,7 +18,7 @@ probability source must stay on. ``bezier`` / ``recurrent``: see ``decoder.propo
 ``stage2_forward`` and ``stage2_backward`` read as the paper's path, top to bottom (backward: bottom
 to top), one commented step per equation. The miniature's levers (``Stage2Config``, docs/choices.md
 "The decoder levers") enter through one helper at the end of the module, its call marked
-``# lever ...``: ``_anchor_plans`` (``plan_anchor``, ``anchor_speed``); with ``model.ABLATIONS["paper"]``
+``# lever ...``: ``_anchor_plans`` (``plan_anchor``); with ``model.ABLATIONS["paper"]``
 it returns None and the decoder is the paper's. ``_kmeans_assignments`` reads ``predict_cluster_on``
 (what K-means sees at prediction).
 """
@@ -57,9 +57,6 @@ class Stage2Config:
 
     * ``plan_anchor``: every emitted point is the plan's polyline at its arc-length fraction plus a
       learned, zero-initialised residual (``decoder.anchor``), so the trajectory starts out *on* its plan.
-    * ``anchor_speed`` (needs ``plan_anchor``): the anchors sit along the plan at the arc length the
-      agent covers at its present speed (continued straight on past the plan's end), not at fractions
-      of the plan's own length: the plan gives the path, the history the speed (``decoder.anchor``).
     * ``predict_cluster_on``: what K-means clusters when predicting (``"trajectory"``: the flattened
       proposals; ``"endpoint"``: their final points; ``decoder.cluster``). Training always clusters
       the trajectories (``stage2_forward(training=True)``), so this switch needs no retraining.
@@ -96,7 +93,6 @@ class Stage2Config:
     gamma: float = 3.0
     kmeans_seed: int = 0
     plan_anchor: bool = True
-    anchor_speed: bool = False
     predict_cluster_on: str = "trajectory"
     dtype: str = "float64"
 
@@ -111,8 +107,6 @@ class Stage2Config:
             raise ValueError(f"Stage2Config.n_modes must be >= 2 (the hinge loss compares modes), got {self.n_modes}")
         if min(self.n_plans_train, self.n_plans_eval) < self.n_modes:
             raise ValueError("Stage2Config: n_plans_train and n_plans_eval must be >= n_modes")
-        if self.anchor_speed and not self.plan_anchor:
-            raise ValueError("Stage2Config: anchor_speed places the plan anchors; it needs plan_anchor=True")
         if not self.refine and not self.use_p_mcmc:
             raise ValueError("Stage2Config: refine=False and use_p_mcmc=False leave no probability source")
         if self.predict_cluster_on not in CLUSTER_ON:
@@ -228,7 +222,7 @@ def stage2_forward(params, inputs: Stage2Inputs, config: Stage2Config, rng=None,
     (plan_features, _, mask), c_pe = plan_encoder_forward(
         cells, lengths, inputs.coarse_features, inputs.reward, inputs.coarse_grid,
         nn.subparams(params, "plan_encoder"), c.position_scale)
-    anchors = _anchor_plans(cells, lengths, inputs, n_points, c)   # levers plan_anchor, anchor_speed (docs/choices.md)
+    anchors = _anchor_plans(cells, lengths, inputs.coarse_grid, n_points, c)   # lever plan_anchor (docs/choices.md)
     # Eq. (6)-(9): h_0 from the agent feature, GRU + soft attention -> p_0..p_n, proposal = B(t_s / t_f)
     (proposals, points), c_prop = proposal_forward(
         plan_features, mask, inputs.agent_feature, nn.subparams(params, "proposal"),
@@ -354,15 +348,12 @@ def _refine_and_fuse_backward(d_outputs, cache: Stage2Cache, grads):
 # The miniature's levers (Stage2Config, docs/choices.md "The decoder levers"); with
 # model.ABLATIONS["paper"] the helper below returns None.
 
-def _anchor_plans(cells, lengths, inputs: Stage2Inputs, n_points: int, config: Stage2Config):
+def _anchor_plans(cells, lengths, coarse_grid, n_points: int, config: Stage2Config):
     """``plan_anchor``: (B * L, n_points, 2) anchors of every plan in the compute dtype
-    (``decoder.anchor.plan_anchors``; with ``anchor_speed`` at the history's present speed), or None
-    when the lever is off."""
+    (``decoder.anchor.plan_anchors``), or None when the lever is off."""
     if not config.plan_anchor:
         return None
-    speed = dict(history=inputs.history, t_f=config.t_f) if config.anchor_speed else {}
-    anchors = plan_anchors(cells, lengths, inputs.coarse_grid, n_points, config.bezier, **speed)
-    anchors = anchors.reshape(-1, n_points, 2)
+    anchors = plan_anchors(cells, lengths, coarse_grid, n_points, config.bezier).reshape(-1, n_points, 2)
     return anchors.astype(np.dtype(config.dtype), copy=False)
 
 
