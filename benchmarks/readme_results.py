@@ -22,6 +22,20 @@ side by side; each seed's wall time and load are recorded as measured, under the
 ``--real-logs DIR`` adds ``python -m goirl_ref evaluate-real`` of every seed's run on those Argoverse 2
 sensor logs and the real-track tables.
 
+``--synthetic-reference`` (for a run whose traffic is not the generator's default, e.g. ``--focal-mix
+real``) adds the model the mix has to stay level with: the same data seed generated with the default
+traffic (every focal car moving, the six synthetic layouts), on which every training seed trains GoIRL
+alone and both that synthetic-only model and the seed's README model are scored on its test split:
+
+    python -m goirl_ref generate --out DIR/data_synthetic --seed <data seed>
+    python -m goirl_ref train --stage 1 --data DIR/data_synthetic --run DIR/runs_synthetic/seed_<k> --seed <k>
+    python -m goirl_ref train --stage 2 --data DIR/data_synthetic --run DIR/runs_synthetic/seed_<k> --seed <k>
+    python -m goirl_ref evaluate --data DIR/data_synthetic --run DIR/runs_synthetic/seed_<k> --seed <k>
+    python -m goirl_ref evaluate --data DIR/data_synthetic --run DIR/runs/seed_<k> --out DIR/runs/seed_<k>/results_synthetic --seed <k>
+
+The test split of the README run is also split by the focal car's observed history
+(``real_eval.history_subsets``, the rule of the real-track tables: moving / stationary windows).
+
 With ``--docs`` the results go into README.md's headline block and docs/results.md's dataset-run block,
 and the generated data's realism comparison (test split beside the real logs) into docs/data.md's
 realism block and docs/figures/realism.png.
@@ -53,6 +67,8 @@ import numpy as np
 
 from goirl_ref.experiments import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED
 from goirl_ref.metrics import PER_SCENE_KEYS, cluster_of, interval_cell, load_per_scene, paired_differences
+from goirl_ref.real_eval import SUBSET_RULES, history_subsets
+from goirl_ref.scene.npz import load_generated_split
 
 from bench_common import cpu_model, load_average, write_doc_block
 
@@ -90,7 +106,8 @@ def versions() -> dict:
 # -------------------------------------------------------------------------------------- the steps
 
 def run_step(name: str, argv: list, steps: dict, steps_file: Path, extra=None) -> None:
-    """Run ``python -m goirl_ref <argv>`` in this process; record wall time and load in ``steps``."""
+    """Run ``python -m goirl_ref <argv>`` in this process; record wall time and load in ``steps`` (and
+    ``extra(name)``, a dict, when given)."""
     from goirl_ref.__main__ import main as goirl_main
     print(f"== {name}: python -m goirl_ref {' '.join(argv)}", flush=True)
     load0, t0, commit0 = load_average(), time.time(), git_commit()
@@ -101,7 +118,7 @@ def run_step(name: str, argv: list, steps: dict, steps_file: Path, extra=None) -
     record = dict(command="python -m goirl_ref " + " ".join(argv), seconds=round(time.time() - t0, 1),
                   load_start=load0, load_end=load_average(), finished=time.strftime("%Y-%m-%d %H:%M:%S"),
                   git_commit=commit0,
-                  **(extra() if extra else {}))
+                  **(extra(name) if extra else {}))
     if name == "generate" and record.get("written") == 0 and "generate" in steps:
         steps["generate"]["resume_check_seconds"] = record["seconds"]     # keep the time of the real work
     else:
@@ -122,7 +139,7 @@ def run_subprocess(name: str, argv: list, steps: dict, steps_file: Path, log: Pa
         raise SystemExit(f"readme_results: step {name} ({command}) failed with exit code {code}; see {log}")
     record = dict(command=command, seconds=round(time.time() - t0, 1), load_start=load0, load_end=load_average(),
                   finished=time.strftime("%Y-%m-%d %H:%M:%S"), parallel_jobs=True, git_commit=commit0,
-                  **(extra() if extra else {}))
+                  **(extra(name) if extra else {}))
     with lock:
         steps[name] = record
         steps_file.write_text(json.dumps(steps, indent=1) + "\n")
@@ -205,6 +222,79 @@ def seed_bootstrap(paths: list, index=None) -> dict:
             d.update(seed_values=per_seed.tolist(), seed_std=float(per_seed.std(ddof=1)) if len(per_seed) > 1
                      else None)
     return differences
+
+
+def test_subsets(data: Path) -> dict:
+    """``{subset: [scenario ids]}`` of a generated test split by its focal cars' observed history
+    (``real_eval.history_subsets``: ``moving`` / ``stationary``; the real-track tables' rule)."""
+    ids, hist, valid, dts = [], [], [], []
+    for scenario in load_generated_split(data / "test"):
+        f, t = scenario.focal_index, scenario.n_observed
+        ids.append(scenario.scenario_id)
+        hist.append(scenario.positions[f, :t])
+        valid.append(scenario.valid[f, :t])
+        dts.append(float(np.median(np.diff(scenario.timestamps))))
+    masks = history_subsets(np.stack(hist), np.stack(valid), np.array(dts))
+    return {name: [i for i, keep in zip(ids, mask) if keep] for name, mask in masks.items()}
+
+
+def subset_tables(paths: list, subsets: dict) -> tuple:
+    """Per history subset, every method's per-scene metrics (``PER_SCENE_KEYS``) averaged over the
+    subset's scenes, then ``stats`` over the seeds (``paths``: one ``per_scene.npz`` per seed), and the
+    ``seed_bootstrap`` of the subset. Returns ({subset: {method: {column: stats}}, "n": ...},
+    {subset: bootstrap}); subset scenes the runs did not score (dropped by preprocessing) are left out."""
+    ids = load_per_scene(paths[0])[0]
+    order = {i: k for k, i in enumerate(ids)}
+    tables, boot = {}, {}
+    for name, members in subsets.items():
+        index = np.array([order[i] for i in members if i in order], dtype=int)
+        if not len(index):
+            continue
+        loaded = [load_per_scene(p)[1] for p in paths]
+        methods = [m for m in loaded[0] if all(m in v for v in loaded)]
+        tables[name] = {m: {col: stats([v[m][key][index].mean() for v in loaded]) for col, key in PER_SCENE_KEYS}
+                        for m in methods}
+        tables[name]["n"] = int(len(index))
+        boot[name] = seed_bootstrap(paths, index)
+    return tables, boot
+
+
+def reference_comparison(mix_paths: list, reference_paths: list, mix_results: list, reference_results: list) -> dict:
+    """The README model against the synthetic-only model on the synthetic-only test split: each seed's
+    ``results_synthetic`` (the README model) and ``runs_synthetic`` results (the synthetic-only model).
+
+    Returns {"table": {row: {column: stats}} (the two GoIRL rows, then the baselines of the reference's
+    results), "difference": paired bootstrap of README GoIRL - synthetic-only GoIRL on the per-scene
+    metrics averaged over the seeds (clusters: traffic runs), "reference_sd": the synthetic-only model's
+    sample sd over the seeds of minFDE6}."""
+    table = {"GoIRL (README model)": aggregate_metrics([{"m": r["metrics"]["GoIRL"]} for r in mix_results])["m"],
+             "GoIRL (synthetic-only model)":
+                 aggregate_metrics([{"m": r["metrics"]["GoIRL"]} for r in reference_results])["m"]}
+    baselines = aggregate_metrics([{k: v for k, v in r["metrics"].items() if not k.startswith(("GoIRL", "BC"))}
+                                   for r in reference_results])
+    table.update(baselines)
+    mix, ref = [load_per_scene(p) for p in mix_paths], [load_per_scene(p) for p in reference_paths]
+    ids = mix[0][0]
+    for path, (other, _) in zip(mix_paths + reference_paths, mix + ref):
+        if other != ids:
+            raise ValueError(f"reference_comparison: {path} holds other scenes than {mix_paths[0]}")
+    per_scene = {name: {key: np.mean([v["GoIRL"][key] for _, v in runs], axis=0) for _, key in PER_SCENE_KEYS}
+                 for name, runs in (("GoIRL", mix), ("GoIRL (synthetic-only model)", ref))}
+    difference = paired_differences(per_scene, [cluster_of(i) for i in ids], n_boot=BOOTSTRAP_RESAMPLES,
+                                    seed=BOOTSTRAP_SEED)["GoIRL (synthetic-only model)"]
+    return dict(table=table, difference=difference, n_scenes=len(ids),
+                reference_sd=table["GoIRL (synthetic-only model)"]["minFDE6"]["std"])
+
+
+def reference_reading(ref: dict) -> str:
+    """One sentence: is the README model no worse than the synthetic-only model beyond its seed spread?"""
+    a, b = ref["table"]["GoIRL (README model)"]["minFDE6"], ref["table"]["GoIRL (synthetic-only model)"]["minFDE6"]
+    gap, sd = a["mean"] - b["mean"], ref["reference_sd"]
+    if sd is None:
+        return f"README model - synthetic-only model: {gap:+.3f} m minFDE6 (one seed: no spread to hold it to)"
+    verdict = "within" if gap <= sd else "beyond"
+    return (f"README model - synthetic-only model: {gap:+.3f} m minFDE6 ({interval_cell(ref['difference']['min_fde6'])} "
+            f"over traffic runs), {verdict} the synthetic-only model's seed spread ({sd:.3f} m)")
 
 
 def bootstrap_markdown(differences: dict, unit: str) -> list:
@@ -346,6 +436,21 @@ def markdown(report: dict) -> str:
     elif report.get("bootstrap_missing"):
         lines += ["", f"No GoIRL - method table: no per_scene.npz in {', '.join(report['bootstrap_missing'])} "
                   "(rerun `python -m goirl_ref evaluate --run` on those runs)."]
+    for name, table in agg.get("synthetic_subsets", {}).items():
+        lines += ["", f"*Test split, {name} focal cars* ({table['n']} scenes: {SUBSET_RULES[name]}; {spread}):", "",
+                  "| method | " + " | ".join(c for c, _ in PER_SCENE_KEYS) + " |", "|---" * (len(PER_SCENE_KEYS) + 1) + "|"]
+        lines += [f"| {m} | " + " | ".join(cell(row[c]) for c, _ in PER_SCENE_KEYS) + " |"
+                  for m, row in table.items() if m != "n"]
+        lines += [""] + bootstrap_markdown(report.get("synthetic_subset_bootstrap", {}).get(name, {}), "traffic runs")
+    ref = report.get("synthetic_reference")
+    if ref:
+        lines += ["", f"Synthetic-only test split (data seed {meta['data_seed']} with the generator's default traffic, "
+                  f"{ref['n_scenes']} scenes; `--synthetic-reference`): the README model against GoIRL trained on that "
+                  f"traffic alone ({spread}):", "",
+                  "| method | " + " | ".join(c[0] for c in MAIN_COLUMNS) + " |", "|---" * (len(MAIN_COLUMNS) + 1) + "|"]
+        lines += [f"| {m} | " + " | ".join(cell(row[c[0]]) if c[0] in row else "-" for c in MAIN_COLUMNS) + " |"
+                  for m, row in ref["table"].items()]
+        lines += ["", reference_reading(ref) + ".", ""]
     lines += ["", f"Barricade: probability mass entering the blocked region ({spread}):", "",
               "| method | " + " | ".join(c[0] for c in BARRICADE_COLUMNS) + " |", "|---" * (len(BARRICADE_COLUMNS) + 1) + "|"]
     for method, row in agg["barricade"].items():
@@ -410,6 +515,24 @@ def headline_markdown(report: dict) -> str:
         lines.append(f"| {method} | " + " | ".join(_short(row[c]) for c, _ in HEADLINE_KEYS) + " | "
                      + (interval_cell(d) if d else "-") + " |")
     lines += [""] + [f"- {_reading(m, boot[m]['min_fde6'])}." for m in boot if "min_fde6" in boot[m]]
+    subsets = agg.get("synthetic_subsets", {})
+    if subsets:
+        methods = list(agg["main"])
+        lines += ["", "The same test split by the focal car's observed history (the real-track rule), minFDE6:", "",
+                  "| subset | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
+        for name, table in subsets.items():
+            lines.append(f"| {name} ({table['n']} scenes) | " + " | ".join(
+                _short(table[m]["minFDE6"]) if m in table else "-" for m in methods) + " |")
+        sub_boot = report.get("synthetic_subset_bootstrap", {})
+        lines += [""] + [f"- {name} focal cars: {_reading(REAL_CV, d)}." for name in subsets
+                         if (d := sub_boot.get(name, {}).get(REAL_CV, {}).get("min_fde6"))]
+    ref = report.get("synthetic_reference")
+    if ref:
+        lines += ["", f"On the synthetic-only test split (the generator's default traffic, every focal car moving), "
+                  "minFDE6: GoIRL trained on that traffic alone "
+                  f"{_short(ref['table']['GoIRL (synthetic-only model)']['minFDE6'])}, the README model "
+                  f"{_short(ref['table']['GoIRL (README model)']['minFDE6'])}, CV-6 "
+                  f"{_short(ref['table'][REAL_CV]['minFDE6'])}: {reference_reading(ref)}."]
     real = agg.get("real")
     if real and "GoIRL" in real:
         real_boot = report.get("real_bootstrap", {})
@@ -453,6 +576,37 @@ def realism_markdown(data: Path, command: str) -> str:
     return "\n".join([head, *table]).rstrip() + "\n\n![realism: synthetic test split and real logs](figures/realism.png)\n"
 
 
+REFERENCE_STEPS = ("generate synthetic-only", "synthetic-only ")    # step names of --synthetic-reference
+
+
+def _reference_todo(out: Path, reference: Path, seeds, sizes: dict, steps: dict, which: slice) -> list:
+    """``run_all`` items of the ``--synthetic-reference`` steps ``which`` (of: stage 1, stage 2, the two
+    evaluations on the synthetic-only test split) for every seed. A step whose output exists and that
+    ``steps`` recorded is left out (a resumed command keeps the time it was measured in)."""
+    return [(name, argv, log) for seed in seeds
+            for name, argv, log, done in _reference_steps(out, reference, seed, sizes)[which]
+            if not (done.exists() and name in steps)]
+
+
+def _reference_steps(out: Path, reference: Path, seed: int, sizes: dict) -> list:
+    """The four ``--synthetic-reference`` steps of one seed: (name, argv, log, file that exists when done)."""
+    run_dir, readme_run = out / "runs_synthetic" / f"seed_{seed}", out / "runs" / f"seed_{seed}"
+    train_steps = ["--steps", str(sizes["steps"])] if sizes["steps"] is not None else []
+    items = [(f"synthetic-only stage 1 seed {seed}", ["train", "--stage", "1", "--data", str(reference), "--run",
+                                                     str(run_dir), "--seed", str(seed), *train_steps],
+              run_dir / "stage1" / "best.npz"),
+             (f"synthetic-only stage 2 seed {seed}", ["train", "--stage", "2", "--data", str(reference), "--run",
+                                                     str(run_dir), "--seed", str(seed), *train_steps],
+              run_dir / "stage2_full" / "best.npz"),
+             (f"synthetic-only evaluate seed {seed}", ["evaluate", "--data", str(reference), "--run", str(run_dir),
+                                                      "--seed", str(seed)], run_dir / "results" / "results.json"),
+             (f"synthetic-only evaluate README model seed {seed}",
+              ["evaluate", "--data", str(reference), "--run", str(readme_run), "--out",
+               str(readme_run / "results_synthetic"), "--seed", str(seed)],
+              readme_run / "results_synthetic" / "results.json")]
+    return [(name, argv, run_dir.parent / f"{run_dir.name}_{k}.log", done) for k, (name, argv, done) in enumerate(items)]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, help="output folder (data/, runs/seed_<k>/, readme_results.*)")
@@ -469,6 +623,9 @@ def main(argv=None) -> int:
     parser.add_argument("--real-maps", default=None, help="generate --real-maps: Argoverse 2 map archives whose "
                         "crops join the layout mix")
     parser.add_argument("--real-map-share", type=float, default=0.0, help="generate --real-map-share (default 0)")
+    parser.add_argument("--synthetic-reference", action="store_true",
+                        help="also train GoIRL on the same data seed with the default traffic and score it and "
+                        "the README models on that synthetic-only test split (module docstring)")
     parser.add_argument("--fast", action="store_true", help=f"small sizes {FAST}: a check, not README numbers")
     parser.add_argument("--docs", action="store_true", help="also write the results into README.md's headline "
                         "block and docs/results.md's dataset-run block (refused with --fast)")
@@ -489,13 +646,13 @@ def main(argv=None) -> int:
     def manifest():
         return json.loads((data / "manifest.json").read_text())
 
-    generate = ["generate", "--out", str(data), "--seed", str(args.data_seed)]
-    generate += [a for k in ("n_train", "n_val", "n_test") if sizes[k] is not None
-                 for a in (f"--{k.replace('_', '-')}", str(sizes[k]))]
+    size_flags = [a for k in ("n_train", "n_val", "n_test") if sizes[k] is not None
+                  for a in (f"--{k.replace('_', '-')}", str(sizes[k]))]
+    generate = ["generate", "--out", str(data), "--seed", str(args.data_seed)] + size_flags
     generate += ["--focal-mix", args.focal_mix] if args.focal_mix != "synthetic" else []
     generate += ["--real-maps", str(args.real_maps), "--real-map-share", str(args.real_map_share)] \
         if args.real_maps else []
-    run_step("generate", generate, steps, steps_file, extra=lambda: dict(written=manifest()["written"]))
+    run_step("generate", generate, steps, steps_file, extra=lambda _: dict(written=manifest()["written"]))
     fingerprints = manifest()["content_fingerprints"]
     per_seed, todo = {}, []
     for seed in args.seeds:
@@ -512,7 +669,17 @@ def main(argv=None) -> int:
         run += ["--steps", str(sizes["steps"])] if sizes["steps"] is not None else []
         run += ["--ablations", *args.ablations] if args.ablations else []
         todo.append((name, run, run_dir.with_suffix(".log")))
-    run_all(todo, args.jobs, steps, steps_file, extra=lambda: dict(data_fingerprints=fingerprints))
+    reference = out / "data_synthetic"
+    if args.synthetic_reference:
+        run_step("generate synthetic-only", ["generate", "--out", str(reference), "--seed", str(args.data_seed)]
+                 + size_flags, steps, steps_file)
+        # the synthetic-only model's stage 1 trains beside the README runs (one pool of --jobs processes)
+        todo += _reference_todo(out, reference, args.seeds, sizes, steps, slice(0, 1))
+    run_all(todo, args.jobs, steps, steps_file,
+            extra=lambda name: dict(data_fingerprints=fingerprints) if name.startswith("run seed") else {})
+    if args.synthetic_reference:                     # then stage 2; the evaluations last
+        run_all(_reference_todo(out, reference, args.seeds, sizes, steps, slice(1, 2)), args.jobs, steps, steps_file)
+        run_all(_reference_todo(out, reference, args.seeds, sizes, steps, slice(2, 4)), args.jobs, steps, steps_file)
     for seed in args.seeds:
         per_seed[seed] = json.loads((out / "runs" / f"seed_{seed}" / "results" / "results.json").read_text())
     real_meta, real_results = None, []
@@ -541,7 +708,8 @@ def main(argv=None) -> int:
                 seconds=round(time.time() - t0, 1),
                 scenes_used={k: sorted({r["meta"].get(f"n_{k}") for r in per_seed.values()}) for k in ("train", "test")},
                 steps={k: v for k, v in steps.items() if k == "generate" or k in {f"{w} seed {s}" for s in args.seeds
-                                                                                  for w in ("run", "real")}},
+                                                                                  for w in ("run", "real")}
+                       or (args.synthetic_reference and k.startswith(REFERENCE_STEPS))},
                 real=real_meta,
                 data={k: m.get(k) for k in ("counts", "content_fingerprints", "code_fingerprint", "package_version",
                                             "settings")})
@@ -549,6 +717,16 @@ def main(argv=None) -> int:
     per_scene = [out / "runs" / f"seed_{s}" / "results" / "per_scene.npz" for s in args.seeds]
     missing = [str(p.parent) for p in per_scene if not p.exists()]
     bootstrap = seed_bootstrap(per_scene) if not missing else {}
+    subset_boot, reference_report = {}, None
+    if not missing:
+        tables["synthetic_subsets"], subset_boot = subset_tables(per_scene, test_subsets(data))
+    if args.synthetic_reference:
+        runs, refs = out / "runs", out / "runs_synthetic"
+        reference_report = reference_comparison(
+            [runs / f"seed_{s}" / "results_synthetic" / "per_scene.npz" for s in args.seeds],
+            [refs / f"seed_{s}" / "results" / "per_scene.npz" for s in args.seeds],
+            [json.loads((runs / f"seed_{s}" / "results_synthetic" / "results.json").read_text()) for s in args.seeds],
+            [json.loads((refs / f"seed_{s}" / "results" / "results.json").read_text()) for s in args.seeds])
     real_bootstrap = {}
     if real_results:
         tables["real"] = aggregate_metrics([r["metrics"] for r in real_results])
@@ -559,7 +737,8 @@ def main(argv=None) -> int:
             real_bootstrap = {"all": seed_bootstrap(paths), **{
                 name: seed_bootstrap(paths, report["index"]) for name, report in real_results[0]["subsets"].items()}}
     report = dict(meta=meta, tables=tables, diagnostics=diagnostics(out, per_seed), bootstrap=bootstrap,
-                  bootstrap_missing=missing, real_bootstrap=real_bootstrap,
+                  bootstrap_missing=missing, real_bootstrap=real_bootstrap, synthetic_subset_bootstrap=subset_boot,
+                  synthetic_reference=reference_report,
                   per_seed={str(s): dict(metrics=r["metrics"], barricade=r["barricade"]) for s, r in per_seed.items()})
     (out / "readme_results.json").write_text(json.dumps(report, indent=1) + "\n")
     (out / "readme_results.md").write_text(markdown(report))
