@@ -138,7 +138,7 @@ def run(reps, threads, jobs=2):
     torch.set_num_threads(threads)
     twin = load_twin()
     config = replace(Stage2Config(), **PAPER_SWITCHES)     # the paper's decoder at its widths (the twin's
-    rng = np.random.default_rng(0)                         # step has no plan anchors / teacher forcing)
+    rng = np.random.default_rng(0)                         # step has no plan anchors)
     b, l_train, l_eval = 2, config.n_plans_train, config.n_plans_eval
     train_inputs = make_inputs(rng, twin, b, l_train)
     eval_inputs = make_inputs(rng, twin, 1, l_eval)

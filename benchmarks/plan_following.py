@@ -45,7 +45,7 @@ from goirl_ref.metrics import forecasting_metrics, mode_spread, summarize  # noq
 from goirl_ref.real_eval import history_subsets  # noqa: E402
 from bench_common import write_doc_block  # noqa: E402
 
-VARIANTS = ("full", "paper", "no_plan_anchor", "no_demo_plan", "no_demo_refine")
+VARIANTS = ("full", "paper", "no_plan_anchor")
 
 
 def _row(pred, prob, gt, moving):

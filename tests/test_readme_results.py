@@ -142,6 +142,16 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
         word = "ahead of" if d["high"] < 0 else "behind" if d["low"] > 0 else "level with (the interval holds 0)"
         assert f"- GoIRL is {word} {method}" in headline
     assert f"GoIRL {rr._short(barricade['GoIRL']['mass entering, before'])} -> " in headline
+    # the test split by the focal car's observed history: every subset's scenes are test scenes, the
+    # subsets do not overlap, and each row is the seeds' subset means
+    subsets = rr.test_subsets(out / "data")
+    assert set(subsets) == {"moving", "stationary"} and not set(subsets["moving"]) & set(subsets["stationary"])
+    for name, table in report["tables"]["synthetic_subsets"].items():
+        index = [ids.index(i) for i in subsets[name] if i in ids]
+        assert table["n"] == len(index) > 0
+        want = [values["GoIRL"]["min_fde6"][index].mean() for _, values in loaded]
+        assert table["GoIRL"]["minFDE6"]["values"] == pytest.approx(want, rel=1e-12)
+        assert f"*Test split, {name} focal cars* ({len(index)} scenes" in md
 
 
 def test_run_subprocess_records_the_step_and_keeps_the_output(tmp_path):
@@ -150,10 +160,10 @@ def test_run_subprocess_records_the_step_and_keeps_the_output(tmp_path):
     rr = _script()
     steps, steps_file, log = {}, tmp_path / "steps.json", tmp_path / "runs" / "seed_0.log"
     rr.run_subprocess("run seed 0", ["generate", "--help"], steps, steps_file, log, threading.Lock(),
-                      extra=lambda: dict(data_fingerprints={"test": "abc"}))
+                      extra=lambda name: dict(data_fingerprints={"test": "abc"}, named=name))
     record = json.loads(steps_file.read_text())["run seed 0"]
     assert record["command"] == "python -m goirl_ref generate --help" and record["parallel_jobs"] is True
-    assert record["seconds"] >= 0 and record["data_fingerprints"] == {"test": "abc"}
+    assert record["seconds"] >= 0 and record["data_fingerprints"] == {"test": "abc"} and record["named"] == "run seed 0"
     assert "--n-train" in log.read_text()                     # the child's own output, kept
     with pytest.raises(SystemExit, match="failed with exit code 2"):
         rr.run_subprocess("run seed 1", ["generate", "--no-such-flag"], steps, steps_file, log, threading.Lock())
@@ -236,3 +246,79 @@ def test_realism_markdown_is_generate_s_comparison_under_its_command(tmp_path):
                                            "--out X`")
     assert "| kind stationary | 0.65 | 0.6663 |" in text and "realism_comparison.png" not in text
     assert text.endswith("(figures/realism.png)\n") and "# Realism" not in text
+
+
+def test_subset_tables_average_each_subset_over_its_scenes_then_the_seeds(tmp_path):
+    rr = _script()
+    ids = [f"traffic-{run:010x}-{focal:03d}" for run in range(4) for focal in range(3)]
+    base = np.linspace(1.0, 4.0, 12)
+    paths = []
+    for seed, gain in ((0, 1.0), (1, 3.0)):
+        paths.append(tmp_path / f"seed_{seed}.npz")
+        save_per_scene(paths[-1], ids, {name: {"min_fde6": v, "mr6": 0 * v, "brier_min_fde6": v + 0.5}
+                                        for name, v in (("GoIRL", base), ("CV", base + gain))})
+    tables, boot = rr.subset_tables(paths, {"moving": ids[:3], "stationary": ids[3:6] + ["not scored"],
+                                            "none": ["not scored"]})
+    assert set(tables) == {"moving", "stationary"} and tables["stationary"]["n"] == 3   # unscored ids left out
+    cv = tables["moving"]["CV"]["minFDE6"]
+    assert cv["values"] == pytest.approx([base[:3].mean() + 1.0, base[:3].mean() + 3.0], rel=1e-12)
+    assert cv["std"] == pytest.approx(np.sqrt(2.0), rel=1e-12)
+    d = boot["moving"]["CV"]["min_fde6"]
+    assert d["mean"] == pytest.approx(-2.0, rel=1e-12) and d["n_scenes"] == 3 and d["n_clusters"] == 1
+
+
+def test_reference_comparison_sets_the_readme_model_beside_the_synthetic_only_one(tmp_path):
+    """README model 1 m worse on every scene than the synthetic-only model: the paired difference is +1,
+    and the reading holds it to the synthetic-only model's seed spread."""
+    rr = _script()
+    ids = [f"traffic-{run:010x}-{focal:03d}" for run in range(3) for focal in range(2)]
+    base = np.linspace(1.0, 2.0, 6)
+    mix_paths, ref_paths = [], []
+    for seed in (0, 1):
+        for paths, offset, name in ((mix_paths, 1.0, "mix"), (ref_paths, 0.0, "ref")):
+            paths.append(tmp_path / f"{name}_{seed}.npz")
+            save_per_scene(paths[-1], ids, {"GoIRL": {"min_fde6": base + offset + 0.1 * seed, "mr6": 0 * base,
+                                                      "brier_min_fde6": base + offset}})
+    mix = [_results(dict(ade=1.0, fde=2.5 + 0.1 * s), 0.1) for s in (0, 1)]
+    ref = [_results(dict(ade=1.0, fde=v), 0.1) for v in (1.0, 1.4)]
+    for r in ref:                                        # the reference's baselines join the table; BC does not
+        r["metrics"]["CV"] = r["metrics"]["BC (agent feature)"] = r["metrics"]["GoIRL"]
+    out = rr.reference_comparison(mix_paths, ref_paths, mix, ref)
+    assert list(out["table"])[:2] == ["GoIRL (README model)", "GoIRL (synthetic-only model)"]
+    assert out["table"]["GoIRL (synthetic-only model)"]["minFDE6"]["values"] == [1.0, 1.4]
+    assert list(out["table"])[2:] == ["CV"]
+    assert out["difference"]["min_fde6"]["mean"] == pytest.approx(1.0, rel=1e-12) and out["n_scenes"] == 6
+    assert out["reference_sd"] == pytest.approx(np.std([1.0, 1.4], ddof=1), rel=1e-12)
+    reading = rr.reference_reading(out)
+    assert "+1.350 m minFDE6" in reading and "beyond the synthetic-only model's seed spread (0.283 m)" in reading
+    out["reference_sd"] = 2.0
+    assert "within the synthetic-only model's seed spread (2.000 m)" in rr.reference_reading(out)
+    with pytest.raises(ValueError, match="other scenes"):
+        rr.reference_comparison(mix_paths, [ref_paths[0], _shuffled(tmp_path, ids)], mix, ref)
+
+
+def _shuffled(tmp_path, ids):
+    path = tmp_path / "shuffled.npz"
+    save_per_scene(path, ids[::-1], {"GoIRL": {k: np.ones(len(ids)) for k in ("min_fde6", "mr6", "brier_min_fde6")}})
+    return path
+
+
+def test_reference_steps_are_the_documented_commands_and_finished_ones_are_left_out(tmp_path):
+    rr = _script()
+    out, ref = tmp_path / "out", tmp_path / "out" / "data_synthetic"
+    sizes = {"steps": None}
+    names = [name for name, _, _ in rr._reference_todo(out, ref, [0, 1], sizes, {}, slice(0, 4))]
+    assert len(names) == 8 and names[0] == "synthetic-only stage 1 seed 0"
+    first = rr._reference_todo(out, ref, [3], sizes, {}, slice(0, 1))[0]
+    assert first[1] == ["train", "--stage", "1", "--data", str(ref), "--run", str(out / "runs_synthetic" / "seed_3"),
+                        "--seed", "3"]
+    readme = rr._reference_todo(out, ref, [3], {"steps": 5}, {}, slice(3, 4))[0]
+    assert readme[1] == ["evaluate", "--data", str(ref), "--run", str(out / "runs" / "seed_3"), "--out",
+                         str(out / "runs" / "seed_3" / "results_synthetic"), "--seed", "3"]
+    stage2 = rr._reference_todo(out, ref, [3], {"steps": 5}, {}, slice(1, 2))[0]
+    assert stage2[1][-2:] == ["--steps", "5"]
+    done = out / "runs_synthetic" / "seed_0" / "stage1" / "best.npz"
+    done.parent.mkdir(parents=True)
+    done.write_bytes(b"")
+    assert rr._reference_todo(out, ref, [0], sizes, {}, slice(0, 1))            # not recorded: run again
+    assert not rr._reference_todo(out, ref, [0], sizes, {"synthetic-only stage 1 seed 0": {}}, slice(0, 1))

@@ -17,8 +17,8 @@ two of them with forms that keep nothing for a backward:
   gathered once for the n + 1 steps and ``tanh`` runs there only; float32 also takes the scores and the
   key projection at the valid steps only.
 
-Everything else (plan anchors, Bezier curves, K-means, cluster means, refinement, fusion, the
-teacher-forcing plan) is ``stage2``'s own code.
+Everything else (plan anchors, Bezier curves, K-means, cluster means, refinement, fusion) is ``stage2``'s
+own code.
 """
 from __future__ import annotations
 
