@@ -292,15 +292,17 @@ cv6, cv1 = rows["constant velocity (K=6: speed x yaw rate)"]["k6"], rows["consta
 print(f"minFDE6: GoIRL {g6['min_fde']:.2f} m, untrained decoder {u6['min_fde']:.2f} m, CV K=6 {cv6['min_fde']:.2f} m"
       f"; GoIRL minFDE1 {g1['min_fde']:.2f} m, CV K=1 {cv1['min_fde']:.2f} m")
 np.testing.assert_allclose(prob_goirl.sum(axis=1), 1.0, atol=1e-12)
-assert g6["min_fde"] < 0.85 * u6["min_fde"]                 # measured: 0.81 (default), 0.76 (FAST)
-assert g6["min_fde"] < 0.85 * cv6["min_fde"]                # measured: 0.82 (default), 0.54 (FAST)
+assert g6["min_ade"] < 0.8 * u6["min_ade"]                  # measured: 0.65 (default), 0.50 (FAST)
+assert g6["brier_min_fde"] < 0.98 * u6["brier_min_fde"]     # measured: 0.90 (default), 0.97 (FAST)
+assert g6["min_fde"] < 0.95 * cv6["min_fde"]                # measured: 0.93 (default), 0.71 (FAST)
 assert g6["brier_min_fde"] < cv6["brier_min_fde"]
 
 # %% [markdown]
-# What the table says (the rendered run; the FAST setting's 8 scenes give the same picture):
+# What the table says (the rendered run, 40 scenes; the FAST setting's 8 scenes in brackets):
 #
 # * **The trained decoder earns its keep** over the fresh one, which anchored to its plans (section 8)
-#   already drives every sampled plan from the agent to the plan's last cell at constant speed.
+#   already drives every sampled plan from the agent to the plan's last cell at constant speed: a third
+#   lower minADE$_6$ (half), a tenth lower brier-minFDE$_6$ (3 %) and minFDE$_6$ (level on 8 scenes).
 # * **GoIRL beats six-mode constant velocity on the endpoint metrics** (minFDE$_6$, MR$_6$,
 #   brier-minFDE$_6$): the plans know where the roads go. On these few scenes constant velocity keeps
 #   the lower minADE$_6$, and single-mode constant velocity beats GoIRL's most probable mode: the fused
@@ -317,8 +319,7 @@ assert g6["brier_min_fde"] < cv6["brier_min_fde"]
 # what it decodes (`model.demonstration_fde`; `demo_fde_proposal` before refinement, `demo_fde` after).
 # The demonstration's last cell centre itself (`demo_plan_end`) is where a perfectly plan-following
 # decoder would end. We measure it for a fresh default decoder, the checkpoint's, and a fresh decoder
-# with the paper's switches (`GoIRLConfig.with_ablation("paper")`: no plan anchors, no demonstration
-# terms).
+# with the paper's switches (`GoIRLConfig.with_ablation("paper")`: no plan anchors).
 
 # %%
 test_rows = test_cache.all()
@@ -337,14 +338,13 @@ for name, m in faithfulness.items():
     print(f"{name:22s} {m['demo_fde_proposal']:9.2f} {m['demo_fde']:8.2f}")
 default, paper = faithfulness["default, checkpoint"], faithfulness["paper switches, fresh"]
 assert np.isclose(faithfulness["default, fresh"]["demo_fde_proposal"], plan_end, atol=1e-9)   # on the plan
-assert default["demo_fde_proposal"] < 1.2 * plan_end and default["demo_fde"] < 1.2 * plan_end   # ~1.03 x, ~0.96 x
+assert default["demo_fde_proposal"] < 1.2 * plan_end and default["demo_fde"] < 1.2 * plan_end   # ~1.13 x, ~1.04 x
 assert paper["demo_fde_proposal"] > 5 * plan_end                                       # ~13 x
 
 # %% [markdown]
 # * **The anchored proposal follows its plan.** Fresh, it ends exactly at the demonstration's last cell
-#   centre; the checkpoint's within a few per cent of that, and its refinement ends slightly closer to
-#   the truth, thanks to the refinement's teacher-forcing term (`Stage2Config.demo_refine_weight`,
-#   [docs/choices.md](../docs/choices.md#the-decoder-levers)).
+#   centre; the checkpoint's proposal ends some 13 % farther from the truth than that cell (6 % on 8
+#   scenes), and its refinement brings it back to within 4 % (7 %).
 # * **The paper's decoder has to learn to follow the plan**: fresh, its proposals stay near the agent,
 #   some 20 m off. The documented dataset run trains it beside the default decoder and reports both
 #   decoders' demonstration FDE after training ([docs/results.md](../docs/results.md#the-scaled-down-dataset-run)).
