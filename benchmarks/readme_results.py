@@ -119,8 +119,8 @@ def run_step(name: str, argv: list, steps: dict, steps_file: Path, extra=None) -
                   load_start=load0, load_end=load_average(), finished=time.strftime("%Y-%m-%d %H:%M:%S"),
                   git_commit=commit0,
                   **(extra(name) if extra else {}))
-    if name == "generate" and record.get("written") == 0 and "generate" in steps:
-        steps["generate"]["resume_check_seconds"] = record["seconds"]     # keep the time of the real work
+    if argv[0] == "generate" and record.get("written") == 0 and name in steps:
+        steps[name]["resume_check_seconds"] = record["seconds"]           # keep the time of the real work
     else:
         steps[name] = record
     steps_file.write_text(json.dumps(steps, indent=1) + "\n")
@@ -672,7 +672,8 @@ def main(argv=None) -> int:
     reference = out / "data_synthetic"
     if args.synthetic_reference:
         run_step("generate synthetic-only", ["generate", "--out", str(reference), "--seed", str(args.data_seed)]
-                 + size_flags, steps, steps_file)
+                 + size_flags, steps, steps_file,
+                 extra=lambda _: dict(written=json.loads((reference / "manifest.json").read_text())["written"]))
         # the synthetic-only model's stage 1 trains beside the README runs (one pool of --jobs processes)
         todo += _reference_todo(out, reference, args.seeds, sizes, steps, slice(0, 1))
     run_all(todo, args.jobs, steps, steps_file,
