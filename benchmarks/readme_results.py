@@ -492,29 +492,35 @@ def _short(s: dict) -> str:
     return f"{s['mean']:.3f}" + ("" if s["std"] is None else f" ± {s['std']:.3f}")
 
 
+def _verdict(d: dict) -> str:
+    """Where GoIRL stands by a ``paired_bootstrap`` interval of GoIRL - method: "ahead", "behind" or "level"."""
+    return "ahead" if d["high"] < 0 else "behind" if d["low"] > 0 else "level"
+
+
 def _reading(name: str, d: dict) -> str:
     """One sentence on GoIRL - ``name`` in minFDE6 (``d``: a ``paired_bootstrap`` dict), from the interval."""
-    where = ("ahead of" if d["high"] < 0 else "behind" if d["low"] > 0 else "level with (the interval holds 0)")
+    where = {"ahead": "ahead of", "behind": "behind", "level": "level with (the interval holds 0)"}[_verdict(d)]
     return f"GoIRL is {where} {name}: {interval_cell(d)} m"
 
 
 def headline_markdown(report: dict) -> str:
     """The README's results block: the synthetic test table (mean ± sd over the seeds) with the paired
     cluster-bootstrap interval of GoIRL - method on minFDE6, the real-track all-windows and moving
-    rows, the barricade's mass, and one generated sentence per comparison: no figure in it is typed by hand."""
+    rows, the barricade's mass, and where GoIRL stands by each interval (ahead / level / behind, the
+    synthetic table's last column; a generated sentence for the subsets and the real tracks): no figure in
+    it is typed by hand."""
     meta, agg, boot = report["meta"], report["tables"], report.get("bootstrap", {})
     n_seeds, counts = len(meta["seeds"]), meta["data"]["counts"]
     lines = [f"Test split of data seed {meta['data_seed']} ({counts.get('test')} synthetic scenes; no choice was made "
              f"on this seed), {n_seeds} training seeds: mean ± sample standard deviation over the seeds, and the "
              "95 % interval of GoIRL - method on minFDE6 by a paired bootstrap over traffic runs (negative: GoIRL "
-             "is closer). Written by `benchmarks/readme_results.py --docs`.", "",
+             "is closer; level: the interval holds 0). Written by `benchmarks/readme_results.py --docs`.", "",
              "| method | " + " | ".join(c for c, _ in HEADLINE_KEYS) + " | GoIRL - method, minFDE6 |",
              "|---" * (len(HEADLINE_KEYS) + 2) + "|"]
     for method, row in agg["main"].items():
         d = boot.get(method, {}).get("min_fde6")
         lines.append(f"| {method} | " + " | ".join(_short(row[c]) for c, _ in HEADLINE_KEYS) + " | "
-                     + (interval_cell(d) if d else "-") + " |")
-    lines += [""] + [f"- {_reading(m, boot[m]['min_fde6'])}." for m in boot if "min_fde6" in boot[m]]
+                     + (f"{interval_cell(d)} {_verdict(d)}" if d else "-") + " |")
     subsets = agg.get("synthetic_subsets", {})
     if subsets:
         methods = list(agg["main"])

@@ -137,10 +137,10 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
     assert f"| GoIRL | {rr._short(goirl['minFDE6'])} | {rr._short(goirl['MR6'])} | " in headline
     for method, row in report["bootstrap"].items():
         d = row["min_fde6"]
-        assert f"| {method} | {rr._short(main_table[method]['minFDE6'])} |" in headline
-        assert headline.count(interval_cell(d)) >= 2                      # the table cell and the sentence
-        word = "ahead of" if d["high"] < 0 else "behind" if d["low"] > 0 else "level with (the interval holds 0)"
-        assert f"- GoIRL is {word} {method}" in headline
+        word = "ahead" if d["high"] < 0 else "behind" if d["low"] > 0 else "level"
+        line = next(x for x in headline.splitlines() if x.startswith(f"| {method} | "))
+        assert line.startswith(f"| {method} | {rr._short(main_table[method]['minFDE6'])} |")
+        assert line.endswith(f"| {interval_cell(d)} {word} |")                  # the interval and its reading
     assert f"GoIRL {rr._short(barricade['GoIRL']['mass entering, before'])} -> " in headline
     # the test split by the focal car's observed history: every subset's scenes are test scenes, the
     # subsets do not overlap, and each row is the seeds' subset means
