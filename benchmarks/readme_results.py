@@ -241,20 +241,19 @@ def test_subsets(data: Path) -> dict:
 def subset_tables(paths: list, subsets: dict) -> tuple:
     """Per history subset, every method's per-scene metrics (``PER_SCENE_KEYS``) averaged over the
     subset's scenes, then ``stats`` over the seeds (``paths``: one ``per_scene.npz`` per seed), and the
-    ``seed_bootstrap`` of the subset. Returns ({subset: {method: {column: stats}}, "n": ...},
+    ``seed_bootstrap`` of the subset. Returns ({subset: {"n": scenes, "rows": {method: {column: stats}}}},
     {subset: bootstrap}); subset scenes the runs did not score (dropped by preprocessing) are left out."""
-    ids = load_per_scene(paths[0])[0]
-    order = {i: k for k, i in enumerate(ids)}
+    loaded = [load_per_scene(p) for p in paths]
+    order = {i: k for k, i in enumerate(loaded[0][0])}
+    values = [v for _, v in loaded]
+    methods = [m for m in values[0] if all(m in v for v in values)]
     tables, boot = {}, {}
     for name, members in subsets.items():
         index = np.array([order[i] for i in members if i in order], dtype=int)
         if not len(index):
             continue
-        loaded = [load_per_scene(p)[1] for p in paths]
-        methods = [m for m in loaded[0] if all(m in v for v in loaded)]
-        tables[name] = {m: {col: stats([v[m][key][index].mean() for v in loaded]) for col, key in PER_SCENE_KEYS}
-                        for m in methods}
-        tables[name]["n"] = int(len(index))
+        tables[name] = {"n": int(len(index)), "rows": {
+            m: {col: stats([v[m][key][index].mean() for v in values]) for col, key in PER_SCENE_KEYS} for m in methods}}
         boot[name] = seed_bootstrap(paths, index)
     return tables, boot
 
@@ -440,7 +439,7 @@ def markdown(report: dict) -> str:
         lines += ["", f"*Test split, {name} focal cars* ({table['n']} scenes: {SUBSET_RULES[name]}; {spread}):", "",
                   "| method | " + " | ".join(c for c, _ in PER_SCENE_KEYS) + " |", "|---" * (len(PER_SCENE_KEYS) + 1) + "|"]
         lines += [f"| {m} | " + " | ".join(cell(row[c]) for c, _ in PER_SCENE_KEYS) + " |"
-                  for m, row in table.items() if m != "n"]
+                  for m, row in table["rows"].items()]
         lines += [""] + bootstrap_markdown(report.get("synthetic_subset_bootstrap", {}).get(name, {}), "traffic runs")
     ref = report.get("synthetic_reference")
     if ref:
@@ -528,7 +527,7 @@ def headline_markdown(report: dict) -> str:
                   "| subset | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
         for name, table in subsets.items():
             lines.append(f"| {name} ({table['n']} scenes) | " + " | ".join(
-                _short(table[m]["minFDE6"]) if m in table else "-" for m in methods) + " |")
+                _short(table["rows"][m]["minFDE6"]) if m in table["rows"] else "-" for m in methods) + " |")
         sub_boot = report.get("synthetic_subset_bootstrap", {})
         lines += [""] + [f"- {name} focal cars: {_reading(REAL_CV, d)}." for name in subsets
                          if (d := sub_boot.get(name, {}).get(REAL_CV, {}).get("min_fde6"))]

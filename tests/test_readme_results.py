@@ -150,7 +150,7 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
         index = [ids.index(i) for i in subsets[name] if i in ids]
         assert table["n"] == len(index) > 0
         want = [values["GoIRL"]["min_fde6"][index].mean() for _, values in loaded]
-        assert table["GoIRL"]["minFDE6"]["values"] == pytest.approx(want, rel=1e-12)
+        assert table["rows"]["GoIRL"]["minFDE6"]["values"] == pytest.approx(want, rel=1e-12)
         assert f"*Test split, {name} focal cars* ({len(index)} scenes" in md
 
 
@@ -260,7 +260,7 @@ def test_subset_tables_average_each_subset_over_its_scenes_then_the_seeds(tmp_pa
     tables, boot = rr.subset_tables(paths, {"moving": ids[:3], "stationary": ids[3:6] + ["not scored"],
                                             "none": ["not scored"]})
     assert set(tables) == {"moving", "stationary"} and tables["stationary"]["n"] == 3   # unscored ids left out
-    cv = tables["moving"]["CV"]["minFDE6"]
+    cv = tables["moving"]["rows"]["CV"]["minFDE6"]
     assert cv["values"] == pytest.approx([base[:3].mean() + 1.0, base[:3].mean() + 3.0], rel=1e-12)
     assert cv["std"] == pytest.approx(np.sqrt(2.0), rel=1e-12)
     d = boot["moving"]["CV"]["min_fde6"]
