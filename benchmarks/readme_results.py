@@ -224,7 +224,7 @@ def seed_bootstrap(paths: list, index=None) -> dict:
     return differences
 
 
-def test_subsets(data: Path) -> dict:
+def history_subset_ids(data: Path) -> dict:
     """``{subset: [scenario ids]}`` of a generated test split by its focal cars' observed history
     (``real_eval.history_subsets``: ``moving`` / ``stationary``; the real-track tables' rule)."""
     ids, hist, valid, dts = [], [], [], []
@@ -648,8 +648,8 @@ def main(argv=None) -> int:
     steps = json.loads(steps_file.read_text()) if steps_file.exists() else {}
     load_start, t0 = load_average(), time.time()
 
-    def manifest():
-        return json.loads((data / "manifest.json").read_text())
+    def manifest(folder=data):
+        return json.loads((folder / "manifest.json").read_text())
 
     size_flags = [a for k in ("n_train", "n_val", "n_test") if sizes[k] is not None
                   for a in (f"--{k.replace('_', '-')}", str(sizes[k]))]
@@ -678,7 +678,7 @@ def main(argv=None) -> int:
     if args.synthetic_reference:
         run_step("generate synthetic-only", ["generate", "--out", str(reference), "--seed", str(args.data_seed)]
                  + size_flags, steps, steps_file,
-                 extra=lambda _: dict(written=json.loads((reference / "manifest.json").read_text())["written"]))
+                 extra=lambda _: dict(written=manifest(reference)["written"]))
         # the synthetic-only model's stage 1 trains beside the README runs (one pool of --jobs processes)
         todo += _reference_todo(out, reference, args.seeds, sizes, steps, slice(0, 1))
     run_all(todo, args.jobs, steps, steps_file,
@@ -725,7 +725,7 @@ def main(argv=None) -> int:
     bootstrap = seed_bootstrap(per_scene) if not missing else {}
     subset_boot, reference_report = {}, None
     if not missing:
-        tables["synthetic_subsets"], subset_boot = subset_tables(per_scene, test_subsets(data))
+        tables["synthetic_subsets"], subset_boot = subset_tables(per_scene, history_subset_ids(data))
     if args.synthetic_reference:
         runs, refs = out / "runs", out / "runs_synthetic"
         reference_report = reference_comparison(

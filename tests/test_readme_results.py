@@ -144,7 +144,7 @@ def test_readme_results_from_an_empty_folder_with_two_seeds_and_resume(tmp_path,
     assert f"GoIRL {rr._short(barricade['GoIRL']['mass entering, before'])} -> " in headline
     # the test split by the focal car's observed history: every subset's scenes are test scenes, the
     # subsets do not overlap, and each row is the seeds' subset means
-    subsets = rr.test_subsets(out / "data")
+    subsets = rr.history_subset_ids(out / "data")
     assert set(subsets) == {"moving", "stationary"} and not set(subsets["moving"]) & set(subsets["stationary"])
     for name, table in report["tables"]["synthetic_subsets"].items():
         index = [ids.index(i) for i in subsets[name] if i in ids]
